@@ -1,0 +1,205 @@
+"""Typed containers for the planner's inputs and outputs.
+
+Four kinds of data are kept apart:
+
+* ``ReferencePath``    the static road: a fine arc-length table of the reference line;
+* ``ObstaclePrediction`` the predicted obstacle footprints per scenario step;
+* ``EgoState``          the ego's Frenet start state;
+* ``CandidateResults``  the evaluator's outputs for N candidates.
+
+Shapes and units are written where each field is declared.  Arrays are float32 unless noted
+(float64 is accepted and converted where the evaluator uploads them).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+# Rejection-reason bits of CandidateResults.reasons (an int32 bitmask, 0 = feasible).
+REJECT_SPEED = 1  # Cartesian speed > v_max
+REJECT_ACCEL = 2  # |s_dd| > a_max
+REJECT_CURVATURE = 4  # |kappa| > kappa_max (only with EvalConfig.check_curvature)
+REJECT_OFF_PATH = 8  # s leaves the reference path's arc-length range, or 1 - kappa_r d <= 0
+REJECT_COLLISION = 16  # an ego disc overlaps an obstacle disc at the same step
+REJECT_NAMES = {REJECT_SPEED: "speed", REJECT_ACCEL: "accel", REJECT_CURVATURE: "curvature",
+                REJECT_OFF_PATH: "off_path", REJECT_COLLISION: "collision"}
+
+# Columns of a trajectory array (…, K, TRAJ_FIELDS).
+TRAJ_FIELDS = ("t", "x", "y", "theta", "kappa", "v", "a", "s", "s_d", "s_dd", "d", "d_d", "d_dd",
+               "s_ddd", "d_ddd")
+TRAJ = {name: i for i, name in enumerate(TRAJ_FIELDS)}
+
+
+@dataclass
+class ReferencePath:
+    """The reference line as a uniform arc-length table (built by ``warp_sp.refpath``).
+
+    Sample i is at arc length s[0] + i * ds.  theta is unwrapped (continuous), so it can be
+    interpolated linearly."""
+
+    s: np.ndarray  # (M,) [m] arc length, uniform spacing ds, M >= 2
+    x: np.ndarray  # (M,) [m] world x
+    y: np.ndarray  # (M,) [m] world y
+    theta: np.ndarray  # (M,) [rad] tangent heading, unwrapped
+    kappa: np.ndarray  # (M,) [1/m] curvature, positive turning left
+    dkappa: np.ndarray  # (M,) [1/m^2] d kappa / d s
+    ds: float  # [m] table spacing
+
+    def __post_init__(self) -> None:
+        arrays = [np.asarray(getattr(self, k), dtype=np.float64) for k in ("s", "x", "y", "theta", "kappa", "dkappa")]
+        m = arrays[0].shape
+        if len(m) != 1 or m[0] < 2:
+            raise ValueError(f"ReferencePath needs at least 2 samples, got shape {m}")
+        for k, a in zip(("s", "x", "y", "theta", "kappa", "dkappa"), arrays):
+            if a.shape != m:
+                raise ValueError(f"ReferencePath.{k} has shape {a.shape}, expected {m}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"ReferencePath.{k} contains NaN or inf")
+            setattr(self, k, a)
+        if not (self.ds > 0):
+            raise ValueError(f"ReferencePath.ds must be > 0, got {self.ds}")
+
+    @property
+    def length(self) -> float:
+        """[m] arc length covered by the table."""
+        return float(self.s[-1] - self.s[0])
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.stack([self.x, self.y], axis=-1)
+
+    def table(self) -> np.ndarray:
+        """(M, 6) float32 [x, y, theta, kappa, dkappa, 0] for upload to the evaluator."""
+        t = np.zeros((len(self.s), 6), dtype=np.float32)
+        t[:, 0], t[:, 1], t[:, 2], t[:, 3], t[:, 4] = self.x, self.y, self.theta, self.kappa, self.dkappa
+        return t
+
+
+@dataclass
+class EgoState:
+    """Ego Frenet start state along the reference path (d positive to the left)."""
+
+    s: float  # [m]
+    s_d: float  # [m/s]
+    s_dd: float  # [m/s^2]
+    d: float  # [m]
+    d_d: float  # [m/s] d d / d t
+    d_dd: float  # [m/s^2]
+
+    def as_array(self) -> np.ndarray:
+        """(6,) float64 [s, s_d, s_dd, d, d_d, d_dd]."""
+        return np.array([self.s, self.s_d, self.s_dd, self.d, self.d_d, self.d_dd], dtype=np.float64)
+
+    @classmethod
+    def from_array(cls, a) -> "EgoState":
+        a = np.asarray(a, dtype=np.float64).reshape(-1)
+        if a.shape != (6,):
+            raise ValueError(f"EgoState needs 6 values (s, s_d, s_dd, d, d_d, d_dd), got {a.shape}")
+        return cls(*map(float, a))
+
+    def validate(self) -> None:
+        if not np.all(np.isfinite(self.as_array())):
+            raise ValueError(f"EgoState contains NaN or inf: {self}")
+
+
+@dataclass
+class ObstaclePrediction:
+    """Predicted obstacle footprints per scenario step (dt = 0.1 s).
+
+    Step index j is absolute scenario time step j; the evaluator reads steps t0 + k for a plan
+    starting at step t0.  Obstacles absent at a step have valid = False there and are skipped.
+    Each obstacle footprint is a length x width rectangle centred on center, rotated by heading;
+    the evaluator covers it with ``VehicleParams.n_discs``-style discs (see ``disc_cover``)."""
+
+    center: np.ndarray  # (S, M, 2) [m] footprint centre in world coordinates
+    heading: np.ndarray  # (S, M) [rad]
+    valid: np.ndarray  # (S, M) bool, obstacle present at that step
+    length: np.ndarray  # (M,) [m] footprint length (along heading)
+    width: np.ndarray  # (M,) [m] footprint width
+    ids: Optional[np.ndarray] = None  # (M,) int CommonRoad obstacle ids, for reports
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.center, dtype=np.float64)
+        self.heading = np.asarray(self.heading, dtype=np.float64)
+        self.valid = np.asarray(self.valid, dtype=bool)
+        self.length = np.asarray(self.length, dtype=np.float64).reshape(-1)
+        self.width = np.asarray(self.width, dtype=np.float64).reshape(-1)
+        if self.center.ndim != 3 or self.center.shape[2] != 2:
+            raise ValueError(f"ObstaclePrediction.center must be (S, M, 2), got {self.center.shape}")
+        S, M, _ = self.center.shape
+        for k, shp in (("heading", (S, M)), ("valid", (S, M)), ("length", (M,)), ("width", (M,))):
+            if getattr(self, k).shape != shp:
+                raise ValueError(f"ObstaclePrediction.{k} has shape {getattr(self, k).shape}, expected {shp}")
+        bad = self.valid & ~(np.isfinite(self.center).all(-1) & np.isfinite(self.heading))
+        if bad.any():
+            raise ValueError("ObstaclePrediction has NaN/inf poses at valid steps")
+
+    @property
+    def n_steps(self) -> int:
+        return self.center.shape[0]
+
+    @property
+    def n_obstacles(self) -> int:
+        return self.center.shape[1]
+
+    @classmethod
+    def empty(cls, n_steps: int = 1) -> "ObstaclePrediction":
+        return cls(np.zeros((n_steps, 0, 2)), np.zeros((n_steps, 0)), np.zeros((n_steps, 0), bool),
+                   np.zeros(0), np.zeros(0))
+
+    @classmethod
+    def static(cls, boxes, n_steps: int) -> "ObstaclePrediction":
+        """Obstacles that stand still for n_steps steps. boxes: (M, 5) [x, y, heading, length, width]."""
+        b = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+        M = len(b)
+        center = np.broadcast_to(b[None, :, :2], (n_steps, M, 2)).copy()
+        heading = np.broadcast_to(b[None, :, 2], (n_steps, M)).copy()
+        return cls(center, heading, np.ones((n_steps, M), bool), b[:, 3], b[:, 4])
+
+    def concat(self, other: "ObstaclePrediction") -> "ObstaclePrediction":
+        """Obstacles of both predictions (step counts must match)."""
+        if other.n_steps != self.n_steps:
+            raise ValueError("ObstaclePrediction.concat: step counts differ")
+        ids = None
+        if self.ids is not None and other.ids is not None:
+            ids = np.concatenate([self.ids, other.ids])
+        return ObstaclePrediction(np.concatenate([self.center, other.center], 1),
+                                  np.concatenate([self.heading, other.heading], 1),
+                                  np.concatenate([self.valid, other.valid], 1),
+                                  np.concatenate([self.length, other.length]),
+                                  np.concatenate([self.width, other.width]), ids)
+
+
+@dataclass
+class PlanningProblem:
+    """One planning problem for the evaluator: static road, predictions, start state, goal speed."""
+
+    path: ReferencePath
+    obstacles: ObstaclePrediction
+    ego: EgoState
+    v_target: float  # [m/s] target speed of the cost's speed term
+    t0: int = 0  # absolute scenario step of the plan start (index into obstacles)
+
+
+@dataclass
+class CandidateResults:
+    """Evaluator outputs for N candidates (per problem when batched: a leading (P,) axis).
+
+    The arrays are views of the evaluator's reusable buffers: numpy on the CPU, torch on
+    CUDA when the candidates were a torch tensor.  They are overwritten by the next call;
+    copy what you keep."""
+
+    cost: object  # (N,) float32, +inf where infeasible
+    feasible: object  # (N,) bool
+    reasons: object  # (N,) int32 bitmask of REJECT_* (0 = feasible)
+    terms: object  # (len(COST_TERMS), N) float32, raw cost per term (feasible or not)
+    best: object  # int (or (P,) int32 when batched): argmin of cost, -1 if none feasible
+    n_steps: object  # (N,) int32 points per candidate, t_k < T
+    traj: Optional[object] = None  # (N, K_max, len(TRAJ_FIELDS)) float32 if requested; rows >= n_steps are 0
+
+    @property
+    def total(self):
+        """(N,) raw total cost (sum of terms), also for infeasible candidates."""
+        return self.terms.sum(0) if self.terms.ndim == 2 else self.terms.sum(-2)

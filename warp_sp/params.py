@@ -1,0 +1,213 @@
+"""Frozen, validated parameter dataclasses.
+
+Nothing here is decided at import time: every planner, evaluator and script receives these
+objects explicitly.  Units are SI (m, s, rad) unless a field says otherwise.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def _finite(name: str, *vals: float) -> None:
+    for v in vals:
+        _check(isinstance(v, (int, float)) and math.isfinite(v), f"{name} must be a finite number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Ego vehicle geometry and limits. Defaults: VW Vanagon (commonroad-vehicle-models
+    parameters_vehicle3), as used by the FISS+ CommonRoad benchmark."""
+
+    length: float = 4.569  # [m]
+    width: float = 1.844  # [m]
+    v_max: float = 41.7  # [m/s] speed limit on the Cartesian speed
+    a_max: float = 11.5  # [m/s^2] limit on |longitudinal acceleration| (s_dd)
+    kappa_max: float = 0.345  # [1/m] = sin(delta_max) / wheelbase, 1.023 rad / 2.472 m
+    n_discs: int = 3  # discs covering the footprint, placed along the length
+
+    def __post_init__(self) -> None:
+        _finite("VehicleParams", self.length, self.width, self.v_max, self.a_max, self.kappa_max)
+        _check(self.length > 0 and self.width > 0, "VehicleParams: length and width must be > 0")
+        _check(self.v_max > 0 and self.a_max > 0 and self.kappa_max > 0, "VehicleParams: limits must be > 0")
+        _check(isinstance(self.n_discs, int) and 1 <= self.n_discs <= 8, "VehicleParams: n_discs must be in 1..8")
+
+    @property
+    def disc_radius(self) -> float:
+        """[m] radius of each of the n_discs discs that cover the length x width rectangle."""
+        return disc_cover(self.length, self.width, self.n_discs)[0]
+
+    @property
+    def disc_offsets(self) -> np.ndarray:
+        """(n_discs,) [m] disc centres along the heading, relative to the footprint centre."""
+        return disc_cover(self.length, self.width, self.n_discs)[1]
+
+
+def disc_cover(length: float, width: float, n: int = 3) -> tuple[float, np.ndarray]:
+    """Cover a length x width rectangle with n equal discs whose centres lie on its long axis.
+
+    Each disc circumscribes one of n equal sub-rectangles (length/n x width), so the union
+    contains the rectangle.  Returns (radius [m], offsets (n,) [m] from the centre)."""
+    seg = length / n
+    radius = math.hypot(0.5 * seg, 0.5 * width)
+    offsets = -0.5 * length + seg * (np.arange(n) + 0.5)
+    return radius, offsets
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the FISS+ cost (Sparse Planner paper, Eq. 7)."""
+
+    w_v: float = 0.1  # speed deviation (v_target - s_d)^2
+    w_a: float = 10.0  # acceleration s_dd^2 + d_dd^2
+    w_j: float = 10.0  # jerk s_ddd^2 + d_ddd^2
+    w_d: float = 100.0  # obstacle proximity max_i exp(-w_dist * dist_i)
+    w_dist: float = 0.1  # [1/m] decay of the proximity term
+    w_t: float = 1.0  # [1/s] horizon T
+    w_lc: float = 10.0  # lateral offset d^2
+
+    def __post_init__(self) -> None:
+        _finite("CostWeights", *self.as_tuple())
+        _check(all(w >= 0 for w in self.as_tuple()), "CostWeights: weights must be >= 0")
+
+    def as_tuple(self) -> tuple[float, ...]:
+        return (self.w_v, self.w_a, self.w_j, self.w_d, self.w_dist, self.w_t, self.w_lc)
+
+
+#: Row names of the (term, N) cost array, in order.  J = sum of the rows.
+COST_TERMS = ("speed", "accel", "jerk", "obstacle", "lateral", "time")
+
+
+@dataclass(frozen=True)
+class SamplingGrid:
+    """A uniform (d_f, s_d_f, T) end-state grid.
+
+    inclusive=True: np.linspace over [lo, hi] with n samples (the N = 125 ... 1000 baselines).
+    inclusive=False: lo + i * (hi - lo) / n, i < n (the paper's dense expert, 0.1 m / 0.5 m/s / 0.1 s).
+    Candidate order is d-major: index = (i_d * n_v + i_v) * n_t + i_t.
+    """
+
+    n_d: int
+    n_v: int
+    n_t: int
+    d_range: tuple[float, float] = (-1.7, 1.7)  # [m] lateral end offset, positive left
+    v_range: tuple[float, float] = (0.0, 14.0)  # [m/s] longitudinal end speed
+    t_range: tuple[float, float] = (3.0, 5.0)  # [s] horizon
+    inclusive: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("n_d", "n_v", "n_t"):
+            n = getattr(self, name)
+            _check(isinstance(n, int) and n >= 1, f"SamplingGrid.{name} must be an int >= 1, got {n!r}")
+        for name in ("d_range", "v_range", "t_range"):
+            lo, hi = getattr(self, name)
+            _finite(f"SamplingGrid.{name}", lo, hi)
+            _check(lo <= hi, f"SamplingGrid.{name} must have lo <= hi, got {(lo, hi)}")
+        _check(self.t_range[0] > 0, "SamplingGrid.t_range must be > 0")
+        _check(self.v_range[0] >= 0, "SamplingGrid.v_range must be >= 0")
+
+    # -- constructors ------------------------------------------------------------------
+    @classmethod
+    def uniform(cls, n_per_axis: int, **kw) -> "SamplingGrid":
+        """n x n x n inclusive grid over the default box (N = 125, 216, 512, 1000 for n = 5, 6, 8, 10)."""
+        return cls(n_per_axis, n_per_axis, n_per_axis, inclusive=True, **kw)
+
+    @classmethod
+    def dense_expert(cls) -> "SamplingGrid":
+        """The paper's 34 x 28 x 20 = 19040 expert grid (half-open, 0.1 m, 0.5 m/s, 0.1 s)."""
+        return cls(34, 28, 20, inclusive=False)
+
+    @classmethod
+    def for_n(cls, n: int) -> "SamplingGrid":
+        """The cubic grid with n samples (n must be a perfect cube), or the dense expert for 19040."""
+        if n == 19040:
+            return cls.dense_expert()
+        k = round(n ** (1.0 / 3.0))
+        _check(k ** 3 == n, f"N={n} is not a cube (125, 216, 512, 1000, ...) nor 19040")
+        return cls.uniform(k)
+
+    # -- axes ---------------------------------------------------------------------------
+    def _axis(self, rng: tuple[float, float], n: int) -> np.ndarray:
+        lo, hi = rng
+        if self.inclusive:
+            return np.linspace(lo, hi, n) if n > 1 else np.array([0.5 * (lo + hi)])
+        return lo + (hi - lo) * np.arange(n) / n
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (self._axis(self.d_range, self.n_d), self._axis(self.v_range, self.n_v),
+                self._axis(self.t_range, self.n_t))
+
+    @property
+    def size(self) -> int:
+        return self.n_d * self.n_v * self.n_t
+
+    @property
+    def steps(self) -> np.ndarray:
+        """(3,) grid spacing per axis (0 for a single-sample axis)."""
+        out = []
+        for (lo, hi), n in ((self.d_range, self.n_d), (self.v_range, self.n_v), (self.t_range, self.n_t)):
+            if n <= 1:
+                out.append(0.0)
+            else:
+                out.append((hi - lo) / ((n - 1) if self.inclusive else n))
+        return np.asarray(out)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([self.d_range[0], self.v_range[0], self.t_range[0]])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([self.d_range[1], self.v_range[1], self.t_range[1]])
+
+    def candidates(self) -> np.ndarray:
+        """(N, 3) float32 [d_f, s_d_f, T], d-major order."""
+        d, v, t = self.axes()
+        g = np.stack(np.meshgrid(d, v, t, indexing="ij"), axis=-1).reshape(-1, 3)
+        return g.astype(np.float32)
+
+    def index_of(self, i_d: int, i_v: int, i_t: int) -> int:
+        return (i_d * self.n_v + i_v) * self.n_t + i_t
+
+    def unravel(self, index: int) -> tuple[int, int, int]:
+        i_d, rem = divmod(int(index), self.n_v * self.n_t)
+        i_v, i_t = divmod(rem, self.n_t)
+        return i_d, i_v, i_t
+
+
+#: Sampling box of the learned sampler (normalisation of x to [-1, 1]).
+SAMPLING_BOX = SamplingGrid(1, 1, 1)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluator settings shared by every planner."""
+
+    dt: float = 0.1  # [s] trajectory sampling step, t_k = k * dt for t_k < T
+    max_horizon: float = 5.0  # [s] largest T the evaluator accepts (sets the step capacity)
+    check_curvature: bool = True  # |kappa| <= vehicle.kappa_max as a feasibility check
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    weights: CostWeights = field(default_factory=CostWeights)
+    min_speed_for_dprime: float = 0.1  # [m/s] below this, d' = d_d / s_d is taken as 0
+
+    def __post_init__(self) -> None:
+        _finite("EvalConfig", self.dt, self.max_horizon, self.min_speed_for_dprime)
+        _check(self.dt > 0, "EvalConfig.dt must be > 0")
+        _check(self.max_horizon > 0, "EvalConfig.max_horizon must be > 0")
+
+    @property
+    def max_steps(self) -> int:
+        """Step capacity K_max: the number of points of the longest allowed horizon."""
+        return n_steps(self.max_horizon, self.dt)
+
+
+def n_steps(T: float, dt: float) -> int:
+    """Number of trajectory points t_k = k dt with t_k < T (the end point T is not sampled)."""
+    return int(math.ceil(T / dt - 1e-4))
