@@ -23,8 +23,9 @@ REJECT_ACCEL = 2  # |s_dd| > a_max
 REJECT_CURVATURE = 4  # |kappa| > kappa_max (only with EvalConfig.check_curvature)
 REJECT_OFF_PATH = 8  # s leaves the reference path's arc-length range, or 1 - kappa_r d <= 0
 REJECT_COLLISION = 16  # an ego disc overlaps an obstacle disc at the same step
+REJECT_INVALID = 32  # NaN/inf candidate or T outside (0, max_horizon] (only without validation)
 REJECT_NAMES = {REJECT_SPEED: "speed", REJECT_ACCEL: "accel", REJECT_CURVATURE: "curvature",
-                REJECT_OFF_PATH: "off_path", REJECT_COLLISION: "collision"}
+                REJECT_OFF_PATH: "off_path", REJECT_COLLISION: "collision", REJECT_INVALID: "invalid"}
 
 # Columns of a trajectory array (…, K, TRAJ_FIELDS).
 TRAJ_FIELDS = ("t", "x", "y", "theta", "kappa", "v", "a", "s", "s_d", "s_dd", "d", "d_d", "d_dd",

@@ -1,0 +1,403 @@
+"""Warp kernels of the batched Frenet candidate evaluator, and their host launchers.
+
+Every kernel is a pure function of its array arguments.  Each kernel has exactly one host
+launcher (``launch_*``) that owns the launch dimension and the device and names the outputs
+it writes.  The kernels use only the Warp API subset shared by Warp 1.5 (GPU machine) and the
+newest Warp (CI, CPU): plain ``wp.array`` / ``wp.array2d`` / ``wp.array3d`` annotations,
+32-bit atomics, no tiles.
+
+Data layout for a batch of P problems with N candidates each (candidate t = p * N + i):
+
+* lateral profiles (P * N_lat): quintic d(t) per (d_f, T); table ``lat_tab[row, k]`` =
+  (d, d_d, d_dd, d_ddd) and per-row sums (sum d_dd^2, sum d_ddd^2, sum d^2);
+* longitudinal profiles (P * N_lon): quartic s(t) per (s_d_f, T) with the reference-path
+  lookup at s(t_k): ``lon_a`` = (s, s_d, s_dd, s_ddd), ``lon_b`` = (x_r, y_r, cos th_r, sin th_r),
+  ``lon_c`` = (th_r, kappa_r, dkappa_r, 0); per-row sums and flags;
+* a candidate combines lateral row p * N_lat + lat_idx[i] with longitudinal row
+  p * N_lon + lon_idx[i]; with ``identity`` set, both indices are i (arbitrary samples).
+  For grids the two profile sets are shared by many candidates (the "factorised" path).
+"""
+from __future__ import annotations
+
+import warp as wp
+
+# Rejection bits (mirrors warp_sp.containers.REJECT_*).
+SPEED = wp.constant(1)
+ACCEL = wp.constant(2)
+CURV = wp.constant(4)
+OFFPATH = wp.constant(8)
+COLLISION = wp.constant(16)
+INVALID = wp.constant(32)
+
+N_TERMS = 6  # rows of the (term, N) cost array: speed, accel, jerk, obstacle, lateral, time
+N_TRAJ = 15  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
+
+
+@wp.func
+def n_points(T: float, dt: float, k_max: int) -> int:
+    """Points t_k = k dt with t_k < T; 0 for invalid T (NaN, <= 0 or beyond capacity)."""
+    n = int(0)
+    if T > 0.0 and T < 1.0e6:
+        n = int(wp.ceil(T / dt - 1.0e-4))
+    if n > k_max:
+        n = 0
+    return n
+
+
+@wp.kernel
+def lateral_profiles(
+    src: wp.array2d(dtype=float),  # (P*R, 3) rows [d_f, *, T] (column 1 unused)
+    rows_per_problem: int,
+    ego: wp.array2d(dtype=float),  # (P, 6) [s, s_d, s_dd, d, d_d, d_dd]
+    dt: float,
+    k_max: int,
+    lat_tab: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (d, d_d, d_dd, d_ddd)
+    lat_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum d_dd^2, sum d_ddd^2, sum d^2)
+):
+    r = wp.tid()
+    p = r // rows_per_problem
+    d1 = src[r, 0]
+    T = src[r, 2]
+    n = n_points(T, dt, k_max)
+    if not wp.isfinite(d1):
+        n = 0
+    d0 = ego[p, 3]
+    v0 = ego[p, 4]
+    a0 = ego[p, 5]
+    c2 = 0.5 * a0
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    if n > 0:
+        T2 = T * T
+        T3 = T2 * T
+        h = d1 - (d0 + v0 * T + c2 * T2)
+        b = -(v0 + 2.0 * c2 * T)
+        c = -2.0 * c2
+        c3 = (10.0 * h - 4.0 * b * T + 0.5 * c * T2) / T3
+        c4 = (-15.0 * h + 7.0 * b * T - c * T2) / (T3 * T)
+        c5 = (6.0 * h - 3.0 * b * T + 0.5 * c * T2) / (T3 * T2)
+        for k in range(n):
+            t = float(k) * dt
+            d = d0 + t * (v0 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
+            dd = v0 + t * (2.0 * c2 + t * (3.0 * c3 + t * (4.0 * c4 + t * 5.0 * c5)))
+            ddd = 2.0 * c2 + t * (6.0 * c3 + t * (12.0 * c4 + t * 20.0 * c5))
+            dddd = 6.0 * c3 + t * (24.0 * c4 + t * 60.0 * c5)
+            lat_tab[r, k] = wp.vec4(d, dd, ddd, dddd)
+            acc = acc + wp.vec3(ddd * ddd, dddd * dddd, d * d)
+    lat_sum[r] = acc
+
+
+@wp.kernel
+def longitudinal_profiles(
+    src: wp.array2d(dtype=float),  # (P*R, 3) rows [*, s_d_f, T] (column 0 unused)
+    rows_per_problem: int,
+    ego: wp.array2d(dtype=float),  # (P, 6)
+    v_target: wp.array(dtype=float),  # (P,) [m/s]
+    path: wp.array2d(dtype=float),  # (sum M_p, 6) [x, y, theta, kappa, dkappa, 0]
+    path_off: wp.array(dtype=int),  # (P,) first row of problem p's table
+    path_len: wp.array(dtype=int),  # (P,) rows of problem p's table (>= 2)
+    path_s0: wp.array(dtype=float),  # (P,) [m] arc length of the first row
+    path_ds: wp.array(dtype=float),  # (P,) [m] table spacing
+    dt: float,
+    k_max: int,
+    a_max: float,
+    v_reverse: float,  # [m/s] s_d below -v_reverse is rejected (SPEED)
+    lon_a: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (s, s_d, s_dd, s_ddd)
+    lon_b: wp.array2d(dtype=wp.vec4),  # out (x_r, y_r, cos th_r, sin th_r)
+    lon_c: wp.array2d(dtype=wp.vec4),  # out (th_r, kappa_r, dkappa_r, 0)
+    lon_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2)
+    lon_flag: wp.array(dtype=int),  # out (P*R,) rejection bits
+):
+    r = wp.tid()
+    p = r // rows_per_problem
+    v1 = src[r, 1]
+    T = src[r, 2]
+    n = n_points(T, dt, k_max)
+    flag = int(0)
+    if n == 0 or not wp.isfinite(v1):
+        n = 0
+        flag = INVALID
+    s0 = ego[p, 0]
+    sv0 = ego[p, 1]
+    sa0 = ego[p, 2]
+    vt = v_target[p]
+    off = path_off[p]
+    m = path_len[p]
+    ps0 = path_s0[p]
+    ds = path_ds[p]
+    c2 = 0.5 * sa0
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    if n > 0:
+        A = v1 - sv0 - sa0 * T
+        B = -sa0
+        c3 = A / (T * T) - B / (3.0 * T)
+        c4 = B / (4.0 * T * T) - A / (2.0 * T * T * T)
+        for k in range(n):
+            t = float(k) * dt
+            s = s0 + t * (sv0 + t * (c2 + t * (c3 + t * c4)))
+            sv = sv0 + t * (2.0 * c2 + t * (3.0 * c3 + t * 4.0 * c4))
+            sa = 2.0 * c2 + t * (6.0 * c3 + t * 12.0 * c4)
+            sj = 6.0 * c3 + t * 24.0 * c4
+            if wp.abs(sa) > a_max:
+                flag = flag | ACCEL
+            if sv < -v_reverse:
+                flag = flag | SPEED
+            u = (s - ps0) / ds
+            if u < 0.0 or u > float(m - 1):
+                flag = flag | OFFPATH
+            u = wp.clamp(u, 0.0, float(m - 1))
+            i = wp.min(int(u), m - 2)
+            f = u - float(i)
+            g = 1.0 - f
+            j = off + i
+            xr = g * path[j, 0] + f * path[j + 1, 0]
+            yr = g * path[j, 1] + f * path[j + 1, 1]
+            th = g * path[j, 2] + f * path[j + 1, 2]
+            kr = g * path[j, 3] + f * path[j + 1, 3]
+            dkr = g * path[j, 4] + f * path[j + 1, 4]
+            lon_a[r, k] = wp.vec4(s, sv, sa, sj)
+            lon_b[r, k] = wp.vec4(xr, yr, wp.cos(th), wp.sin(th))
+            lon_c[r, k] = wp.vec4(th, kr, dkr, 0.0)
+            e = vt - sv
+            acc = acc + wp.vec3(e * e, sa * sa, sj * sj)
+    lon_sum[r] = acc
+    lon_flag[r] = flag
+
+
+@wp.kernel
+def combine_candidates(
+    cand: wp.array2d(dtype=float),  # (P*N, 3) [d_f, s_d_f, T]
+    n_per_problem: int,
+    identity: int,  # 1: lateral/longitudinal row = candidate index
+    lat_idx: wp.array(dtype=int),  # (N,) lateral profile of candidate i (grids)
+    lon_idx: wp.array(dtype=int),  # (N,) longitudinal profile of candidate i (grids)
+    n_lat: int,  # lateral rows per problem
+    n_lon: int,  # longitudinal rows per problem
+    lat_tab: wp.array2d(dtype=wp.vec4),
+    lat_sum: wp.array(dtype=wp.vec3),
+    lon_a: wp.array2d(dtype=wp.vec4),
+    lon_b: wp.array2d(dtype=wp.vec4),
+    lon_c: wp.array2d(dtype=wp.vec4),
+    lon_sum: wp.array(dtype=wp.vec3),
+    lon_flag: wp.array(dtype=int),
+    t0: wp.array(dtype=int),  # (P,) absolute scenario step of the plan start
+    obs_pose: wp.array2d(dtype=wp.vec4),  # (P*S, M) [x, y, cos h, sin h] at absolute step
+    obs_valid: wp.array2d(dtype=int),  # (P*S, M) 1 if present
+    obs_geom: wp.array2d(dtype=wp.vec4),  # (P, M) [disc radius, first disc offset, disc spacing, bounding radius]
+    obs_steps: int,  # S
+    n_obs: wp.array(dtype=int),  # (P,) obstacles in use for problem p (<= M)
+    n_obs_discs: int,
+    ego_r: float,  # ego disc radius
+    ego_o0: float,  # ego first disc offset
+    ego_do: float,  # ego disc spacing
+    n_ego_discs: int,
+    ego_bound: float,  # ego bounding radius
+    dt: float,
+    k_max: int,
+    v_max: float,
+    kappa_max: float,
+    check_kappa: int,
+    min_sd: float,
+    w_v: float,
+    w_a: float,
+    w_j: float,
+    w_d: float,
+    w_dist: float,
+    w_t: float,
+    w_lc: float,
+    want_traj: int,
+    cost: wp.array(dtype=float),  # out (P*N,) total cost, +inf if infeasible
+    reasons: wp.array(dtype=int),  # out (P*N,) rejection bits
+    terms: wp.array2d(dtype=float),  # out (6, P*N) per-term cost
+    npts: wp.array(dtype=int),  # out (P*N,) points per candidate
+    traj: wp.array3d(dtype=float),  # out (P*N or 1, K_max, 15) if want_traj
+):
+    tid = wp.tid()
+    p = tid // n_per_problem
+    i = tid - p * n_per_problem
+    li = i
+    lo = i
+    if identity == 0:
+        li = lat_idx[i]
+        lo = lon_idx[i]
+    lr = p * n_lat + li
+    orow = p * n_lon + lo
+    T = cand[tid, 2]
+    n = n_points(T, dt, k_max)
+    flag = lon_flag[orow]
+    if n == 0 or not (wp.isfinite(cand[tid, 0]) and wp.isfinite(cand[tid, 1])):
+        n = 0
+        flag = flag | INVALID
+    tstart = t0[p]
+    m_obs = n_obs[p]
+    obs_acc = float(0.0)
+    for k in range(n):
+        la = lat_tab[lr, k]
+        a = lon_a[orow, k]
+        b = lon_b[orow, k]
+        c = lon_c[orow, k]
+        d = la[0]
+        dd = la[1]
+        ddd = la[2]
+        sd = a[1]
+        sdd = a[2]
+        kr = c[1]
+        dkr = c[2]
+        x = b[0] - d * b[3]
+        y = b[1] + d * b[2]
+        q = 1.0 - kr * d
+        if q <= 1.0e-3:
+            flag = flag | OFFPATH
+            q = 1.0e-3
+        dp = float(0.0)
+        dpp = float(0.0)
+        if wp.abs(sd) > min_sd:
+            dp = dd / sd
+            dpp = (ddd - dp * sdd) / (sd * sd)
+        # Heading offset dth = atan2(dp, q) without trigonometry.
+        hyp = wp.sqrt(q * q + dp * dp)
+        cdt = q / hyp
+        sdt = dp / hyp
+        tdt = dp / q
+        kappa = ((dpp + (dkr * d + kr * dp) * tdt) * cdt * cdt / q + kr) * cdt / q
+        v = wp.sqrt(q * q * sd * sd + dd * dd)
+        if v > v_max:
+            flag = flag | SPEED
+        if check_kappa != 0 and wp.abs(kappa) > kappa_max:
+            flag = flag | CURV
+        # Ego heading direction = rotate (cos th_r, sin th_r) by dth.
+        hx = b[2] * cdt - b[3] * sdt
+        hy = b[3] * cdt + b[2] * sdt
+        step = tstart + k
+        if step < obs_steps and m_obs > 0:
+            row = p * obs_steps + step
+            best = float(1.0e30)
+            any_obs = int(0)
+            for j in range(m_obs):
+                if obs_valid[row, j] != 0:
+                    any_obs = 1
+                    op = obs_pose[row, j]
+                    ex = op[0] - x
+                    ey = op[1] - y
+                    d2 = ex * ex + ey * ey
+                    best = wp.min(best, d2)
+                    g = obs_geom[p, j]
+                    reach = ego_bound + g[3]
+                    if d2 < reach * reach:
+                        rr = (ego_r + g[0]) * (ego_r + g[0])
+                        for ie in range(n_ego_discs):
+                            oe = ego_o0 + float(ie) * ego_do
+                            px = x + oe * hx
+                            py = y + oe * hy
+                            for io in range(n_obs_discs):
+                                oo = g[1] + float(io) * g[2]
+                                qx = op[0] + oo * op[2] - px
+                                qy = op[1] + oo * op[3] - py
+                                if qx * qx + qy * qy < rr:
+                                    flag = flag | COLLISION
+            if any_obs != 0:
+                obs_acc = obs_acc + wp.exp(-w_dist * wp.sqrt(best))
+        if want_traj != 0:
+            ac = sdd * q / cdt + sd * sd / cdt * (dp * (q * kappa / cdt - kr) - (dkr * d + kr * dp))
+            tr = tid
+            traj[tr, k, 0] = float(k) * dt
+            traj[tr, k, 1] = x
+            traj[tr, k, 2] = y
+            traj[tr, k, 3] = c[0] + wp.atan2(dp, q)
+            traj[tr, k, 4] = kappa
+            traj[tr, k, 5] = v
+            traj[tr, k, 6] = ac
+            traj[tr, k, 7] = a[0]
+            traj[tr, k, 8] = sd
+            traj[tr, k, 9] = sdd
+            traj[tr, k, 10] = d
+            traj[tr, k, 11] = dd
+            traj[tr, k, 12] = ddd
+            traj[tr, k, 13] = a[3]
+            traj[tr, k, 14] = la[3]
+    ls = lat_sum[lr]
+    os = lon_sum[orow]
+    t_speed = w_v * os[0] * dt
+    t_acc = w_a * (os[1] + ls[0]) * dt
+    t_jerk = w_j * (os[2] + ls[1]) * dt
+    t_obs = w_d * obs_acc * dt
+    t_lat = w_lc * ls[2] * dt
+    t_time = w_t * T
+    if n == 0:
+        t_speed = 0.0
+        t_acc = 0.0
+        t_jerk = 0.0
+        t_obs = 0.0
+        t_lat = 0.0
+        t_time = 0.0
+    terms[0, tid] = t_speed
+    terms[1, tid] = t_acc
+    terms[2, tid] = t_jerk
+    terms[3, tid] = t_obs
+    terms[4, tid] = t_lat
+    terms[5, tid] = t_time
+    total = t_speed + t_acc + t_jerk + t_obs + t_lat + t_time
+    if flag != 0 or not wp.isfinite(total):
+        total = wp.inf
+    cost[tid] = total
+    reasons[tid] = flag
+    npts[tid] = n
+
+
+@wp.kernel
+def reset_best(n_per_problem: int, best_cost: wp.array(dtype=float), best_idx: wp.array(dtype=int)):
+    p = wp.tid()
+    best_cost[p] = wp.inf
+    best_idx[p] = n_per_problem
+
+
+@wp.kernel
+def min_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.array(dtype=float)):
+    tid = wp.tid()
+    c = cost[tid]
+    if c < wp.inf:
+        wp.atomic_min(best_cost, tid // n_per_problem, c)
+
+
+@wp.kernel
+def argmin_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.array(dtype=float),
+                best_idx: wp.array(dtype=int)):
+    tid = wp.tid()
+    p = tid // n_per_problem
+    c = cost[tid]
+    if c < wp.inf and c == best_cost[p]:
+        wp.atomic_min(best_idx, p, tid - p * n_per_problem)
+
+
+# ---------------------------------------------------------------------------------------------
+# Host launchers: each owns its kernel's dim and device and names the outputs it writes.
+
+def launch_lateral_profiles(src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, device):
+    """Writes lat_tab (P*R, K_max) and lat_sum (P*R,) for the rows of src."""
+    wp.launch(lateral_profiles, dim=src.shape[0], device=device,
+              inputs=[src, rows_per_problem, ego, dt, k_max], outputs=[lat_tab, lat_sum])
+
+
+def launch_longitudinal_profiles(src, rows_per_problem, ego, v_target, path, path_off, path_len, path_s0,
+                                 path_ds, dt, k_max, a_max, v_reverse, *, lon_a, lon_b, lon_c, lon_sum,
+                                 lon_flag, device):
+    """Writes lon_a/lon_b/lon_c (P*R, K_max), lon_sum and lon_flag (P*R,)."""
+    wp.launch(longitudinal_profiles, dim=src.shape[0], device=device,
+              inputs=[src, rows_per_problem, ego, v_target, path, path_off, path_len, path_s0, path_ds,
+                      dt, k_max, a_max, v_reverse],
+              outputs=[lon_a, lon_b, lon_c, lon_sum, lon_flag])
+
+
+def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device):
+    """Writes cost, reasons, terms (6, n_total), npts and (if requested) traj for n_total candidates.
+
+    ``inputs`` is the ordered argument list of ``combine_candidates`` up to ``want_traj``."""
+    wp.launch(combine_candidates, dim=n_total, device=device, inputs=inputs,
+              outputs=[cost, reasons, terms, npts, traj])
+
+
+def launch_best(cost, n_per_problem, n_problems, *, best_cost, best_idx, device):
+    """Writes best_cost (P,) and best_idx (P,): argmin over feasible candidates (N if none)."""
+    wp.launch(reset_best, dim=n_problems, device=device, inputs=[n_per_problem], outputs=[best_cost, best_idx])
+    wp.launch(min_cost, dim=cost.shape[0], device=device, inputs=[cost, n_per_problem], outputs=[best_cost])
+    wp.launch(argmin_cost, dim=cost.shape[0], device=device, inputs=[cost, n_per_problem, best_cost],
+              outputs=[best_idx])

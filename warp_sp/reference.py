@@ -1,0 +1,138 @@
+"""Float64 NumPy reference implementation of the candidate evaluator (the test oracle).
+
+Written independently of the Warp kernels: polynomial coefficients come from solving the
+boundary-value linear systems with ``numpy.linalg.solve``, the Frenet -> Cartesian transform
+uses the trigonometric form of the exact formulas (Apollo's cartesian_frenet_conversion),
+and collisions are tested disc by disc in plain loops.  It is slow and meant for tests.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .containers import (REJECT_ACCEL, REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_OFF_PATH,
+                         REJECT_SPEED, TRAJ, TRAJ_FIELDS, PlanningProblem)
+from .params import EvalConfig, disc_cover, n_steps
+from .refpath import interpolate
+
+
+def quintic_coefficients(d0, v0, a0, d1, T):
+    """c0..c5 of d(t) with d(0)=d0, d'(0)=v0, d''(0)=a0, d(T)=d1, d'(T)=0, d''(T)=0."""
+    A = np.array([[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0], [0, 0, 2, 0, 0, 0],
+                  [1, T, T ** 2, T ** 3, T ** 4, T ** 5], [0, 1, 2 * T, 3 * T ** 2, 4 * T ** 3, 5 * T ** 4],
+                  [0, 0, 2, 6 * T, 12 * T ** 2, 20 * T ** 3]], dtype=np.float64)
+    return np.linalg.solve(A, np.array([d0, v0, a0, d1, 0.0, 0.0]))
+
+
+def quartic_coefficients(s0, v0, a0, v1, T):
+    """c0..c4 of s(t) with s(0)=s0, s'(0)=v0, s''(0)=a0, s'(T)=v1, s''(T)=0."""
+    A = np.array([[1, 0, 0, 0, 0], [0, 1, 0, 0, 0], [0, 0, 2, 0, 0],
+                  [0, 1, 2 * T, 3 * T ** 2, 4 * T ** 3], [0, 0, 2, 6 * T, 12 * T ** 2]], dtype=np.float64)
+    return np.linalg.solve(A, np.array([s0, v0, a0, v1, 0.0]))
+
+
+def _poly_derivs(c, t, nder):
+    p = np.polynomial.polynomial
+    out = [p.polyval(t, c)]
+    cc = c
+    for _ in range(nder):
+        cc = p.polyder(cc)
+        out.append(p.polyval(t, cc))
+    return out
+
+
+def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig = EvalConfig(),
+                       v_reverse: float = 0.1) -> dict:
+    """Evaluate (N, 3) candidates for one problem in float64.
+
+    Returns dict(cost (N,), reasons (N,), terms (6, N), n_steps (N,), traj list of (K, F))."""
+    cand = np.asarray(candidates, dtype=np.float64).reshape(-1, 3)
+    e = problem.ego.as_array()
+    path = problem.path
+    obs = problem.obstacles
+    veh = config.vehicle
+    w = config.weights
+    dt = config.dt
+    er, eoff = disc_cover(veh.length, veh.width, veh.n_discs)
+    geoms = [disc_cover(float(l), float(wd), 3) for l, wd in zip(obs.length, obs.width)]
+    N = len(cand)
+    cost = np.full(N, np.inf)
+    reasons = np.zeros(N, np.int64)
+    terms = np.zeros((6, N))
+    npts = np.zeros(N, np.int64)
+    trajs = []
+    s_lo, s_hi = path.s[0], path.s[-1]
+    for i, (d1, v1, T) in enumerate(cand):
+        if not (np.isfinite(cand[i]).all() and 0 < T <= config.max_horizon + 1e-6):
+            reasons[i] = REJECT_INVALID
+            trajs.append(np.zeros((0, len(TRAJ_FIELDS))))
+            continue
+        K = n_steps(T, dt)
+        t = np.arange(K) * dt
+        cd = quintic_coefficients(e[3], e[4], e[5], d1, T)
+        cs = quartic_coefficients(e[0], e[1], e[2], v1, T)
+        d, dd, ddd, dddd = _poly_derivs(cd, t, 3)
+        s, sd, sdd, sddd = _poly_derivs(cs, t, 3)
+        flag = 0
+        if np.any(np.abs(sdd) > veh.a_max):
+            flag |= REJECT_ACCEL
+        if np.any(sd < -v_reverse):
+            flag |= REJECT_SPEED
+        if np.any(s < s_lo) or np.any(s > s_hi):
+            flag |= REJECT_OFF_PATH
+        r = interpolate(path, s)
+        thr, kr, dkr = r["theta"], r["kappa"], r["dkappa"]
+        q = 1.0 - kr * d
+        if np.any(q <= 1e-3):
+            flag |= REJECT_OFF_PATH
+            q = np.maximum(q, 1e-3)
+        x = r["x"] - d * np.sin(thr)
+        y = r["y"] + d * np.cos(thr)
+        moving = np.abs(sd) > config.min_speed_for_dprime
+        dp = np.where(moving, dd / np.where(moving, sd, 1.0), 0.0)
+        dpp = np.where(moving, (ddd - dp * sdd) / np.where(moving, sd, 1.0) ** 2, 0.0)
+        dth = np.arctan2(dp, q)
+        theta = thr + dth
+        kappa = ((dpp + (dkr * d + kr * dp) * np.tan(dth)) * np.cos(dth) ** 2 / q + kr) * np.cos(dth) / q
+        v = np.sqrt((q * sd) ** 2 + dd ** 2)
+        a = sdd * q / np.cos(dth) + sd ** 2 / np.cos(dth) * (dp * (q * kappa / np.cos(dth) - kr)
+                                                             - (dkr * d + kr * dp))
+        if np.any(v > veh.v_max):
+            flag |= REJECT_SPEED
+        if config.check_curvature and np.any(np.abs(kappa) > veh.kappa_max):
+            flag |= REJECT_CURVATURE
+        prox = 0.0
+        for k in range(K):
+            step = problem.t0 + k
+            if step >= obs.n_steps:
+                continue
+            present = np.nonzero(obs.valid[step])[0]
+            if len(present) == 0:
+                continue
+            dists = np.hypot(obs.center[step, present, 0] - x[k], obs.center[step, present, 1] - y[k])
+            prox += np.exp(-w.w_dist * dists.min())
+            ego_discs = np.stack([x[k] + eoff * np.cos(theta[k]), y[k] + eoff * np.sin(theta[k])], -1)
+            for j in present:
+                ro, ooff = geoms[j]
+                h = obs.heading[step, j]
+                od = np.stack([obs.center[step, j, 0] + ooff * np.cos(h), obs.center[step, j, 1] + ooff * np.sin(h)], -1)
+                gap = np.linalg.norm(ego_discs[:, None, :] - od[None, :, :], axis=-1)
+                if np.any(gap < er + ro):
+                    flag |= REJECT_COLLISION
+        terms[0, i] = w.w_v * np.sum((problem.v_target - sd) ** 2) * dt
+        terms[1, i] = w.w_a * np.sum(sdd ** 2 + ddd ** 2) * dt
+        terms[2, i] = w.w_j * np.sum(sddd ** 2 + dddd ** 2) * dt
+        terms[3, i] = w.w_d * prox * dt
+        terms[4, i] = w.w_lc * np.sum(d ** 2) * dt
+        terms[5, i] = w.w_t * T
+        reasons[i] = flag
+        npts[i] = K
+        if flag == 0:
+            cost[i] = terms[:, i].sum()
+        tr = np.zeros((K, len(TRAJ_FIELDS)))
+        for name, val in (("t", t), ("x", x), ("y", y), ("theta", theta), ("kappa", kappa), ("v", v), ("a", a),
+                          ("s", s), ("s_d", sd), ("s_dd", sdd), ("d", d), ("d_d", dd), ("d_dd", ddd),
+                          ("s_ddd", sddd), ("d_ddd", dddd)):
+            tr[:, TRAJ[name]] = val
+        trajs.append(tr)
+    best = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
+    return {"cost": cost, "reasons": reasons, "terms": terms, "n_steps": npts, "traj": trajs, "best": best}
