@@ -53,6 +53,7 @@ def lateral_profiles(
     k_max: int,
     lat_tab: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (d, d_d, d_dd, d_ddd)
     lat_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum d_dd^2, sum d_ddd^2, sum d^2)
+    lat_dmax: wp.array(dtype=float),  # out (P,) max |d| over all rows and points (zeroed by the launcher)
 ):
     r = wp.tid()
     p = r // rows_per_problem
@@ -66,6 +67,7 @@ def lateral_profiles(
     a0 = ego[p, 5]
     c2 = 0.5 * a0
     acc = wp.vec3(0.0, 0.0, 0.0)
+    dabs = float(0.0)
     if n > 0:
         T2 = T * T
         T3 = T2 * T
@@ -83,7 +85,9 @@ def lateral_profiles(
             dddd = 6.0 * c3 + t * (24.0 * c4 + t * 60.0 * c5)
             lat_tab[r, k] = wp.vec4(d, dd, ddd, dddd)
             acc = acc + wp.vec3(ddd * ddd, dddd * dddd, d * d)
+            dabs = wp.max(dabs, wp.abs(d))
     lat_sum[r] = acc
+    wp.atomic_max(lat_dmax, p, dabs)
 
 
 @wp.kernel
@@ -101,11 +105,22 @@ def longitudinal_profiles(
     k_max: int,
     a_max: float,
     v_reverse: float,  # [m/s] s_d below -v_reverse is rejected (SPEED)
+    lat_dmax: wp.array(dtype=float),  # (P,) bound on |d| of every lateral profile
+    t0: wp.array(dtype=int),  # (P,) absolute scenario step of the plan start
+    obs_pose: wp.array2d(dtype=wp.vec4),  # (P*S, M) [x, y, cos h, sin h]
+    obs_valid: wp.array2d(dtype=int),  # (P*S, M)
+    obs_geom: wp.array2d(dtype=wp.vec4),  # (P, M) [disc r, first offset, spacing, bounding r]
+    obs_steps: int,
+    n_obs: wp.array(dtype=int),  # (P,)
+    ego_bound: float,  # [m] ego bounding radius
+    list_cap: int,  # L, shortlist capacity per point
     lon_a: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (s, s_d, s_dd, s_ddd)
     lon_b: wp.array2d(dtype=wp.vec4),  # out (x_r, y_r, cos th_r, sin th_r)
     lon_c: wp.array2d(dtype=wp.vec4),  # out (th_r, kappa_r, dkappa_r, 0)
     lon_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2)
     lon_flag: wp.array(dtype=int),  # out (P*R,) rejection bits
+    lon_list: wp.array2d(dtype=int),  # out (P*R, K_max*L) obstacle shortlist per point
+    lon_cnt: wp.array2d(dtype=int),  # out (P*R, K_max) shortlist length, -1 = use all obstacles
 ):
     r = wp.tid()
     p = r // rows_per_problem
@@ -124,6 +139,9 @@ def longitudinal_profiles(
     m = path_len[p]
     ps0 = path_s0[p]
     ds = path_ds[p]
+    D = lat_dmax[p] + 1.0e-3
+    tstart = t0[p]
+    m_obs = n_obs[p]
     c2 = 0.5 * sa0
     acc = wp.vec3(0.0, 0.0, 0.0)
     if n > 0:
@@ -157,6 +175,30 @@ def longitudinal_profiles(
             lon_a[r, k] = wp.vec4(s, sv, sa, sj)
             lon_b[r, k] = wp.vec4(xr, yr, wp.cos(th), wp.sin(th))
             lon_c[r, k] = wp.vec4(th, kr, dkr, 0.0)
+            # Obstacle shortlist for this point.  Every ego position at this step is
+            # P = R + d n with |d| <= D, so |P - O| lies in [|R - O| - D, |R - O| + D].
+            # Keep the obstacles that can be the nearest (|R - O| - D <= min(|R - O'| + D))
+            # and those within collision reach (|R - O| <= D + ego_bound + obstacle bound).
+            cnt = int(0)
+            step = tstart + k
+            if step < obs_steps and m_obs > 0:
+                row = p * obs_steps + step
+                upper = float(1.0e30)
+                for j in range(m_obs):
+                    if obs_valid[row, j] != 0:
+                        op = obs_pose[row, j]
+                        upper = wp.min(upper, wp.length(wp.vec2(op[0] - xr, op[1] - yr)) + D)
+                for j in range(m_obs):
+                    if obs_valid[row, j] != 0:
+                        op = obs_pose[row, j]
+                        dist = wp.length(wp.vec2(op[0] - xr, op[1] - yr))
+                        if dist - D <= upper or dist <= D + ego_bound + obs_geom[p, j][3]:
+                            if cnt >= 0 and cnt < list_cap:
+                                lon_list[r, k * list_cap + cnt] = j
+                                cnt = cnt + 1
+                            else:
+                                cnt = -1
+            lon_cnt[r, k] = cnt
             e = vt - sv
             acc = acc + wp.vec3(e * e, sa * sa, sj * sj)
     lon_sum[r] = acc
@@ -179,6 +221,9 @@ def combine_candidates(
     lon_c: wp.array2d(dtype=wp.vec4),
     lon_sum: wp.array(dtype=wp.vec3),
     lon_flag: wp.array(dtype=int),
+    lon_list: wp.array2d(dtype=int),
+    lon_cnt: wp.array2d(dtype=int),
+    list_cap: int,
     t0: wp.array(dtype=int),  # (P,) absolute scenario step of the plan start
     obs_pose: wp.array2d(dtype=wp.vec4),  # (P*S, M) [x, y, cos h, sin h] at absolute step
     obs_valid: wp.array2d(dtype=int),  # (P*S, M) 1 if present
@@ -210,8 +255,9 @@ def combine_candidates(
     terms: wp.array2d(dtype=float),  # out (6, P*N) per-term cost
     npts: wp.array(dtype=int),  # out (P*N,) points per candidate
     traj: wp.array3d(dtype=float),  # out (P*N or 1, K_max, 15) if want_traj
+    tid_offset: int,  # first candidate of this launch (CPU launches split across threads)
 ):
-    tid = wp.tid()
+    tid = wp.tid() + tid_offset
     p = tid // n_per_problem
     i = tid - p * n_per_problem
     li = i
@@ -268,13 +314,18 @@ def combine_candidates(
         hx = b[2] * cdt - b[3] * sdt
         hy = b[3] * cdt + b[2] * sdt
         step = tstart + k
-        if step < obs_steps and m_obs > 0:
+        cnt = lon_cnt[orow, k]
+        if step < obs_steps and cnt != 0:
             row = p * obs_steps + step
             best = float(1.0e30)
-            any_obs = int(0)
-            for j in range(m_obs):
+            n_loop = cnt
+            if cnt < 0:
+                n_loop = m_obs
+            for jj in range(n_loop):
+                j = jj
+                if cnt > 0:
+                    j = lon_list[orow, k * list_cap + jj]
                 if obs_valid[row, j] != 0:
-                    any_obs = 1
                     op = obs_pose[row, j]
                     ex = op[0] - x
                     ey = op[1] - y
@@ -294,7 +345,7 @@ def combine_candidates(
                                 qy = op[1] + oo * op[3] - py
                                 if qx * qx + qy * qy < rr:
                                     flag = flag | COLLISION
-            if any_obs != 0:
+            if best < 1.0e29:
                 obs_acc = obs_acc + wp.exp(-w_dist * wp.sqrt(best))
         if want_traj != 0:
             ac = sdd * q / cdt + sd * sd / cdt * (dp * (q * kappa / cdt - kr) - (dkr * d + kr * dp))
@@ -371,28 +422,38 @@ def argmin_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.a
 # ---------------------------------------------------------------------------------------------
 # Host launchers: each owns its kernel's dim and device and names the outputs it writes.
 
-def launch_lateral_profiles(src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, device):
-    """Writes lat_tab (P*R, K_max) and lat_sum (P*R,) for the rows of src."""
-    wp.launch(lateral_profiles, dim=src.shape[0], device=device,
-              inputs=[src, rows_per_problem, ego, dt, k_max], outputs=[lat_tab, lat_sum])
+def launch_lateral_profiles(n_rows, src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, lat_dmax, device):
+    """Writes lat_tab (P*R, K_max), lat_sum (P*R,) and lat_dmax (P,) for the first n_rows rows of src."""
+    lat_dmax.zero_()
+    wp.launch(lateral_profiles, dim=n_rows, device=device,
+              inputs=[src, rows_per_problem, ego, dt, k_max], outputs=[lat_tab, lat_sum, lat_dmax])
 
 
-def launch_longitudinal_profiles(src, rows_per_problem, ego, v_target, path, path_off, path_len, path_s0,
-                                 path_ds, dt, k_max, a_max, v_reverse, *, lon_a, lon_b, lon_c, lon_sum,
-                                 lon_flag, device):
-    """Writes lon_a/lon_b/lon_c (P*R, K_max), lon_sum and lon_flag (P*R,)."""
-    wp.launch(longitudinal_profiles, dim=src.shape[0], device=device,
-              inputs=[src, rows_per_problem, ego, v_target, path, path_off, path_len, path_s0, path_ds,
-                      dt, k_max, a_max, v_reverse],
-              outputs=[lon_a, lon_b, lon_c, lon_sum, lon_flag])
+def launch_longitudinal_profiles(n_rows, inputs, *, lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt,
+                                 device):
+    """Writes lon_a/lon_b/lon_c (P*R, K_max), lon_sum, lon_flag (P*R,), and the obstacle
+    shortlists lon_list (P*R, K_max*L) / lon_cnt (P*R, K_max) for the first n_rows rows.
+
+    ``inputs`` is the ordered argument list of ``longitudinal_profiles`` up to ``list_cap``."""
+    wp.launch(longitudinal_profiles, dim=n_rows, device=device, inputs=inputs,
+              outputs=[lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt])
 
 
-def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device):
+def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device, pool=None, chunks=1):
     """Writes cost, reasons, terms (6, n_total), npts and (if requested) traj for n_total candidates.
 
-    ``inputs`` is the ordered argument list of ``combine_candidates`` up to ``want_traj``."""
-    wp.launch(combine_candidates, dim=n_total, device=device, inputs=inputs,
-              outputs=[cost, reasons, terms, npts, traj])
+    ``inputs`` is the ordered argument list of ``combine_candidates`` up to ``want_traj``.
+    On the CPU, ``pool`` (a ThreadPoolExecutor) and ``chunks`` > 1 split the launch into
+    contiguous candidate ranges run on several threads (Warp releases the GIL in CPU kernels)."""
+    outputs = [cost, reasons, terms, npts, traj]
+    if pool is None or chunks <= 1 or not device.is_cpu:
+        wp.launch(combine_candidates, dim=n_total, device=device, inputs=inputs + outputs + [0])
+        return
+    bounds = [n_total * c // chunks for c in range(chunks + 1)]
+    futs = [pool.submit(wp.launch, combine_candidates, dim=b - a, device=device, inputs=inputs + outputs + [a])
+            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    for f in futs:
+        f.result()
 
 
 def launch_best(cost, n_per_problem, n_problems, *, best_cost, best_idx, device):

@@ -132,6 +132,20 @@ def _simplify(xy: np.ndarray, eps: float, closed: bool) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def _subdivide(p: np.ndarray, max_seg: float, closed: bool = True) -> np.ndarray:
+    """(K, 2) polygon (closed) or polyline -> float64 copy with no edge longer than max_seg."""
+    p = np.asarray(p, dtype=np.float64)
+    q = np.roll(p, -1, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(q - p, axis=1) / max_seg).astype(int), 1)
+    if not closed:
+        n[-1] = 1
+    if (n == 1).all():
+        return p
+    f = np.concatenate([np.arange(k) / k for k in n])[:, None]
+    i = np.repeat(np.arange(len(p)), n)
+    return p[i] + f * (q[i] - p[i])
+
+
 def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
@@ -445,14 +459,23 @@ class BevRenderer:
         self._C = config.center_px
         n = config.size_px
         # moving objects: corners per step, pre-filtered to valid obstacles
-        corners = box_corners(scene.obstacle_boxes)  # (S, M, 4, 2)
+        # OpenCV's polygon filler sets every pixel the polygon touches (its edges are rounded
+        # outwards by ~0.5 px), which would inflate a 2 m wide car from 5.1 to ~6.5 px.  Boxes
+        # are therefore shrunk by 0.5 px per side, which makes the fill equivalent to sampling
+        # at pixel centres (unbiased area); a thin box still draws at least a 1 px line.
+        shrunk = scene.obstacle_boxes.astype(np.float64)
+        shrunk[..., 3:] = np.maximum(shrunk[..., 3:] - res, 0.05 * res)
+        corners = box_corners(shrunk)  # (S, M, 4, 2)
         self._obs_corners = [corners[t][scene.obstacle_valid[t]] for t in range(scene.n_steps)]
-        self._ego_local = box_corners(np.array([0.0, 0.0, 0.0, config.ego_length, config.ego_width]))  # (4, 2)
+        self._ego_local = box_corners(np.array([0.0, 0.0, 0.0, max(config.ego_length - res, 0.05 * res),
+                                                max(config.ego_width - res, 0.05 * res)]))  # (4, 2)
         # static map geometry
-        self._polys = [(p.astype(np.float64), config.v_lanelet) for p in scene.lanelet_polys if len(p) >= 3]
-        self._polys += [(p.astype(np.float64), config.v_route) for p in scene.route_polys if len(p) >= 3]
+        # (long edges are subdivided: OpenCV's fixed-point edge walker drifts by ~1 px over
+        # hundreds of metres, which would make the fill depend on the raster's placement)
+        self._polys = [(_subdivide(p, 10.0), config.v_lanelet) for p in scene.lanelet_polys if len(p) >= 3]
+        self._polys += [(_subdivide(p, 10.0), config.v_route) for p in scene.route_polys if len(p) >= 3]
         self._poly_bbox = np.array([[*p.min(0), *p.max(0)] for p, _ in self._polys]).reshape(-1, 4)
-        self._ref = scene.ref_path.astype(np.float64) if len(scene.ref_path) >= 2 else None
+        self._ref = _subdivide(scene.ref_path, 10.0, closed=False) if len(scene.ref_path) >= 2 else None
         self._margin = 0.5 * math.sqrt(2.0) * (n + 4) * res  # window half-diagonal + 2 px
         self._map = None  # uint8 raster; world (x, y) -> (u, v) = ((x - X0) / res, (Y0 - y) / res)
         self._X0 = self._Y0 = 0.0
@@ -464,12 +487,18 @@ class BevRenderer:
             W = int(math.ceil((xmax - xmin + 2 * self._margin) / res)) + 1
             H = int(math.ceil((ymax - ymin + 2 * self._margin) / res)) + 1
             if W * H <= config.max_map_px:
-                self._rasterise(xmin - self._margin, ymax + self._margin, W, H)
+                self._rasterise(*self._snap(xmin - self._margin, ymax + self._margin), W, H)
                 self._cover = (-np.inf, -np.inf, np.inf, np.inf)  # outside the map it is all off-road
             else:
                 self.chunked = True
 
     # ---- static map --------------------------------------------------------------------------
+    def _snap(self, X0: float, Y0: float) -> tuple[float, float]:
+        """Raster corners on a fixed grid (multiples of res in stored coordinates), so that
+        every raster (full map or any chunk) samples the same pixel lattice."""
+        r = self._res
+        return math.floor(X0 / r) * r, math.ceil(Y0 / r) * r
+
     def _rasterise(self, X0: float, Y0: float, W: int, H: int) -> None:
         cfg, inv = self.config, self._inv
         img = np.full((H, W), cfg.v_offroad, np.uint8)
@@ -502,7 +531,7 @@ class BevRenderer:
             return
         side = int(math.isqrt(self.config.max_map_px))
         half = 0.5 * side * self._res
-        self._rasterise(x - half, y + half, side, side)
+        self._rasterise(*self._snap(x - half, y + half), side, side)
         m = self._margin
         self._cover = (x - half + m, y - half + m, x + half - m, y + half - m)
 

@@ -459,9 +459,13 @@ class CVAE(nn.Module):
 
         loss = rec + beta * beta_scale * kl + gen_weight * gen (scalars, batch means; computed in fp32).
         x_hat_p decodes one z ~ p(z|y) per example (no gradient when gen_weight == 0)."""
+        return self.losses(self.encode_context(bev), x_norm, beta_scale, generator)
+
+    def losses(self, ctx: torch.Tensor, x_norm: torch.Tensor, beta_scale: float = 1.0,
+               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """forward() after encode_context: the same dict from context tokens (B, T, E)."""
         cfg = self.config
-        x_norm = x_norm.to(self.device, non_blocking=True).float()
-        ctx = self.encode_context(bev)
+        x_norm = x_norm.to(ctx.device, non_blocking=True).float()
         mu_q, lv_q = self.posterior(x_norm, ctx)
         mu_p, lv_p = self.prior(ctx)
         x_hat_q = self.decode(self.reparameterize(mu_q, lv_q, generator), ctx)

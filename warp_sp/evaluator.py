@@ -15,6 +15,8 @@ uploads the ego state, the start step and the target speed.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -114,7 +116,8 @@ class BatchEvaluator:
     device: "cpu" or a CUDA device ("cuda", "cuda:0").  The same kernels run on both.
     """
 
-    def __init__(self, config: EvalConfig = EvalConfig(), device: str = "cpu", v_reverse: float = 0.1):
+    def __init__(self, config: EvalConfig = EvalConfig(), device: str = "cpu", v_reverse: float = 0.1,
+                 cpu_threads: Optional[int] = None, list_cap: int = 8):
         if not isinstance(config, EvalConfig):
             raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
         init_warp()
@@ -122,6 +125,13 @@ class BatchEvaluator:
         self.device = wp.get_device(device)
         self.k_max = config.max_steps
         self.v_reverse = float(v_reverse)
+        if list_cap < 1:
+            raise ValueError("list_cap must be >= 1")
+        self.list_cap = int(list_cap)
+        if cpu_threads is None:
+            cpu_threads = min(os.cpu_count() or 1, 8)
+        self.cpu_threads = max(int(cpu_threads), 1)
+        self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
         veh = config.vehicle
         r, off = disc_cover(veh.length, veh.width, veh.n_discs)
         self._ego = (float(r), float(off[0]), float(off[1] - off[0]) if len(off) > 1 else 0.0, int(veh.n_discs),
@@ -358,21 +368,34 @@ class BatchEvaluator:
         if want_traj:
             tr.zero_()
 
-        K.launch_lateral_profiles(lat_src, n_lat, self._ego_arr, cfg.dt, Kmax, lat_tab=lat_tab, lat_sum=lat_sum,
-                                  device=dev)
-        K.launch_longitudinal_profiles(lon_src, n_lon, self._ego_arr, self._vt_arr, self._path, self._path_off,
-                                       self._path_len, self._path_s0, self._path_ds, cfg.dt, Kmax,
-                                       cfg.vehicle.a_max, self.v_reverse, lon_a=lon_a, lon_b=lon_b, lon_c=lon_c,
-                                       lon_sum=lon_sum, lon_flag=lon_flag, device=dev)
-        w = cfg.weights
+        lat_dmax = B.get("lat_dmax", (P,), float)
+        L = self.list_cap
+        lon_list = B.get("lon_list", (P * n_lon, Kmax * L), int)
+        lon_cnt = B.get("lon_cnt", (P * n_lon, Kmax), int)
         er, eo0, edo, ne, eb = self._ego
+
+        # 1. lateral quintics, one per distinct (d_f, T) row
+        K.launch_lateral_profiles(P * n_lat, lat_src, n_lat, self._ego_arr, cfg.dt, Kmax, lat_tab=lat_tab,
+                                  lat_sum=lat_sum, lat_dmax=lat_dmax, device=dev)
+        # 2. longitudinal quartics + reference-path lookup + obstacle shortlists, per (s_d_f, T) row
+        lon_inputs = [lon_src, n_lon, self._ego_arr, self._vt_arr, self._path, self._path_off, self._path_len,
+                      self._path_s0, self._path_ds, cfg.dt, Kmax, cfg.vehicle.a_max, self.v_reverse, lat_dmax,
+                      self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom, self._obs_steps, self._n_obs,
+                      eb, L]
+        K.launch_longitudinal_profiles(P * n_lon, lon_inputs, lon_a=lon_a, lon_b=lon_b, lon_c=lon_c,
+                                       lon_sum=lon_sum, lon_flag=lon_flag, lon_list=lon_list, lon_cnt=lon_cnt,
+                                       device=dev)
+        # 3. per candidate: Cartesian transform, limits, collision, cost terms
+        w = cfg.weights
         inputs = [cand, N, identity, lat_idx, lon_idx, n_lat, n_lon, lat_tab, lat_sum, lon_a, lon_b, lon_c,
-                  lon_sum, lon_flag, self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom,
+                  lon_sum, lon_flag, lon_list, lon_cnt, L, self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom,
                   self._obs_steps, self._n_obs, self._n_obs_discs, er, eo0, edo, ne, eb, cfg.dt, Kmax,
                   cfg.vehicle.v_max, cfg.vehicle.kappa_max, int(cfg.check_curvature),
                   cfg.min_speed_for_dprime, w.w_v, w.w_a, w.w_j, w.w_d, w.w_dist, w.w_t, w.w_lc, int(want_traj)]
+        chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
         K.launch_combine_candidates(n_total, inputs, cost=cost, reasons=reasons, terms=terms, npts=npts, traj=tr,
-                                    device=dev)
+                                    device=dev, pool=self._pool, chunks=chunks)
+        # 4. best feasible candidate per problem
         K.launch_best(cost, N, P, best_cost=best_cost, best_idx=best_idx, device=dev)
         return self._results(kind if output is None else output, P, N, cost, reasons, terms, npts, best_idx,
                              tr if want_traj else None)

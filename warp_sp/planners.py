@@ -1,0 +1,133 @@
+"""Sampling planners on the shared batched evaluator.
+
+``SamplingPlanner`` is the one planner for every sampler: FOP is a ``SamplingPlanner`` with a
+``GridSampler``; the Sparse Planner is a ``SamplingPlanner`` with the CVAE sampler and a
+5 x 5 x 5 ``GridSampler`` as fallback.  FISS+ (``warp_sp.fiss``) is a search, not a sampler,
+and has its own planner class on the same evaluator.
+"""
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+import numpy as np
+
+from .containers import PlanningProblem
+from .evaluator import BatchEvaluator, GridFactors, factorize
+from .params import EvalConfig, SamplingGrid
+from .planning import PlanContext, PlanResult, Sampler
+
+
+class GridSampler:
+    """Uniform (d_f, s_d_f, T) grid; its factorisation is computed once."""
+
+    def __init__(self, grid: SamplingGrid):
+        if not isinstance(grid, SamplingGrid):
+            raise TypeError("GridSampler needs a SamplingGrid")
+        self.grid = grid
+        self.name = f"grid{grid.size}"
+        self.candidates = grid.candidates()
+        self.factors: GridFactors = factorize(self.candidates)
+
+    def propose(self, ctx: PlanContext):
+        return self.candidates
+
+
+class SamplingPlanner:
+    """Evaluate the sampler's candidates in one batch and take the cheapest feasible one;
+    if none is feasible and a fallback sampler is given, evaluate the fallback's candidates.
+
+    plan() stages:
+      1. propose candidates (sampler)            -> timings["sample"]
+      2. upload the problem state (evaluator)    -> timings["setup"]
+      3. evaluate all candidates in one launch   -> timings["evaluate"]
+      4. select the cheapest feasible            -> timings["select"]
+      5. fallback sampler if nothing is feasible -> timings["fallback"]
+      6. roll out the chosen plan                -> timings["rollout"]
+    """
+
+    def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
+                 name: Optional[str] = None):
+        self.sampler = sampler
+        self.evaluator = evaluator
+        self.fallback = fallback
+        self.name = name or sampler.name
+
+    def reset(self) -> None:
+        for s in (self.sampler, self.fallback):
+            if s is not None and hasattr(s, "reset"):
+                s.reset()
+
+    def _evaluate(self, sampler, ctx, timings, key):
+        t = time.perf_counter()
+        cand = sampler.propose(ctx)
+        timings[f"{key}sample"] = time.perf_counter() - t
+        t = time.perf_counter()
+        factors = getattr(sampler, "factors", None)
+        res = self.evaluator.evaluate(cand, factors=factors)
+        timings[f"{key}evaluate"] = time.perf_counter() - t
+        return cand, res
+
+    def plan(self, ctx: PlanContext) -> PlanResult:
+        timings: dict = {}
+        # 1-2. state upload (roads and predictions are cached by the evaluator)
+        t = time.perf_counter()
+        self.evaluator.set_problem(ctx.problem)
+        timings["setup"] = time.perf_counter() - t
+        # 3. propose + evaluate
+        cand, res = self._evaluate(self.sampler, ctx, timings, "")
+        # 4. select
+        t = time.perf_counter()
+        best = res.best
+        n_eval = int(res.cost.shape[-1])
+        n_feas = int(_count(res.feasible))
+        timings["select"] = time.perf_counter() - t
+        fallback = False
+        # 5. fallback
+        if best < 0 and self.fallback is not None:
+            fallback = True
+            t = time.perf_counter()
+            cand, res = self._evaluate(self.fallback, ctx, timings, "fallback_")
+            best = res.best
+            n_eval += int(res.cost.shape[-1])
+            n_feas += int(_count(res.feasible))
+            timings["fallback"] = time.perf_counter() - t
+        if best < 0:
+            return PlanResult(success=False, n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas,
+                              fallback=fallback, timings=timings)
+        # 6. roll out the chosen plan (separate buffers; one candidate)
+        t = time.perf_counter()
+        end = _row(cand, best)
+        cost = float(_item(res.cost, best))
+        terms = np.asarray([_item(res.terms[i], best) for i in range(res.terms.shape[0])], dtype=np.float64)
+        roll = self.evaluator.rollout(end[None, :].astype(np.float32))
+        traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
+        timings["rollout"] = time.perf_counter() - t
+        return PlanResult(success=True, trajectory=traj, end_state=end, cost=cost, terms=terms,
+                          n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas, fallback=fallback,
+                          timings=timings)
+
+
+def _count(mask) -> int:
+    try:
+        return int(mask.sum())
+    except Exception:  # pragma: no cover
+        return int(np.asarray(mask).sum())
+
+
+def _item(a, i):
+    v = a[i]
+    return v.item() if hasattr(v, "item") else v
+
+
+def _row(cand, i) -> np.ndarray:
+    if hasattr(cand, "detach"):
+        return cand[i].detach().cpu().numpy().astype(np.float64)
+    if hasattr(cand, "numpy") and not isinstance(cand, np.ndarray):
+        return np.asarray(cand.numpy()[i], dtype=np.float64)
+    return np.asarray(cand[i], dtype=np.float64)
+
+
+def make_fop(n: int, evaluator: BatchEvaluator) -> SamplingPlanner:
+    """FOP over the cubic grid with n samples (125, 216, 512, 1000) or the 19040 expert grid."""
+    return SamplingPlanner(GridSampler(SamplingGrid.for_n(n)), evaluator, name=f"FOP-{n}")
