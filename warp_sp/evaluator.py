@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Optional, Sequence
@@ -38,10 +39,15 @@ _initialised = False
 
 
 def init_warp(quiet: bool = True) -> None:
-    """Initialise Warp once (kernel cache path from WARP_CACHE_PATH if set)."""
+    """Initialise Warp once.  Kernels are cached in $WARP_CACHE_PATH, or in ``.warp_cache``
+    of the work tree when that is unset, so they compile once per checkout."""
     global _initialised
     if not _initialised:
         wp.config.quiet = quiet
+        cache = os.environ.get("WARP_CACHE_PATH")
+        if not cache:
+            cache = str(Path(__file__).resolve().parents[1] / ".warp_cache")
+        wp.config.kernel_cache_dir = cache
         wp.init()
         _initialised = True
 
@@ -84,6 +90,7 @@ class _Buffers:
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
         a = self._arrays.get(name)
+        dtype = {float: wp.float32, int: wp.int32}.get(dtype, dtype)
         shape = tuple(max(int(n), 1) for n in shape)
         if a is not None and a.dtype == dtype and len(a.shape) == len(shape) and all(
                 have >= need for have, need in zip(a.shape, shape)):
@@ -254,7 +261,7 @@ class BatchEvaluator:
             flat = t.reshape(-1, 3)
             if validate:
                 self._validate_torch(flat)
-            arr = wp.from_torch(flat, dtype=float)
+            arr = wp.from_torch(flat, dtype=wp.float32)
         elif isinstance(candidates, wp.array):
             kind = "warp"
             a = candidates

@@ -1,0 +1,254 @@
+"""Warp evaluator vs the float64 NumPy oracle, hand-computed cases, and bad input.
+
+Tolerances: float32 kernels vs float64 oracle; cost terms agree to 1e-3 relative
+(plus 1e-3 absolute), trajectories to 1e-3 m / rad.  Feasibility masks must agree exactly
+except for candidates whose limiting quantity is within 1e-3 of its bound (none in these
+seeded problems, which the test checks by requiring exact equality)."""
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_sp.containers import (REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_SPEED, TRAJ, EgoState,
+                                ObstaclePrediction, PlanningProblem)
+from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
+from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams
+from warp_sp.reference import evaluate_reference
+from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
+
+init_warp()
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+
+
+def random_problem(rng, n_obs=6, steps=80, t0=0):
+    # a curvy road from a noisy polyline, smoothed by the library
+    u = np.linspace(0, 1, 30)
+    xy = np.stack([300 * u, 25 * np.sin(3 * u) + rng.normal(0, 0.05, u.size)], -1)
+    path = reference_path_from_polyline(xy)
+    s0 = rng.uniform(10, 40)
+    ego = EgoState(s=s0, s_d=rng.uniform(2, 12), s_dd=rng.uniform(-1, 1), d=rng.uniform(-1, 1),
+                   d_d=rng.uniform(-0.5, 0.5), d_dd=rng.uniform(-0.3, 0.3))
+    # moving obstacles near the path, some absent at some steps
+    from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
+    center = np.zeros((steps, n_obs, 2))
+    heading = np.zeros((steps, n_obs))
+    valid = np.ones((steps, n_obs), bool)
+    for j in range(n_obs):
+        sj = s0 + rng.uniform(5, 60)
+        vj = rng.uniform(0, 10)
+        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-0.5, 0.5)
+        ss = sj + vj * 0.1 * np.arange(steps)
+        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
+        heading[:, j] = interpolate(path, ss)["theta"]
+        a, b = sorted(rng.integers(0, steps, 2))
+        if j % 2 == 0:
+            valid[a:b, j] = False
+    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5, n_obs), rng.uniform(1.6, 2.1, n_obs))
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+def random_candidates(rng, n):
+    return np.stack([rng.uniform(-1.7, 1.7, n), rng.uniform(0, 14, n), rng.uniform(3, 5, n)], -1).astype(np.float32)
+
+
+def assert_matches(res, ref, rtol=1e-3, atol=1e-3):
+    np.testing.assert_array_equal(np.asarray(res.reasons), ref["reasons"])
+    np.testing.assert_array_equal(np.asarray(res.n_steps), ref["n_steps"])
+    np.testing.assert_allclose(np.asarray(res.terms), ref["terms"], rtol=rtol, atol=atol)
+    fin = np.isfinite(ref["cost"])
+    np.testing.assert_array_equal(np.isfinite(np.asarray(res.cost)), fin)
+    np.testing.assert_allclose(np.asarray(res.cost)[fin], ref["cost"][fin], rtol=rtol, atol=atol)
+    assert res.best == ref["best"] or math.isclose(ref["cost"][res.best], ref["cost"][ref["best"]], rel_tol=1e-4)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_problems_match_oracle(device, seed):
+    rng = np.random.default_rng(seed)
+    prob = random_problem(rng, t0=int(rng.integers(0, 20)))
+    cand = random_candidates(rng, 64)
+    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev.set_problem(prob)
+    res = ev.evaluate(cand, traj=True, output="numpy")
+    ref = evaluate_reference(prob, cand)
+    assert_matches(res, ref)
+    # a mix of outcomes, so the comparison means something
+    assert 0 < np.sum(ref["reasons"] == 0) < len(cand)
+    for i in range(0, 64, 7):
+        k = ref["n_steps"][i]
+        np.testing.assert_allclose(res.traj[i, :k], ref["traj"][i], rtol=1e-3, atol=2e-3)
+        assert np.all(res.traj[i, k:] == 0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_grid_factorisation_matches_oracle(device):
+    rng = np.random.default_rng(5)
+    prob = random_problem(rng)
+    grid = SamplingGrid.uniform(5).candidates()
+    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev.set_problem(prob)
+    res_f = ev.evaluate(grid, factors=factorize(grid), output="numpy")
+    cost_f = np.array(res_f.cost)
+    res_i = ev.evaluate(grid, output="numpy")
+    np.testing.assert_allclose(cost_f, np.asarray(res_i.cost), rtol=1e-6)
+    assert_matches(res_f if False else ev.evaluate(grid, factors=factorize(grid), output="numpy"),
+                   evaluate_reference(prob, grid))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batch_of_problems_equals_single_problems(device):
+    rng = np.random.default_rng(7)
+    probs = [random_problem(rng, n_obs=int(rng.integers(0, 8)), steps=int(rng.integers(40, 90))) for _ in range(4)]
+    cand = np.stack([random_candidates(rng, 50) for _ in probs])
+    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev.set_problems(probs)
+    res = ev.evaluate(cand, output="numpy")
+    cost_b, reasons_b, best_b = np.array(res.cost), np.array(res.reasons), np.array(res.best)
+    assert cost_b.shape == (4, 50) and res.terms.shape == (6, 4, 50)
+    for p, prob in enumerate(probs):
+        ref = evaluate_reference(prob, cand[p])
+        np.testing.assert_array_equal(reasons_b[p], ref["reasons"])
+        fin = np.isfinite(ref["cost"])
+        np.testing.assert_allclose(cost_b[p][fin], ref["cost"][fin], rtol=1e-3, atol=1e-3)
+        assert best_b[p] == ref["best"]
+
+
+def test_torch_input_zero_copy_and_same_results():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(3)
+    prob = random_problem(rng)
+    cand = random_candidates(rng, 40)
+    ev = BatchEvaluator(EvalConfig(), device="cpu")
+    ev.set_problem(prob)
+    t = torch.from_numpy(cand.copy())
+    arr, n, kind = ev._as_warp(t, 1, validate=True)
+    assert kind == "torch" and arr.ptr == t.data_ptr()  # the kernel reads the tensor's memory
+    res_t = ev.evaluate(t)
+    assert isinstance(res_t.cost, torch.Tensor)
+    cost_t = res_t.cost.clone()
+    res_n = ev.evaluate(cand)
+    np.testing.assert_allclose(cost_t.numpy(), res_n.cost)
+
+
+def test_straight_constant_speed_has_zero_jerk_and_accel():
+    path = straight_path(300)
+    prob = PlanningProblem(path, ObstaclePrediction.empty(), EgoState(20, 10, 0, 0, 0, 0), v_target=10.0)
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[0.0, 10.0, 4.0]], np.float32), traj=True)
+    speed, acc, jerk, obstacle, lateral, time_ = res.terms[:, 0]
+    assert jerk == 0.0 and acc == 0.0 and speed == 0.0 and lateral == 0.0 and obstacle == 0.0
+    assert time_ == pytest.approx(4.0)
+    assert res.cost[0] == pytest.approx(4.0)
+    tr = res.traj[0, : res.n_steps[0]]
+    assert res.n_steps[0] == 40
+    np.testing.assert_allclose(tr[:, TRAJ["x"]], 20 + 10 * 0.1 * np.arange(40), atol=1e-4)
+    np.testing.assert_allclose(tr[:, TRAJ["y"]], 0, atol=1e-6)
+
+
+def test_hand_computed_speed_term():
+    # s_d goes 10 -> 10 at v_target 12: speed term = w_v * sum (12 - 10)^2 * dt = 0.1 * 4 * 30 * 0.1
+    prob = PlanningProblem(straight_path(300), ObstaclePrediction.empty(), EgoState(0, 10, 0, 0, 0, 0), 12.0)
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[0.0, 10.0, 3.0]], np.float32))
+    assert res.terms[0, 0] == pytest.approx(0.1 * 4 * 30 * 0.1, rel=1e-5)
+
+
+def test_candidate_through_parked_obstacle_is_infeasible():
+    path = straight_path(300)
+    parked = ObstaclePrediction.static([[40.0, 0.0, 0.0, 4.5, 1.8]], n_steps=100)
+    prob = PlanningProblem(path, parked, EgoState(10, 10, 0, 0, 0, 0), 13.5)
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(prob)
+    cand = np.array([[0.0, 10.0, 4.0],  # drives straight through it
+                     [0.0, 0.0, 3.0]], np.float32)  # stops 15 m short of it
+    res = ev.evaluate(cand)
+    assert res.reasons[0] & REJECT_COLLISION and not res.feasible[0] and np.isinf(res.cost[0])
+    assert res.reasons[1] == 0 and res.feasible[1] and res.best == 1
+    # the obstacle term is larger for the candidate that gets closer
+    assert res.terms[3, 0] > res.terms[3, 1] > 0
+
+
+@pytest.mark.parametrize("R,d", [(30.0, 0.0), (50.0, 0.0), (30.0, 1.0), (30.0, -1.5)])
+def test_curvature_on_circle(R, d):
+    path = circle_path(R, 200)
+    prob = PlanningProblem(path, ObstaclePrediction.empty(), EgoState(10, 5, 0, d, 0, 0), 5.0)
+    ev = BatchEvaluator(EvalConfig(check_curvature=False))
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[d, 5.0, 3.0]], np.float32), traj=True)
+    kappa = res.traj[0, : res.n_steps[0], TRAJ["kappa"]]
+    np.testing.assert_allclose(kappa, 1.0 / (R - d), rtol=1e-4)
+    v = res.traj[0, : res.n_steps[0], TRAJ["v"]]
+    np.testing.assert_allclose(v, 5.0 * (1 - d / R), rtol=1e-4)  # v = (1 - kappa d) s_d
+
+
+def test_curvature_limit_rejects_tight_circle():
+    path = circle_path(2.0, 60)  # kappa 0.5 > 0.345
+    prob = PlanningProblem(path, ObstaclePrediction.empty(), EgoState(1, 3, 0, 0, 0, 0), 3.0)
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[0.0, 3.0, 3.0]], np.float32))
+    assert res.reasons[0] & REJECT_CURVATURE
+
+
+def test_speed_limit():
+    cfg = EvalConfig(vehicle=VehicleParams(v_max=12.0))
+    prob = PlanningProblem(straight_path(300), ObstaclePrediction.empty(), EgoState(0, 10, 0, 0, 0, 0), 13.5)
+    ev = BatchEvaluator(cfg)
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[0.0, 14.0, 3.0], [0.0, 11.0, 3.0]], np.float32))
+    assert res.reasons[0] == REJECT_SPEED and res.reasons[1] == 0
+
+
+def _ev():
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(PlanningProblem(straight_path(100), ObstaclePrediction.empty(), EgoState(0, 5, 0, 0, 0, 0), 5.0))
+    return ev
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (np.array([[np.nan, 1.0, 3.0]]), "NaN"),
+    (np.array([[0.0, np.inf, 3.0]]), "NaN or inf"),
+    (np.zeros((0, 3)), "N = 0"),
+    (np.array([[0.0, 5.0, 0.0]]), "T must be > 0"),
+    (np.array([[0.0, 5.0, -1.0]]), "T must be > 0"),
+    (np.array([[0.0, 5.0, 7.0]]), "max_horizon"),
+    (np.zeros((4, 2)), "shape"),
+    (np.zeros((2, 4, 3)) + [0, 5, 3], "problems"),
+])
+def test_invalid_candidates_raise(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        _ev().evaluate(bad)
+
+
+def test_invalid_candidates_without_validation_do_not_crash():
+    ev = _ev()
+    bad = np.array([[np.nan, 1, 3], [0, 5, -1], [0, 5, 1e9], [0, 5, 3]], np.float32)
+    res = ev.evaluate(bad, validate=False)
+    assert list(res.reasons[:3] & REJECT_INVALID) == [REJECT_INVALID] * 3
+    assert res.reasons[3] == 0 and res.best == 3
+
+
+def test_invalid_problems_raise():
+    with pytest.raises(ValueError, match="at least 2"):
+        reference_path_from_polyline(np.array([[0.0, 0.0]]))
+    ev = BatchEvaluator(EvalConfig())
+    with pytest.raises(ValueError, match="ego state"):
+        ev.set_problem(PlanningProblem(straight_path(50), ObstaclePrediction.empty(),
+                                       EgoState(0, float("nan"), 0, 0, 0, 0), 5.0))
+    with pytest.raises(RuntimeError, match="set_problem"):
+        BatchEvaluator(EvalConfig()).evaluate(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="shape"):
+        ObstaclePrediction(np.zeros((5, 2, 2)), np.zeros((5, 3)), np.ones((5, 2), bool), np.ones(2), np.ones(2))
+
+
+def test_buffers_are_reused_between_calls():
+    ev = _ev()
+    cand = SamplingGrid.uniform(5).candidates()
+    ev.evaluate(cand)
+    ids = {k: a.ptr for k, a in ev._main._arrays.items()}
+    for _ in range(3):
+        ev.evaluate(cand)
+    assert ids == {k: a.ptr for k, a in ev._main._arrays.items()}

@@ -1,0 +1,309 @@
+"""FISS+ (Sun et al., IROS 2023) on the shared batched evaluator.
+
+A best-first local search over the (d_f, s_d_f, T) grid that generates (polynomials + true
+cost, one evaluator call per search step) only the cells it visits, validates them lazily in
+cost order, and refines the accepted cell by a projected gradient step in the continuous end
+state.  Follows the authors' public code (SS47816/fiss_plus_planner, ``fiss_planner.py`` and
+``fiss_plus_planner.py``; see ``method-notes.md`` §2.2) with these project choices:
+
+* trajectories, feasibility, disc collision and cost all come from the same
+  ``BatchEvaluator`` as FOP; "generating" a cell = one evaluator row, whose raw total cost
+  (sum of the cost terms, finite also for infeasible rows) goes into the heaps, and whose
+  feasibility bits are only *looked at* when the cell is popped for validation;
+* the six axis neighbours of a search centre (plus the centre if new) are generated in ONE
+  evaluator call; each refinement iteration is one call of up to 7 end states;
+* the estimate's speed range is the grid's ``v_range`` (the authors use the target speed as
+  the highest sampled speed; this project's grids are fixed).
+
+Refinement points: with ``refine_final_point=True`` (default, as in the authors' code) the
+stepped point x_k of iteration k is evaluated together with iteration k+1's six probes, and the
+last one in a final 1-row call, so 6 + 7 + 7 + 1 = 21 end states in 4 calls for 3 iterations
+(the coarse point itself is known and not re-evaluated).  With ``refine_final_point=False``
+each iteration evaluates x and its six probes in one 7-row call (3 calls, 21 rows; the first
+row repeats the coarse plan and the last step is never evaluated).
+"""
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from typing import Optional
+
+import numpy as np
+
+from .evaluator import BatchEvaluator
+from .params import SamplingGrid
+from .planning import PlanContext, PlanResult
+
+_INF = float("inf")
+
+
+class FissPlusPlanner:
+    """FISS+ over a ``SamplingGrid`` (follows ``warp_sp.planning.Planner``).
+
+    grid: the coarse (d_f, s_d_f, T) grid (the paper: 5 x 5 x 5); evaluator: the shared
+    ``BatchEvaluator``; refine_iters: gradient refinement iterations (0 = no refinement);
+    history_weight: weight of the history heuristic (10 in the authors' code).
+    """
+
+    def __init__(self, grid: SamplingGrid, evaluator: BatchEvaluator, refine_iters: int = 3,
+                 history_weight: float = 10.0, name: Optional[str] = None, refine_final_point: bool = True):
+        if not isinstance(grid, SamplingGrid):
+            raise TypeError("FissPlusPlanner needs a SamplingGrid")
+        if not isinstance(evaluator, BatchEvaluator):
+            raise TypeError("FissPlusPlanner needs a BatchEvaluator")
+        if not (isinstance(refine_iters, int) and refine_iters >= 0):
+            raise ValueError(f"refine_iters must be an int >= 0, got {refine_iters!r}")
+        if not (math.isfinite(history_weight) and history_weight >= 0):
+            raise ValueError(f"history_weight must be finite and >= 0, got {history_weight!r}")
+        self.grid = grid
+        self.evaluator = evaluator
+        self.refine_iters = refine_iters
+        self.history_weight = float(history_weight)
+        self.refine_final_point = bool(refine_final_point)
+        self.name = name or f"FISS+-{grid.size}"
+        n_d, n_v, n_t = self.sizes = (grid.n_d, grid.n_v, grid.n_t)
+        self.n = grid.size
+        self.candidates = np.ascontiguousarray(grid.candidates(), dtype=np.float32)  # (N, 3)
+        self.index3 = np.stack(np.unravel_index(np.arange(self.n), self.sizes), axis=1)  # (N, 3) int
+        # Estimated cost without history (authors' sample_end_frenet_states).
+        (d_lo, d_hi), (v_lo, v_hi), (t_lo, t_hi) = grid.d_range, grid.v_range, grid.t_range
+        c = self.candidates.astype(np.float64)
+        lat_norm = max(d_lo * d_lo, d_hi * d_hi) or 1.0
+        v_norm = (v_hi - v_lo) ** 2 or 1.0
+        t_span = (t_hi - t_lo) or 1.0
+        self.estimate_base = (c[:, 0] ** 2 / lat_norm + (v_hi - c[:, 1]) ** 2 / v_norm
+                              + (1.0 - (c[:, 2] - t_lo) / t_span))
+        self._hist_norm = float(n_d * n_d + n_v * n_v + n_t * n_t)
+        # Axis neighbours (+-1 per dimension), as Python lists for cheap scalar access.
+        nbrs = []
+        for i in range(self.n):
+            i3 = self.index3[i]
+            row = []
+            for dim in range(3):
+                for step in (-1, 1):
+                    j3 = i3.copy()
+                    j3[dim] += step
+                    if 0 <= j3[dim] < self.sizes[dim]:
+                        row.append(int(np.ravel_multi_index(tuple(j3), self.sizes)))
+            nbrs.append(tuple(row))
+        self.neighbours = nbrs
+        self._lower = grid.lower.astype(np.float64)
+        self._upper = grid.upper.astype(np.float64)
+        self._steps = grid.steps.astype(np.float64)
+        self._buf = np.empty((7, 3), np.float32)  # rows of one evaluator call (search or refinement)
+        self.prev_cell: Optional[int] = None
+        self._estimate = self.estimate_base.copy()
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the history cell (next cycle is a first cycle)."""
+        self.prev_cell = None
+        self._estimate = self.estimate_base.copy()
+
+    def estimate(self) -> np.ndarray:
+        """(N,) estimated cost of every cell for the next cycle (incl. the history term)."""
+        return self._estimate.copy()
+
+    def _set_history(self, cell: int) -> None:
+        if cell != self.prev_cell:
+            self.prev_cell = cell
+            d2 = ((self.index3 - self.index3[cell]) ** 2).sum(1)
+            self._estimate = self.estimate_base + self.history_weight * d2 / self._hist_norm
+
+    # -- planning -----------------------------------------------------------------------------
+    def plan(self, ctx: PlanContext) -> PlanResult:
+        ev = self.evaluator
+        timings: dict = {}
+        t_start = time.perf_counter()
+        ev.set_problem(ctx.problem)
+        timings["setup"] = time.perf_counter() - t_start
+
+        t = time.perf_counter()
+        N = self.n
+        cand = self.candidates
+        buf = self._buf
+        nbrs = self.neighbours
+        gen = [False] * N
+        cost = [_INF] * N
+        reason = [0] * N
+        est = self._estimate.copy()  # +inf once generated (initial-guess scan)
+        cands: list = []  # (true cost, cell) of every generated cell
+        frontier: list = []
+        push, pop = heapq.heappush, heapq.heappop
+        n_calls = 0
+        n_gen = 0
+        n_valid = 0
+        n_outer = 0
+
+        def generate(cells: list) -> None:
+            nonlocal n_calls, n_gen
+            k = len(cells)
+            rows = buf[:k]
+            np.take(cand, cells, axis=0, out=rows)
+            res = ev.evaluate(rows)
+            n_calls += 1
+            n_gen += k
+            tot = res.terms.sum(0).tolist()
+            rs = res.reasons.tolist()
+            for j, cell in enumerate(cells):
+                cj = tot[j]
+                if cj != cj:  # NaN guard (cannot order it)
+                    cj = _INF
+                gen[cell] = True
+                cost[cell] = cj
+                reason[cell] = rs[j]
+                push(cands, (cj, cell))
+            est[cells] = _INF
+
+        best = -1
+        while True:
+            n_outer += 1
+            # initial guess / restart point
+            if not cands:
+                if n_gen >= N:
+                    break
+                # argmin over ungenerated cells; ties -> last scanned, as in the authors' code
+                start = N - 1 - int(np.argmin(est[::-1]))
+            else:
+                start = cands[0][1]
+            # FISS+ local search
+            centre = start
+            while True:
+                new = [j for j in nbrs[centre] if not gen[j]]
+                batch = new if gen[centre] else [centre] + new
+                if batch:
+                    generate(batch)
+                cc = cost[centre]
+                for j in new:
+                    if cost[j] <= cc:
+                        push(frontier, (cost[j], j))
+                if not frontier:
+                    break
+                centre = pop(frontier)[1]
+            # validation of the cheapest generated candidate
+            if not cands:
+                break
+            c_best, cell = pop(cands)
+            n_valid += 1
+            if reason[cell] == 0:
+                best = cell
+                break
+        timings["search"] = time.perf_counter() - t
+        info = {"n_calls": n_calls, "n_cells_generated": n_gen, "n_outer_iters": n_outer, "refined": False,
+                "n_refine_points": 0}
+        n_feas = sum(1 for i in range(N) if gen[i] and reason[i] == 0)
+        if best < 0:
+            timings["total"] = time.perf_counter() - t_start
+            info["n_calls"] = n_calls
+            return PlanResult(success=False, n_evaluated=n_gen, n_validated=n_valid, n_feasible=n_feas,
+                              timings=timings, info=info)
+        self._set_history(best)
+        coarse_cost = cost[best]
+        end = cand[best].astype(np.float64)
+        info.update(coarse_cell=best, coarse_index=tuple(int(v) for v in self.index3[best]),
+                    coarse_end_state=end.copy(), coarse_cost=coarse_cost)
+        chosen_cost = coarse_cost
+
+        # FISS+ refinement
+        t = time.perf_counter()
+        n_ref = 0
+        if self.refine_iters > 0:
+            r_end, r_cost, n_ref, n_rcalls, n_rvalid, n_rfeas = self._refine(end, coarse_cost)
+            n_calls += n_rcalls
+            n_valid += n_rvalid
+            n_feas += n_rfeas
+            if r_end is not None:
+                end, chosen_cost = r_end, r_cost
+                info["refined"] = True
+        info["n_refine_points"] = n_ref
+        timings["refine"] = time.perf_counter() - t
+
+        # roll out the chosen plan (separate buffers)
+        t = time.perf_counter()
+        roll = ev.rollout(end[None].astype(np.float32))
+        n_calls += 1
+        traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
+        terms = np.asarray(roll.terms[:, 0], dtype=np.float64)
+        timings["rollout"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t_start
+        info["n_calls"] = n_calls
+        return PlanResult(success=True, trajectory=traj, end_state=end, cost=float(chosen_cost), terms=terms,
+                          n_evaluated=n_gen + n_ref, n_validated=n_valid, n_feasible=n_feas, timings=timings,
+                          info=info)
+
+    def _refine(self, x0: np.ndarray, coarse_cost: float):
+        """Projected-gradient refinement around the coarse end state x0 (authors' refine_solution).
+
+        Returns (end state or None, its cost, points generated, evaluator calls, validated, feasible)."""
+        ev = self.evaluator
+        lo, hi = self._lower, self._upper
+        buf = self._buf
+        x = x0.copy()
+        r = self._steps.copy()
+        refined: list = []  # (cost, seq)
+        points: list = []  # seq -> (end state (3,), reasons)
+        n_pts = n_calls = n_feas = 0
+        final = self.refine_final_point
+
+        def run(rows: np.ndarray):
+            nonlocal n_pts, n_calls, n_feas
+            res = ev.evaluate(rows)
+            n_calls += 1
+            k = rows.shape[0]
+            n_pts += k
+            tot = res.terms.sum(0).tolist()
+            rs = res.reasons.tolist()
+            for j in range(k):
+                cj = tot[j]
+                if cj != cj:
+                    cj = _INF
+                heapq.heappush(refined, (cj, len(points)))
+                points.append((rows[j].astype(np.float64), rs[j]))
+                n_feas += rs[j] == 0
+            return tot
+
+        for it in range(self.refine_iters):
+            # rows 0..5: x -/+ r per dimension (clipped); row 6: x (see module docstring)
+            probes = np.repeat(x[None], 6, axis=0)
+            for dim in range(3):
+                probes[2 * dim, dim] -= r[dim]
+                probes[2 * dim + 1, dim] += r[dim]
+            np.clip(probes, lo, hi, out=probes)
+            with_x = (not final) or it > 0
+            k = 7 if with_x else 6
+            buf[:6] = probes
+            if with_x:
+                buf[6] = x
+            tot = run(buf[:k])
+            jm, jp = np.asarray(tot[0:6:2]), np.asarray(tot[1:6:2])
+            dx = probes[1::2, np.arange(3)].diagonal() - probes[0::2, np.arange(3)].diagonal()
+            g = np.zeros(3)
+            nz = dx != 0
+            g[nz] = (jp[nz] - jm[nz]) / dx[nz]
+            r *= 0.5
+            gn = float(np.linalg.norm(g))
+            if not math.isfinite(gn):
+                break
+            if gn > 0:
+                x = np.clip(x - r * g / gn, lo, hi)
+        else:
+            if final and self.refine_iters > 0:
+                buf[0] = x
+                run(buf[:1])
+
+        n_valid = 0
+        while refined:
+            c, seq = heapq.heappop(refined)
+            if c > coarse_cost:
+                break
+            n_valid += 1
+            pt, rs = points[seq]
+            if rs == 0:
+                return pt, c, n_pts, n_calls, n_valid, n_feas
+        return None, coarse_cost, n_pts, n_calls, n_valid, n_feas
+
+
+def make_fiss(n: int, evaluator: BatchEvaluator, **kw) -> FissPlusPlanner:
+    """FISS+ over the cubic grid with n samples (125, 216, 512, 1000)."""
+    return FissPlusPlanner(SamplingGrid.for_n(n), evaluator, name=f"FISS+-{n}", **kw)
