@@ -300,7 +300,7 @@ class BevScene:
 
     @classmethod
     def from_commonroad(cls, scenario, route_lanelet_ids: Iterable[int], ref_path_xy, n_steps: Optional[int] = None,
-                        simplify_m: float = 0.05, include_static: bool = True) -> "BevScene":
+                        simplify_m: float = 0.05, include_static: bool = True, prediction=None) -> "BevScene":
         """Build from a commonroad-io ``Scenario``.
 
         * lanelets: every lanelet's outline (left vertices + reversed right vertices),
@@ -313,6 +313,11 @@ class BevScene:
           polygons and shape groups become their oriented minimum-area bounding rectangle.
           Obstacles with a set-based prediction use their occupancy shapes.
         * ``origin``: the lanelet network's bounding-box centre rounded to 1 m.
+        * ``prediction``: a ``warp_sp.containers.ObstaclePrediction`` (e.g. the planner's own,
+          resampled to dt = 0.1 s with the recorded ego removed) to use INSTEAD of the
+          scenario's obstacles; ``n_steps`` and ``include_static`` are then ignored.  Prefer
+          this in the dataset so the BEV shows exactly the obstacles the planner checks.
+          Without it, obstacle steps are the scenario's own time steps (no dt resampling).
         """
         net = scenario.lanelet_network
         outlines = [np.vstack([l.left_vertices, l.right_vertices[::-1]]).astype(np.float64) for l in net.lanelets]
@@ -331,6 +336,9 @@ class BevScene:
             route.append(_simplify(np.vstack([l.left_vertices, l.right_vertices[::-1]]) - o, simplify_m, True))
         ref = _simplify(ref - o, simplify_m, False) if len(ref) >= 2 else (ref - o).astype(np.float32)
 
+        if prediction is not None:
+            sc = cls.from_prediction([], [], np.zeros((0, 2)), prediction, origin=o)
+            return cls(lan, route, ref, sc.obstacle_boxes, sc.obstacle_valid, o)
         obstacles = list(scenario.dynamic_obstacles) + (list(scenario.static_obstacles) if include_static else [])
         per_obs = [_obstacle_boxes(ob, o) for ob in obstacles]  # each: dict step -> box, or ("static", box)
         if n_steps is None:

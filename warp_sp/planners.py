@@ -62,6 +62,8 @@ class SamplingPlanner:
         t = time.perf_counter()
         cand = sampler.propose(ctx)
         timings[f"{key}sample"] = time.perf_counter() - t
+        for k, v in getattr(sampler, "last_timings", {}).items():
+            timings[f"{key}{k}"] = v
         t = time.perf_counter()
         factors = getattr(sampler, "factors", None)
         res = self.evaluator.evaluate(cand, factors=factors)

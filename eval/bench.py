@@ -1,0 +1,695 @@
+"""Benchmark of the batched Warp candidate evaluator (and of FOP / FISS+ planning cycles), with
+the C++ planners of ``fiss-planner`` as peer rows.  A benchmark, not a timed test.
+
+    python -m eval.bench                          # cpu (+ cuda if present), full grid, peers
+    python -m eval.bench --devices cuda --repeats 100
+    python -m eval.bench --quick --no-peer --out results/tmp/bench.json
+
+Scene: ``straight_path(400)``, ego at s = 10 m, s_d = 10 m/s, d = 0; 0 / 5 / 20 moving cars in
+lanes d in {0, +3.5, -3.5}, ahead and behind (seeded, nested: the 5-car set is the first 5 of
+the 20), predicted 120 steps (dt = 0.1 s).  Candidate box d in [-1.7, 1.7] m,
+s_d in [0, 14] m/s, T in [3, 5] s; v_target = 14 m/s.
+
+Rows (``kind``):
+  eval   one ``BatchEvaluator.evaluate`` call; mode "grid" (cube grid / dense expert with
+         ``GridSampler.factors``, as FOP) or "random" (seeded uniform samples, identity path);
+         input "numpy" or "torch" (CPU tensor; CUDA tensor = zero-copy path on the GPU).
+  batch  P problems (distinct ego states and start steps) x N candidates in one call; mode
+         "grid" ((P, N, 3) tiled grid + shared factors) or "random" ((P, N, 3) samples).
+  plan   one ``SamplingPlanner.plan`` cycle of our FOP (set_problem + evaluate + select + rollout).
+  fiss   one ``warp_sp.fiss`` FISS+ cycle (warm: history kept; cold: ``reset()`` before each
+         call, outside the timed region); ``generated`` = PlanResult.n_evaluated.
+  peer   one ``Planner.plan`` call of the C++ peer (``eval.peer``); ``generated`` =
+         PlanStats.num_generated.
+
+Timing: >= 3 warm-up calls (kernel compilation excluded), then R repeats; after every call
+``wp.synchronize_device``; ``time.perf_counter`` around call + synchronisation.  A case whose
+calls are slow runs fewer repeats (at least 5) to stay within ``--max-case-s``; the row records
+the repeats it ran.  Mcand-steps/s = sum of n_steps over all candidates / median time.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+_REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("WARP_CACHE_PATH", str(_REPO / ".warp_cache"))
+
+import warp as wp  # noqa: E402
+
+from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath  # noqa: E402
+from warp_sp.evaluator import BatchEvaluator, init_warp  # noqa: E402
+from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
+from warp_sp.planners import GridSampler, make_fop  # noqa: E402
+from warp_sp.planning import PlanContext  # noqa: E402
+from warp_sp.refpath import straight_path  # noqa: E402
+
+from . import peer as peer_mod  # noqa: E402
+
+try:
+    import torch
+except ImportError:  # pragma: no cover
+    torch = None
+
+SCHEMA = "warp_sp.bench/1"
+FULL_N = (1, 8, 16, 64, 125, 216, 512, 1000, 19040)
+FULL_OBS = (0, 5, 20)
+QUICK_N = (8, 125)
+QUICK_OBS = (0, 5)
+BATCH_P = {"cpu": (1, 4), "cuda": (1, 16, 256)}
+PEER_N = (125, 216, 512, 1000, 19040)  # 5^3 ... 10^3 and the 34 x 28 x 20 expert grid
+LANES = (0.0, 3.5, -3.5)
+
+#: Targets: (name, device type, row selector, limit [ms], peer reference [ms] measured earlier on this CPU).
+TARGETS = (
+    ("cpu_n1000_obs20", "cpu", {"kind": "eval", "mode": "grid", "n": 1000, "obstacles": 20}, 10.0, 31.0),
+    ("cpu_n19040_obs20", "cpu", {"kind": "eval", "mode": "grid", "n": 19040, "obstacles": 20}, 60.0, 684.0),
+    ("gpu_n19040_obs20", "cuda", {"kind": "eval", "mode": "grid", "n": 19040, "obstacles": 20}, 0.1, None),
+    ("gpu_batch256_n19040", "cuda", {"kind": "batch", "mode": "grid", "n": 19040, "problems": 256}, 20.0, None),
+)
+
+
+# --- scene ------------------------------------------------------------------------------------
+
+@dataclass
+class Scene:
+    """One synthetic planning problem (shared by our evaluator and the peer adapter)."""
+
+    path: ReferencePath
+    obstacles: ObstaclePrediction
+    ego: EgoState
+    v_target: float = 14.0
+    t0: int = 0
+    dt: float = 0.1
+    d_range: tuple = (-1.7, 1.7)
+    v_range: tuple = (0.0, 14.0)
+    t_range: tuple = (3.0, 5.0)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+
+    @property
+    def problem(self) -> PlanningProblem:
+        return PlanningProblem(self.path, self.obstacles, self.ego, self.v_target, self.t0)
+
+
+def make_obstacles(path: ReferencePath, m: int, ego_s: float = 10.0, n_steps_pred: int = 120, dt: float = 0.1,
+                   seed: int = 7, pool: int = 20) -> ObstaclePrediction:
+    """m moving cars along a straight road (the first m of a seeded pool of max(m, pool) cars).
+
+    Car i drives in lane LANES[i % 3] at constant speed in [6, 14] m/s, ahead of the ego
+    (s0 - ego_s in [12, 110] m) when (i // 3) is even, else behind (in [-45, -10] m); cars of one
+    lane are >= 9 m apart at t = 0."""
+    rng = np.random.default_rng(seed)
+    total = max(m, pool)
+    s0, lane, speed, length = [], [], [], []
+    for i in range(total):
+        d = LANES[i % 3]
+        ahead = (i // 3) % 2 == 0
+        for _ in range(1000):
+            s = ego_s + (rng.uniform(12.0, 110.0) if ahead else -rng.uniform(10.0, 45.0))
+            if all(abs(s - s2) >= 9.0 for s2, d2 in zip(s0, lane) if d2 == d):
+                break
+        s0.append(s)
+        lane.append(d)
+        speed.append(rng.uniform(6.0, 14.0))
+        length.append(rng.uniform(4.0, 5.0))
+    s0, lane, speed, length = (np.asarray(a[:m], np.float64) for a in (s0, lane, speed, length))
+    t = np.arange(n_steps_pred) * dt
+    s = s0[None, :] + speed[None, :] * t[:, None]  # (S, m)
+    d = np.broadcast_to(lane[None, :], s.shape)
+    # the road is straight: world pose from its first sample and heading (also beyond its end)
+    th = float(path.theta[0])
+    center = np.stack([path.x[0] + s * math.cos(th) - d * math.sin(th),
+                       path.y[0] + s * math.sin(th) + d * math.cos(th)], -1)
+    heading = np.full(s.shape, th)
+    valid = np.ones(s.shape, bool)
+    return ObstaclePrediction(center.reshape(n_steps_pred, m, 2), heading, valid, length,
+                              np.full(m, 1.8), ids=np.arange(1, m + 1))
+
+
+def make_scene(m: int, seed: int = 7, ego_s: float = 10.0, ego_v: float = 10.0) -> Scene:
+    path = straight_path(400)
+    obs = make_obstacles(path, m, ego_s=ego_s, seed=seed)
+    return Scene(path=path, obstacles=obs, ego=EgoState(s=ego_s, s_d=ego_v, s_dd=0.0, d=0.0, d_d=0.0, d_dd=0.0))
+
+
+def is_grid_n(n: int) -> bool:
+    if n == 19040:
+        return True
+    k = round(n ** (1.0 / 3.0))
+    return k ** 3 == n
+
+
+def random_candidates(n: int, scene: Scene, seed: int, shape_prefix: tuple = ()) -> np.ndarray:
+    """Seeded uniform samples in the box, float32 (*shape_prefix, n, 3)."""
+    rng = np.random.default_rng([seed, n] + list(shape_prefix))
+    lo = np.array([scene.d_range[0], scene.v_range[0], scene.t_range[0]])
+    hi = np.array([scene.d_range[1], scene.v_range[1], scene.t_range[1]])
+    return rng.uniform(lo, hi, size=tuple(shape_prefix) + (n, 3)).astype(np.float32)
+
+
+def batch_problems(scene: Scene, P: int) -> list:
+    """P distinct problems on the scene's road and predictions (ego state and t0 vary)."""
+    out = []
+    for p in range(P):
+        ego = EgoState(s=10.0 + (3.1 * p) % 40.0, s_d=6.0 + (0.37 * p) % 8.0, s_dd=((0.21 * p) % 1.0) - 0.5,
+                       d=((0.13 * p) % 1.0) - 0.5, d_d=((0.07 * p) % 0.4) - 0.2, d_dd=0.0)
+        out.append(PlanningProblem(scene.path, scene.obstacles, ego, scene.v_target, int(p % 10)))
+    return out
+
+
+# --- timing -----------------------------------------------------------------------------------
+
+def time_calls(fn: Callable[[], object], sync: Callable[[], None], repeats: int, warmup: int = 3,
+               max_case_s: float = 30.0, min_repeats: int = 5, before: Optional[Callable[[], None]] = None):
+    """Warm up, then time ``repeats`` calls of fn() + sync().  Returns (times [s], last result)."""
+    res = None
+    t_last = 0.0
+    for _ in range(max(warmup, 0)):
+        if before is not None:
+            before()
+        t = time.perf_counter()
+        res = fn()
+        sync()
+        t_last = time.perf_counter() - t
+    if t_last > 0 and repeats * t_last > max_case_s:
+        repeats = max(min_repeats, int(max_case_s / t_last))
+    times = []
+    for _ in range(repeats):
+        if before is not None:
+            before()
+        t = time.perf_counter()
+        res = fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    return times, res
+
+
+def summarize(times) -> dict:
+    a = np.asarray(times, dtype=np.float64) * 1e3
+    return {"repeats": int(a.size), "median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
+            "mean_ms": float(a.mean()), "min_ms": float(a.min()), "max_ms": float(a.max()),
+            "std_ms": float(a.std())}
+
+
+def _to_int(x) -> int:
+    return int(x.sum().item()) if hasattr(x, "sum") and hasattr(x.sum(), "item") else int(np.asarray(x).sum())
+
+
+# --- environment ------------------------------------------------------------------------------
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def loadavg() -> Optional[list]:
+    try:
+        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        try:
+            return list(os.getloadavg())
+        except OSError:
+            return None
+
+
+def git_info() -> dict:
+    def run(*a):
+        return subprocess.run(["git", *a], cwd=_REPO, capture_output=True, text=True, timeout=10)
+
+    out = {"commit": None, "dirty": None, "source": "git"}
+    try:
+        r = run("rev-parse", "HEAD")
+        if r.returncode == 0:
+            out["commit"] = r.stdout.strip()
+            st = run("status", "--porcelain", "--untracked-files=no")
+            out["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    if out["commit"] is None and os.environ.get("WARP_SP_COMMIT"):
+        out.update(commit=os.environ["WARP_SP_COMMIT"], dirty=None, source="env WARP_SP_COMMIT")
+    return out
+
+
+def device_info(dev: str) -> dict:
+    d = wp.get_device(dev)
+    info = {"warp_device": str(d.alias), "name": cpu_name() if d.is_cpu else str(d.name)}
+    if d.is_cpu:
+        info.update(cpu_count=os.cpu_count())
+    else:
+        info["total_memory"] = getattr(d, "total_memory", None)
+        if torch is not None and torch.cuda.is_available():
+            idx = getattr(d, "ordinal", 0)
+            info["torch_name"] = torch.cuda.get_device_name(idx)
+            info["capability"] = list(torch.cuda.get_device_capability(idx))
+    return info
+
+
+def versions() -> dict:
+    return {"python": platform.python_version(), "numpy": np.__version__, "warp": wp.config.version,
+            "torch": None if torch is None else torch.__version__,
+            "torch_cuda": None if torch is None else torch.version.cuda,
+            "fiss_planner": peer_mod.peer_version(), "platform": platform.platform()}
+
+
+def _free_bytes(dev: str) -> Optional[int]:
+    d = wp.get_device(dev)
+    free = getattr(d, "free_memory", None)
+    if free is None and torch is not None and torch.cuda.is_available():
+        free = torch.cuda.mem_get_info(getattr(d, "ordinal", 0))[0]
+    return None if free is None else int(free)
+
+
+# --- cases ------------------------------------------------------------------------------------
+
+class Bench:
+    def __init__(self, args):
+        self.args = args
+        self.rows: list = []
+        self.notes: list = []
+        self._scenes: dict = {}
+
+    def scene(self, m: int) -> Scene:
+        if m not in self._scenes:
+            self._scenes[m] = make_scene(m, seed=self.args.seed)
+        return self._scenes[m]
+
+    def add(self, row: dict) -> dict:
+        self.rows.append(row)
+        if self.args.verbose:
+            print(format_row(row), flush=True)
+        return row
+
+    def _timing(self, fn, sync, before=None, repeats=None):
+        a = self.args
+        return time_calls(fn, sync, repeats or a.repeats, warmup=a.warmup, max_case_s=a.max_case_s, before=before)
+
+    # our evaluator, single problem
+    def run_eval(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
+        tdev = "cpu" if ev.device.is_cpu else f"cuda:{ev.device.ordinal}"
+        for m in a.obstacles:
+            sc = self.scene(m)
+            ev.set_problem(sc.problem)
+            for n in a.n:
+                modes = [md for md in a.modes if md != "grid" or is_grid_n(n)]
+                for mode in modes:
+                    if mode == "grid":
+                        gs = GridSampler(SamplingGrid.for_n(n))
+                        cand_np, factors = gs.candidates, gs.factors
+                    else:
+                        cand_np, factors = random_candidates(n, sc, a.seed), None
+                    for inp in a.inputs:
+                        if inp == "torch":
+                            if torch is None:
+                                continue
+                            cand = torch.from_numpy(cand_np).to(tdev)
+                        else:
+                            cand = cand_np
+                        fn = lambda c=cand, f=factors: ev.evaluate(c, factors=f)  # noqa: E731
+                        times, res = self._timing(fn, sync)
+                        steps = _to_int(res.n_steps)
+                        st = summarize(times)
+                        self.add({"kind": "eval", "device": dev, "mode": mode, "input": inp,
+                                  "output": "torch" if inp == "torch" else "numpy", "n": n, "problems": 1,
+                                  "obstacles": m, **st, "cand_steps": steps,
+                                  "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
+                                  "n_feasible": _to_int(res.feasible), "best": int(res.best)})
+
+    # our evaluator, P problems in one call
+    def run_batch(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
+        is_cpu = ev.device.is_cpu
+        tdev = "cpu" if is_cpu else f"cuda:{ev.device.ordinal}"
+        m = 20 if 20 in a.obstacles else max(a.obstacles)
+        sc = self.scene(m)
+        n = a.batch_n
+        Ps = a.batch_p if a.batch_p is not None else BATCH_P["cpu" if is_cpu else "cuda"]
+        modes = [md for md in a.modes if md != "grid" or is_grid_n(n)]
+        if is_cpu and "random" in modes and not a.cpu_batch_random:
+            modes.remove("random")
+            self.notes.append("batch random mode skipped on CPU (pass --cpu-batch-random)")
+        gs = GridSampler(SamplingGrid.for_n(n)) if is_grid_n(n) else None
+        for P in Ps:
+            ev.set_problems(batch_problems(sc, P))
+            for mode in modes:
+                if mode == "grid":
+                    cand_np, factors = np.ascontiguousarray(np.broadcast_to(gs.candidates, (P, n, 3))), gs.factors
+                else:
+                    cand_np, factors = random_candidates(n, sc, a.seed, (P,)), None
+                    if not is_cpu:
+                        need = P * n * (ev.k_max * (3 * 16 + 16 + 4 * (ev.list_cap + 1)) + 64)
+                        free = _free_bytes(dev)
+                        if free is not None and need > 0.6 * free:
+                            self.notes.append(f"batch random P={P} N={n} on {dev} skipped: needs ~{need / 2**30:.1f} GiB"
+                                              f" of {free / 2**30:.1f} GiB free")
+                            continue
+                cand = torch.from_numpy(cand_np).to(tdev) if torch is not None else cand_np
+                inp = "torch" if torch is not None else "numpy"
+                fn = lambda c=cand, f=factors: ev.evaluate(c, factors=f)  # noqa: E731
+                times, res = self._timing(fn, sync, repeats=a.batch_repeats or a.repeats)
+                steps = _to_int(res.n_steps)
+                st = summarize(times)
+                best = np.asarray(res.best).reshape(-1)
+                self.add({"kind": "batch", "device": dev, "mode": mode, "input": inp, "output": inp, "n": n,
+                          "problems": P, "obstacles": m, **st, "cand_steps": steps,
+                          "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
+                          "n_feasible": _to_int(res.feasible), "n_solved": int((best >= 0).sum())})
+                del cand, res
+
+    # our FOP planning cycle
+    def run_fop_plan(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
+        for m in a.obstacles:
+            sc = self.scene(m)
+            for n in a.plan_n:
+                pl = make_fop(n, ev)
+                ctx = PlanContext(problem=sc.problem, step=sc.t0)
+                times, res = self._timing(lambda: pl.plan(ctx), sync)
+                st = summarize(times)
+                self.add({"kind": "plan", "device": dev, "planner": pl.name, "mode": "grid", "input": "numpy",
+                          "n": n, "problems": 1, "obstacles": m, **st, "generated": int(res.n_evaluated),
+                          "n_feasible": int(res.n_feasible), "success": bool(res.success)})
+
+    # our FISS+ planning cycle (warp_sp.fiss, written in parallel; optional)
+    def run_fiss(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        try:
+            from warp_sp.fiss import make_fiss
+        except Exception as e:  # noqa: BLE001
+            self.notes.append(f"our FISS+ rows skipped: warp_sp.fiss.make_fiss unavailable ({type(e).__name__}: {e})")
+            return
+        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
+        for m in a.obstacles:
+            sc = self.scene(m)
+            for n in a.plan_n:
+                try:
+                    pl = make_fiss(n, ev)
+                except Exception as e:  # noqa: BLE001
+                    self.notes.append(f"our FISS+ N={n}: make_fiss failed ({type(e).__name__}: {e})")
+                    continue
+                ctx = PlanContext(problem=sc.problem, step=sc.t0)
+                for variant in ("warm", "cold"):
+                    gen: list = []
+
+                    def fn():
+                        r = pl.plan(ctx)
+                        gen.append(int(r.n_evaluated))
+                        return r
+
+                    before = pl.reset if variant == "cold" else None
+                    if variant == "warm":
+                        pl.reset()
+                    try:
+                        times, res = self._timing(fn, sync, before=before)
+                    except Exception as e:  # noqa: BLE001
+                        self.notes.append(f"our FISS+ N={n} obs={m} {variant}: plan failed ({type(e).__name__}: {e})")
+                        break
+                    gen_t = gen[-len(times):]
+                    st = summarize(times)
+                    self.add({"kind": "fiss", "device": dev, "planner": getattr(pl, "name", "FISS+"),
+                              "variant": variant, "mode": "grid", "input": "numpy", "n": n, "problems": 1,
+                              "obstacles": m, **st, "generated": float(np.median(gen_t)),
+                              "generated_min": int(min(gen_t)), "generated_max": int(max(gen_t)),
+                              "n_feasible": int(res.n_feasible), "success": bool(res.success)})
+
+    # the C++ peer
+    def run_peer(self):
+        a = self.args
+        if not peer_mod.peer_available():
+            self.notes.append("peer rows skipped: fiss_planner is not installed (pip install fiss-planner==1.0.0)")
+            return
+        for m in a.obstacles:
+            sc = self.scene(m)
+            for n in a.peer_n:
+                for kind in a.peer_kinds:
+                    variants = [("warm", False), ("cold", True)] if kind in ("fiss", "fiss_plus") else [("", False)]
+                    for variant, reset in variants:
+                        for threads in a.peer_threads:
+                            try:
+                                pp = peer_mod.make_peer(kind, n, sc, threads=threads, reset_each_call=reset)
+                            except Exception as e:  # noqa: BLE001
+                                self.notes.append(f"peer {kind} N={n}: {type(e).__name__}: {e}")
+                                continue
+                            stats: list = []
+
+                            def fn():
+                                dt, s = peer_mod.peer_plan(pp)
+                                stats.append(s)
+                                return dt
+
+                            before = pp.planner.reset if reset else None
+                            pp.reset_each_call = False  # reset via `before`, outside the timed region
+                            times, _ = self._timing(fn, lambda: None, before=before)
+                            ss = stats[-len(times):]
+                            gen = [s.get("num_generated", 0) for s in ss]
+                            st = summarize(times)
+                            row = {"kind": "peer", "device": "cpu", "planner": kind, "variant": variant,
+                                   "mode": "grid", "input": "-", "n": n, "problems": 1, "obstacles": m,
+                                   "threads": threads, **st, "generated": float(np.median(gen)),
+                                   "generated_min": int(min(gen)), "generated_max": int(max(gen)),
+                                   "validated": float(np.median([s.get("num_validated", 0) for s in ss])),
+                                   "iterations": float(np.median([s.get("num_iterations", 0) for s in ss])),
+                                   "peer_time_ms_median": float(np.median([s.get("time_ms", float("nan")) for s in ss])),
+                                   "success": bool(ss[-1].get("success")), "rejections": ss[-1].get("rejections"),
+                                   "peer_config": pp.config}
+                            gs = SamplingGrid.for_n(n)
+                            steps = int(sum(n_steps(float(T), sc.dt) for T in np.linspace(*sc.t_range, gs.n_t))
+                                        * gs.n_d * gs.n_v)
+                            if kind in ("fop", "fop_plus"):
+                                row["cand_steps"] = steps
+                                row["mcand_steps_per_s"] = steps / (st["median_ms"] * 1e-3) / 1e6
+                            self.add(row)
+
+
+# --- targets, table ---------------------------------------------------------------------------
+
+def check_targets(rows: list, devices: dict) -> list:
+    out = []
+    for name, dtype, sel, limit, peer_ref in TARGETS:
+        match = [r for r in rows if (r["device"] == "cpu") == (dtype == "cpu")
+                 and all(r.get(k) == v for k, v in sel.items())]
+        entry = {"name": name, "device_type": dtype, "select": sel, "limit_ms": limit,
+                 "peer_reference_ms": peer_ref}
+        if not match:
+            entry.update(measured=False, met=None)
+        else:
+            best = min(match, key=lambda r: r["median_ms"])
+            entry.update(measured=True, median_ms=best["median_ms"], p95_ms=best["p95_ms"], input=best["input"],
+                         device=best["device"], device_name=devices.get(best["device"], {}).get("name"),
+                         met=bool(best["median_ms"] <= limit),
+                         all={r["input"]: r["median_ms"] for r in match})
+            if dtype == "cuda" and "H100" not in str(entry["device_name"]):
+                entry["note"] = "target is stated for an H100"
+        if dtype == "cpu":
+            pr = [r for r in rows if r["kind"] == "peer" and r["planner"] == "fop" and r["n"] == sel["n"]
+                  and r["obstacles"] == sel["obstacles"] and r.get("threads") == 1]
+            if pr:
+                entry["peer_fop_median_ms_now"] = pr[0]["median_ms"]
+        out.append(entry)
+    return out
+
+
+HEADER = (f"{'device':<7} {'kind':<5} {'mode/planner':<14} {'input':<5} {'N':>6} {'P':>4} {'obs':>3} "
+          f"{'median ms':>10} {'p95 ms':>10} {'Mcs/s':>9} {'gen':>7} {'R':>3}")
+
+
+def format_row(r: dict) -> str:
+    label = r["mode"] if r["kind"] in ("eval", "batch") else r.get("planner", "")
+    if r.get("variant"):
+        label += f"/{r['variant']}"
+    if r["kind"] == "peer" and r.get("threads", 1) != 1:
+        label += f"/t{r['threads']}"
+    mcs = f"{r['mcand_steps_per_s']:9.1f}" if "mcand_steps_per_s" in r else f"{'-':>9}"
+    gen = f"{r['generated']:7.0f}" if "generated" in r else f"{'-':>7}"
+    return (f"{r['device']:<7} {r['kind']:<5} {label:<14} {r['input']:<5} {r['n']:>6} {r['problems']:>4} "
+            f"{r['obstacles']:>3} {r['median_ms']:10.3f} {r['p95_ms']:10.3f} {mcs} {gen} {r['repeats']:>3}")
+
+
+def print_report(result: dict) -> None:
+    print(HEADER)
+    for r in result["rows"]:
+        print(format_row(r))
+    print(f"\nload average: start {result['host']['loadavg_start']} end {result['host']['loadavg_end']}")
+    print("targets:")
+    for t in result["targets"]:
+        if not t["measured"]:
+            print(f"  {t['name']:<22} <= {t['limit_ms']} ms: not measured")
+            continue
+        peer = f", peer fop now {t['peer_fop_median_ms_now']:.1f} ms" if "peer_fop_median_ms_now" in t else ""
+        ref = f" (peer earlier {t['peer_reference_ms']} ms)" if t["peer_reference_ms"] else ""
+        print(f"  {t['name']:<22} <= {t['limit_ms']} ms: {'MET' if t['met'] else 'NOT met'} "
+              f"median {t['median_ms']:.4f} ms [{t['input']}, {t['device_name']}]{peer}{ref}"
+              + (f"  ({t['note']})" if t.get("note") else ""))
+    for n in result["notes"]:
+        print("note:", n)
+
+
+# --- CLI --------------------------------------------------------------------------------------
+
+def _ints(s: str) -> list:
+    return [int(x) for x in s.split(",") if x.strip()]
+
+
+def _strs(s: str) -> list:
+    return [x.strip() for x in s.split(",") if x.strip()]
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--devices", type=_strs, default=None, help="comma list: cpu,cuda (default: cpu + cuda if present)")
+    p.add_argument("--n", type=_ints, default=None, help=f"candidate counts (default {','.join(map(str, FULL_N))})")
+    p.add_argument("--obstacles", type=_ints, default=None, help="obstacle counts (default 0,5,20)")
+    p.add_argument("--modes", type=_strs, default=["grid", "random"], help="grid,random")
+    p.add_argument("--inputs", type=_strs, default=["numpy", "torch"], help="numpy,torch")
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--warmup", type=int, default=3, help="warm-up calls per case (>= 3 enforced)")
+    p.add_argument("--max-case-s", type=float, default=30.0,
+                   help="time budget per case; slow cases run fewer repeats (>= 5)")
+    p.add_argument("--batch-n", type=int, default=None, help="candidates per problem in batch rows (default 19040)")
+    p.add_argument("--batch-p", type=_ints, default=None, help="problem counts (default cpu 1,4; cuda 1,16,256)")
+    p.add_argument("--batch-repeats", type=int, default=None)
+    p.add_argument("--cpu-batch-random", action="store_true", help="also (P, N, 3) random batch rows on the CPU")
+    p.add_argument("--no-batch", action="store_true")
+    p.add_argument("--plan-n", type=_ints, default=None, help="N of FOP / FISS+ planning-cycle rows (default 125,1000,19040)")
+    p.add_argument("--no-plan", action="store_true", help="skip our FOP / FISS+ planning-cycle rows")
+    p.add_argument("--no-peer", action="store_true", help="skip the fiss_planner peer rows")
+    p.add_argument("--peer-n", type=_ints, default=None, help=f"peer grids (default {','.join(map(str, PEER_N))})")
+    p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"])
+    p.add_argument("--peer-threads", type=_ints, default=[1])
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--quick", action="store_true", help="tiny subset (CI): N 8,125; obstacles 0,5; batch P 1,2 of N=125")
+    p.add_argument("--out", default=None, help="JSON path (default results/bench/bench_<device>_<date>.json)")
+    p.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
+    a = p.parse_args(argv)
+    a.warmup = max(a.warmup, 3)
+    if a.quick:
+        a.n = a.n or list(QUICK_N)
+        a.obstacles = a.obstacles if a.obstacles is not None else list(QUICK_OBS)
+        a.batch_n = a.batch_n or 125
+        a.batch_p = a.batch_p or [1, 2]
+        a.plan_n = a.plan_n or [125]
+        a.peer_n = a.peer_n or [125]
+        a.devices = a.devices or ["cpu"]
+    a.n = a.n or list(FULL_N)
+    a.obstacles = a.obstacles if a.obstacles is not None else list(FULL_OBS)
+    a.batch_n = a.batch_n or 19040
+    a.plan_n = a.plan_n or [125, 1000, 19040]
+    a.peer_n = a.peer_n or list(PEER_N)
+    for k in ("modes", "inputs"):
+        bad = set(getattr(a, k)) - ({"grid", "random"} if k == "modes" else {"numpy", "torch"})
+        if bad:
+            p.error(f"--{k}: unknown {sorted(bad)}")
+    return a
+
+
+def resolve_devices(req: Optional[list], notes: list) -> list:
+    n_cuda = wp.get_cuda_device_count()
+    if req is None:
+        return ["cpu"] + (["cuda:0"] if n_cuda > 0 else [])
+    out = []
+    for d in req:
+        if d == "cpu":
+            out.append("cpu")
+        elif d.startswith("cuda"):
+            if n_cuda == 0:
+                notes.append(f"device {d} requested but no CUDA device is present: skipped")
+                continue
+            out.append("cuda:0" if d == "cuda" else d)
+        else:
+            raise SystemExit(f"unknown device {d!r}")
+    return out
+
+
+def main(argv=None) -> dict:
+    a = parse_args(argv)
+    init_warp()
+    notes: list = []
+    devices = resolve_devices(a.devices, notes)
+    b = Bench(a)
+    b.notes.extend(notes)
+    started = _dt.datetime.now().astimezone()
+    load0 = loadavg()
+    dev_info = {d: device_info(d) for d in devices}
+    for d in devices:
+        ev = BatchEvaluator(EvalConfig(), device=d)
+        b.run_eval(d, ev)
+        if not a.no_plan:
+            b.run_fop_plan(d, ev)
+            b.run_fiss(d, ev)
+        del ev
+        if not a.no_batch:
+            evb = BatchEvaluator(EvalConfig(), device=d)
+            b.run_batch(d, evb)
+            del evb
+    if not a.no_peer:
+        b.run_peer()
+    elif not peer_mod.peer_available():
+        b.notes.append("fiss_planner not installed")
+    result = {
+        "schema": SCHEMA,
+        "date": started.isoformat(timespec="seconds"),
+        "duration_s": (_dt.datetime.now().astimezone() - started).total_seconds(),
+        "argv": list(sys.argv[1:] if argv is None else argv),
+        "config": {k: v for k, v in vars(a).items()},
+        "host": {"hostname": platform.node(), "cpu": cpu_name(), "cpu_count": os.cpu_count(),
+                 "loadavg_start": load0, "loadavg_end": loadavg()},
+        "devices": dev_info,
+        "versions": versions(),
+        "git": git_info(),
+        "peer": peer_mod.describe(),
+        "scene": {"road": "straight_path(400)", "ego": {"s": 10.0, "s_d": 10.0, "d": 0.0}, "v_target": 14.0,
+                  "box": {"d": [-1.7, 1.7], "s_d": [0.0, 14.0], "T": [3.0, 5.0]}, "lanes": list(LANES),
+                  "prediction_steps": 120, "dt": 0.1, "seed": a.seed},
+        "timing": {"warmup": a.warmup, "sync": "wp.synchronize_device after every call", "clock": "time.perf_counter",
+                   "max_case_s": a.max_case_s},
+        "rows": b.rows,
+        "targets": check_targets(b.rows, dev_info),
+        "notes": b.notes,
+    }
+    out = Path(a.out) if a.out else _REPO / "results" / "bench" / (
+        f"bench_{'cuda' if any(d.startswith('cuda') for d in devices) else 'cpu'}_{started.strftime('%Y%m%d_%H%M%S')}.json")
+    if out.suffix != ".json":
+        out = out / f"bench_{started.strftime('%Y%m%d_%H%M%S')}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1, default=_json_default))
+    result["out"] = str(out)
+    print_report(result)
+    print(f"\nwrote {out}")
+    return result
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+if __name__ == "__main__":
+    main()
