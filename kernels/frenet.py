@@ -421,25 +421,65 @@ def argmin_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.a
 
 # ---------------------------------------------------------------------------------------------
 # Host launchers: each owns its kernel's dim and device and names the outputs it writes.
+#
+# Packing ~50 kernel arguments costs ~1 ms of Python per wp.launch on a small CPU, more than
+# the kernels themselves for small N.  ``LaunchCache`` records each launch once
+# (``record_cmd=True``) and afterwards re-packs only the arguments that changed.
 
-def launch_lateral_profiles(n_rows, src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, lat_dmax, device):
+class LaunchCache:
+    """Recorded launches keyed by (kernel, slot); only changed arguments are re-packed."""
+
+    def __init__(self):
+        self._cmds: dict = {}
+
+    def launch(self, kernel, dim: int, args: list, device, slot=0) -> None:
+        key = (kernel.key, slot)
+        hit = self._cmds.get(key)
+        if hit is None:
+            cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True)
+            self._cmds[key] = [cmd, list(args), dim]
+            cmd.launch()
+            return
+        cmd, old, odim = hit
+        for i, (new, prev) in enumerate(zip(args, old)):
+            if new is prev:
+                continue
+            if isinstance(new, wp.array) or isinstance(prev, wp.array) or new != prev:
+                cmd.set_param_at_index(i, new)
+                old[i] = new
+        if dim != odim:
+            cmd.set_dim(dim)
+            hit[2] = dim
+        cmd.launch()
+
+
+def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0) -> None:
+    if cache is None:
+        wp.launch(kernel, dim=dim, inputs=args, device=device)
+    else:
+        cache.launch(kernel, dim, args, device, slot)
+
+
+def launch_lateral_profiles(n_rows, src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, lat_dmax, device,
+                            cache=None):
     """Writes lat_tab (P*R, K_max), lat_sum (P*R,) and lat_dmax (P,) for the first n_rows rows of src."""
     lat_dmax.zero_()
-    wp.launch(lateral_profiles, dim=n_rows, device=device,
-              inputs=[src, rows_per_problem, ego, dt, k_max], outputs=[lat_tab, lat_sum, lat_dmax])
+    _launch(lateral_profiles, n_rows, [src, rows_per_problem, ego, dt, k_max, lat_tab, lat_sum, lat_dmax], device,
+            cache)
 
 
 def launch_longitudinal_profiles(n_rows, inputs, *, lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt,
-                                 device):
+                                 device, cache=None):
     """Writes lon_a/lon_b/lon_c (P*R, K_max), lon_sum, lon_flag (P*R,), and the obstacle
     shortlists lon_list (P*R, K_max*L) / lon_cnt (P*R, K_max) for the first n_rows rows.
 
     ``inputs`` is the ordered argument list of ``longitudinal_profiles`` up to ``list_cap``."""
-    wp.launch(longitudinal_profiles, dim=n_rows, device=device, inputs=inputs,
-              outputs=[lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt])
+    _launch(longitudinal_profiles, n_rows, list(inputs) + [lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt],
+            device, cache)
 
 
-def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device, pool=None, chunks=1):
+def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device, pool=None, chunks=1,
+                              cache=None):
     """Writes cost, reasons, terms (6, n_total), npts and (if requested) traj for n_total candidates.
 
     ``inputs`` is the ordered argument list of ``combine_candidates`` up to ``want_traj``.
@@ -447,18 +487,18 @@ def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, tr
     contiguous candidate ranges run on several threads (Warp releases the GIL in CPU kernels)."""
     outputs = [cost, reasons, terms, npts, traj]
     if pool is None or chunks <= 1 or not device.is_cpu:
-        wp.launch(combine_candidates, dim=n_total, device=device, inputs=inputs + outputs + [0])
+        _launch(combine_candidates, n_total, list(inputs) + outputs + [0], device, cache)
         return
     bounds = [n_total * c // chunks for c in range(chunks + 1)]
-    futs = [pool.submit(wp.launch, combine_candidates, dim=b - a, device=device, inputs=inputs + outputs + [a])
-            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    futs = [pool.submit(_launch, combine_candidates, b - a, list(inputs) + outputs + [a], device, cache, ("chunk", c))
+            for c, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])) if b > a]
     for f in futs:
         f.result()
 
 
-def launch_best(cost, n_per_problem, n_problems, *, best_cost, best_idx, device):
-    """Writes best_cost (P,) and best_idx (P,): argmin over feasible candidates (N if none)."""
-    wp.launch(reset_best, dim=n_problems, device=device, inputs=[n_per_problem], outputs=[best_cost, best_idx])
-    wp.launch(min_cost, dim=cost.shape[0], device=device, inputs=[cost, n_per_problem], outputs=[best_cost])
-    wp.launch(argmin_cost, dim=cost.shape[0], device=device, inputs=[cost, n_per_problem, best_cost],
-              outputs=[best_idx])
+def launch_best(n_total, cost, n_per_problem, n_problems, *, best_cost, best_idx, device, cache=None):
+    """Writes best_cost (P,) and best_idx (P,): argmin over the first n_total entries of cost
+    (feasible candidates only; best_idx = N if none)."""
+    _launch(reset_best, n_problems, [n_per_problem, best_cost, best_idx], device, cache)
+    _launch(min_cost, n_total, [cost, n_per_problem, best_cost], device, cache)
+    _launch(argmin_cost, n_total, [cost, n_per_problem, best_cost, best_idx], device, cache)

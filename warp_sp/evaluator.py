@@ -86,6 +86,7 @@ class _Buffers:
     def __init__(self, device):
         self.device = device
         self._arrays: dict = {}
+        self.launches = K.LaunchCache()
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
@@ -150,6 +151,7 @@ class BatchEvaluator:
         self._problems: Optional[list] = None
         self._static_key = None
         self._factors_cache: dict = {}
+        self._host: dict = {}
 
     # -- problems ---------------------------------------------------------------------------
     @property
@@ -190,9 +192,16 @@ class BatchEvaluator:
         self._problems = problems
 
     def _copy_in(self, dst, src: np.ndarray) -> None:
-        n = src.shape[0]
-        wp.copy(dst, wp.array(src, dtype=dst.dtype, device="cpu"), count=int(np.prod(src.shape)))
-        del n
+        if self.device.is_cpu:  # the warp array's memory is a numpy view on the CPU
+            view = dst.numpy()
+            view.reshape(-1)[: src.size] = src.reshape(-1)
+        else:
+            host = self._host.get(dst.ptr)
+            if host is None or host.shape != dst.shape:
+                host = wp.zeros(dst.shape, dtype=dst.dtype, device="cpu", pinned=True)
+                self._host[dst.ptr] = host
+            host.numpy().reshape(-1)[: src.size] = src.reshape(-1)
+            wp.copy(dst, host, count=int(src.size))
 
     def _upload_static(self, problems: list) -> None:
         paths = [p.path for p in problems]
@@ -383,7 +392,7 @@ class BatchEvaluator:
 
         # 1. lateral quintics, one per distinct (d_f, T) row
         K.launch_lateral_profiles(P * n_lat, lat_src, n_lat, self._ego_arr, cfg.dt, Kmax, lat_tab=lat_tab,
-                                  lat_sum=lat_sum, lat_dmax=lat_dmax, device=dev)
+                                  lat_sum=lat_sum, lat_dmax=lat_dmax, device=dev, cache=B.launches)
         # 2. longitudinal quartics + reference-path lookup + obstacle shortlists, per (s_d_f, T) row
         lon_inputs = [lon_src, n_lon, self._ego_arr, self._vt_arr, self._path, self._path_off, self._path_len,
                       self._path_s0, self._path_ds, cfg.dt, Kmax, cfg.vehicle.a_max, self.v_reverse, lat_dmax,
@@ -391,7 +400,7 @@ class BatchEvaluator:
                       eb, L]
         K.launch_longitudinal_profiles(P * n_lon, lon_inputs, lon_a=lon_a, lon_b=lon_b, lon_c=lon_c,
                                        lon_sum=lon_sum, lon_flag=lon_flag, lon_list=lon_list, lon_cnt=lon_cnt,
-                                       device=dev)
+                                       device=dev, cache=B.launches)
         # 3. per candidate: Cartesian transform, limits, collision, cost terms
         w = cfg.weights
         inputs = [cand, N, identity, lat_idx, lon_idx, n_lat, n_lon, lat_tab, lat_sum, lon_a, lon_b, lon_c,
@@ -401,9 +410,9 @@ class BatchEvaluator:
                   cfg.min_speed_for_dprime, w.w_v, w.w_a, w.w_j, w.w_d, w.w_dist, w.w_t, w.w_lc, int(want_traj)]
         chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
         K.launch_combine_candidates(n_total, inputs, cost=cost, reasons=reasons, terms=terms, npts=npts, traj=tr,
-                                    device=dev, pool=self._pool, chunks=chunks)
+                                    device=dev, pool=self._pool, chunks=chunks, cache=B.launches)
         # 4. best feasible candidate per problem
-        K.launch_best(cost, N, P, best_cost=best_cost, best_idx=best_idx, device=dev)
+        K.launch_best(n_total, cost, N, P, best_cost=best_cost, best_idx=best_idx, device=dev, cache=B.launches)
         return self._results(kind if output is None else output, P, N, cost, reasons, terms, npts, best_idx,
                              tr if want_traj else None)
 

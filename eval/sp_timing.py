@@ -1,0 +1,120 @@
+"""Per-stage cycle time of the Sparse Planner (BEV rendering, CVAE inference, evaluation,
+selection) on CPU or CUDA, from an exported planning scene (no commonroad needed to run).
+
+    python -m eval.sp_timing --export data/scenarios/X.xml.gz results/sp_timing/X.npz   # CPU, once
+    python -m eval.sp_timing --problem results/sp_timing/X.npz --device cuda --n 1,8,16,64,125
+
+The cycles re-plan from the scenario's initial state at successive start steps (t0 = 0, 1, …),
+so every cycle sees a different obstacle configuration; it is a timing harness, not a closed loop.
+Writes JSON (device, versions, commit) with median / p95 per stage.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def export(scenario_file: str, out: str) -> None:
+    from warp_sp.scenario import build_scene
+    from warp_sp.sparse import bev_scene_of
+    scene = build_scene(scenario_file)
+    bs = bev_scene_of(scene)
+    p, o = scene.path, scene.obstacles
+    arrays = {f"path_{k}": getattr(p, k) for k in ("s", "x", "y", "theta", "kappa", "dkappa")}
+    arrays.update(path_ds=np.array(p.ds), obs_center=o.center, obs_heading=o.heading, obs_valid=o.valid,
+                  obs_length=o.length, obs_width=o.width, ego=scene.initial_state.as_array(),
+                  pose=np.array(scene.initial_pose[:3]), v_target=np.array(scene.v_target),
+                  t_start=np.array(scene.t_start), n_steps=np.array(scene.n_steps),
+                  scenario_id=np.array(scene.scenario_id))
+    arrays.update(bs.to_arrays(prefix="bev_"))
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, **arrays)
+    print(f"wrote {out}")
+
+
+def load_problem(path: str):
+    from warp_sp.bev import BevScene
+    from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
+    d = dict(np.load(path, allow_pickle=False))
+    rp = ReferencePath(*(d[f"path_{k}"] for k in ("s", "x", "y", "theta", "kappa", "dkappa")), ds=float(d["path_ds"]))
+    obs = ObstaclePrediction(d["obs_center"], d["obs_heading"], d["obs_valid"], d["obs_length"], d["obs_width"])
+    ego = EgoState.from_array(d["ego"])
+    bs = BevScene.from_arrays(d, prefix="bev_")
+    return rp, obs, ego, float(d["v_target"]), int(d["t_start"]), int(d["n_steps"]), d["pose"], bs, str(d["scenario_id"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--export", nargs=2, metavar=("SCENARIO", "OUT_NPZ"))
+    ap.add_argument("--problem")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--n", default="1,8,16,64,125")
+    ap.add_argument("--cycles", type=int, default=60)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    if args.export:
+        export(*args.export)
+        return 0
+    if not args.problem:
+        ap.error("--problem (or --export) is required")
+    import torch
+    import warp as wp
+
+    from eval.sweep import device_name, git_commit, versions
+    from warp_sp.containers import PlanningProblem
+    from warp_sp.cvae import load_checkpoint
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.params import EvalConfig
+    from warp_sp.planning import PlanContext
+    from warp_sp.sparse import DEFAULT_CHECKPOINT, make_sparse_planner
+
+    rp, obs, ego, vt, t_start, n_steps, pose, bs, sid = load_problem(args.problem)
+    dev = args.device
+    model, cfg, _ = load_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT, device=dev)
+    ev = BatchEvaluator(EvalConfig(), device=dev)
+    rows = []
+    for n in [int(v) for v in args.n.split(",")]:
+        planner = make_sparse_planner(n, ev, model=model)
+        stages: dict = {}
+        totals = []
+        for c in range(args.cycles + 5):
+            t0 = min(t_start + c, max(obs.n_steps - 1, 0))
+            prob = PlanningProblem(rp, obs, ego, vt, t0)
+            ctx = PlanContext(prob, t0, ego_poses=np.asarray([pose]), scene=bs)
+            if dev.startswith("cuda"):
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            res = planner.plan(ctx)
+            if dev.startswith("cuda"):
+                wp.synchronize_device(dev)
+            el = time.perf_counter() - t
+            if c < 5:
+                continue  # warm-up
+            totals.append(el * 1e3)
+            for k, v in res.timings.items():
+                stages.setdefault(k, []).append(v * 1e3)
+        row = {"N": n, "cycle_ms_median": float(np.median(totals)), "cycle_ms_p95": float(np.percentile(totals, 95)),
+               "stages_ms_median": {k: float(np.median(v)) for k, v in stages.items()},
+               "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in stages.items()}}
+        rows.append(row)
+        st = row["stages_ms_median"]
+        print(f"SP N={n:5d} cycle {row['cycle_ms_median']:.2f} ms (p95 {row['cycle_ms_p95']:.2f}): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in st.items()))
+    out = {"device": dev, "device_name": device_name(dev), "versions": versions(), "commit": git_commit(),
+           "scenario": sid, "cvae_width_mult": cfg.width_mult, "rows": rows,
+           "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
