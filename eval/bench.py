@@ -352,7 +352,7 @@ class Bench:
             ev.set_problems(batch_problems(sc, P))
             for mode in modes:
                 if mode == "grid":
-                    cand_np, factors = np.ascontiguousarray(np.broadcast_to(gs.candidates, (P, n, 3))), gs.factors
+                    cand_np, factors = np.tile(gs.candidates[None], (P, 1, 1)), gs.factors
                 else:
                     cand_np, factors = random_candidates(n, sc, a.seed, (P,)), None
                     if not is_cpu:
@@ -573,6 +573,9 @@ def parse_args(argv=None):
     p.add_argument("--no-batch", action="store_true")
     p.add_argument("--plan-n", type=_ints, default=None, help="N of FOP / FISS+ planning-cycle rows (default 125,1000,19040)")
     p.add_argument("--no-plan", action="store_true", help="skip our FOP / FISS+ planning-cycle rows")
+    p.add_argument("--no-fiss", action="store_true", help="skip our FISS+ planning-cycle rows")
+    p.add_argument("--fiss-timeout-s", type=float, default=900.0, help="limit of the FISS+ child process")
+    p.add_argument("--section", choices=["all", "fiss"], default="all", help=argparse.SUPPRESS)
     p.add_argument("--no-peer", action="store_true", help="skip the fiss_planner peer rows")
     p.add_argument("--peer-n", type=_ints, default=None, help=f"peer grids (default {','.join(map(str, PEER_N))})")
     p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"])
@@ -621,6 +624,32 @@ def resolve_devices(req: Optional[list], notes: list) -> list:
     return out
 
 
+def run_fiss_isolated(b: Bench, a, dev: str) -> None:
+    """Our FISS+ rows in a child process (``--section fiss``): the planner is new and a crash
+    there must not take the whole benchmark down."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fiss.json"
+        cmd = [sys.executable, "-m", "eval.bench", "--section", "fiss", "--devices", dev, "--out", str(out),
+               "--obstacles", ",".join(map(str, a.obstacles)), "--plan-n", ",".join(map(str, a.plan_n)),
+               "--repeats", str(a.repeats), "--warmup", str(a.warmup), "--max-case-s", str(a.max_case_s),
+               "--seed", str(a.seed)] + (["-v"] if a.verbose else [])
+        try:
+            r = subprocess.run(cmd, cwd=_REPO, capture_output=True, text=True, timeout=a.fiss_timeout_s)
+        except subprocess.TimeoutExpired:
+            b.notes.append(f"our FISS+ rows on {dev}: child timed out after {a.fiss_timeout_s} s")
+            return
+        if r.returncode != 0 or not out.exists():
+            tail = (r.stderr or "").strip().splitlines()[-6:]
+            b.notes.append(f"our FISS+ rows on {dev}: child process failed rc={r.returncode}: " + " | ".join(tail))
+            return
+        got = json.loads(out.read_text())
+    for row in got["rows"]:
+        b.add(row)
+    b.notes.extend(got["notes"])
+
+
 def main(argv=None) -> dict:
     a = parse_args(argv)
     init_warp()
@@ -631,13 +660,19 @@ def main(argv=None) -> dict:
     started = _dt.datetime.now().astimezone()
     load0 = loadavg()
     dev_info = {d: device_info(d) for d in devices}
+    if a.section == "fiss":  # child process of run_fiss_isolated: only our FISS+ rows
+        for d in devices:
+            b.run_fiss(d, BatchEvaluator(EvalConfig(), device=d))
+        Path(a.out).write_text(json.dumps({"rows": b.rows, "notes": b.notes}, default=_json_default))
+        return {"rows": b.rows, "notes": b.notes}
     for d in devices:
         ev = BatchEvaluator(EvalConfig(), device=d)
         b.run_eval(d, ev)
         if not a.no_plan:
             b.run_fop_plan(d, ev)
-            b.run_fiss(d, ev)
         del ev
+        if not a.no_plan and not a.no_fiss:
+            run_fiss_isolated(b, a, d)
         if not a.no_batch:
             evb = BatchEvaluator(EvalConfig(), device=d)
             b.run_batch(d, evb)

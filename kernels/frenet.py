@@ -433,13 +433,16 @@ class LaunchCache:
         self._cmds: dict = {}
 
     def launch(self, kernel, dim: int, args: list, device, slot=0) -> None:
+        self.prepare(kernel, dim, args, device, slot).launch()
+
+    def prepare(self, kernel, dim: int, args: list, device, slot=0):
+        """The recorded launch for (kernel, slot) with these arguments, not yet run."""
         key = (kernel.key, slot)
         hit = self._cmds.get(key)
         if hit is None:
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True)
             self._cmds[key] = [cmd, list(args), dim]
-            cmd.launch()
-            return
+            return cmd
         cmd, old, odim = hit
         for i, (new, prev) in enumerate(zip(args, old)):
             if new is prev:
@@ -450,7 +453,7 @@ class LaunchCache:
         if dim != odim:
             cmd.set_dim(dim)
             hit[2] = dim
-        cmd.launch()
+        return cmd
 
 
 def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0) -> None:
@@ -490,8 +493,11 @@ def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, tr
         _launch(combine_candidates, n_total, list(inputs) + outputs + [0], device, cache)
         return
     bounds = [n_total * c // chunks for c in range(chunks + 1)]
-    futs = [pool.submit(_launch, combine_candidates, b - a, list(inputs) + outputs + [a], device, cache, ("chunk", c))
+    cache = cache if cache is not None else LaunchCache()
+    # Pack every chunk's launch in this thread; only the native kernel calls run concurrently.
+    cmds = [cache.prepare(combine_candidates, b - a, list(inputs) + outputs + [a], device, ("chunk", c))
             for c, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])) if b > a]
+    futs = [pool.submit(cmd.launch) for cmd in cmds]
     for f in futs:
         f.result()
 

@@ -1,0 +1,71 @@
+"""eval.bench smoke test: the quick subset runs on the CPU and writes a well-formed JSON.
+
+Not a timing test: only structure and positivity of the timings are checked."""
+import json
+
+import pytest
+
+from eval import bench
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "tmp"
+    res = bench.main(["--quick", "--repeats", "2", "--no-peer", "--no-fiss", "--devices", "cpu",
+                       "--out", str(out)])
+    return res, json.loads(open(res["out"]).read())
+
+
+def test_json_written_and_matches_return(result):
+    res, js = result
+    assert js["schema"] == bench.SCHEMA
+    assert len(js["rows"]) == len(res["rows"])
+
+
+def test_metadata_recorded(result):
+    _, js = result
+    assert js["devices"]["cpu"]["name"]
+    for k in ("python", "numpy", "warp", "torch"):
+        assert js["versions"][k]
+    assert "commit" in js["git"] and "dirty" in js["git"]
+    assert js["git"]["commit"] is None or len(js["git"]["commit"]) == 40
+    assert js["date"] and "loadavg_start" in js["host"]
+    assert {t["name"] for t in js["targets"]} == {t[0] for t in bench.TARGETS}
+
+
+def test_eval_rows_for_each_case(result):
+    _, js = result
+    rows = [r for r in js["rows"] if r["kind"] == "eval"]
+    got = {(r["mode"], r["input"], r["n"], r["obstacles"]) for r in rows}
+    want = {(m, i, n, o) for m in ("grid", "random") for i in ("numpy", "torch") for n in bench.QUICK_N
+            for o in bench.QUICK_OBS}
+    assert got == want
+    for r in rows:
+        assert r["device"] == "cpu" and r["repeats"] == 2
+        assert r["median_ms"] > 0 and r["p95_ms"] > 0 and r["mean_ms"] > 0
+        assert r["p95_ms"] >= r["median_ms"] - 1e-9
+        assert r["cand_steps"] >= r["n"] * 30  # T >= 3 s at dt = 0.1 s
+        assert r["mcand_steps_per_s"] > 0
+
+
+def test_batch_and_plan_rows(result):
+    _, js = result
+    batch = [r for r in js["rows"] if r["kind"] == "batch"]
+    assert {r["problems"] for r in batch} == {1, 2}
+    for r in batch:
+        assert r["median_ms"] > 0 and r["p95_ms"] > 0 and r["n"] == 125
+        assert r["cand_steps"] >= r["problems"] * r["n"] * 30
+    plan = [r for r in js["rows"] if r["kind"] == "plan"]
+    assert {r["obstacles"] for r in plan} == set(bench.QUICK_OBS)
+    assert all(r["median_ms"] > 0 and r["generated"] == 125 for r in plan)
+    assert not [r for r in js["rows"] if r["kind"] == "peer"]
+
+
+def test_scene_obstacles_nested_and_deterministic():
+    a = bench.make_scene(20).obstacles
+    b = bench.make_scene(5).obstacles
+    assert a.n_obstacles == 20 and b.n_obstacles == 5 and a.n_steps >= 100
+    assert (a.center[:, :5] == b.center).all()
+    lanes = set(a.center[0, :, 1].round(3))
+    assert lanes == {0.0, 3.5, -3.5}
+    assert (a.center[0, :, 0] > 10).any() and (a.center[0, :, 0] < 10).any()  # ahead and behind the ego
