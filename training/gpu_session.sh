@@ -7,7 +7,7 @@ DATA=${1:-.devdata}; MIN=${2:-5}; COMMIT=${3:-unknown}
 mkdir -p /tmp/site && tar -xJf .device/warp-1.5.1.tar.xz -C /tmp/site
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 WARP_SP_COMMIT=$COMMIT WARP_CACHE_PATH=/tmp/wcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-W="--width-mult 0.5 --batch-size 256 --epochs 200 --amp --workers 5 --device cuda --max-minutes $MIN --no-progress --seed 0"
+W="--width-mult 0.5 --batch-size 256 --epochs ${EPOCHS:-20} --amp --workers 5 --device cuda --max-minutes $MIN --no-progress --seed 0"
 python eval/gpu_check.py cuda:0 > /tmp/gpu_check.log 2>&1; tail -3 /tmp/gpu_check.log
 python -m eval.bench --devices cuda --no-peer --no-fiss --repeats 30 --out /tmp/bench_cuda.json > /tmp/bench.log 2>&1
 tail -45 /tmp/bench.log

@@ -40,7 +40,6 @@ from typing import Any, Mapping
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from warp_sp.params import SAMPLING_BOX
 
@@ -418,6 +417,8 @@ class CVAE(nn.Module):
         bev = bev.to(self.device, non_blocking=True)
         v = bev.float() / 255.0 if bev.dtype == torch.uint8 else bev.float()
         v = (v - self.bev_mean) / self.bev_std
+        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last) and v.shape[1] > 1:
+            v = v.contiguous(memory_format=torch.channels_last)  # model.to(memory_format=channels_last)
         f = self.bev_proj(self.backbone(v))  # (B, E, g, g)
         return f.flatten(2).transpose(1, 2) + self.bev_pos
 
@@ -452,7 +453,7 @@ class CVAE(nn.Module):
         return mu + torch.exp(0.5 * logvar) * eps
 
     # -- training -------------------------------------------------------------------------------
-    def forward(self, bev: torch.Tensor, x_norm: torch.Tensor, beta_scale: float = 1.0,
+    def forward(self, bev: torch.Tensor, x_norm: torch.Tensor, beta_scale: float | torch.Tensor = 1.0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """bev uint8 (B, C, S, S), x_norm (B, 3) normalised labels ->
         dict(loss, rec, kl, gen, x_hat_q, x_hat_p, mu_q, logvar_q, mu_p, logvar_p).
@@ -461,7 +462,7 @@ class CVAE(nn.Module):
         x_hat_p decodes one z ~ p(z|y) per example (no gradient when gen_weight == 0)."""
         return self.losses(self.encode_context(bev), x_norm, beta_scale, generator)
 
-    def losses(self, ctx: torch.Tensor, x_norm: torch.Tensor, beta_scale: float = 1.0,
+    def losses(self, ctx: torch.Tensor, x_norm: torch.Tensor, beta_scale: float | torch.Tensor = 1.0,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """forward() after encode_context: the same dict from context tokens (B, T, E)."""
         cfg = self.config
@@ -477,7 +478,8 @@ class CVAE(nn.Module):
         rec = ((x_hat_q.float() - x_norm) ** 2).sum(-1).mean()
         gen = ((x_hat_p.float() - x_norm) ** 2).sum(-1).mean()
         kl = gaussian_kl(mu_q.float(), lv_q.float(), mu_p.float(), lv_p.float()).mean()
-        loss = rec + (cfg.beta * float(beta_scale)) * kl + (cfg.gen_weight * gen if cfg.gen_weight > 0 else 0.0)
+        bs = beta_scale if isinstance(beta_scale, torch.Tensor) else float(beta_scale)  # tensor: no recompiles
+        loss = rec + (cfg.beta * bs) * kl + (cfg.gen_weight * gen if cfg.gen_weight > 0 else 0.0)
         return dict(loss=loss, rec=rec, kl=kl, gen=gen, x_hat_q=x_hat_q, x_hat_p=x_hat_p,
                     mu_q=mu_q, logvar_q=lv_q, mu_p=mu_p, logvar_p=lv_p)
 

@@ -1,0 +1,299 @@
+"""Tests of warp_sp.cvae: shapes, loss, overfitting, checkpoints, prior conditioning."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from warp_sp.cvae import (CHECKPOINT_VERSION, CVAE, CVAEConfig, CheckpointError, ResNet18, count_parameters,
+                          denormalize_x, gaussian_kl, load_checkpoint, load_resnet18_weights, normalize_x,
+                          save_checkpoint)
+from warp_sp.params import SAMPLING_BOX
+
+SMALL = dict(width_mult=0.125, image_size=64, n_bev_tokens=4)
+
+
+def small_cfg(**kw) -> CVAEConfig:
+    return CVAEConfig(**{**SMALL, **kw})
+
+
+def rand_bev(b: int, s: int = 64, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, 3, s, s), generator=g, dtype=torch.uint8)
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads():
+    """Seeded; one intra-op thread (tiny models on a shared 2-core box thrash with more); restored after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(n)
+
+
+# ----------------------------------------------------------------------------------------------
+def test_config_validation_and_dict_roundtrip():
+    c = CVAEConfig()
+    assert c.image_size == 256 and c.n_bev_tokens == 64 and c.bev_grid == 8 and c.width_mult == 1.0
+    assert c.stage_channels == (64, 128, 256, 512)
+    assert CVAEConfig(width_mult=0.5).stage_channels == (32, 64, 128, 256)
+    assert c.box_lo == (SAMPLING_BOX.d_range[0], SAMPLING_BOX.v_range[0], SAMPLING_BOX.t_range[0])
+    assert CVAEConfig.from_dict(c.to_dict()) == c
+    c2 = small_cfg(prior="standard", gen_weight=0.0)
+    assert CVAEConfig.from_dict(c2.to_dict()) == c2
+    for bad in (dict(n_bev_tokens=16), dict(image_size=100), dict(prior="flat"), dict(width_mult=0.0),
+                dict(token_dim=30), dict(dropout=1.0), dict(gen_weight=-1.0), dict(box_lo=(0.0, 0.0)),
+                dict(box_lo=(2.0, 0.0, 3.0))):
+        with pytest.raises(ValueError):
+            CVAEConfig(**bad)
+    CVAEConfig(image_size=128, n_bev_tokens=16)
+    with pytest.raises(ValueError, match="unknown"):
+        CVAEConfig.from_dict({**c.to_dict(), "foo": 1})
+    d = c.to_dict()
+    del d["beta"]
+    with pytest.raises(ValueError, match="missing"):
+        CVAEConfig.from_dict(d)
+
+
+def test_normalisation_roundtrip():
+    c = CVAEConfig()
+    lo, hi = torch.tensor(c.box_lo), torch.tensor(c.box_hi)
+    assert torch.allclose(normalize_x(lo, c), -torch.ones(3))
+    assert torch.allclose(normalize_x(hi, c), torch.ones(3))
+    x = torch.tensor([[0.3, 7.0, 4.0], [-1.7, 0.0, 3.0]])
+    assert torch.allclose(normalize_x(x, c)[0], torch.tensor([0.3 / 1.7, 0.0, 0.0]))
+    assert torch.allclose(denormalize_x(normalize_x(x, c), c), x, atol=1e-6)
+    xn = np.array([[2.0, -3.0, 0.0]])
+    assert np.allclose(denormalize_x(xn, c, clip=True), [[1.7, 0.0, 4.0]])
+    m = CVAE(small_cfg())
+    assert torch.allclose(m.denormalize_x(m.normalize_x(x)), x, atol=1e-6)
+
+
+def test_resnet_matches_torchvision_names_and_stride():
+    r = ResNet18(3, 1.0)
+    keys = set(r.state_dict())
+    assert "conv1.weight" in keys and "bn1.running_var" in keys
+    assert "layer2.0.downsample.0.weight" in keys and "layer2.0.downsample.1.running_mean" in keys
+    assert "layer4.1.bn2.weight" in keys and not any(k.startswith(("fc.", "avgpool")) for k in keys)
+    assert 11_000_000 < count_parameters(r) < 11_300_000  # torchvision resnet18 minus fc = 11.18 M
+    assert ResNet18(3, 0.125)(torch.zeros(1, 3, 64, 64)).shape == (1, 64, 2, 2)
+
+
+def test_shapes_default_tokens():
+    cfg = CVAEConfig(width_mult=0.125)  # 256 px -> 8 x 8 = 64 tokens
+    m = CVAE(cfg).eval()
+    bev = rand_bev(2, 256)
+    ctx = m.encode_context(bev)
+    assert ctx.shape == (2, 64, 32)
+    mu_p, lv_p = m.prior(ctx)
+    x = torch.rand(2, 3) * 2 - 1
+    mu_q, lv_q = m.posterior(x, ctx)
+    for t in (mu_p, lv_p, mu_q, lv_q):
+        assert t.shape == (2, 64)
+    assert m.decode(mu_q, ctx).shape == (2, 3)
+    out = m(bev, x)
+    assert out["x_hat_q"].shape == (2, 3) and out["x_hat_p"].shape == (2, 3) and out["loss"].ndim == 0
+    s = m.sample(bev[:1], 64)
+    assert s.shape == (64, 3) and s.dtype == torch.float32 and s.device == m.device
+    lo, hi = torch.tensor(cfg.box_lo), torch.tensor(cfg.box_hi)
+    assert bool(((s >= lo) & (s <= hi)).all())
+    with pytest.raises(ValueError):
+        m.sample(bev, 4)  # two scenes
+    with pytest.raises(ValueError):
+        m.encode_context(rand_bev(1, 64))  # wrong image size
+
+
+def test_sample_shared_context_is_exact_and_include_mean():
+    m = CVAE(small_cfg()).eval()
+    bev = rand_bev(1)
+    with torch.no_grad():
+        ctx = m.encode_context(bev)
+        z = torch.randn(5, 64)
+        a = m.decode(z, ctx)  # batch-1 context, folded queries
+        b = m.decode(z, ctx.expand(5, -1, -1))  # explicit per-sample context
+    assert torch.allclose(a, b, atol=1e-5)
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    s1 = m.sample(bev, 8, include_mean=True, generator=g1, clip=False)
+    s2 = m.sample(ctx, 8, include_mean=True, generator=g2, clip=False)
+    assert torch.allclose(s1, s2, atol=1e-5)
+    with torch.no_grad():
+        mu, _ = m.prior(ctx)
+        mean_x = m.denormalize_x(m.decode(mu, ctx))[0]
+    assert torch.allclose(s1[0], mean_x, atol=1e-5)
+    assert s1[1:].std(0).sum() > 0  # the other rows are random
+    m.train()
+    m.sample(bev, 2)
+    assert m.training  # mode restored
+
+
+def test_loss_terms_and_kl():
+    mu = torch.randn(4, 64)
+    lv = torch.randn(4, 64) * 0.3
+    assert torch.allclose(gaussian_kl(mu, lv, mu, lv), torch.zeros(4), atol=1e-6)
+    mu2, lv2 = torch.randn(4, 64), torch.randn(4, 64) * 0.3
+    ref = torch.distributions.kl_divergence(torch.distributions.Normal(mu, (0.5 * lv).exp()),
+                                            torch.distributions.Normal(mu2, (0.5 * lv2).exp())).sum(-1)
+    assert torch.allclose(gaussian_kl(mu, lv, mu2, lv2), ref, atol=1e-4)
+    m = CVAE(small_cfg(beta=0.5, gen_weight=2.0))
+    out = m(rand_bev(3), torch.rand(3, 3) * 2 - 1, beta_scale=0.3)
+    expect = out["rec"] + 0.5 * 0.3 * out["kl"] + 2.0 * out["gen"]
+    assert torch.allclose(out["loss"], expect)
+    assert torch.allclose(out["kl"], gaussian_kl(out["mu_q"], out["logvar_q"], out["mu_p"], out["logvar_p"]).mean())
+    # no_gen ablation: the generative term does not enter the loss
+    m0 = CVAE(small_cfg(gen_weight=0.0))
+    o0 = m0(rand_bev(3), torch.rand(3, 3) * 2 - 1)
+    assert torch.allclose(o0["loss"], o0["rec"] + o0["kl"])
+
+
+def _synthetic_batch(n: int = 8, s: int = 64):
+    from training.dataset import synthetic_render
+    rng = np.random.default_rng(0)
+    labels = np.stack([rng.uniform(-1.7, 1.7, n), rng.uniform(0, 14, n), rng.uniform(3, 5, n)], 1)
+    bev = torch.from_numpy(np.stack([synthetic_render(i, 0, labels[i], s) for i in range(n)]))
+    return bev, normalize_x(torch.tensor(labels, dtype=torch.float32))
+
+
+def test_overfit_tiny_set():
+    torch.manual_seed(0)
+    bev, x = _synthetic_batch(8)
+    m = CVAE(small_cfg(dropout=0.0))
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+    losses, gens = [], []
+    for it in range(40):
+        out = m(bev, x, beta_scale=min(1.0, it / 20))
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(float(out["loss"].detach()))
+        gens.append(float(out["gen"].detach()))
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < 0.1 * first, (first, last)
+    assert np.mean(gens[-5:]) < 0.1 * np.mean(gens[:5])
+    # eval mode: the decoded prior mean is near each scene's own label (a model that ignores the
+    # BEV could at best predict the mean label, error = total variance of x)
+    m.eval()
+    with torch.no_grad():
+        ctx = m.encode_context(bev)
+        mu_p, _ = m.prior(ctx)
+        err = ((m.decode(mu_p, ctx) - x) ** 2).sum(-1).mean()
+    var = float(((x - x.mean(0)) ** 2).sum(-1).mean())
+    assert float(err) < 0.1 * var, (float(err), var)
+
+
+def test_prior_depends_on_bev():
+    m = CVAE(small_cfg()).eval()
+    with torch.no_grad():
+        mu, lv = m.prior(m.encode_context(torch.cat([rand_bev(1, seed=1), rand_bev(1, seed=2)])))
+    assert not torch.allclose(mu[0], mu[1], atol=1e-5)
+    ms = CVAE(small_cfg(prior="standard")).eval()
+    with torch.no_grad():
+        mu, lv = ms.prior(ms.encode_context(torch.cat([rand_bev(1, seed=1), rand_bev(1, seed=2)])))
+    assert torch.equal(mu, torch.zeros_like(mu)) and torch.equal(lv, torch.zeros_like(lv))
+    assert not any(k.startswith("p_") for k in ms.state_dict())
+    mp = CVAE(small_cfg(prior="pooled")).eval()
+    assert mp.p_mu.in_features == 32
+
+
+def _trained_small(cfg: CVAEConfig) -> CVAE:
+    m = CVAE(cfg)
+    opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+    bev, x = rand_bev(4), torch.rand(4, 3) * 2 - 1
+    for _ in range(2):  # move BN statistics and weights away from init
+        opt.zero_grad()
+        m(bev, x)["loss"].backward()
+        opt.step()
+    return m.eval()
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    cfg = small_cfg()
+    m = _trained_small(cfg)
+    p = tmp_path / "m.pt"
+    save_checkpoint(p, m, cfg, {"epoch": 3, "note": "x"})
+    m2, cfg2, extra = load_checkpoint(p, "cpu")
+    assert cfg2 == cfg and extra == {"epoch": 3, "note": "x"} and not m2.training
+    raw = torch.load(p, weights_only=True)
+    assert raw["code_version"] == CHECKPOINT_VERSION and raw["config"] == cfg.to_dict()
+    bev = rand_bev(2, seed=5)
+    z = torch.randn(2, 64)
+    with torch.no_grad():
+        c1, c2 = m.encode_context(bev), m2.encode_context(bev)
+        assert torch.equal(c1, c2)
+        assert torch.equal(m.decode(z, c1), m2.decode(z, c2))
+        assert torch.equal(torch.stack(m.prior(c1)), torch.stack(m2.prior(c2)))
+    s1 = m.sample(bev[:1], 16, generator=torch.Generator().manual_seed(0))
+    s2 = m2.sample(bev[:1], 16, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(s1, s2)
+    # fp16 storage: smaller file, fp32 after loading, close outputs
+    p16 = tmp_path / "m16.pt"
+    save_checkpoint(p16, m, cfg, fp16=True)
+    assert os.path.getsize(p16) < 0.6 * os.path.getsize(p)
+    m3, _, _ = load_checkpoint(p16, "cpu")
+    assert all(v.dtype == torch.float32 for v in m3.state_dict().values() if v.is_floating_point())
+    with torch.no_grad():
+        assert torch.allclose(m3.decode(z, m3.encode_context(bev)), m.decode(z, c1), atol=5e-2)
+
+
+def test_checkpoint_errors(tmp_path):
+    cfg = small_cfg()
+    m = CVAE(cfg)
+    p = tmp_path / "ok.pt"
+    save_checkpoint(p, m, cfg)
+    obj = torch.load(p, weights_only=True)
+
+    def write(name, o):
+        q = tmp_path / name
+        torch.save(o, q)
+        return q
+
+    q = write("unknown.pt", {**obj, "config": {**obj["config"], "new_field": 1}})
+    with pytest.raises(CheckpointError, match="unknown.pt.*new_field"):
+        load_checkpoint(q)
+    d = dict(obj["config"])
+    del d["latent_dim"]
+    q = write("missing.pt", {**obj, "config": d})
+    with pytest.raises(CheckpointError, match="missing.pt.*latent_dim"):
+        load_checkpoint(q)
+    # config says width 0.25 but the weights are width 0.125 -> shape mismatch
+    q = write("width.pt", {**obj, "config": {**obj["config"], "width_mult": 0.25}})
+    with pytest.raises(CheckpointError, match="width.pt.*shape mismatch.*conv1.weight"):
+        load_checkpoint(q)
+    # prior changed: unexpected p_mu / p_logvar keys
+    q = write("prior.pt", {**obj, "config": {**obj["config"], "prior": "standard"}})
+    with pytest.raises(CheckpointError, match="unexpected keys.*p_"):
+        load_checkpoint(q)
+    sd = dict(obj["state_dict"])
+    del sd["out.bias"]
+    q = write("nokey.pt", {**obj, "state_dict": sd})
+    with pytest.raises(CheckpointError, match="missing keys: out.bias"):
+        load_checkpoint(q)
+    q = write("version.pt", {**obj, "code_version": CHECKPOINT_VERSION + 1})
+    with pytest.raises(CheckpointError, match="version.pt.*code_version"):
+        load_checkpoint(q)
+    q = tmp_path / "garbage.pt"
+    q.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="garbage.pt"):
+        load_checkpoint(q)
+    with pytest.raises(CheckpointError, match="nothere.pt"):
+        load_checkpoint(tmp_path / "nothere.pt")
+
+
+def test_load_resnet18_weights(tmp_path):
+    m = CVAE(CVAEConfig(width_mult=1.0, image_size=64, n_bev_tokens=4))
+    ref = ResNet18(3, 1.0)
+    sd = {k: torch.randn_like(v) if v.is_floating_point() else v for k, v in ref.state_dict().items()}
+    sd["fc.weight"], sd["fc.bias"] = torch.zeros(1000, 512), torch.zeros(1000)  # torchvision head, ignored
+    p = tmp_path / "resnet18.pth"
+    torch.save(sd, p)
+    load_resnet18_weights(m, p)
+    assert torch.equal(m.backbone.layer3[1].conv2.weight,
+                       sd["layer3.1.conv2.weight"])
+    del sd["layer1.0.bn1.running_mean"]
+    torch.save(sd, p)
+    with pytest.raises(CheckpointError, match="resnet18.pth.*missing keys: layer1.0.bn1.running_mean"):
+        load_resnet18_weights(m, p)
+    with pytest.raises(CheckpointError, match="width_mult"):
+        load_resnet18_weights(CVAE(small_cfg()), p)

@@ -1,0 +1,355 @@
+"""Expert dataset for the Sparse Planner CVAE: (BEV stack, normalised expert end state) pairs.
+
+On-disk format (written by the lead's recorder, and by ``make_synthetic_dataset`` below)::
+
+    DIR/manifest.json          free-form metadata, not required; the default renderer uses
+                               "bev_config" (dict of BevConfig fields) or else "image_size" (size_px)
+    DIR/samples.npz            scenario_index (n,) int32   index into scenario_ids
+                               step           (n,) int32   scenario time step t of the cycle
+                               label          (n,3) float32 expert (d [m], s_d [m/s], T [s])
+                               frenet         (n,6) float32 ego Frenet start state (for ablations)
+                               ego_pose       (n,3,3) float32 ego (x, y, heading) at steps t-2, t-1, t
+                               split          (n,) uint8   0 = train, 1 = val
+                               scenario_ids   (m,) str
+    DIR/scenes/<scenario_id>.npz
+        either a warp_sp.bev scene (``BevScene.to_arrays()``; rendered with
+        ``BevRenderer(BevScene.from_arrays(arrays), BevConfig()).render(step, ego_pose)``),
+        or the synthetic fallback format (when warp_sp.bev is not available), recognised by the key
+        ``synthetic_format`` == "warp_sp.synthetic_scene/1" plus ``seed`` (int64 scalar) and
+        ``image_size`` (int64 scalar); it is rendered by ``synthetic_render`` (see there).
+
+BEVs are rendered on the fly in the DataLoader workers.  Each worker holds its own LRU cache of
+renderers keyed by scenario id (the cache is dropped when the dataset is pickled to a worker).
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections import OrderedDict
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from warp_sp.params import SAMPLING_BOX
+
+__all__ = ["BevRequest", "ExpertDataset", "SYNTHETIC_SCENE_FORMAT", "load_samples", "make_synthetic_dataset",
+           "synthetic_render", "synthetic_render_fn"]
+
+SYNTHETIC_SCENE_FORMAT = "warp_sp.synthetic_scene/1"
+SPLITS = {"train": 0, "val": 1}
+_BOX_LO = np.array([SAMPLING_BOX.d_range[0], SAMPLING_BOX.v_range[0], SAMPLING_BOX.t_range[0]], np.float64)
+_BOX_HI = np.array([SAMPLING_BOX.d_range[1], SAMPLING_BOX.v_range[1], SAMPLING_BOX.t_range[1]], np.float64)
+
+
+class BevRequest(NamedTuple):
+    """Everything a render function may use for one sample."""
+
+    index: int  # row in samples.npz
+    scenario_id: str
+    scene_path: str
+    step: int
+    ego_pose: np.ndarray  # (3, 3) x, y, heading at t-2, t-1, t
+    label: np.ndarray  # (3,) SI units
+    frenet: np.ndarray  # (6,)
+
+
+RenderFn = Callable[[BevRequest], np.ndarray]
+
+
+def load_samples(root: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read DIR/samples.npz into memory, checking array names and shapes."""
+    path = os.path.join(os.fspath(root), "samples.npz")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no samples.npz (is {root} a dataset folder?)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrs = {k: z[k] for k in z.files}
+    except ValueError:  # scenario_ids saved as an object array
+        with np.load(path, allow_pickle=True) as z:
+            arrs = {k: z[k] for k in z.files}
+    need = {"scenario_index": (1,), "step": (1,), "label": (2, 3), "frenet": (2, 6), "ego_pose": (3, 3, 3),
+            "split": (1,), "scenario_ids": (1,)}
+    for k, shp in need.items():
+        if k not in arrs:
+            raise ValueError(f"{path}: missing array {k!r} (has {sorted(arrs)})")
+        a = arrs[k]
+        if a.ndim != shp[0] or tuple(a.shape[1:]) != tuple(shp[1:]):
+            raise ValueError(f"{path}: array {k!r} has shape {a.shape}, expected (n, {', '.join(map(str, shp[1:]))})"
+                             .replace(", )", ")"))
+    n = len(arrs["label"])
+    for k in ("scenario_index", "step", "frenet", "ego_pose", "split"):
+        if len(arrs[k]) != n:
+            raise ValueError(f"{path}: {k!r} has {len(arrs[k])} rows, label has {n}")
+    arrs["scenario_ids"] = np.asarray([str(s) for s in arrs["scenario_ids"]])
+    if n and (arrs["scenario_index"].min() < 0 or arrs["scenario_index"].max() >= len(arrs["scenario_ids"])):
+        raise ValueError(f"{path}: scenario_index out of range of scenario_ids")
+    return arrs
+
+
+# ----------------------------------------------------------------------------------------------
+# Synthetic renderer (tests / CI / fallback scene format)
+# ----------------------------------------------------------------------------------------------
+_PALETTE = np.array([0, 51, 102, 153, 204, 255], np.uint8)  # 0, .2, .4, .6, .8, 1.0
+
+
+def synthetic_render(seed: int, step: int, label: np.ndarray, image_size: int = 256,
+                     box_lo: np.ndarray = _BOX_LO, box_hi: np.ndarray = _BOX_HI) -> np.ndarray:
+    """A deterministic fake BEV (3, S, S) uint8 from which the label can be read (so a model can fit it).
+
+    Background: a random "lanelet" layout from (seed, step) in the BEV palette.  Foreground: an
+    "obstacle" square (value 255) whose column encodes d, whose row encodes s_d and whose size
+    encodes T; it moves by a few px across the 3 channels (t-2, t-1, t)."""
+    s = int(image_size)
+    u = np.clip((np.asarray(label, np.float64) - box_lo) / (box_hi - box_lo), 0.0, 1.0)
+    rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, int(step) & 0x7FFFFFFF])
+    img = np.zeros((3, s, s), np.uint8)
+    cell = max(2, s // 16)
+    coarse = rng.integers(0, 3, size=(s // cell + 1, s // cell + 1))
+    base = _PALETTE[np.kron(coarse, np.ones((cell, cell), np.int64))[:s, :s]]
+    img[:] = base
+    half = max(1, int(round(s * (0.03 + 0.06 * u[2]))))
+    col = int(round(half + u[0] * (s - 1 - 2 * half)))
+    row = int(round(half + u[1] * (s - 1 - 2 * half)))
+    for c in range(3):
+        r = int(np.clip(row + (c - 2) * max(1, s // 64), half, s - 1 - half))
+        img[c, r - half:r + half + 1, col - half:col + half + 1] = 255
+    img[:, s // 2 - 1:s // 2 + 2, s // 2 - 1:s // 2 + 2] = 204  # ego at the centre
+    return img
+
+
+def synthetic_render_fn(image_size: int = 256, seed: int = 0) -> RenderFn:
+    """A render_fn for ExpertDataset that ignores the scene files (tests): synthetic_render keyed by
+    (seed, scenario index of the row's scenario id, step)."""
+
+    def fn(req: BevRequest) -> np.ndarray:
+        key = (seed * 1_000_003 + sum(ord(ch) * 31 ** i for i, ch in enumerate(req.scenario_id))) & 0x7FFFFFFF
+        return synthetic_render(key, req.step, req.label, image_size)
+
+    return fn
+
+
+# ----------------------------------------------------------------------------------------------
+# Default renderer: one per scene file, cached per worker
+# ----------------------------------------------------------------------------------------------
+def _in_worker() -> bool:
+    return torch.utils.data.get_worker_info() is not None
+
+
+class _SceneRenderer:
+    def __init__(self, scene_path: str, bev_config: dict | None = None) -> None:
+        if not os.path.isfile(scene_path):
+            raise FileNotFoundError(f"{scene_path}: scene file missing")
+        with np.load(scene_path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        self.synthetic = "synthetic_format" in arrays
+        if self.synthetic:
+            fmt = str(arrays["synthetic_format"])
+            if fmt != SYNTHETIC_SCENE_FORMAT:
+                raise ValueError(f"{scene_path}: unknown synthetic scene format {fmt!r}")
+            self.seed = int(arrays["seed"])
+            self.image_size = int(arrays["image_size"])
+        else:
+            try:
+                from warp_sp.bev import BevConfig, BevRenderer, BevScene
+            except ImportError as e:
+                raise ImportError(f"{scene_path} is a BEV scene but warp_sp.bev cannot be imported ({e})") from e
+            self.renderer = BevRenderer(BevScene.from_arrays(arrays), BevConfig(**(bev_config or {})),
+                                        single_thread=_in_worker())
+
+    def __call__(self, req: BevRequest) -> np.ndarray:
+        if self.synthetic:
+            return synthetic_render(self.seed, req.step, req.label, self.image_size)
+        return self.renderer.render(int(req.step), np.asarray(req.ego_pose, np.float64))
+
+
+# ----------------------------------------------------------------------------------------------
+# Dataset
+# ----------------------------------------------------------------------------------------------
+class ExpertDataset(Dataset):
+    """Samples of one split of a dataset folder -> (bev uint8 (3, S, S), x_norm float32 (3,)).
+
+    split: "train", "val", or "all"/None.  render_fn: optional BevRequest -> (3, S, S) uint8 (e.g.
+    ``synthetic_render_fn``); by default the scene file is rendered (warp_sp.bev or synthetic format)
+    with an LRU cache of ``max_cached_scenes`` renderers per worker.  box_lo/box_hi: normalisation box
+    (pass the model config's).  Labels are not clipped."""
+
+    def __init__(self, root: str | os.PathLike, split: str | None = "train", render_fn: RenderFn | None = None,
+                 box_lo=None, box_hi=None, max_cached_scenes: int = 32) -> None:
+        self.root = os.fspath(root)
+        arrs = load_samples(self.root)
+        mpath = os.path.join(self.root, "manifest.json")
+        self.manifest: dict[str, Any] = {}
+        if os.path.isfile(mpath):
+            with open(mpath) as f:
+                self.manifest = json.load(f)
+        if split in (None, "all"):
+            idx = np.arange(len(arrs["label"]))
+        elif split in SPLITS:
+            idx = np.flatnonzero(arrs["split"] == SPLITS[split])
+        else:
+            raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
+        self.split = split
+        self.rows = idx.astype(np.int64)
+        self.scenario_ids = arrs["scenario_ids"]
+        self.scenario_index = arrs["scenario_index"][idx].astype(np.int64)
+        self.step = arrs["step"][idx].astype(np.int64)
+        self.labels = arrs["label"][idx].astype(np.float32)
+        self.frenet = arrs["frenet"][idx].astype(np.float32)
+        self.ego_pose = arrs["ego_pose"][idx].astype(np.float32)
+        lo = _BOX_LO if box_lo is None else np.asarray(box_lo, np.float64)
+        hi = _BOX_HI if box_hi is None else np.asarray(box_hi, np.float64)
+        self.box_lo, self.box_hi = lo, hi
+        self.x_norm = (2.0 * (self.labels - lo) / (hi - lo) - 1.0).astype(np.float32)
+        self.render_fn = render_fn
+        # BevConfig overrides for the default renderer: manifest["bev_config"] (dict of BevConfig
+        # fields) if present, else {"size_px": manifest["image_size"]} if present, else defaults.
+        bc = self.manifest.get("bev_config")
+        if isinstance(bc, dict):
+            self.bev_config: dict = dict(bc)
+        elif "image_size" in self.manifest:
+            self.bev_config = {"size_px": int(self.manifest["image_size"])}
+        else:
+            self.bev_config = {}
+        self.max_cached_scenes = int(max_cached_scenes)
+        self._cache: OrderedDict[str, _SceneRenderer] = OrderedDict()
+        self._cache_pid = os.getpid()
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getstate__(self) -> dict:
+        st = self.__dict__.copy()
+        st["_cache"] = OrderedDict()  # every worker builds its own renderers
+        st["_cache_pid"] = -1
+        return st
+
+    def request(self, i: int) -> BevRequest:
+        sid = str(self.scenario_ids[self.scenario_index[i]])
+        return BevRequest(int(self.rows[i]), sid, os.path.join(self.root, "scenes", sid + ".npz"), int(self.step[i]),
+                          self.ego_pose[i], self.labels[i], self.frenet[i])
+
+    def _renderer(self, req: BevRequest) -> _SceneRenderer:
+        if self._cache_pid != os.getpid():  # a (forked) worker: build its own renderers
+            self._cache.clear()
+            self._cache_pid = os.getpid()
+        r = self._cache.get(req.scenario_id)
+        if r is None:
+            r = _SceneRenderer(req.scene_path, self.bev_config)
+            self._cache[req.scenario_id] = r
+            while len(self._cache) > self.max_cached_scenes:
+                self._cache.popitem(last=False)
+        else:
+            self._cache.move_to_end(req.scenario_id)
+        return r
+
+    def render(self, i: int) -> np.ndarray:
+        req = self.request(i)
+        img = self.render_fn(req) if self.render_fn is not None else self._renderer(req)(req)
+        img = np.asarray(img)
+        if img.dtype != np.uint8 or img.ndim != 3:
+            raise ValueError(f"render of sample {req.index} ({req.scenario_id}, step {req.step}) gave "
+                             f"{img.dtype} {img.shape}, expected uint8 (C, S, S)")
+        return img
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.from_numpy(np.ascontiguousarray(self.render(i))), torch.from_numpy(self.x_norm[i].copy())
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(C, S, S) of the rendered BEVs (renders the first sample)."""
+        if len(self) == 0:
+            raise ValueError(f"{self.root}: split {self.split!r} is empty")
+        return tuple(self.render(0).shape)  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------------------------
+# Synthetic dataset writer
+# ----------------------------------------------------------------------------------------------
+def _try_bev_scene(rng: np.random.Generator, n_steps: int):
+    """A real warp_sp.bev.BevScene: a straight 3-lane road along +x (3.5 m lanes, route = middle
+    lane, reference path = its centre line) and 2..5 boxes driving along it; None if warp_sp.bev
+    cannot be imported."""
+    try:
+        from warp_sp.bev import BevScene
+    except ImportError:
+        return None
+    x0, x1, w = -60.0, 260.0, 3.5
+    lanes = [np.array([[x0, y - w / 2], [x1, y - w / 2], [x1, y + w / 2], [x0, y + w / 2]], np.float32)
+             for y in (-w, 0.0, w)]
+    ref = np.array([[x0, 0.0], [x1, 0.0]], np.float32)
+    m = int(rng.integers(2, 6))
+    t = 0.1 * np.arange(n_steps)[:, None]
+    start = rng.uniform(-20.0, 80.0, m)
+    lane_y = rng.choice([-w, 0.0, w], m)
+    speed = rng.uniform(0.0, 14.0, m)
+    boxes = np.zeros((n_steps, m, 5), np.float32)
+    boxes[..., 0] = start + speed * t
+    boxes[..., 1] = lane_y
+    boxes[..., 3] = 4.5
+    boxes[..., 4] = 1.8
+    valid = np.ones((n_steps, m), bool)
+    return BevScene(lanes, [lanes[1]], ref, boxes, valid)
+
+
+def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples: int = 64, seed: int = 0,
+                           image_size: int = 256, val_fraction: float = 0.25, use_bev: bool | None = None) -> str:
+    """Write a small dataset folder in the on-disk format above (smoke tests / CI).
+
+    Labels lie on the dense expert grid (0.1 m, 0.5 m/s, 0.1 s); ego poses drive forward at the
+    labelled speed; scenes are split by scenario (last ceil(val_fraction * n_scenes) scenes = val).
+    use_bev: True = real warp_sp.bev scenes (a straight 3-lane road with a few moving boxes; error if
+    warp_sp.bev is unavailable), None (default) = those if warp_sp.bev imports, else the synthetic
+    scene format; False = always the synthetic format (label-dependent images, so a model can fit
+    them).  image_size is recorded in manifest.json and used for both kinds.
+    Returns the folder path."""
+    root = os.fspath(root)
+    if n_scenes < 1 or n_samples < 1:
+        raise ValueError("n_scenes and n_samples must be >= 1")
+    rng = np.random.default_rng(seed)
+    os.makedirs(os.path.join(root, "scenes"), exist_ok=True)
+    ids = np.asarray([f"SYN_{seed}_{i:04d}" for i in range(n_scenes)])
+    n_val_scenes = min(n_scenes - 1, int(np.ceil(val_fraction * n_scenes))) if n_scenes > 1 else 0
+    kinds = []
+    for i, sid in enumerate(ids):
+        scene = _try_bev_scene(rng, n_samples + 3) if use_bev in (True, None) else None
+        if scene is None and use_bev is True:
+            raise RuntimeError("make_synthetic_dataset(use_bev=True): warp_sp.bev cannot be imported")
+        path = os.path.join(root, "scenes", sid + ".npz")
+        if scene is not None:
+            np.savez_compressed(path, **scene.to_arrays())
+            kinds.append("bev")
+        else:
+            np.savez(path, synthetic_format=np.array(SYNTHETIC_SCENE_FORMAT), seed=np.int64(rng.integers(0, 2**31 - 1)),
+                     image_size=np.int64(image_size))
+            kinds.append("synthetic")
+    scen = np.sort(rng.integers(0, n_scenes, n_samples)).astype(np.int32)
+    scen[: min(n_scenes, n_samples)] = np.arange(min(n_scenes, n_samples))  # every scene used
+    scen = np.sort(scen)
+    step = np.zeros(n_samples, np.int32)
+    for s in range(n_scenes):
+        m = scen == s
+        step[m] = np.arange(m.sum())
+    d = -1.7 + 0.1 * rng.integers(0, 34, n_samples)
+    v = 0.5 * rng.integers(0, 28, n_samples)
+    t = 3.0 + 0.1 * rng.integers(0, 20, n_samples)
+    label = np.stack([d, v, t], 1).astype(np.float32)
+    frenet = np.zeros((n_samples, 6), np.float32)
+    frenet[:, 0] = 1.0 + step * 1.0  # s
+    frenet[:, 1] = label[:, 1]  # s_d
+    frenet[:, 3] = rng.uniform(-1, 1, n_samples)  # d
+    ego = np.zeros((n_samples, 3, 3), np.float32)
+    for k in range(3):
+        ego[:, k, 0] = frenet[:, 0] - (2 - k) * 0.1 * label[:, 1]
+        ego[:, k, 1] = frenet[:, 3]
+    split = (scen >= n_scenes - n_val_scenes).astype(np.uint8)
+    np.savez(os.path.join(root, "samples.npz"), scenario_index=scen, step=step, label=label, frenet=frenet,
+             ego_pose=ego, split=split, scenario_ids=ids)
+    manifest = {"format": "warp_sp.expert_dataset", "version": 1, "synthetic": True, "seed": seed,
+                "n_samples": int(n_samples), "n_scenes": int(n_scenes), "scene_kind": sorted(set(kinds)),
+                "image_size": int(image_size), "n_train": int((split == 0).sum()), "n_val": int((split == 1).sum()),
+                "box_lo": _BOX_LO.tolist(), "box_hi": _BOX_HI.tolist()}
+    with open(os.path.join(root, "manifest.json"), "w") as f:
+        json.dump(manifest, f, indent=2)
+    return root

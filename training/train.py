@@ -1,0 +1,477 @@
+"""Train the Sparse Planner CVAE on an expert dataset folder (see training/dataset.py).
+
+    python -m training.train --data DIR --out DIR [--epochs 30 --batch-size 256 --workers 14 --device cuda --amp]
+
+Ablations (paper Sec. "CVAE Architecture": the gen term and the conditional prior), same data/seed:
+
+    full       --ablation full        (prior conditional, gen_weight 1)   [default]
+    no_gen     --ablation no_gen      (prior conditional, gen_weight 0)
+    std_prior  --ablation std_prior   (prior standard N(0, I), gen_weight 1)
+
+(--prior / --gen-weight given explicitly override the preset.)  The ablation metric is the
+validation MSE of prior samples (``val_prior_mse``: one z ~ p(z|y) per validation example,
+squared error summed over the 3 normalised dims, mean over examples; also per dimension in SI
+units, ``val_prior_mse_si`` = [m^2, (m/s)^2, s^2]).  best.pt is selected on ``--select``
+(default val_prior_mse).
+
+Outputs in --out: last.pt (resume state: model, optimizer, step/epoch, RNG, best), best.pt (fp32),
+best_fp16.pt (deployment copy), history.jsonl (one JSON line per finished epoch), config.json.
+
+Wall-time budget (10-minute GPU calls): --max-minutes M stops before M minutes, keeping a reserve
+for validation and checkpointing, saves last.pt (possibly mid-epoch: the data order of an epoch is a
+seeded permutation, so --resume continues exactly at the next batch) and exits with status 0;
+``summary["finished"]`` / the last printed line tells whether training is complete.  Chain calls with
+``--resume`` (same --out) until finished.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from training.dataset import ExpertDataset, make_synthetic_dataset
+from warp_sp.cvae import (CVAE, CVAEConfig, CheckpointError, count_parameters, denormalize_x,
+                          load_checkpoint, load_resnet18_weights, save_checkpoint)
+
+ABLATIONS = {"full": dict(prior="conditional", gen_weight=1.0),
+             "no_gen": dict(prior="conditional", gen_weight=0.0),
+             "std_prior": dict(prior="standard", gen_weight=1.0)}
+TRAIN_STATE_VERSION = 1
+_TERMS = ("loss", "rec", "kl", "gen")
+
+
+# ----------------------------------------------------------------------------------------------
+def build_arg_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", help="dataset folder (manifest.json, samples.npz, scenes/); with --smoke and no "
+                                  "--data a synthetic one is written to OUT/smoke_data")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=3e-4, help="AdamW peak learning rate (cosine decay per step)")
+    p.add_argument("--min-lr-frac", type=float, default=0.01, help="final lr / peak lr")
+    p.add_argument("--warmup-frac", type=float, default=0.02, help="linear lr warm-up, fraction of all steps")
+    p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW decay (weights only, not norms/biases/pos)")
+    p.add_argument("--grad-clip", type=float, default=1.0, help="max grad norm (0 = off)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers (render BEVs)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads of the main process (0 = default)")
+    p.add_argument("--width-mult", type=float, default=0.5, help="ResNet18 channel multiplier (0.5: fp16 ckpt ~6 MB)")
+    p.add_argument("--n-blocks", type=int, default=1, help="attention blocks per stage")
+    p.add_argument("--dropout", type=float, default=0.1)
+    p.add_argument("--ablation", choices=sorted(ABLATIONS), default="full", help="preset of --prior/--gen-weight")
+    p.add_argument("--prior", choices=["conditional", "standard", "pooled"], default=None,
+                   help="override the preset's prior")
+    p.add_argument("--gen-weight", type=float, default=None, help="override the preset's generative MSE weight")
+    p.add_argument("--beta", type=float, default=1.0, help="KL weight")
+    p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
+    p.add_argument("--select", default="val_prior_mse", choices=["val_prior_mse", "val_loss", "val_prior_mean_mse"],
+                   help="validation metric (lower is better) that picks best.pt")
+    p.add_argument("--max-minutes", type=float, default=0.0, help="wall-time budget (0 = none); stop and checkpoint")
+    p.add_argument("--reserve-s", type=float, default=None, help="seconds kept for val + checkpoint under "
+                                                                 "--max-minutes (default: estimated)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
+    p.add_argument("--smoke", action="store_true", help="tiny config (width 0.125, 2 epochs, batch 8) for CI")
+    p.add_argument("--init-resnet", default=None, help="local torchvision resnet18 state dict (width 1 only)")
+    p.add_argument("--amp", action="store_true", help="autocast on CUDA (bf16 by default)")
+    p.add_argument("--amp-dtype", choices=["bf16", "fp16"], default="bf16")
+    p.add_argument("--channels-last", action="store_true", help="channels_last memory format for the backbone")
+    p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
+    p.add_argument("--max-train-batches", type=int, default=0, help="cap batches per epoch (debug; 0 = all)")
+    p.add_argument("--val-every", type=int, default=1, help="validate every k epochs (and at the last)")
+    p.add_argument("--stop-after-steps", type=int, default=0,
+                   help="debug/tests: behave as if the time budget ran out after N steps of this call")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars (one line per epoch only)")
+    return p
+
+
+class EpochSampler(Sampler[int]):
+    """Seeded permutation per epoch (seed, epoch); ``start`` skips the first indices (mid-epoch resume)."""
+
+    def __init__(self, n: int, seed: int) -> None:
+        self.n, self.seed, self.epoch, self.start = int(n), int(seed), 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = int(epoch), int(start)
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g)[self.start:].tolist())
+
+    def __len__(self) -> int:
+        return max(0, self.n - self.start)
+
+
+def _lr_at(step: int, total: int, peak: float, warmup: int, min_frac: float) -> float:
+    if warmup > 0 and step < warmup:
+        return peak * (step + 1) / warmup
+    t = min(1.0, (step - warmup) / max(1, total - warmup))
+    return peak * (min_frac + (1.0 - min_frac) * 0.5 * (1.0 + math.cos(math.pi * t)))
+
+
+def _param_groups(model: torch.nn.Module, wd: float) -> list[dict]:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if p.ndim >= 2 and not name.endswith(("_pos", "agg_query")):
+            decay.append(p)
+        else:
+            no_decay.append(p)
+    return [{"params": decay, "weight_decay": wd}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def _rng_state() -> dict:
+    st = {"torch": torch.get_rng_state(), "python": random.getstate(),
+          "numpy": [np.random.get_state()[0], torch.from_numpy(np.random.get_state()[1].astype(np.int64)),
+                    *np.random.get_state()[2:]]}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def _set_rng_state(st: dict) -> None:
+    torch.set_rng_state(st["torch"])
+    random.setstate(tuple(st["python"][:1]) + (tuple(st["python"][1]),) + tuple(st["python"][2:]))
+    n = st["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), *n[2:]))
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+@torch.no_grad()
+def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw: dict, seed: int,
+             progress: bool = False) -> dict[str, Any]:
+    """Validation: loss terms (beta_scale 1) and the MSE of prior samples / of the prior mean."""
+    was = model.training
+    model.eval()
+    cfg = model.config
+    g = torch.Generator(device=device).manual_seed(seed + 12345)
+    sums = {k: 0.0 for k in ("loss", "rec", "kl", "gen", "prior_mean_mse")}
+    se_norm = torch.zeros(3, dtype=torch.float64)
+    se_si = torch.zeros(3, dtype=torch.float64)
+    n = 0
+    it = loader
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(loader, desc="val", leave=False, mininterval=2.0, dynamic_ncols=True)
+    for bev, x in it:
+        bev, x = bev.to(device, non_blocking=True), x.to(device, non_blocking=True)
+        b = x.shape[0]
+        with torch.autocast(**autocast_kw):
+            ctx = model.encode_context(bev)
+            out = model.losses(ctx, x, beta_scale=1.0, generator=g)
+            xm = model.decode(out["mu_p"], ctx).float()
+        xp = out["x_hat_p"].float()
+        for k in ("loss", "rec", "kl", "gen"):
+            sums[k] += float(out[k]) * b
+        sums["prior_mean_mse"] += float(((xm - x) ** 2).sum(-1).sum())
+        se_norm += ((xp - x) ** 2).sum(0).double().cpu()
+        se_si += ((denormalize_x(xp, cfg) - denormalize_x(x, cfg)) ** 2).sum(0).double().cpu()
+        n += b
+    model.train(was)
+    if n == 0:
+        return {}
+    res = {f"val_{k}": v / n for k, v in sums.items()}
+    res["val_prior_mse"] = float(se_norm.sum() / n)
+    res["val_prior_mse_dims"] = (se_norm / n).tolist()
+    res["val_prior_mse_si"] = (se_si / n).tolist()
+    res["val_prior_rmse_si"] = (se_si / n).sqrt().tolist()
+    res["val_n"] = n
+    return res
+
+
+def _save_last(out: str, raw: CVAE, opt, scaler, state: dict, args_d: dict) -> None:
+    extra = {"train_state": {**state, "version": TRAIN_STATE_VERSION, "optimizer": opt.state_dict(),
+                             "scaler": scaler.state_dict() if scaler is not None else None,
+                             "rng": _rng_state(), "args": args_d}}
+    save_checkpoint(os.path.join(out, "last.pt"), raw, raw.config, extra)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_arg_parser().parse_args(argv)
+    t_start = time.time()
+    budget = args.max_minutes * 60.0 if args.max_minutes and args.max_minutes > 0 else math.inf
+    if args.smoke:
+        explicit = set(a.split("=")[0] for a in (argv if argv is not None else sys.argv[1:]) if a.startswith("--"))
+        if "--width-mult" not in explicit:
+            args.width_mult = 0.125
+        if "--epochs" not in explicit:
+            args.epochs = 2
+        if "--batch-size" not in explicit:
+            args.batch_size = 8
+    os.makedirs(args.out, exist_ok=True)
+    if args.data is None:
+        if not args.smoke:
+            raise SystemExit("--data is required (or --smoke for a synthetic dataset)")
+        args.data = os.path.join(args.out, "smoke_data")
+        if not os.path.isfile(os.path.join(args.data, "samples.npz")):
+            make_synthetic_dataset(args.data, n_scenes=4, n_samples=48, seed=args.seed, image_size=64)
+    preset = dict(ABLATIONS[args.ablation])
+    if args.prior is not None:
+        preset["prior"] = args.prior
+    if args.gen_weight is not None:
+        preset["gen_weight"] = args.gen_weight
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda but CUDA is not available")
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+    # -- model / resume ------------------------------------------------------------------------
+    last_path = os.path.join(args.out, "last.pt")
+    resume_state = None
+    if args.resume and os.path.isfile(last_path):
+        model, config, extra = load_checkpoint(last_path, "cpu")
+        resume_state = extra.get("train_state")
+        if not resume_state or resume_state.get("version") != TRAIN_STATE_VERSION:
+            raise CheckpointError(f"{last_path}: no compatible train_state for --resume")
+        _log(f"resuming from {last_path}: epoch {resume_state['epoch']} step {resume_state['step_in_epoch']}")
+    box = CVAEConfig().box_lo, CVAEConfig().box_hi
+    train_ds = ExpertDataset(args.data, "train", box_lo=box[0], box_hi=box[1])
+    val_ds = ExpertDataset(args.data, "val", box_lo=box[0], box_hi=box[1])
+    if len(train_ds) == 0:
+        raise SystemExit(f"{args.data}: the train split is empty")
+    c, s, s2 = train_ds.image_shape
+    if s != s2:
+        raise SystemExit(f"{args.data}: BEVs must be square, got {(c, s, s2)}")
+    if resume_state is None:
+        config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
+                            n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
+                            gen_weight=preset["gen_weight"], beta=args.beta)
+        model = CVAE(config)
+        if args.init_resnet:
+            load_resnet18_weights(model, args.init_resnet)
+            _log(f"backbone initialised from {args.init_resnet}")
+    else:
+        if (config.in_channels, config.image_size) != (c, s):
+            raise CheckpointError(f"{last_path}: model expects {config.in_channels}x{config.image_size}^2 BEVs, "
+                                  f"the dataset gives {c}x{s}^2")
+        model.train()
+    if (train_ds.box_lo.tolist(), train_ds.box_hi.tolist()) != (list(config.box_lo), list(config.box_hi)):
+        train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi)
+        val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi)
+    raw = model.to(device)
+    if args.channels_last:
+        raw = raw.to(memory_format=torch.channels_last)
+    raw.train()
+    fwd = torch.compile(raw) if args.compile else raw
+    n_params = count_parameters(raw)
+    args_d = {k: v for k, v in vars(args).items()}
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+        json.dump({"model": config.to_dict(), "args": args_d, "n_params": n_params,
+                   "n_train": len(train_ds), "n_val": len(val_ds)}, f, indent=2)
+    _log(f"CVAE {n_params / 1e6:.2f} M params | prior={config.prior} gen_weight={config.gen_weight} "
+         f"beta={config.beta} width={config.width_mult} | train {len(train_ds)} val {len(val_ds)} | {device}")
+
+    # -- data ----------------------------------------------------------------------------------
+    sampler = EpochSampler(len(train_ds), args.seed)
+    lk = dict(num_workers=args.workers, pin_memory=device.type == "cuda", persistent_workers=args.workers > 0)
+    if args.workers > 0:
+        lk["prefetch_factor"] = 4
+    # own generator: creating a loader iterator must not consume the global RNG (exact --resume)
+    train_loader = DataLoader(train_ds, batch_size=args.batch_size, sampler=sampler, drop_last=False,
+                              generator=torch.Generator().manual_seed(args.seed), **lk)
+    val_loader = DataLoader(val_ds, batch_size=args.batch_size, shuffle=False,
+                            generator=torch.Generator().manual_seed(args.seed + 1), **lk) if len(val_ds) else None
+    full_batches = math.ceil(len(train_ds) / args.batch_size)
+    batches_per_epoch = min(full_batches, args.max_train_batches) if args.max_train_batches > 0 else full_batches
+    total_steps = batches_per_epoch * args.epochs
+    warmup = int(round(args.warmup_frac * total_steps))
+
+    # -- optimiser -----------------------------------------------------------------------------
+    opt = torch.optim.AdamW(_param_groups(raw, args.weight_decay), lr=args.lr, betas=(0.9, 0.999))
+    use_amp = bool(args.amp and device.type == "cuda")
+    amp_dtype = torch.bfloat16 if args.amp_dtype == "bf16" else torch.float16
+    autocast_kw = dict(device_type=device.type, dtype=amp_dtype, enabled=use_amp)
+    scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+
+    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best": math.inf, "best_epoch": -1,
+             "sums": {}, "count": 0}
+    if resume_state is not None:
+        opt.load_state_dict(resume_state["optimizer"])
+        if scaler is not None and resume_state.get("scaler"):
+            scaler.load_state_dict(resume_state["scaler"])
+        for k in state:
+            state[k] = resume_state[k]
+        _set_rng_state(resume_state["rng"])
+    history_path = os.path.join(args.out, "history.jsonl")
+    if resume_state is None and os.path.exists(history_path):
+        os.remove(history_path)
+
+    progress = not args.no_progress
+    if progress:
+        from tqdm import tqdm
+    timing = {"mean_step": 0.0}  # wall seconds per train step, measured at host syncs
+    last_val_s: float | None = None
+    stopped = False
+    steps_this_call = 0
+
+    def reserve() -> float:
+        if args.reserve_s is not None:
+            return args.reserve_s
+        mean_step = timing["mean_step"]
+        n_val_batches = len(val_loader) if val_loader is not None else 0
+        est_val = last_val_s if last_val_s is not None else 0.6 * n_val_batches * mean_step
+        return 1.3 * est_val + 3.0 * mean_step + 10.0
+
+    def flush(acc: torch.Tensor, last: torch.Tensor, epoch: int, bi: int, bar, lr: float) -> None:
+        """Move the accumulated loss sums to the host (one sync per 25 steps); fail on NaN/inf."""
+        sums, lastv = acc.tolist(), last.tolist()
+        if not all(math.isfinite(v) for v in sums):
+            raise FloatingPointError(f"non-finite loss by epoch {epoch + 1} step {bi + 1}: "
+                                     + ", ".join(f"{k} {v}" for k, v in zip(_TERMS, lastv)))
+        for k, v in zip(_TERMS, sums):
+            state["sums"][k] = state["sums"].get(k, 0.0) + v
+        if bar is not None:
+            bar.set_postfix(loss=f"{lastv[0]:.3f}", rec=f"{lastv[1]:.3f}", kl=f"{lastv[2]:.2f}",
+                            gen=f"{lastv[3]:.3f}", lr=f"{lr:.1e}", refresh=False)
+
+    while state["epoch"] < args.epochs and not stopped:
+        epoch = state["epoch"]
+        start = state["step_in_epoch"]
+        if start < batches_per_epoch:
+            sampler.set_epoch(epoch, start * args.batch_size)
+            it = iter(train_loader)
+            bar = tqdm(total=batches_per_epoch, initial=start, desc=f"epoch {epoch + 1}/{args.epochs}",
+                       mininterval=2.0, dynamic_ncols=True) if progress else None
+            t_ep = time.time()
+            acc = None
+            for bi in range(start, batches_per_epoch):
+                if time.time() - t_start + reserve() > budget or \
+                        (args.stop_after_steps > 0 and steps_this_call >= args.stop_after_steps):
+                    stopped = True
+                    break
+                try:
+                    bev, x = next(it)
+                except StopIteration:
+                    break
+                gs = state["global_step"]
+                lr = _lr_at(gs, total_steps, args.lr, warmup, args.min_lr_frac)
+                for pg in opt.param_groups:
+                    pg["lr"] = lr
+                frac = epoch + bi / batches_per_epoch
+                beta_scale = min(1.0, frac / args.beta_warmup_epochs) if args.beta_warmup_epochs > 0 else 1.0
+                bev = bev.to(device, non_blocking=True)
+                x = x.to(device, non_blocking=True)
+                with torch.autocast(**autocast_kw):
+                    out = fwd(bev, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale)
+                loss = out["loss"]
+                opt.zero_grad(set_to_none=True)
+                if scaler is not None:
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(opt)
+                else:
+                    loss.backward()
+                if args.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(raw.parameters(), args.grad_clip)
+                if scaler is not None:
+                    scaler.step(opt)
+                    scaler.update()
+                else:
+                    opt.step()
+                b = x.shape[0]
+                terms = torch.stack([out[k].detach().float() for k in _TERMS])  # no host sync here
+                acc = terms * b if acc is None else acc + terms * b
+                state["count"] += b
+                state["global_step"] = gs + 1
+                steps_this_call += 1
+                state["step_in_epoch"] = bi + 1
+                if (bi + 1) % 25 == 0 or bi + 1 == batches_per_epoch:
+                    flush(acc, terms, epoch, bi, bar, lr)
+                    acc = None
+                    timing["mean_step"] = (time.time() - t_ep) / (bi + 1 - start)
+                if bar is not None:
+                    bar.update(1)
+            if acc is not None:
+                flush(acc, terms, epoch, bi, bar, lr)
+                acc = None
+            if bar is not None:
+                bar.close()
+            train_time = time.time() - t_ep
+            del it
+        else:
+            train_time = 0.0
+        if stopped:
+            _save_last(args.out, raw, opt, scaler, state, args_d)
+            rate = args.batch_size / timing["mean_step"] if timing["mean_step"] > 0 else float("nan")
+            _log(f"time budget reached at epoch {epoch + 1} step {state['step_in_epoch']}/{batches_per_epoch} "
+                 f"({(time.time() - t_start) / 60:.1f} min, {rate:.0f} samples/s): saved {last_path}; "
+                 f"continue with --resume")
+            break
+        # -- end of epoch: validation, checkpoints, history ---------------------------------------
+        cnt = max(1, state["count"])
+        rec = {"epoch": epoch + 1, "global_step": state["global_step"],
+               **{f"train_{k}": v / cnt for k, v in state["sums"].items()},
+               "lr": opt.param_groups[0]["lr"], "train_time_s": train_time,
+               "train_samples_per_s": (batches_per_epoch - start) * args.batch_size / train_time if train_time > 0 else None}
+        do_val = val_loader is not None and ((epoch + 1) % max(1, args.val_every) == 0 or epoch + 1 == args.epochs)
+        if do_val:
+            tv = time.time()
+            rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress))
+            last_val_s = time.time() - tv
+            rec["val_time_s"] = last_val_s
+        metric = rec.get(args.select, rec.get("val_prior_mse") if do_val else None)
+        if metric is None and val_loader is None:
+            metric = rec["train_loss"]  # no val split: fall back to the train loss
+        improved = metric is not None and metric < state["best"]
+        if improved:
+            state["best"], state["best_epoch"] = float(metric), epoch + 1
+            meta = {"epoch": epoch + 1, "metric": args.select, "value": float(metric), "record": rec, "args": args_d}
+            save_checkpoint(os.path.join(args.out, "best.pt"), raw, raw.config, meta)
+            save_checkpoint(os.path.join(args.out, "best_fp16.pt"), raw, raw.config, meta, fp16=True)
+        rec["best"] = state["best"]
+        rec["best_epoch"] = state["best_epoch"]
+        rec["elapsed_s"] = time.time() - t_start
+        with open(history_path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        state.update(epoch=epoch + 1, step_in_epoch=0, sums={}, count=0)
+        _save_last(args.out, raw, opt, scaler, state, args_d)
+        msg = (f"epoch {epoch + 1}/{args.epochs} train loss {rec.get('train_loss', float('nan')):.4f} "
+               f"(rec {rec.get('train_rec', float('nan')):.4f} kl {rec.get('train_kl', float('nan')):.3f} "
+               f"gen {rec.get('train_gen', float('nan')):.4f})")
+        if do_val:
+            si = rec["val_prior_rmse_si"]
+            msg += (f" | val loss {rec['val_loss']:.4f} prior-sample MSE {rec['val_prior_mse']:.4f} "
+                    f"(RMSE d {si[0]:.3f} m, v {si[1]:.3f} m/s, T {si[2]:.3f} s) mean-MSE {rec['val_prior_mean_mse']:.4f}")
+        msg += f" | best {state['best']:.4f}@{state['best_epoch']}{' *' if improved else ''} | {train_time:.0f}s"
+        if rec["train_samples_per_s"]:
+            msg += f" {rec['train_samples_per_s']:.0f}/s"
+        _log(msg)
+
+    finished = state["epoch"] >= args.epochs
+    summary = {"finished": finished, "stopped_on_budget": stopped, "epoch": state["epoch"],
+               "step_in_epoch": state["step_in_epoch"], "global_step": state["global_step"],
+               "best": state["best"], "best_epoch": state["best_epoch"], "select": args.select,
+               "out": args.out, "elapsed_s": time.time() - t_start, "n_params": n_params}
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    _log(("FINISHED " if finished else "NOT FINISHED ") + json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
