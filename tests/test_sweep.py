@@ -1,0 +1,84 @@
+"""The N-table sweep: table structure on 2 bundled scenarios, and kill-and-resume."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from eval.sweep import load_run, main as sweep_main, summarize
+from warp_sp.cvae import CVAE, CVAEConfig, save_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    p = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_checkpoint(p, CVAE(CVAEConfig(width_mult=0.125)), fp16=True)
+    return p
+
+
+def test_sweep_table_structure(tmp_path, ckpt):
+    out = tmp_path / "run"
+    rc = sweep_main(["--scenarios", str(REPO / "data" / "scenarios"), "--limit", "2", "--planners", "fop,fiss,sp",
+                     "--n", "fop=125;fiss=125;sp=1,8", "--workers", "1", "--checkpoint", str(ckpt),
+                     "--out", str(out), "--no-figures"])
+    assert rc == 0
+    table = json.loads((out / "table.json").read_text())
+    cells = {(r["planner"], r["N"]) for r in table["rows"]}
+    assert cells == {("FOP", 125), ("FISS+", 125), ("SP", 1), ("SP", 8)}
+    run = load_run(out)
+    # J_bar uses exactly the scenarios every planner/N completed
+    common = set(table["common_ids"])
+    for (kind, n), recs in run.items():
+        assert len(recs) == 2
+        ok = {r["scenario_id"] for r in recs if r.get("success")}
+        assert common <= ok
+    for r in table["rows"]:
+        recs = run[(r["kind"], r["N"])]
+        js = [x["J_total"] for x in recs if x["scenario_id"] in common]
+        if js:
+            assert r["J_bar"] == pytest.approx(sum(js) / len(js))
+        assert 0.0 <= r["N_fail"] <= 1.0 and r["t_mean_ms"] > 0
+        if r["planner"] == "SP":
+            assert 0.0 <= r["p_B"] <= 1.0
+        else:
+            assert r["p_B"] is None
+    md = (out / "table.md").read_text()
+    assert "J̄" in md and "p_B" in md and "N_fail" in md
+    assert (out / "table.csv").exists() and (out / "manifest.json").exists()
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["commit"] and man["versions"]["warp"] and man["device"] == "cpu"
+
+
+def test_sweep_kill_and_resume(tmp_path):
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "eval.sweep", "--scenarios", str(REPO / "data" / "scenarios"), "--limit", "3",
+            "--planners", "fop", "--n", "125,216", "--workers", "1", "--out", str(out), "--no-figures"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rec = out / "records"
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        n = sum(len([l for l in open(f) if l.strip()]) for f in rec.glob("*.jsonl")) if rec.exists() else 0
+        if n >= 1:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = sum(len([l for l in open(f) if l.strip()]) for f in rec.glob("*.jsonl"))
+    assert 1 <= first < 6, "the kill should land mid-sweep"
+    rc = subprocess.run(args + ["--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert rc.returncode == 0, rc.stderr[-2000:]
+    run = load_run(out)
+    assert set(run) == {("fop", 125), ("fop", 216)}
+    for recs in run.values():
+        ids = [r["scenario_id"] for r in recs]
+        assert len(ids) == 3 and len(set(ids)) == 3  # none lost, none duplicated
+    assert summarize(run)["rows"]
