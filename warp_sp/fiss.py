@@ -36,6 +36,9 @@ from .params import SamplingGrid
 from .planning import PlanContext, PlanResult
 
 _INF = float("inf")
+_DIMS = np.arange(3)
+_M_ROWS = 2 * _DIMS  # probe rows x - r_dim
+_P_ROWS = 2 * _DIMS + 1  # probe rows x + r_dim
 
 
 class FissPlusPlanner:
@@ -135,9 +138,10 @@ class FissPlusPlanner:
         n_gen = 0
         n_valid = 0
         n_outer = 0
+        n_feas = 0
 
         def generate(cells: list) -> None:
-            nonlocal n_calls, n_gen
+            nonlocal n_calls, n_gen, n_feas
             k = len(cells)
             rows = buf[:k]
             np.take(cand, cells, axis=0, out=rows)
@@ -146,6 +150,7 @@ class FissPlusPlanner:
             n_gen += k
             tot = res.terms.sum(0).tolist()
             rs = res.reasons.tolist()
+            n_feas += rs.count(0)
             for j, cell in enumerate(cells):
                 cj = tot[j]
                 if cj != cj:  # NaN guard (cannot order it)
@@ -192,7 +197,6 @@ class FissPlusPlanner:
         timings["search"] = time.perf_counter() - t
         info = {"n_calls": n_calls, "n_cells_generated": n_gen, "n_outer_iters": n_outer, "refined": False,
                 "n_refine_points": 0}
-        n_feas = sum(1 for i in range(N) if gen[i] and reason[i] == 0)
         if best < 0:
             timings["total"] = time.perf_counter() - t_start
             info["n_calls"] = n_calls
@@ -277,7 +281,7 @@ class FissPlusPlanner:
                 buf[6] = x
             tot = run(buf[:k])
             jm, jp = np.asarray(tot[0:6:2]), np.asarray(tot[1:6:2])
-            dx = probes[1::2, np.arange(3)].diagonal() - probes[0::2, np.arange(3)].diagonal()
+            dx = probes[_P_ROWS, _DIMS] - probes[_M_ROWS, _DIMS]
             g = np.zeros(3)
             nz = dx != 0
             g[nz] = (jp[nz] - jm[nz]) / dx[nz]
