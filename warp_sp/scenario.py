@@ -9,7 +9,10 @@ oriented-rectangle collision / distance check (shapely), independent of the eval
 
 Conventions
 -----------
-* Time: all steps are *absolute* scenario steps at dt = 0.1 s.  Scenarios recorded at another
+* Time: all steps are *absolute* scenario steps at dt = 0.1 s.  The source step is the one the
+  trajectories really use (``effective_dt``: highD files labelled 0.1 s move in 0.2 s steps,
+  SinD files labelled 0.1 s in 0.5 s steps, inD files labelled 0.0333 s in 0.04 s steps, judged
+  from the states' own velocities).  Scenarios recorded at another
   step (0.2 s, 0.04 s, 0.033 s, 0.25 s) are **resampled** to 0.1 s: obstacle positions are
   interpolated linearly in time, headings angle-aware (linear on the unwrapped angle), and the
   goal's time interval is rescaled (step_new = step_old * dt_old / 0.1).  Obstacles are valid only
@@ -144,7 +147,8 @@ class Scene:
     n_steps: int  # absolute end step of the time budget: loop runs while step < n_steps
     t_start: int = 0  # absolute step of the initial state
     dt: float = DT  # [s]
-    dt_source: float = DT  # [s] step of the file (resampled to dt if different)
+    dt_source: float = DT  # [s] real step of the recorded trajectories (resampled to dt if different)
+    dt_header: float = DT  # [s] step written in the file header (wrong in some highD / SinD / inD files)
     capped: bool = False  # n_steps was cut to t_start + MAX_WINDOW_STEPS
     s_route_end: float = 0.0  # [m] arc length of the route end (before the extension)
     path_length_m: float = 0.0  # [m] path length from the initial projection to the route end
@@ -224,6 +228,53 @@ def _state_arrays(obstacle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             th_mot = np.zeros(len(xy_a))
         th_a = np.where(np.isnan(th_a), th_mot, th_a)
     return steps_a, xy_a, th_a
+
+
+def effective_dt(scenario, tol: float = 0.15, min_samples: int = 20) -> tuple[float, float]:
+    """The time step the recorded trajectories really use: (dt [s], ratio to the header's dt).
+
+    Some converted recordings carry a wrong ``dt`` in the header: in the highD files labelled
+    0.1 s the obstacles move by 2 x velocity x 0.1 s per step (0.2 s steps), in the SinD files
+    by 5 x (0.5 s steps), in inD files labelled 0.0333 s by 1.2 x (0.04 s).  The ratio is the
+    median over dynamic obstacles and steps (speed > 2 m/s) of |dp| / (v dt_header), with v the
+    states' own velocity attribute.  If it differs from 1 by more than ``tol``, dt_header * ratio
+    (snapped to a common step such as 0.2 / 0.5 / 0.04 s within 3 %, else rounded to 1 ms) is returned; with fewer than ``min_samples`` usable steps, the header."""
+    dt = float(scenario.dt)
+    ratios = []
+    for ob in scenario.dynamic_obstacles:
+        pred = getattr(ob, "prediction", None)
+        traj = getattr(pred, "trajectory", None) if pred is not None else None
+        if traj is None:
+            continue
+        sts = [ob.initial_state] + list(traj.state_list)
+        try:
+            p = np.array([np.asarray(st.position, dtype=float)[:2] for st in sts])
+            v = np.array([float(st.velocity) for st in sts])
+            ts = np.array([float(st.time_step) for st in sts])
+        except (TypeError, ValueError, AttributeError):
+            continue
+        if len(p) < 2:
+            continue
+        dp = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        vm = 0.5 * np.abs(v[1:] + v[:-1])
+        dk = np.diff(ts)
+        ok = (vm > 2.0) & (dk > 0)
+        ratios.extend((dp[ok] / (vm[ok] * dk[ok] * dt)).tolist())
+        if len(ratios) > 2000:
+            break
+    if len(ratios) < min_samples:
+        return dt, 1.0
+    ratio = float(np.median(ratios))
+    if abs(ratio - 1.0) <= tol:
+        return dt, 1.0
+    raw = dt * ratio
+    for nice in _NICE_DT:  # snap to a common recording step (0.2, 0.5, 0.04, ...) within 3 %
+        if abs(raw / nice - 1.0) < 0.03:
+            return nice, ratio
+    return round(raw, 3), ratio
+
+
+_NICE_DT = (0.01, 0.02, 0.025, 0.03, 0.04, 0.05, 0.08, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
 
 
 def build_obstacles(scenario, n_total: int, dt_source: float, dt: float = DT,
@@ -394,7 +445,7 @@ def _goal_v_target(goal) -> float:
 def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str] = None,
                 max_window_steps: Optional[int] = MAX_WINDOW_STEPS, horizon_s: float = 5.0,
                 min_margin_m: float = 20.0, planning_problem_id: Optional[int] = None,
-                min_route_ahead_m: float = 20.0, check_start: bool = True) -> Scene:
+                min_route_ahead_m: float = 20.0, check_start: bool = True, fix_dt: bool = True) -> Scene:
     """Load a CommonRoad file (or XML / gzip bytes) and build the planner-ready ``Scene``.
 
     max_window_steps: cap of the time budget in steps from the start (None: no cap).
@@ -406,7 +457,9 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     With check_start (default) trivial or broken starts are rejected too: the route end less than
     ``min_route_ahead_m`` ahead (path-end success within a few steps), the goal already reached at
     the start (e.g. time-only goals whose interval begins at step 0), or the ego overlapping an
-    obstacle at the initial state (data overlaps in recorded sets)."""
+    obstacle at the initial state (data overlaps in recorded sets).
+    fix_dt: use the time step the trajectories really have (``effective_dt``) instead of a wrong
+    header dt; ``Scene.dt_source`` is the step used, ``Scene.dt_header`` the file's."""
     if isinstance(path_or_bytes, (bytes, bytearray)):
         name = scenario_id or "<bytes>"
         scenario, pps = load_scenario_bytes(bytes(path_or_bytes), name)
@@ -426,9 +479,10 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     init = pp.initial_state
     goal = pp.goal
 
-    dt_src = float(scenario.dt)
-    if not (dt_src > 0 and math.isfinite(dt_src)):
+    dt_header = float(scenario.dt)
+    if not (dt_header > 0 and math.isfinite(dt_header)):
         raise ScenarioError(f"{name}: invalid time step dt={scenario.dt}")
+    dt_src, _ratio = effective_dt(scenario) if fix_dt else (dt_header, 1.0)
     r = dt_src / DT  # source step -> new step
 
     # --- time budget ------------------------------------------------------------------------
@@ -457,8 +511,8 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     poly, lanelet_ids = _plan_route(scenario, pp, name)
     x0, y0 = (float(v) for v in np.asarray(init.position, dtype=float)[:2])
     th0 = float(init.orientation.start if hasattr(init.orientation, "start") else init.orientation)
-    v0 = float(getattr(init, "velocity", 0.0) or 0.0)
-    v0 = float(v0.start if hasattr(v0, "start") else v0)
+    v_raw = getattr(init, "velocity", None)
+    v0 = float(v_raw.start if hasattr(v_raw, "start") else (v_raw if v_raw is not None else 0.0))
     # Start the path behind the ego: prepend a straight piece if the ego is within 5 m of the
     # route start (or before it), so the projection never clamps at s = 0.
     t_first = (poly[1] - poly[0]) / max(float(np.linalg.norm(poly[1] - poly[0])), 1e-9)
@@ -489,7 +543,7 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     scene_kw = dict(scenario_id=scenario_id, scenario=scenario, planning_problem=pp, path=path,
                     route_lanelet_ids=lanelet_ids, obstacles=obstacles, initial_state=ego,
                     initial_pose=(x0, y0, th0, v0), v_target=_goal_v_target(goal), goal=goal,
-                    n_steps=n_steps, t_start=t_start, dt=DT, dt_source=dt_src, capped=capped,
+                    n_steps=n_steps, t_start=t_start, dt=DT, dt_source=dt_src, dt_header=dt_header, capped=capped,
                     s_route_end=float(s_route_end), path_length_m=float(s_route_end - ego.s),
                     ego_duplicate_ids=ego_dups, source=src)
     if check_start:
@@ -623,5 +677,5 @@ def min_center_distance(scene: Scene, x: float, y: float, step: int) -> float:
 
 
 __all__ = ["ScenarioError", "Scene", "load_scenario", "load_scenario_bytes", "build_scene", "build_obstacles",
-           "obstacle_boxes", "ego_duplicate_ids", "is_goal_reached", "reached_path_end", "collides", "min_obstacle_distance",
+           "obstacle_boxes", "ego_duplicate_ids", "effective_dt", "is_goal_reached", "reached_path_end", "collides", "min_obstacle_distance",
            "min_center_distance", "scenario_id_of", "DT", "MAX_WINDOW_STEPS"]

@@ -1,0 +1,182 @@
+"""Closed-loop recording, executed cost, resume of run_many, failure reasons."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warp_sp.closed_loop import executed_cost, load_records, run_many, run_scenario
+from warp_sp.containers import TRAJ, TRAJ_FIELDS, ObstaclePrediction
+from warp_sp.params import CostWeights
+from warp_sp.planning import PlanResult
+from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
+from warp_sp.scenario import build_scene
+
+DATA = Path(__file__).resolve().parent.parent / "data" / "scenarios"
+FILES = sorted(DATA.glob("*.xml.gz"))
+
+pytestmark = pytest.mark.skipif(len(FILES) < 3, reason="bundled scenarios missing")
+
+
+class ConstantVelocityPlanner:
+    """Keeps s_d and d: s_k = s0 + s_d0 t_k, 3 s long (a stub in Frenet)."""
+
+    name = "cv_stub"
+
+    def __init__(self):
+        self.calls = 0
+        self.resets = 0
+
+    def reset(self):
+        self.resets += 1
+
+    def plan(self, ctx):
+        self.calls += 1
+        p = ctx.problem
+        e = p.ego
+        assert ctx.step == p.t0 and ctx.ego_poses.shape[1] == 3
+        K = 30
+        t = np.arange(K) * 0.1
+        tr = np.zeros((K, len(TRAJ_FIELDS)))
+        s = e.s + e.s_d * t
+        tr[:, TRAJ["t"]] = t
+        tr[:, TRAJ["s"]] = s
+        tr[:, TRAJ["s_d"]] = e.s_d
+        tr[:, TRAJ["d"]] = e.d
+        tr[:, [TRAJ["x"], TRAJ["y"]]] = frenet_to_cartesian_xy(p.path, s, np.full(K, e.d))
+        tr[:, TRAJ["theta"]] = interpolate(p.path, s)["theta"]
+        tr[:, TRAJ["v"]] = e.s_d
+        return PlanResult(True, tr, end_state=np.array([e.d, e.s_d, 3.0]), cost=2.5, n_evaluated=7,
+                          n_validated=3, n_feasible=2, fallback=self.calls % 2 == 0,
+                          timings={"eval": 1e-3})
+
+
+class FailingPlanner:
+    name = "fail"
+
+    def reset(self):
+        pass
+
+    def plan(self, ctx):
+        return PlanResult(False)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [build_scene(f) for f in FILES[:3]]
+
+
+def test_executed_cost_hand_computed():
+    w = CostWeights()
+    r = executed_cost(10.0, s_d=[8.0, 9.0], s_dd=[1.0, 0.0], d=[0.5, 0.0], d_dd=[0.0, 2.0],
+                      s_ddd=[3.0, 0.0], d_ddd=[0.0, 1.0], min_center_dist=[10.0, math.inf], weights=w, dt=0.1)
+    assert r["speed"] == pytest.approx(0.1 * (4 + 1) * 0.1)
+    assert r["accel"] == pytest.approx(10 * (1 + 4) * 0.1)
+    assert r["jerk"] == pytest.approx(10 * (9 + 1) * 0.1)
+    assert r["obstacle"] == pytest.approx(100 * math.exp(-1.0) * 0.1)
+    assert r["lateral"] == pytest.approx(10 * 0.25 * 0.1)
+    assert r["time"] == pytest.approx(0.2)
+    assert r["total"] == pytest.approx(0.05 + 5 + 10 + 10 * math.exp(-1.0) + 0.25 + 0.2)
+    w2 = CostWeights(w_d=0.0, w_t=2.0)
+    assert executed_cost(10.0, [10.0], [0.0], [0.0], [0.0], [0.0], [0.0], [1.0], w2, 0.1)["total"] == pytest.approx(0.2)
+    with pytest.raises(ValueError):
+        executed_cost(10.0, [1.0, 2.0], [0.0], [0.0], [0.0], [0.0], [0.0], [1.0])
+
+
+def test_run_scenario_records(scenes):
+    sc = dataclasses.replace(scenes[0], obstacles=ObstaclePrediction.empty(scenes[0].obstacles.n_steps))
+    pl = ConstantVelocityPlanner()
+    rec = run_scenario(sc, pl)
+    json.dumps(rec)  # serialisable
+    assert pl.resets == 1
+    assert rec["success"] and rec["reason"] in ("goal_reached", "path_end", "window_end")
+    n = rec["n_cycles"]
+    assert n >= 1 and len(rec["cycle_times_ms"]) == n == pl.calls
+    assert len(rec["executed"]) == n + 1 and rec["executed"][0][0] == sc.t_start
+    assert rec["executed"][-1][0] == sc.t_start + n
+    steps = [e[0] for e in rec["executed"]]
+    assert steps == list(range(sc.t_start, sc.t_start + n + 1))
+    # constant speed and offset: the executed states follow the stub exactly
+    s = np.array([e[5] for e in rec["executed"]])
+    np.testing.assert_allclose(np.diff(s), sc.initial_state.s_d * 0.1, atol=1e-4)
+    assert rec["mean_plan_cost"] == pytest.approx(2.5)
+    assert rec["mean_n_evaluated"] == 7 and rec["mean_n_validated"] == 3
+    assert rec["n_fallback"] == n // 2
+    assert rec["stage_ms"]["eval"] == pytest.approx(1.0)
+    assert rec["min_obstacle_distance"] is None  # no obstacles at all
+    # executed cost: no obstacle term, v, d constant
+    v0, d0 = sc.initial_state.s_d, sc.initial_state.d
+    exp = 0.1 * (sc.v_target - v0) ** 2 * 0.1 * n + 10 * d0 ** 2 * 0.1 * n + n * 0.1
+    assert rec["J_total"] == pytest.approx(exp, rel=1e-6)
+    assert rec["J_terms"]["obstacle"] == 0.0
+
+
+def test_collision_is_detected(scenes):
+    sc0 = scenes[0]
+    s_box = sc0.initial_state.s + max(sc0.initial_state.s_d, 1.0) * 2.0 + 6.0
+    r = interpolate(sc0.path, s_box)
+    xy = frenet_to_cartesian_xy(sc0.path, s_box, sc0.initial_state.d)
+    box = ObstaclePrediction.static([[xy[0], xy[1], r["theta"], 4.0, 2.0]], sc0.obstacles.n_steps)
+    sc = dataclasses.replace(sc0, obstacles=box)
+    if sc0.initial_state.s_d < 1.0:
+        pytest.skip("ego too slow to reach the box")
+    rec = run_scenario(sc, ConstantVelocityPlanner())
+    assert not rec["success"] and rec["reason"] == "collision"
+    assert rec["min_obstacle_distance"] == 0.0
+    assert rec["J_terms"]["obstacle"] > 0
+
+
+def test_failing_planner(scenes):
+    rec = run_scenario(scenes[0], FailingPlanner())
+    assert rec["success"] is False and rec["reason"] == "no_feasible_trajectory"
+    assert rec["n_cycles"] == 0 and len(rec["cycle_times_ms"]) == 1
+    assert len(rec["executed"]) == 1
+
+
+def test_timeout_with_max_cycles(scenes):
+    rec = run_scenario(scenes[0], ConstantVelocityPlanner(), max_cycles=3)
+    if rec["reason"] != "collision":
+        assert rec["reason"] == "timeout" and rec["n_cycles"] == 3 and not rec["success"]
+
+
+def test_run_many_resume(tmp_path):
+    out = tmp_path / "res.jsonl"
+    paths = [str(f) for f in FILES[:3]]
+    bad = tmp_path / "broken.xml"
+    bad.write_text("<commonRoad><oops")
+    items = paths + [str(bad)]
+    made = []
+
+    def make():
+        made.append(ConstantVelocityPlanner())
+        return made[-1]
+
+    recs = run_many(items, make, out, progress=False)
+    assert len(recs) == 4
+    lines = out.read_text().splitlines()
+    assert len(lines) == 4
+    skipped = [json.loads(x) for x in lines if json.loads(x).get("skipped")]
+    assert len(skipped) == 1 and skipped[0]["scenario_id"] == "broken" and "broken.xml" in skipped[0]["reason"]
+    full = {json.loads(x)["scenario_id"]: json.loads(x) for x in lines}
+
+    # "kill": keep the first line and half of the second (a cut write)
+    out.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
+    recs2 = run_many(items, make, out, progress=False)
+    assert len(recs2) == 3  # the cut line is redone
+    got = load_records(out)
+    ids = [r["scenario_id"] for r in got]
+    assert sorted(ids) == sorted(full) and len(ids) == len(set(ids))
+    for r in got:
+        if not r.get("skipped"):
+            assert r["reason"] == full[r["scenario_id"]]["reason"]
+            assert r["n_cycles"] == full[r["scenario_id"]]["n_cycles"]
+    # a complete file: nothing to do
+    assert run_many(items, make, out, progress=False) == []
+    assert len(load_records(out)) == 4
+    # resume=False starts over
+    assert len(run_many(items[:1], make, out, resume=False, progress=False)) == 1
+    assert len(load_records(out)) == 1
