@@ -88,10 +88,44 @@ def load_split(name: str, splits_csv: Union[str, Path] = SPLITS_CSV, usable_only
     return files
 
 
+#: The evaluation population ("in-box" scenarios).  The paper's sampling box tops out at
+#: s_d = 14 m/s, so an ego that starts far faster must brake hard and is rear-ended by the
+#: recorded (non-reacting) traffic whatever it samples; and where the disc covers already
+#: overlap an obstacle at the start (rectangle gap < ~0.9 m) every candidate is infeasible in
+#: the first cycle.  Neither says anything about the samplers, so both are left out of the
+#: dataset and of the N-table (and listed in data/usable.csv for anyone who wants them).
+IN_BOX_MAX_V0 = 15.0  # [m/s]
+IN_BOX_MIN_CLEARANCE = 0.9  # [m]
+
+
+def in_box_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV, splits_csv: Union[str, Path] = SPLITS_CSV,
+                 max_v0: float = IN_BOX_MAX_V0, min_clearance: float = IN_BOX_MIN_CLEARANCE) -> list:
+    """Usable files of a split whose initial speed is inside the sampling box and whose start
+    is clear of every obstacle by at least ``min_clearance`` metres."""
+    files = set(load_split(name, splits_csv, usable_only=True, usable_csv=usable_csv))
+    out = []
+    with open(usable_csv, newline="") as f:
+        for r in csv.DictReader(f):
+            if r["file"] not in files:
+                continue
+            try:
+                v0, clear = float(r["v0"]), float(r["start_clearance_m"] or "inf")
+            except (KeyError, ValueError):
+                continue
+            if v0 <= max_v0 and clear >= min_clearance:
+                out.append(r["file"])
+    return sorted(out)
+
+
 def scenario_paths(name: str, root: Union[str, Path] = DEFAULT_MANIFEST.parent, usable_only: bool = True,
                    limit: Optional[int] = None) -> list:
-    """Full paths of a split's (usable) files under ``root``."""
-    files = load_split(name, usable_only=usable_only)
+    """Full paths of a split's files under ``root``.  ``name`` is a split ("test"), or
+    "<split>-inbox" for its in-box population (``in_box_files``); usable_only keeps the
+    usable ones."""
+    if name.endswith("-inbox"):
+        files = in_box_files(name[: -len("-inbox")])
+    else:
+        files = load_split(name, usable_only=usable_only)
     if limit is not None:
         files = files[:limit]
     return [str(Path(root) / f) for f in files]
