@@ -224,8 +224,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     (out / "parts").mkdir(parents=True, exist_ok=True)
-    split_of = {}
     sf = split_of_files()
+    split_of = {Path(f).name[: -len(".xml.gz")]: sp for f, sp in sf.items()}  # every known file
     if args.files:
         files = list(args.files)
         for f in files:
@@ -241,8 +241,6 @@ def main(argv=None) -> int:
             split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
     jsonl = out / "record.jsonl"
     if args.merge_only:
-        if not args.files:
-            split_of.update({Path(f).name[: -len(".xml.gz")]: s for f, s in sf.items()})
         counts = merge(out, split_of)
         stats = statistics(out, SamplingGrid.for_n(args.grid))
         print(json.dumps({"counts": counts, "stats": stats}))
