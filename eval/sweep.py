@@ -310,7 +310,17 @@ def main(argv=None) -> int:
                 "scenario_source": args.scenarios or "bundled", "device": args.device,
                 "device_name": device_name(args.device), "workers": args.workers, "versions": versions(),
                 "commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    man_path = run_dir / "manifest.json"
+    if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
+        old = json.loads(man_path.read_text())
+        merged = dict(old.get("planners", {}))
+        for k, ns in manifest["planners"].items():
+            merged[k] = sorted(set(merged.get(k, [])) | set(ns))
+        manifest["planners"] = merged
+        manifest["checkpoint"] = manifest["checkpoint"] or old.get("checkpoint")
+        manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in
+                                                                   ("started", "finished", "commit", "wall_s")}]
+    man_path.write_text(json.dumps(manifest, indent=2))
 
     from warp_sp.scenario import scenario_id_of
     jobs = []
