@@ -297,3 +297,27 @@ def test_load_resnet18_weights(tmp_path):
         load_resnet18_weights(m, p)
     with pytest.raises(CheckpointError, match="width_mult"):
         load_resnet18_weights(CVAE(small_cfg()), p)
+
+
+def test_ego_state_token_changes_prior_and_round_trips(tmp_path):
+    from warp_sp.cvae import CVAE, CVAEConfig, ego_features, load_checkpoint, save_checkpoint
+    torch.manual_seed(0)
+    cfg = CVAEConfig(width_mult=0.125, image_size=64, n_bev_tokens=4, ego_state=True)
+    m = CVAE(cfg).eval()
+    bev = torch.randint(0, 255, (1, 3, 64, 64), dtype=torch.uint8)
+    e1 = ego_features([[0.0, 2.0, 0.0, 0.0, 0.0, 0.0]])
+    e2 = ego_features([[0.0, 12.0, 0.0, 0.5, 0.0, 0.0]])
+    ctx1, ctx2 = m.encode_context(bev, e1), m.encode_context(bev, e2)
+    assert ctx1.shape == (1, 5, 32)
+    assert not torch.allclose(m.prior(ctx1)[0], m.prior(ctx2)[0])
+    with pytest.raises(ValueError, match="ego"):
+        m.encode_context(bev)
+    p = tmp_path / "e.pt"
+    save_checkpoint(p, m)
+    m2, cfg2, _ = load_checkpoint(p)
+    assert cfg2.ego_state
+    g = torch.Generator().manual_seed(1)
+    a = m.sample(bev, 4, generator=g, ego=e1)
+    g = torch.Generator().manual_seed(1)
+    b = m2.sample(bev, 4, generator=g, ego=e1)
+    assert torch.allclose(a, b)

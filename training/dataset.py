@@ -176,8 +176,9 @@ class ExpertDataset(Dataset):
     (pass the model config's).  Labels are not clipped."""
 
     def __init__(self, root: str | os.PathLike, split: str | None = "train", render_fn: RenderFn | None = None,
-                 box_lo=None, box_hi=None, max_cached_scenes: int = 32) -> None:
+                 box_lo=None, box_hi=None, max_cached_scenes: int = 32, with_ego: bool = False) -> None:
         self.root = os.fspath(root)
+        self.with_ego = bool(with_ego)
         arrs = load_samples(self.root)
         mpath = os.path.join(self.root, "manifest.json")
         self.manifest: dict[str, Any] = {}
@@ -253,8 +254,14 @@ class ExpertDataset(Dataset):
                              f"{img.dtype} {img.shape}, expected uint8 (C, S, S)")
         return img
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.from_numpy(np.ascontiguousarray(self.render(i))), torch.from_numpy(self.x_norm[i].copy())
+    def __getitem__(self, i: int):
+        """(bev uint8 (C,S,S), x_norm (3,)), plus the ego features (4,) when ``with_ego``."""
+        bev = torch.from_numpy(np.ascontiguousarray(self.render(i)))
+        x = torch.from_numpy(self.x_norm[i].copy())
+        if self.with_ego:
+            from warp_sp.cvae import ego_features
+            return bev, x, ego_features(self.frenet[i])[0]
+        return bev, x
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

@@ -71,6 +71,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-blocks", type=int, default=1, help="attention blocks per stage")
     p.add_argument("--dropout", type=float, default=0.1)
     p.add_argument("--ablation", choices=sorted(ABLATIONS), default="full", help="preset of --prior/--gen-weight")
+    p.add_argument("--ego-state", action="store_true",
+                   help="condition on the ego Frenet state as one extra context token (beyond the paper)")
     p.add_argument("--prior", choices=["conditional", "standard", "pooled"], default=None,
                    help="override the preset's prior")
     p.add_argument("--gen-weight", type=float, default=None, help="override the preset's generative MSE weight")
@@ -171,11 +173,12 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
     if progress:
         from tqdm import tqdm
         it = tqdm(loader, desc="val", leave=False, mininterval=2.0, dynamic_ncols=True)
-    for bev, x in it:
+    for bev, x, *ego in it:
         bev, x = bev.to(device, non_blocking=True), x.to(device, non_blocking=True)
+        ego = ego[0].to(device, non_blocking=True) if ego else None
         b = x.shape[0]
         with torch.autocast(**autocast_kw):
-            ctx = model.encode_context(bev)
+            ctx = model.encode_context(bev, ego)
             out = model.losses(ctx, x, beta_scale=1.0, generator=g)
             xm = model.decode(out["mu_p"], ctx).float()
         xp = out["x_hat_p"].float()
@@ -261,7 +264,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if resume_state is None:
         config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
                             n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
-                            gen_weight=preset["gen_weight"], beta=args.beta)
+                            gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state)
         model = CVAE(config)
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
@@ -271,9 +274,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             raise CheckpointError(f"{last_path}: model expects {config.in_channels}x{config.image_size}^2 BEVs, "
                                   f"the dataset gives {c}x{s}^2")
         model.train()
-    if (train_ds.box_lo.tolist(), train_ds.box_hi.tolist()) != (list(config.box_lo), list(config.box_hi)):
-        train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi)
-        val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi)
+    if (train_ds.box_lo.tolist(), train_ds.box_hi.tolist()) != (list(config.box_lo), list(config.box_hi)) \
+            or config.ego_state:
+        train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi,
+                                 with_ego=config.ego_state)
+        val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi,
+                               with_ego=config.ego_state)
     raw = model.to(device)
     if args.channels_last:
         raw = raw.to(memory_format=torch.channels_last)
@@ -366,7 +372,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     stopped = True
                     break
                 try:
-                    bev, x = next(it)
+                    bev, x, *ego = next(it)
                 except StopIteration:
                     break
                 gs = state["global_step"]
@@ -377,8 +383,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 beta_scale = min(1.0, frac / args.beta_warmup_epochs) if args.beta_warmup_epochs > 0 else 1.0
                 bev = bev.to(device, non_blocking=True)
                 x = x.to(device, non_blocking=True)
+                ego = ego[0].to(device, non_blocking=True) if ego else None
                 with torch.autocast(**autocast_kw):
-                    out = fwd(bev, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale)
+                    out = fwd(bev, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale,
+                              ego=ego)
                 loss = out["loss"]
                 opt.zero_grad(set_to_none=True)
                 if scaler is not None:

@@ -84,6 +84,9 @@ class CVAEConfig:
         (Linear heads on the mean-pooled context, ablation), "standard" (fixed N(0, I), ablation).
     gen_weight: weight gamma of the generative MSE term |x_hat(z_p) - x|^2 (0 = ablation).
     beta: KL weight.  box_lo / box_hi: normalisation box of x (d [m], s_d [m/s], T [s]).
+    ego_state: add the ego's Frenet start state (s_d, s_dd, d, d_d; scaled by EGO_SCALE) as one more
+        context token (65 tokens).  Not in the paper: below ~4 m/s the ego moves less than a pixel
+        per BEV frame, so the image barely shows the ego's speed, which the expert's label depends on.
     """
 
     in_channels: int = 3
@@ -102,6 +105,7 @@ class CVAEConfig:
     beta: float = 1.0
     box_lo: tuple[float, float, float] = _DEFAULT_LO
     box_hi: tuple[float, float, float] = _DEFAULT_HI
+    ego_state: bool = False  # beyond the paper: the ego's Frenet state as one extra context token
 
     def __post_init__(self) -> None:
         def check(cond: bool, msg: str) -> None:
@@ -350,6 +354,17 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # ----------------------------------------------------------------------------------------------
 # CVAE
 # ----------------------------------------------------------------------------------------------
+#: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
+EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
+
+
+def ego_features(frenet) -> torch.Tensor:
+    """(B, 6) Frenet states [s, s_d, s_dd, d, d_d, d_dd] -> (B, 4) scaled ego features."""
+    f = torch.as_tensor(frenet, dtype=torch.float32)
+    f = f.reshape(-1, 6)[:, [1, 2, 3, 4]]
+    return f / torch.tensor(EGO_SCALE, dtype=torch.float32, device=f.device)
+
+
 class CVAE(nn.Module):
     """The Sparse Planner CVAE.  See the module docstring; ``config`` fixes everything."""
 
@@ -370,6 +385,8 @@ class CVAE(nn.Module):
         self.backbone = ResNet18(cfg.in_channels, cfg.width_mult)
         self.bev_proj = nn.Conv2d(self.backbone.out_channels, e, 1)
         self.bev_pos = nn.Parameter(torch.randn(nt, e) * 0.02)
+        if cfg.ego_state:
+            self.ego_embed = nn.Linear(len(EGO_SCALE), e)
         # posterior
         self.x_embed = nn.Linear(3, nx * e)
         self.x_pos = nn.Parameter(torch.randn(nx, e) * 0.02)
@@ -378,7 +395,7 @@ class CVAE(nn.Module):
         self.q_logvar = nn.Linear(e, lat)
         # prior
         if cfg.prior != "standard":
-            d_in = nt * e if cfg.prior == "conditional" else e
+            d_in = (nt + int(cfg.ego_state)) * e if cfg.prior == "conditional" else e
             self.p_mu = nn.Linear(d_in, lat)
             self.p_logvar = nn.Linear(d_in, lat)
         # decoder
@@ -410,10 +427,20 @@ class CVAE(nn.Module):
             raise ValueError(f"BEV must be (B, {c.in_channels}, {c.image_size}, {c.image_size}), got {tuple(bev.shape)}")
 
     # -- parts ----------------------------------------------------------------------------------
-    def encode_context(self, bev: torch.Tensor) -> torch.Tensor:
+    def encode_context(self, bev: torch.Tensor, ego: torch.Tensor | None = None) -> torch.Tensor:
         """uint8 (B, C, S, S) BEV -> context tokens (B, n_bev_tokens, token_dim).  A float input is
-        taken as already scaled to [0, 1]."""
+        taken as already scaled to [0, 1].  With config.ego_state, ``ego`` (B, 4) from
+        ``ego_features`` is required and appended as one more token."""
         self._check_bev(bev)
+        if self.config.ego_state:
+            if ego is None:
+                raise ValueError("this CVAE is conditioned on the ego state: pass ego=ego_features(frenet)")
+            tok = self._bev_tokens(bev)
+            e = self.ego_embed(ego.to(tok.device, tok.dtype).reshape(tok.shape[0], -1)).unsqueeze(1)
+            return torch.cat([tok, e], 1)
+        return self._bev_tokens(bev)
+
+    def _bev_tokens(self, bev: torch.Tensor) -> torch.Tensor:
         bev = bev.to(self.device, non_blocking=True)
         v = bev.float() / 255.0 if bev.dtype == torch.uint8 else bev.float()
         v = (v - self.bev_mean) / self.bev_std
@@ -454,13 +481,13 @@ class CVAE(nn.Module):
 
     # -- training -------------------------------------------------------------------------------
     def forward(self, bev: torch.Tensor, x_norm: torch.Tensor, beta_scale: float | torch.Tensor = 1.0,
-                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                generator: torch.Generator | None = None, ego: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """bev uint8 (B, C, S, S), x_norm (B, 3) normalised labels ->
         dict(loss, rec, kl, gen, x_hat_q, x_hat_p, mu_q, logvar_q, mu_p, logvar_p).
 
         loss = rec + beta * beta_scale * kl + gen_weight * gen (scalars, batch means; computed in fp32).
         x_hat_p decodes one z ~ p(z|y) per example (no gradient when gen_weight == 0)."""
-        return self.losses(self.encode_context(bev), x_norm, beta_scale, generator)
+        return self.losses(self.encode_context(bev, ego), x_norm, beta_scale, generator)
 
     def losses(self, ctx: torch.Tensor, x_norm: torch.Tensor, beta_scale: float | torch.Tensor = 1.0,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -486,7 +513,8 @@ class CVAE(nn.Module):
     # -- inference ------------------------------------------------------------------------------
     @torch.inference_mode()
     def sample(self, bev_or_ctx: torch.Tensor, n: int, include_mean: bool = False,
-               generator: torch.Generator | None = None, clip: bool = True) -> torch.Tensor:
+               generator: torch.Generator | None = None, clip: bool = True,
+               ego: torch.Tensor | None = None) -> torch.Tensor:
         """n end states for ONE scene: z_i ~ p(z|y), x_i = f(z_i, y).
 
         bev_or_ctx: uint8 BEV (1, C, S, S) / (C, S, S), or a context from encode_context (1, T, E).
@@ -503,7 +531,7 @@ class CVAE(nn.Module):
             if t.ndim == 3 and t.dtype == torch.uint8:
                 t = t.unsqueeze(0)
             if t.ndim == 4:
-                ctx = self.encode_context(t)
+                ctx = self.encode_context(t, ego)
             elif t.ndim == 3:
                 ctx = t.to(self.device)
             else:

@@ -88,7 +88,11 @@ class CVAESampler:
         bev = self.render(ctx)
         t1 = time.perf_counter()
         self._bev_t.copy_(torch.from_numpy(bev).unsqueeze(0))
-        x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen)
+        ego = None
+        if self.model.config.ego_state:
+            from .cvae import ego_features
+            ego = ego_features(ctx.problem.ego.as_array()).to(self._bev_t.device)
+        x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego)
         if x.device.type == "cuda":
             torch.cuda.synchronize(x.device)
         t2 = time.perf_counter()
