@@ -106,6 +106,11 @@ def fallback_failure(summary: dict, out: Path, prefix: str):
     return _save(fig, out, "fallback_failure", prefix)
 
 
+#: Preferred pair for the bundled set: lane following behind a lead vehicle (NGSIM US-101) and a
+#: drive-brake-drive (a SUMO lead that brakes and drives on again, see data/scenarios/SOURCES.md).
+QUALITATIVE_DEFAULT = ("USA_US101-21_2_T-1", "DEU_Flensburg-72_1_T-1")
+
+
 def _pick_qualitative(run: dict, manifest: dict) -> list:
     """Two scenarios that FOP, FISS+ and SP all ran: one with a lead vehicle (small min
     distance, little lateral motion), one drive-brake-drive (largest speed dip)."""
@@ -126,6 +131,10 @@ def _pick_qualitative(run: dict, manifest: dict) -> list:
         scored.append((sid, len(kinds), dip, mind))
     if not scored:
         return []
+    pref = [sid for sid in QUALITATIVE_DEFAULT if sid in by_id and len({k for k, _ in by_id[sid]}) == max(
+        s[1] for s in scored)]
+    if len(pref) == 2:
+        return pref
     scored.sort(key=lambda s: (-s[1], s[3]))
     lead = scored[0][0]
     rest = [s for s in scored if s[0] != lead]
