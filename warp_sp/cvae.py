@@ -165,6 +165,8 @@ class CVAEConfig:
             raise ValueError(f"CVAEConfig.from_dict expects a mapping, got {type(d).__name__}")
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
+        # fields added later, with the value that reproduces older checkpoints
+        d = {**{k: v for k, v in _ADDED_FIELDS.items() if k not in d}, **dict(d)}
         missing = sorted(names - set(d))
         if unknown or missing:
             raise ValueError(f"CVAEConfig.from_dict: unknown fields {unknown}, missing fields {missing}")
@@ -354,6 +356,9 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # ----------------------------------------------------------------------------------------------
 # CVAE
 # ----------------------------------------------------------------------------------------------
+#: Config fields added after CHECKPOINT_VERSION 1, and the value older checkpoints imply.
+_ADDED_FIELDS = {"ego_state": False}
+
 #: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
 EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
 

@@ -296,8 +296,7 @@ class BatchEvaluator:
                 arr = wp.array(flat, dtype=float, device="cpu", copy=False)
                 self._keepalive = flat
             else:
-                arr = self._main.get("cand_in", flat.shape, float)
-                wp.copy(arr, wp.array(flat, dtype=float, device="cpu"), count=flat.size)
+                arr = wp.array(flat, dtype=float, device=self.device)  # host -> device copy
         total = arr.shape[0]
         if total == 0:
             raise ValueError("candidates: N = 0, nothing to evaluate")
