@@ -152,7 +152,7 @@ def qualitative(run: dict, manifest: dict, out: Path, prefix: str, scenario_dir:
     names = {Path(f).name.split(".xml")[0]: f for f in manifest.get("scenarios", [])}
     for ax, sid in zip(axs[0], ids):
         src = None
-        for root in [scenario_dir, REPO / "data" / "scenarios", Path("/work/shared/scenarios")]:
+        for root in [scenario_dir, REPO / "data" / "scenarios", __import__("warp_sp.splits", fromlist=["x"]).SHARED_SCENARIOS]:
             if root is None:
                 continue
             for ext in (".xml.gz", ".xml"):

@@ -25,7 +25,7 @@ from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 
 from warp_sp.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_stack, load_commonroad  # noqa: E402
 
-SCEN_DIR = Path("/work/shared/scenarios")
+from warp_sp.splits import SHARED_SCENARIOS as SCEN_DIR  # noqa: E402
 # (scenario, step t)
 EXAMPLES = [("DEU_Flensburg-1_1_T-1", 30), ("DEU_Lohmar-15_1_T-1", 40), ("DEU_Muc-17_1_T-1", 25),
             ("CHN_SIND-7281_1_T-75", 30)]

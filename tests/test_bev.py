@@ -12,7 +12,7 @@ from warp_sp.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_
 CFG = BevConfig()
 RES = CFG.res  # 0.390625 m/px
 C = CFG.center_px  # 128
-SCEN_DIR = Path("/work/shared/scenarios")
+from warp_sp.splits import SHARED_SCENARIOS as SCEN_DIR
 
 
 def straight_scene(boxes_per_step, heading=0.0):

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from warp_sp.refpath import project  # noqa: E402
 from warp_sp.scenario import build_scene  # noqa: E402
 
-SRC = Path("/work/shared/scenarios")
+from warp_sp.splits import SHARED_SCENARIOS as SRC  # noqa: E402
 PERMISSIVE = ("MIT", "BSD", "Apache", "CC")
 #: files per data family (SUMO first: the paper's demo scenarios are SUMO scenes)
 QUOTA = {"SUMO": 5, "highD": 3, "NGSIM": 3, "SinD": 2, "inD": 1, "other": 1}

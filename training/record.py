@@ -210,7 +210,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--splits", default="train,val", help="comma-separated splits (default train,val)")
-    ap.add_argument("--scenarios", default="/work/shared/scenarios", help="folder of the scenario files")
+    ap.add_argument("--scenarios", default=str(__import__("warp_sp.splits", fromlist=["x"]).SHARED_SCENARIOS), help="folder of the scenario files")
     ap.add_argument("--files", nargs="*", help="explicit scenario files instead of --splits")
     ap.add_argument("--out", default=str(REPO / "datasets" / "expert"))
     ap.add_argument("--workers", type=int, default=2)

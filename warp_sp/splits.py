@@ -12,6 +12,7 @@ The committed result is ``data/splits.csv`` (columns file, benchmark_id, map, sp
 from __future__ import annotations
 
 import csv
+import os
 import hashlib
 from pathlib import Path
 from typing import Optional, Union
@@ -21,7 +22,17 @@ FRACTIONS = (0.7, 0.2, 0.1)
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SPLITS_CSV = REPO_ROOT / "data" / "splits.csv"
 USABLE_CSV = REPO_ROOT / "data" / "usable.csv"
-DEFAULT_MANIFEST = Path("/work/shared/scenarios/manifest.csv")
+def _shared_scenarios() -> Path:
+    """The scenario collection: $WARP_SP_SCENARIOS, else ../shared/scenarios beside the checkout."""
+    env = os.environ.get("WARP_SP_SCENARIOS")
+    if env:
+        return Path(env)
+    beside = REPO_ROOT.parent / "shared" / "scenarios"
+    return beside if beside.is_dir() else Path("/work/shared/scenarios")
+
+
+SHARED_SCENARIOS = _shared_scenarios()
+DEFAULT_MANIFEST = SHARED_SCENARIOS / "manifest.csv"
 
 
 def map_hash(map_name: str) -> str:
