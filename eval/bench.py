@@ -54,6 +54,7 @@ from warp_sp.evaluator import BatchEvaluator, init_warp  # noqa: E402
 from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
 from warp_sp.planners import GridSampler, make_fop  # noqa: E402
 from warp_sp.planning import PlanContext  # noqa: E402
+from warp_sp.provenance import git_info  # noqa: E402
 from warp_sp.refpath import straight_path  # noqa: E402
 
 from . import peer as peer_mod  # noqa: E402
@@ -227,24 +228,6 @@ def loadavg() -> Optional[list]:
             return list(os.getloadavg())
         except OSError:
             return None
-
-
-def git_info() -> dict:
-    def run(*a):
-        return subprocess.run(["git", *a], cwd=_REPO, capture_output=True, text=True, timeout=10)
-
-    out = {"commit": None, "dirty": None, "source": "git"}
-    try:
-        r = run("rev-parse", "HEAD")
-        if r.returncode == 0:
-            out["commit"] = r.stdout.strip()
-            st = run("status", "--porcelain", "--untracked-files=no")
-            out["dirty"] = bool(st.stdout.strip()) if st.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        pass
-    if out["commit"] is None and os.environ.get("WARP_SP_COMMIT"):
-        out.update(commit=os.environ["WARP_SP_COMMIT"], dirty=None, source="env WARP_SP_COMMIT")
-    return out
 
 
 def device_info(dev: str) -> dict:

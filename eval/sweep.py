@@ -19,12 +19,13 @@ import json
 import multiprocessing as mp
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from warp_sp.provenance import git_commit  # noqa: F401  (also used by eval.sp_timing)
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
@@ -32,16 +33,6 @@ PAPER_N_FOP = (125, 216, 512, 1000)
 PAPER_N_SP = (1, 8, 16, 64, 125, 216, 512, 1000)
 DEFAULT_N = {"fop": (125, 1000), "fiss": (125, 1000), "sp": (16, 64)}
 LABEL = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}
-
-
-def git_commit() -> str:
-    try:
-        c = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        d = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
-                           text=True, timeout=10)
-        return c.stdout.strip() + ("-dirty" if d.stdout.strip() else "")
-    except Exception:  # pragma: no cover
-        return "unknown"
 
 
 def device_name(device: str) -> str:
@@ -322,18 +313,12 @@ def main(argv=None) -> int:
                                                                    ("started", "finished", "commit", "wall_s")}]
     man_path.write_text(json.dumps(manifest, indent=2))
 
+    from warp_sp.closed_loop import done_ids
     from warp_sp.scenario import scenario_id_of
     jobs = []
     for k in kinds:
         for n in nmap.get(k, ()):
-            f = run_dir / "records" / f"{k}-{n}.jsonl"
-            done = set()
-            if f.exists():
-                for line in open(f):
-                    try:
-                        done.add(json.loads(line)["scenario_id"])
-                    except (json.JSONDecodeError, KeyError):
-                        pass
+            done = done_ids(run_dir / "records" / f"{k}-{n}.jsonl")
             jobs += [(k, n, p) for p in files if scenario_id_of(p) not in done]
     # scenario-major order keeps each worker's scene cache warm
     jobs.sort(key=lambda j: (j[2], j[0], j[1]))

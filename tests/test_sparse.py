@@ -1,6 +1,5 @@
 """The Sparse Planner on the shared evaluator: CVAE sampling, zero-copy evaluation, fallback."""
 import numpy as np
-import pytest
 import torch
 
 from warp_sp.bev import BevScene

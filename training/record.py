@@ -25,24 +25,16 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import subprocess
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
+from warp_sp.provenance import git_commit
+
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
-    except Exception:  # pragma: no cover
-        return "unknown"
 
 
 class RecordingPlanner:
@@ -247,13 +239,8 @@ def main(argv=None) -> int:
         return 0
     if args.no_resume and jsonl.exists():
         jsonl.unlink()
-    done = set()
-    if jsonl.exists():
-        for line in open(jsonl):
-            try:
-                done.add(json.loads(line)["scenario_id"])
-            except (json.JSONDecodeError, KeyError):
-                pass
+    from warp_sp.closed_loop import done_ids
+    done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
     grid = SamplingGrid.for_n(args.grid)
     manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size,

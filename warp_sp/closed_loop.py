@@ -218,7 +218,9 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     return rec
 
 
-def _done_ids(out_jsonl: Path) -> set:
+def done_ids(out_jsonl: Path) -> set:
+    """Scenario ids already in a JSON-lines results file (a line cut by a kill is ignored)."""
+    out_jsonl = Path(out_jsonl)
     done = set()
     if not out_jsonl.exists():
         return done
@@ -263,7 +265,7 @@ def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_pla
     items = list(scenes_or_paths)
     if resume:
         _repair_tail(out)
-        done = _done_ids(out)
+        done = done_ids(out)
     else:
         done = set()
         out.write_text("")

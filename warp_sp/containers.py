@@ -12,7 +12,7 @@ Shapes and units are written where each field is declared.  Arrays are float32 u
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np

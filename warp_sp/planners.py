@@ -12,9 +12,8 @@ from typing import Optional
 
 import numpy as np
 
-from .containers import PlanningProblem
 from .evaluator import BatchEvaluator, GridFactors, factorize
-from .params import EvalConfig, SamplingGrid
+from .params import SamplingGrid
 from .planning import PlanContext, PlanResult, Sampler
 
 
@@ -99,9 +98,9 @@ class SamplingPlanner:
                               fallback=fallback, timings=timings)
         # 6. roll out the chosen plan (separate buffers; one candidate)
         t = time.perf_counter()
-        end = _row(cand, best)
-        cost = float(_item(res.cost, best))
-        terms = np.asarray([_item(res.terms[i], best) for i in range(res.terms.shape[0])], dtype=np.float64)
+        end = _host(cand[best]).astype(np.float64)
+        terms = _host(res.terms[:, best]).astype(np.float64)  # one device -> host copy
+        cost = float(_host(res.cost[best]))
         roll = self.evaluator.rollout(end[None, :].astype(np.float32))
         traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
         timings["rollout"] = time.perf_counter() - t
@@ -117,17 +116,13 @@ def _count(mask) -> int:
         return int(np.asarray(mask).sum())
 
 
-def _item(a, i):
-    v = a[i]
-    return v.item() if hasattr(v, "item") else v
-
-
-def _row(cand, i) -> np.ndarray:
-    if hasattr(cand, "detach"):
-        return cand[i].detach().cpu().numpy().astype(np.float64)
-    if hasattr(cand, "numpy") and not isinstance(cand, np.ndarray):
-        return np.asarray(cand.numpy()[i], dtype=np.float64)
-    return np.asarray(cand[i], dtype=np.float64)
+def _host(x) -> np.ndarray:
+    """A torch tensor (CPU or CUDA), warp array or numpy value as a numpy array."""
+    if hasattr(x, "detach"):
+        return x.detach().cpu().numpy()
+    if hasattr(x, "numpy") and not isinstance(x, np.ndarray):
+        return np.asarray(x.numpy())
+    return np.asarray(x)
 
 
 def make_fop(n: int, evaluator: BatchEvaluator) -> SamplingPlanner:
