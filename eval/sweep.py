@@ -29,10 +29,11 @@ from warp_sp.provenance import git_commit  # noqa: F401  (also used by eval.sp_t
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
-PAPER_N_FOP = (125, 216, 512, 1000)
-PAPER_N_SP = (1, 8, 16, 64, 125, 216, 512, 1000)
-DEFAULT_N = {"fop": (125, 1000), "fiss": (125, 1000), "sp": (16, 64)}
-LABEL = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}
+
+
+def _specs() -> dict:
+    from warp_sp.registry import planner_specs
+    return {s.kind: s for s in planner_specs()}
 
 
 def device_name(device: str) -> str:
@@ -71,11 +72,21 @@ def versions() -> dict:
 _W: dict = {}
 
 
-def _init(device: str, checkpoint: str, threads: int) -> None:
+def _init(device: str, checkpoint: str, threads: int, options: dict | None = None) -> None:
     os.environ.setdefault("WARP_CACHE_PATH", str(REPO / ".warp_cache"))
     import torch
     torch.set_num_threads(max(threads, 1))
-    _W.update(device=device, checkpoint=checkpoint, threads=threads, planners={}, scenes={})
+    _W.update(device=device, checkpoint=checkpoint, threads=threads, planners={}, scenes={}, options=options or {})
+
+
+def planner_options(opts: dict, checkpoint: str | None):
+    """``PlannerOptions`` from the sweep's plain-dict options (picklable across worker processes)."""
+    from warp_sp.params import sampling_box
+    from warp_sp.registry import PlannerOptions
+    from warp_sp.safety import SafetyConfig
+    return PlannerOptions(box=sampling_box(t_range=tuple(opts.get("t_range", (3.0, 5.0)))),
+                          safety=SafetyConfig(enabled=bool(opts.get("safety", True))), checkpoint=checkpoint,
+                          adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive")
 
 
 def _planner(kind: str, n: int):
@@ -83,19 +94,9 @@ def _planner(kind: str, n: int):
     if key not in _W["planners"]:
         from warp_sp.evaluator import BatchEvaluator
         from warp_sp.params import EvalConfig
+        from warp_sp.registry import make_planner
         ev = BatchEvaluator(EvalConfig(), device=_W["device"], cpu_threads=_W["threads"])
-        if kind == "fop":
-            from warp_sp.planners import make_fop
-            p = make_fop(n, ev)
-        elif kind == "fiss":
-            from warp_sp.fiss import make_fiss
-            p = make_fiss(n, ev)
-        elif kind == "sp":
-            from warp_sp.sparse import make_sparse_planner
-            p = make_sparse_planner(n, ev, checkpoint=_W["checkpoint"])
-        else:
-            raise ValueError(kind)
-        _W["planners"][key] = p
+        _W["planners"][key] = make_planner(kind, n, ev, planner_options(_W["options"], _W["checkpoint"]))
     return _W["planners"][key]
 
 
@@ -141,49 +142,111 @@ def load_run(run_dir: Path) -> dict:
     return out
 
 
+#: endings of a run, in table order (success first); see warp_sp.closed_loop
+OUTCOMES = ("goal_reached", "path_end", "window_end", "collision", "off_road", "timeout",
+            "no_feasible_trajectory", "planner_error")
+
+
+def _planner_failed(r: dict) -> bool:
+    """The paper's failure: the planner itself found no feasible trajectory in some cycle."""
+    if "planner_failed" in r:
+        return bool(r["planner_failed"])
+    return r.get("reason") == "no_feasible_trajectory"
+
+
+def _row(kind: str, n: int, recs: list, ids: set) -> dict:
+    from warp_sp.safety import LAYERS
+    spec = _specs().get(kind)
+    label = spec.label if spec else kind
+    times = np.concatenate([np.asarray(r.get("cycle_times_ms", []), float) for r in recs]) if recs else np.zeros(0)
+    cycles = sum(len(r.get("cycle_times_ms", [])) for r in recs)
+    fallbacks = sum(int(r.get("n_fallback", 0) or 0) for r in recs)
+    common = [r for r in recs if r["scenario_id"] in ids and r.get("J_total") is not None]
+    n = len(recs)
+    n_succ = sum(1 for r in recs if r.get("success"))
+    n_goal = sum(1 for r in recs if r.get("reason") == "goal_reached")
+    layer_steps = {k: sum(int((r.get("n_layers") or {}).get(k, 0)) for r in recs) for k in LAYERS}
+    executed = sum(int(r.get("n_cycles", 0)) for r in recs)
+    reach = [r for r in recs if r.get("goal_reachable")]
+    stage = {}
+    for r in recs:
+        for k, v in (r.get("stage_ms") or {}).items():
+            stage.setdefault(k, []).append(v)
+    plan_costs = [r["mean_plan_cost"] for r in common if r.get("mean_plan_cost") is not None]
+    return {
+        "planner": label, "kind": kind, "N": n, "n_scenarios": n,
+        "J_bar": float(np.mean([r["J_total"] for r in common])) if common else None, "n_common": len(common),
+        "J_plan_bar": float(np.mean(plan_costs)) if plan_costs else None,
+        "t_mean_ms": float(times.mean()) if times.size else None,
+        "t_p95_ms": float(np.percentile(times, 95)) if times.size else None,
+        "t_std_ms": float(times.std()) if times.size else None,
+        "p_B": (fallbacks / cycles if cycles else None) if (spec is not None and spec.has_fallback) else None,
+        "N_fail": sum(1 for r in recs if _planner_failed(r)) / n if n else None,
+        "success_rate": n_succ / n if n else None,
+        "goal_rate": n_goal / n if n else None,
+        "n_reachable": len(reach),
+        "goal_rate_reachable": (sum(1 for r in reach if r.get("reason") == "goal_reached") / len(reach))
+        if reach else None,
+        "outcomes": {k: sum(1 for r in recs if r.get("reason") == k) for k in OUTCOMES},
+        "failures": {k: sum(1 for r in recs if not r.get("success") and r.get("reason") == k)
+                     for k in sorted({r.get("reason") for r in recs if not r.get("success")})},
+        "layer_steps": layer_steps,
+        "safety_share": (1.0 - layer_steps["planner"] / executed) if executed else None,
+        "mean_n_evaluated": float(np.mean([r["mean_n_evaluated"] for r in recs if r.get("mean_n_evaluated")]))
+        if any(r.get("mean_n_evaluated") for r in recs) else None,
+        "stage_ms": {k: float(np.mean(v)) for k, v in stage.items()},
+    }
+
+
 def summarize(run: dict) -> dict:
     """The N-table's numbers.  J_bar is the mean executed cost over the scenarios that every
-    planner and N completes successfully (the paper's common-success subset)."""
+    planner and N completes successfully (the paper's common-success subset); J_plan_bar the mean
+    cost of the chosen plan per cycle over the same subset (Eq. 7 over the plan's own horizon).
+    Rows follow the planner registry's order; kinds that are not registered come last."""
     valid = {k: [r for r in v if not r.get("skipped")] for k, v in run.items()}
+    skipped = {k: [r for r in v if r.get("skipped")] for k, v in run.items()}
     ids = None
     for recs in valid.values():
         s = {r["scenario_id"] for r in recs if r.get("success")}
         ids = s if ids is None else ids & s
     ids = ids or set()
+    order = list(_specs())
+    key = lambda kv: (order.index(kv[0][0]) if kv[0][0] in order else len(order), kv[0][0], kv[0][1])  # noqa: E731
     rows = []
-    for (kind, n), recs in sorted(valid.items(), key=lambda kv: (list(LABEL).index(kv[0][0]), kv[0][1])):
-        times = np.concatenate([np.asarray(r.get("cycle_times_ms", []), float) for r in recs]) if recs else np.zeros(0)
-        cycles = sum(len(r.get("cycle_times_ms", [])) for r in recs)
-        fallbacks = sum(int(r.get("n_fallback", 0) or 0) for r in recs)
-        common = [r["J_total"] for r in recs if r["scenario_id"] in ids and r.get("J_total") is not None]
-        n_succ = sum(1 for r in recs if r.get("success"))
-        stage = {}
+    for (kind, n), recs in sorted(valid.items(), key=key):
+        row = _row(kind, n, recs, ids)
+        row["N"] = n
+        row["n_skipped"] = len(skipped.get((kind, n), []))
+        rows.append(row)
+    skip_reasons: dict = {}
+    for recs in skipped.values():
         for r in recs:
-            for k, v in (r.get("stage_ms") or {}).items():
-                stage.setdefault(k, []).append(v)
-        rows.append({
-            "planner": LABEL[kind], "kind": kind, "N": n, "n_scenarios": len(recs),
-            "J_bar": float(np.mean(common)) if common else None, "n_common": len(common),
-            "t_mean_ms": float(times.mean()) if times.size else None,
-            "t_p95_ms": float(np.percentile(times, 95)) if times.size else None,
-            "t_std_ms": float(times.std()) if times.size else None,
-            "p_B": (fallbacks / cycles if cycles else None) if kind == "sp" else None,
-            "N_fail": 1.0 - n_succ / len(recs) if recs else None,
-            "success_rate": n_succ / len(recs) if recs else None,
-            "failures": {k: sum(1 for r in recs if not r.get("success") and r.get("reason") == k)
-                         for k in sorted({r.get("reason") for r in recs if not r.get("success")})},
-            "mean_n_evaluated": float(np.mean([r["mean_n_evaluated"] for r in recs if r.get("mean_n_evaluated")]))
-            if any(r.get("mean_n_evaluated") for r in recs) else None,
-            "stage_ms": {k: float(np.mean(v)) for k, v in stage.items()},
-        })
-    return {"rows": rows, "common_ids": sorted(ids)}
+            skip_reasons.setdefault(r["scenario_id"], r.get("reason", "?"))
+    loaded = set().union(*[{r["scenario_id"] for r in v} for v in valid.values()]) if valid else set()
+    return {"rows": rows, "common_ids": sorted(ids),
+            "population": {"run": len(loaded), "skipped": len(skip_reasons),
+                           "skip_reasons": _count_reasons(skip_reasons.values())}}
+
+
+def _count_reasons(reasons) -> dict:
+    out: dict = {}
+    for r in reasons:
+        k = str(r).split(":")[1].strip()[:60] if ":" in str(r) else str(r)[:60]
+        out[k] = out.get(k, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def _pct(v) -> str | None:
+    return None if v is None else f"{100 * v:.1f}"
 
 
 def markdown_table(summary: dict) -> str:
+    """The paper's N-table (J̄, t̄, p_B, N_fail) plus our outcome and safety-layer rows."""
     rows = summary["rows"]
     ns = sorted({r["N"] for r in rows})
     cell = {(r["planner"], r["N"]): r for r in rows}
-    planners = [p for p in ("FOP", "FISS+", "SP") if any(r["planner"] == p for r in rows)]
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    fallback_planners = [p for p in planners if any(r["planner"] == p and r["p_B"] is not None for r in rows)]
     head = "| Metric | Method | " + " | ".join(str(n) for n in ns) + " |\n|---|---|" + "---|" * len(ns) + "\n"
     out = head
 
@@ -198,16 +261,43 @@ def markdown_table(summary: dict) -> str:
     for p in planners:
         out += line("J̄", p, lambda r: None if r["J_bar"] is None else f"{r['J_bar']:.2f}")
     for p in planners:
+        out += line("J̄ plan", p, lambda r: None if r.get("J_plan_bar") is None else f"{r['J_plan_bar']:.2f}")
+    for p in planners:
         out += line("t̄ [ms]", p, lambda r: None if r["t_mean_ms"] is None else
                     f"{r['t_mean_ms']:.1f} (p95 {r['t_p95_ms']:.1f}, σ {r['t_std_ms']:.1f})")
-    if "SP" in planners:
-        out += line("p_B (%)", "SP", lambda r: None if r["p_B"] is None else f"{100 * r['p_B']:.1f}")
+    for p in fallback_planners:
+        out += line("p_B (%)", p, lambda r: _pct(r["p_B"]))
     for p in planners:
-        out += line("N_fail (%)", p, lambda r: None if r["N_fail"] is None else f"{100 * r['N_fail']:.1f}")
+        out += line("N_fail (%)", p, lambda r: _pct(r["N_fail"]))
     for p in planners:
-        out += line("success (%)", p, lambda r: None if r["success_rate"] is None else f"{100 * r['success_rate']:.1f}")
-    out += (f"\nJ̄ over the {len(summary['common_ids'])} scenarios that every planner and N completes. "
-            "t̄: mean per-cycle planning time (p95, standard deviation).\n")
+        out += line("goal (%)", p, lambda r: _pct(r.get("goal_rate")))
+    if any(r.get("n_reachable") for r in rows):
+        for p in planners:
+            out += line("goal, reachable (%)", p, lambda r: _pct(r.get("goal_rate_reachable")))
+    for p in planners:
+        out += line("success (%)", p, lambda r: _pct(r["success_rate"]))
+    for p in planners:
+        out += line("safety steps (%)", p, lambda r: _pct(r.get("safety_share")))
+    out += ("\nJ̄: executed cost (Eq. 7 summed over the executed run), and J̄ plan: mean cost of the chosen plan "
+            f"per cycle, both over the {len(summary['common_ids'])} scenarios that every planner and N completes "
+            "successfully. t̄: mean per-cycle planning time (p95, standard deviation). N_fail: scenarios in which "
+            "the planner itself (with its fallback) found no feasible trajectory in some cycle (the paper's "
+            "measure; the safety layer then drove on). goal: the CommonRoad goal was reached; success also counts "
+            "the route's end and the end of a capped window. safety steps: executed steps planned by the safety "
+            "layer.\n")
+    # outcomes per planner and N
+    out += "\n| Planner | N | runs | " + " | ".join(OUTCOMES) + " | previous | stop | emergency |\n"
+    out += "|---|---|---|" + "---|" * (len(OUTCOMES) + 3) + "\n"
+    for r in rows:
+        ls = r.get("layer_steps") or {}
+        out += (f"| {r['planner']} | {r['N']} | {r['n_scenarios']} | "
+                + " | ".join(str(r.get("outcomes", {}).get(k, 0)) for k in OUTCOMES)
+                + f" | {ls.get('previous', 0)} | {ls.get('stop', 0)} | {ls.get('emergency', 0)} |\n")
+    pop = summary.get("population") or {}
+    out += (f"\nOutcome counts per run; the last three columns count executed steps per safety layer. "
+            f"Scenarios run: {pop.get('run', '?')}, skipped at load: {pop.get('skipped', 0)}"
+            + (" (" + ", ".join(f"{k}: {v}" for k, v in (pop.get("skip_reasons") or {}).items()) + ")"
+               if pop.get("skipped") else "") + ".\n")
     return out
 
 
@@ -218,8 +308,9 @@ def write_outputs(run_dir: Path) -> dict:
     (run_dir / "table.md").write_text(md)
     (run_dir / "table.json").write_text(json.dumps(summary, indent=2))
     with open(run_dir / "table.csv", "w", newline="") as f:
-        keys = ["planner", "N", "n_scenarios", "J_bar", "n_common", "t_mean_ms", "t_p95_ms", "t_std_ms", "p_B",
-                "N_fail", "success_rate", "mean_n_evaluated"]
+        keys = ["planner", "N", "n_scenarios", "J_bar", "J_plan_bar", "n_common", "t_mean_ms", "t_p95_ms",
+                "t_std_ms", "p_B", "N_fail", "goal_rate", "goal_rate_reachable", "success_rate", "safety_share",
+                "mean_n_evaluated"]
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         for r in summary["rows"]:
@@ -271,18 +362,34 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--limit", type=int, default=None, help="at most this many scenarios")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--t-range", default="3,5", help="planning horizon range T_min,T_max [s] of every grid planner "
+                                                      "and the SP fallback (default 3,5: the paper's)")
+    ap.add_argument("--safety", choices=("on", "off"), default="on",
+                    help="the safety layer (on, default) or the paper's behaviour (off: a cycle without a feasible "
+                         "plan ends the run)")
+    ap.add_argument("--speed-box", choices=("adaptive", "paper"), default="adaptive",
+                    help="sampling box speed range: adaptive (default; the paper's 0-14 m/s, widened for scenes that "
+                         "start faster than 11.2 m/s) or paper (always 0-14 m/s)")
     args = ap.parse_args(argv)
 
+    specs = _specs()
     kinds = [k.strip() for k in args.planners.split(",") if k.strip()]
     for k in kinds:
-        if k not in LABEL:
-            ap.error(f"--planners: unknown planner {k!r} (fop, fiss, sp)")
+        if k not in specs:
+            ap.error(f"--planners: unknown planner {k!r} ({', '.join(specs)})")
+    try:
+        t_range = tuple(float(v) for v in args.t_range.split(","))
+        if len(t_range) != 2 or not (0 < t_range[0] <= t_range[1] <= 5.0):
+            raise ValueError
+    except ValueError:
+        ap.error(f"--t-range: expected T_min,T_max with 0 < T_min <= T_max <= 5, got {args.t_range!r}")
+    options = {"t_range": list(t_range), "safety": args.safety == "on", "speed_box": args.speed_box}
     if args.n == "paper":
-        nmap = {"fop": PAPER_N_FOP, "fiss": PAPER_N_FOP, "sp": PAPER_N_SP}
+        nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:
         nmap = parse_n(args.n, kinds)
     else:
-        nmap = DEFAULT_N
+        nmap = {k: specs[k].default_n for k in kinds}
     from warp_sp.sparse import DEFAULT_CHECKPOINT
     ckpt = args.checkpoint or str(DEFAULT_CHECKPOINT)
     if "sp" in kinds and not Path(ckpt).is_file():
@@ -300,7 +407,8 @@ def main(argv=None) -> int:
                 "checkpoint": ckpt if "sp" in kinds else None, "scenarios": [Path(f).name for f in files],
                 "scenario_source": args.scenarios or "bundled", "device": args.device,
                 "device_name": device_name(args.device), "workers": args.workers, "versions": versions(),
-                "commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                "commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "planner_options": planner_options(options, ckpt).as_dict()}
     man_path = run_dir / "manifest.json"
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
         old = json.loads(man_path.read_text())
@@ -327,11 +435,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:
         if args.workers <= 1 or args.device != "cpu":
-            _init(args.device, ckpt, threads)
+            _init(args.device, ckpt, threads, options)
             it = map(_job, jobs)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(args.device, ckpt, threads))
+            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(args.device, ckpt, threads, options))
             it = pool.imap_unordered(_job, jobs, chunksize=1)
         try:
             for kind, n, rec in it:
@@ -340,7 +448,7 @@ def main(argv=None) -> int:
                     handles[key] = open(run_dir / "records" / f"{kind}-{n}.jsonl", "a")
                 handles[key].write(json.dumps(rec) + "\n")
                 handles[key].flush()
-                bar.set_postfix_str(f"{LABEL[kind]}-{n} {rec['scenario_id'][:24]} "
+                bar.set_postfix_str(f"{specs[kind].label}-{n} {rec['scenario_id'][:24]} "
                                     f"{'skip' if rec.get('skipped') else rec.get('reason')}")
                 bar.update(1)
         finally:

@@ -2,17 +2,24 @@
 
 Every cycle (0.1 s) the planner gets the current Frenet state as a ``PlanningProblem``; the ego
 then jumps to row 1 of the chosen plan (0.1 s later) and that row's full Frenet state is the
-next start state: no re-projection, controller or noise.  A cycle without a plan ends the run
-as a failure (an old plan is never kept alive).  After each move the executed pose is checked
-independently of the planner against the obstacles' true oriented rectangles (shapely), then
-the CommonRoad goal, then the end of the reference path, then the time budget.
+next start state: no re-projection, controller or noise.  With the paper's planners alone a
+cycle without a plan ends the run; wrapped in ``warp_sp.safety.SafePlanner`` (the default of
+``warp_sp.registry``) the safety layer keeps driving (the rest of the last plan, a stop, or an
+emergency stop) and each cycle records which layer made the plan.  After each move the executed
+pose is checked independently of the planner: against the obstacles' true oriented rectangles
+(shapely), against the drivable area (the lanelet polygons), then the CommonRoad goal, then the
+end of the reference path, then the time budget.
 
 Outcomes (``record["reason"]``):
   success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
            route end), "window_end" (the end of a capped 15 s window reached without failure,
            only for scenes with ``scene.capped``; see ``warp_sp.scenario``);
-  failure: "no_feasible_trajectory", "collision", "timeout", "planner_error" (an exception in
+  failure: "collision", "off_road" (the footprint left the drivable area), "timeout",
+           "no_feasible_trajectory" (no plan at all: only without the safety layer, or when even
+           the emergency stop is kinematically impossible), "planner_error" (an exception in
            ``plan``, its text in ``record["error"]``).
+The paper's N_fail is ``record["planner_failed"]``: the planner itself (with its fallback) found
+no feasible candidate in some cycle, whatever the safety layer then did.
 """
 from __future__ import annotations
 
@@ -29,11 +36,18 @@ import numpy as np
 from .containers import TRAJ, EgoState
 from .params import CostWeights
 from .planning import PlanContext
+from .safety import LAYER_CODE, LAYERS
 from .scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides, is_goal_reached,
                        min_center_distance, min_obstacle_distance, reached_path_end, scenario_id_of)
+from . import scenario as _scenario
 
 SUCCESS_REASONS = ("goal_reached", "path_end", "window_end")
-FAILURE_REASONS = ("no_feasible_trajectory", "collision", "timeout", "planner_error")
+FAILURE_REASONS = ("collision", "off_road", "timeout", "no_feasible_trajectory", "planner_error")
+
+
+def off_road(scene, x, y, heading, ego_length, ego_width) -> bool:
+    fn = getattr(_scenario, "off_road", None)  # provided by warp_sp.scenario (road-boundary check)
+    return bool(fn(scene, x, y, heading, ego_length, ego_width)) if fn is not None else False
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
@@ -78,144 +92,219 @@ def _finite_or_none(x: float) -> Optional[float]:
     return float(x) if x is not None and math.isfinite(x) else None
 
 
+class Episode:
+    """One closed-loop run of one scene, advanced cycle by cycle.
+
+    ``context()`` gives the cycle's ``PlanContext``; ``advance(result, cycle_ms)`` executes the
+    plan's first step, checks the new state and returns True when the run has ended;
+    ``record()`` is the JSON-serialisable record.  ``run_scenario`` drives one episode with one
+    planner; a lockstep driver can advance many episodes with one batched planner call."""
+
+    def __init__(self, scene: Scene, planner_name: str, max_cycles: Optional[int] = None,
+                 weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
+                 ego_width: float = EGO_WIDTH, window_end_is_success: bool = True, keep_plans: bool = False,
+                 check_off_road: bool = True):
+        self.scene = scene
+        self.planner_name = planner_name
+        self.weights = weights
+        self.ego_length, self.ego_width = float(ego_length), float(ego_width)
+        self.window_end_is_success = window_end_is_success
+        self.keep_plans = keep_plans
+        self.check_off_road = check_off_road
+        self.step = int(scene.t_start)
+        self.ego = EgoState(**vars(scene.initial_state))
+        x, y, th, v = (float(u) for u in scene.initial_pose)
+        self.poses = [[x, y, th]]
+        self.executed = [[self.step, x, y, th, v, self.ego.s, self.ego.d]]
+        self.cycle_ms: list = []
+        self.plan_costs: list = []
+        self.n_eval: list = []
+        self.n_val: list = []
+        self.n_feas: list = []
+        self.layers: list = []
+        self.n_fallback = 0
+        self.stage_sum: dict = {}
+        self.rows0: list = []  # row 0 of each executed plan = the executed state of that step
+        self.dists: list = []
+        self.min_rect = math.inf
+        self.plans: list = []
+        self.reason: Optional[str] = None
+        self.success = False
+        self.error: Optional[str] = None
+        self.goal_hit = self.path_end_hit = False
+        self.first_fail_cycle: Optional[int] = None
+        limit = scene.n_steps - scene.t_start
+        if max_cycles is not None:
+            limit = min(limit, int(max_cycles))
+        self.limit = limit
+        self.n_cycles = 0
+        self.done = False
+        self._check_budget()
+
+    def _check_budget(self) -> None:
+        if not self.done and self.n_cycles >= self.limit:
+            sc = self.scene
+            if sc.capped and self.window_end_is_success and self.step >= sc.n_steps:
+                self.reason, self.success = "window_end", True
+            else:
+                self.reason = "timeout"
+            self.done = True
+
+    def context(self) -> PlanContext:
+        return PlanContext(problem=self.scene.problem(self.ego, t0=self.step), step=self.step,
+                           ego_poses=np.asarray(self.poses, dtype=np.float64), scene=self.scene)
+
+    def fail(self, exc: BaseException, cycle_ms: float) -> None:
+        """The planner raised: a recorded failure ("planner_error"), never a crash of the run."""
+        self.cycle_ms.append(float(cycle_ms))
+        self.reason = "planner_error"
+        self.error = f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc, limit=5))}"
+        self.done = True
+
+    def advance(self, res, cycle_ms: float) -> bool:
+        """Execute one cycle's ``PlanResult``; returns True when the run has ended."""
+        if self.done:
+            raise RuntimeError("Episode.advance: the run has ended")
+        sc = self.scene
+        self.cycle_ms.append(float(cycle_ms))
+        self.n_eval.append(int(res.n_evaluated))
+        self.n_val.append(int(res.n_validated))
+        self.n_feas.append(int(res.n_feasible))
+        self.n_fallback += int(bool(res.fallback))
+        failed = bool(getattr(res, "planner_failed", False)) or not res.success
+        if failed and self.first_fail_cycle is None:
+            self.first_fail_cycle = self.n_cycles
+        for k, val in (res.timings or {}).items():
+            self.stage_sum[k] = self.stage_sum.get(k, 0.0) + float(val)
+        traj = None if res.trajectory is None else np.asarray(res.trajectory, dtype=np.float64)
+        if not res.success or traj is None or traj.ndim != 2 or len(traj) < 2:
+            self.layers.append(None)
+            self.reason, self.done = "no_feasible_trajectory", True
+            return True
+        self.layers.append(getattr(res, "layer", None) or "planner")
+        self.n_cycles += 1
+        self.plan_costs.append(float(res.cost))
+        if self.keep_plans:
+            self.plans.append(traj.tolist())
+        r0, r1 = traj[0], traj[1]
+        self.rows0.append(r0)
+        self.dists.append(min_center_distance(sc, float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]]), self.step))
+        # move: the ego jumps to plan point 1 with its full Frenet state
+        self.ego = EgoState(s=float(r1[TRAJ["s"]]), s_d=float(r1[TRAJ["s_d"]]), s_dd=float(r1[TRAJ["s_dd"]]),
+                            d=float(r1[TRAJ["d"]]), d_d=float(r1[TRAJ["d_d"]]), d_dd=float(r1[TRAJ["d_dd"]]))
+        x, y, th, v = (float(r1[TRAJ[k]]) for k in ("x", "y", "theta", "v"))
+        self.step += 1
+        self.poses.append([x, y, th])
+        self.executed.append([self.step, x, y, th, v, self.ego.s, self.ego.d])
+        el, ew = self.ego_length, self.ego_width
+        self.min_rect = min(self.min_rect, min_obstacle_distance(sc, x, y, th, self.step, el, ew))
+        if collides(sc, x, y, th, self.step, el, ew):
+            self.reason = "collision"
+        elif self.check_off_road and off_road(sc, x, y, th, el, ew):
+            self.reason = "off_road"
+        elif is_goal_reached(sc, x, y, th, v, self.step):
+            self.reason, self.success, self.goal_hit = "goal_reached", True, True
+        elif reached_path_end(sc, self.ego.s):
+            self.reason, self.success, self.path_end_hit = "path_end", True, True
+        if self.reason is not None:
+            self.done = True
+        self._check_budget()
+        return self.done
+
+    def record(self) -> dict:
+        sc = self.scene
+        if self.rows0:
+            R = np.asarray(self.rows0)
+            terms = executed_cost(sc.v_target, R[:, TRAJ["s_d"]], R[:, TRAJ["s_dd"]], R[:, TRAJ["d"]],
+                                  R[:, TRAJ["d_dd"]], R[:, TRAJ["s_ddd"]], R[:, TRAJ["d_ddd"]],
+                                  np.asarray(self.dists), self.weights, sc.dt)
+        else:
+            terms = executed_cost(sc.v_target, *([[]] * 7), weights=self.weights, dt=sc.dt)
+        cyc = self.cycle_ms
+        n_plans = max(len(cyc), 1)
+        n_layers = {name: sum(1 for l in self.layers if l == name) for name in LAYERS}
+        rec = {
+            "scenario_id": sc.scenario_id,
+            "planner": self.planner_name,
+            "success": bool(self.success),
+            "reason": self.reason,
+            "n_cycles": self.n_cycles,
+            "final_step": self.step,
+            "t_start": sc.t_start,
+            "n_steps": sc.n_steps,
+            "capped": bool(sc.capped),
+            "v_target": float(sc.v_target),
+            "goal_reached": self.goal_hit,
+            "path_end_reached": self.path_end_hit,
+            "goal_reachable": getattr(sc, "goal_reachable", None),
+            "planner_failed": self.first_fail_cycle is not None,
+            "first_fail_cycle": self.first_fail_cycle,
+            "layers": "".join(LAYER_CODE[l] for l in self.layers),
+            "n_layers": n_layers,
+            "safety_share": (1.0 - n_layers["planner"] / self.n_cycles) if self.n_cycles else None,
+            "cycle_times_ms": [round(c, 4) for c in cyc],
+            **_stats(cyc),
+            "J_total": terms["total"],
+            "J_terms": {k: v_ for k, v_ in terms.items() if k != "total"},
+            "mean_plan_cost": float(np.mean(self.plan_costs)) if self.plan_costs else None,
+            "min_obstacle_distance": _finite_or_none(self.min_rect),
+            "n_fallback": int(self.n_fallback),
+            "fallback_rate": self.n_fallback / n_plans if cyc else None,
+            "mean_n_evaluated": float(np.mean(self.n_eval)) if self.n_eval else None,
+            "mean_n_validated": float(np.mean(self.n_val)) if self.n_val else None,
+            "mean_n_feasible": float(np.mean(self.n_feas)) if self.n_feas else None,
+            "stage_ms": {k: 1e3 * s / n_plans for k, s in self.stage_sum.items()},
+            "executed": [[int(e[0])] + [round(float(u), 5) for u in e[1:]] for e in self.executed],
+            "error": self.error,
+        }
+        if self.keep_plans:
+            rec["plans"] = self.plans
+        return rec
+
+
 def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
                  weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True,
-                 keep_plans: bool = False) -> dict:
+                 keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None) -> dict:
     """Run ``planner`` closed loop on ``scene``; returns a JSON-serialisable record.
 
-    planner: ``warp_sp.planning.Planner`` (``reset()`` is called first).
+    planner: ``warp_sp.planning.Planner`` (``reset()`` is called first); wrap it in
+      ``warp_sp.safety.SafePlanner`` for the safety layer (``warp_sp.registry`` does).
     max_cycles: stop after this many cycles (failure "timeout" unless a success came first).
     progress: optional callback(step, record_so_far) after every cycle.
-    weights: cost weights of the executed cost (Eq. 7).
+    weights: cost weights of the executed cost (Eq. 7); pass the planners' ``EvalConfig.weights``.
     window_end_is_success: for capped scenes, reaching n_steps is "window_end" (success)
       instead of "timeout".
     keep_plans: also store every cycle's chosen trajectory (large) under "plans".
+    check_off_road: end the run as "off_road" when the ego footprint leaves the drivable area.
+    on_cycle: optional callback(ctx, result) after each plan call (e.g. a plot recorder).
 
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
-    mean/p95/std/max_cycle_ms, J_total, J_terms, mean_plan_cost, min_obstacle_distance
-    (rectangle distance [m], None if never any obstacle), n_fallback, fallback_rate,
+    mean/p95/std/max_cycle_ms, J_total, J_terms, mean_plan_cost (the mean cost of the chosen plan
+    per cycle, Eq. 7 over the plan's own horizon), min_obstacle_distance (rectangle distance [m],
+    None if never any obstacle), n_fallback, fallback_rate, layers (one letter per cycle, see
+    ``warp_sp.safety.LAYER_CODE``), n_layers, safety_share, planner_failed (the planner itself found
+    nothing feasible in some cycle: the paper's N_fail), first_fail_cycle, goal_reachable,
     mean_n_evaluated, mean_n_validated, mean_n_feasible, stage_ms (mean ms per timing key),
     executed (list of [step, x, y, heading, v, s, d], initial state first), goal_reached,
     path_end_reached, capped, n_steps, t_start, v_target, error."""
     planner.reset()
-    dt = scene.dt
-    step = int(scene.t_start)
-    ego = EgoState(**vars(scene.initial_state))
-    x, y, th, v = (float(u) for u in scene.initial_pose)
-    poses = [[x, y, th]]
-    executed = [[step, x, y, th, v, ego.s, ego.d]]
-    cycle_ms: list = []
-    plan_costs: list = []
-    n_eval: list = []
-    n_val: list = []
-    n_feas: list = []
-    n_fallback = 0
-    stage_sum: dict = {}
-    # per executed step (the start state of each cycle = row 0 of that cycle's plan)
-    rows0: list = []
-    dists: list = []
-    min_rect = math.inf
-    plans: list = []
-    reason, success, error = None, False, None
-    goal_hit = path_end_hit = False
-    limit = scene.n_steps - scene.t_start
-    if max_cycles is not None:
-        limit = min(limit, int(max_cycles))
-    n_cycles = 0
-    while True:
-        if n_cycles >= limit:
-            if scene.capped and window_end_is_success and step >= scene.n_steps:
-                reason, success = "window_end", True
-            else:
-                reason = "timeout"
-            break
-        ctx = PlanContext(problem=scene.problem(ego, t0=step), step=step,
-                          ego_poses=np.asarray(poses, dtype=np.float64), scene=scene)
+    ep = Episode(scene, getattr(planner, "name", type(planner).__name__), max_cycles, weights, ego_length,
+                 ego_width, window_end_is_success, keep_plans, check_off_road)
+    while not ep.done:
+        ctx = ep.context()
         t = time.perf_counter()
         try:
             res = planner.plan(ctx)
         except Exception as e:  # noqa: BLE001 - a crashing planner is a recorded failure
-            cycle_ms.append((time.perf_counter() - t) * 1e3)
-            reason, error = "planner_error", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=5)}"
+            ep.fail(e, (time.perf_counter() - t) * 1e3)
             break
-        cycle_ms.append((time.perf_counter() - t) * 1e3)
-        n_eval.append(int(res.n_evaluated))
-        n_val.append(int(res.n_validated))
-        n_feas.append(int(res.n_feasible))
-        n_fallback += int(bool(res.fallback))
-        for k, val in (res.timings or {}).items():
-            stage_sum[k] = stage_sum.get(k, 0.0) + float(val)
-        traj = None if res.trajectory is None else np.asarray(res.trajectory, dtype=np.float64)
-        if not res.success or traj is None or traj.ndim != 2 or len(traj) < 2:
-            reason = "no_feasible_trajectory"
-            break
-        n_cycles += 1
-        plan_costs.append(float(res.cost))
-        if keep_plans:
-            plans.append(traj.tolist())
-        r0, r1 = traj[0], traj[1]
-        rows0.append(r0)
-        dists.append(min_center_distance(scene, float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]]), step))
-        # move: the ego jumps to plan point 1 with its full Frenet state
-        ego = EgoState(s=float(r1[TRAJ["s"]]), s_d=float(r1[TRAJ["s_d"]]), s_dd=float(r1[TRAJ["s_dd"]]),
-                       d=float(r1[TRAJ["d"]]), d_d=float(r1[TRAJ["d_d"]]), d_dd=float(r1[TRAJ["d_dd"]]))
-        x, y, th, v = (float(r1[TRAJ[k]]) for k in ("x", "y", "theta", "v"))
-        step += 1
-        poses.append([x, y, th])
-        executed.append([step, x, y, th, v, ego.s, ego.d])
-        min_rect = min(min_rect, min_obstacle_distance(scene, x, y, th, step, ego_length, ego_width))
+        ep.advance(res, (time.perf_counter() - t) * 1e3)
+        if on_cycle is not None:
+            on_cycle(ctx, res)
         if progress is not None:
-            progress(step, {"n_cycles": n_cycles})
-        if collides(scene, x, y, th, step, ego_length, ego_width):
-            reason = "collision"
-            break
-        if is_goal_reached(scene, x, y, th, v, step):
-            reason, success, goal_hit = "goal_reached", True, True
-            break
-        if reached_path_end(scene, ego.s):
-            reason, success, path_end_hit = "path_end", True, True
-            break
-
-    if rows0:
-        R = np.asarray(rows0)
-        terms = executed_cost(scene.v_target, R[:, TRAJ["s_d"]], R[:, TRAJ["s_dd"]], R[:, TRAJ["d"]],
-                              R[:, TRAJ["d_dd"]], R[:, TRAJ["s_ddd"]], R[:, TRAJ["d_ddd"]], np.asarray(dists),
-                              weights, dt)
-    else:
-        terms = executed_cost(scene.v_target, *([[]] * 7), weights=weights, dt=dt)
-    n_plans = max(len(cycle_ms), 1)
-    rec = {
-        "scenario_id": scene.scenario_id,
-        "planner": getattr(planner, "name", type(planner).__name__),
-        "success": bool(success),
-        "reason": reason,
-        "n_cycles": n_cycles,
-        "final_step": step,
-        "t_start": scene.t_start,
-        "n_steps": scene.n_steps,
-        "capped": bool(scene.capped),
-        "v_target": float(scene.v_target),
-        "goal_reached": goal_hit,
-        "path_end_reached": path_end_hit,
-        "cycle_times_ms": [round(c, 4) for c in cycle_ms],
-        **_stats(cycle_ms),
-        "J_total": terms["total"],
-        "J_terms": {k: v_ for k, v_ in terms.items() if k != "total"},
-        "mean_plan_cost": float(np.mean(plan_costs)) if plan_costs else None,
-        "min_obstacle_distance": _finite_or_none(min_rect),
-        "n_fallback": int(n_fallback),
-        "fallback_rate": n_fallback / n_plans if cycle_ms else None,
-        "mean_n_evaluated": float(np.mean(n_eval)) if n_eval else None,
-        "mean_n_validated": float(np.mean(n_val)) if n_val else None,
-        "mean_n_feasible": float(np.mean(n_feas)) if n_feas else None,
-        "stage_ms": {k: 1e3 * s / n_plans for k, s in stage_sum.items()},
-        "executed": [[int(e[0])] + [round(float(u), 5) for u in e[1:]] for e in executed],
-        "error": error,
-    }
-    if keep_plans:
-        rec["plans"] = plans
-    return rec
+            progress(ep.step, {"n_cycles": ep.n_cycles})
+    return ep.record()
 
 
 def done_ids(out_jsonl: Path) -> set:
@@ -307,4 +396,4 @@ def load_records(path: Union[str, os.PathLike]) -> list:
         return [json.loads(line) for line in f if line.strip()]
 
 
-__all__ = ["run_scenario", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

@@ -308,6 +308,7 @@ class FissPlusPlanner:
         return None, coarse_cost, n_pts, n_calls, n_valid, n_feas
 
 
-def make_fiss(n: int, evaluator: BatchEvaluator, **kw) -> FissPlusPlanner:
-    """FISS+ over the cubic grid with n samples (125, 216, 512, 1000)."""
-    return FissPlusPlanner(SamplingGrid.for_n(n), evaluator, name=f"FISS+-{n}", **kw)
+def make_fiss(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None, **kw) -> FissPlusPlanner:
+    """FISS+ over the cubic grid with n samples (125, 216, 512, 1000) over ``box`` (default: the
+    paper's sampling box)."""
+    return FissPlusPlanner(SamplingGrid.for_n(n, box=box), evaluator, name=f"FISS+-{n}", **kw)

@@ -120,18 +120,29 @@ class SamplingGrid:
         return cls(n_per_axis, n_per_axis, n_per_axis, inclusive=True, **kw)
 
     @classmethod
-    def dense_expert(cls) -> "SamplingGrid":
-        """The paper's 34 x 28 x 20 = 19040 expert grid (half-open, 0.1 m, 0.5 m/s, 0.1 s)."""
-        return cls(34, 28, 20, inclusive=False)
+    def dense_expert(cls, box: "SamplingGrid | None" = None) -> "SamplingGrid":
+        """The paper's dense expert grid: half-open, 0.1 m x 0.5 m/s x 0.1 s over the box.  Over the
+        paper's box (-1.7..1.7 m, 0..14 m/s, 3..5 s) that is 34 x 28 x 20 = 19040 candidates."""
+        box = box or SAMPLING_BOX
+        spacing = (0.1, 0.5, 0.1)
+        ns = [max(int(round((hi - lo) / h)), 1) for (lo, hi), h in zip((box.d_range, box.v_range, box.t_range), spacing)]
+        return cls(*ns, d_range=box.d_range, v_range=box.v_range, t_range=box.t_range, inclusive=False)
 
     @classmethod
-    def for_n(cls, n: int) -> "SamplingGrid":
-        """The cubic grid with n samples (n must be a perfect cube), or the dense expert for 19040."""
+    def for_n(cls, n: int, box: "SamplingGrid | None" = None) -> "SamplingGrid":
+        """The cubic grid with n samples (n must be a perfect cube) over the box (default: the
+        paper's), or the dense expert grid for n = 19040 (its size over another box differs)."""
+        box = box or SAMPLING_BOX
         if n == 19040:
-            return cls.dense_expert()
+            return cls.dense_expert(box)
         k = round(n ** (1.0 / 3.0))
         _check(k ** 3 == n, f"N={n} is not a cube (125, 216, 512, 1000, ...) nor 19040")
-        return cls.uniform(k)
+        return cls.uniform(k, d_range=box.d_range, v_range=box.v_range, t_range=box.t_range)
+
+    def with_t_range(self, t_range: tuple) -> "SamplingGrid":
+        """The same grid over another horizon range [s]."""
+        from dataclasses import replace
+        return replace(self, t_range=tuple(float(v) for v in t_range))
 
     # -- axes ---------------------------------------------------------------------------
     def _axis(self, rng: tuple[float, float], n: int) -> np.ndarray:
@@ -182,8 +193,15 @@ class SamplingGrid:
         return i_d, i_v, i_t
 
 
-#: Sampling box of the learned sampler (normalisation of x to [-1, 1]).
+#: The paper's sampling box (d in [-1.7, 1.7] m, s_d in [0, 14] m/s, T in [3, 5] s); also the
+#: CVAE's normalisation box unless its checkpoint says otherwise.
 SAMPLING_BOX = SamplingGrid(1, 1, 1)
+
+
+def sampling_box(t_range: tuple = (3.0, 5.0), d_range: tuple = (-1.7, 1.7), v_range: tuple = (0.0, 14.0)) -> SamplingGrid:
+    """A sampling box (a 1 x 1 x 1 ``SamplingGrid`` that only carries the ranges)."""
+    return SamplingGrid(1, 1, 1, d_range=tuple(map(float, d_range)), v_range=tuple(map(float, v_range)),
+                        t_range=tuple(map(float, t_range)))
 
 
 @dataclass(frozen=True)

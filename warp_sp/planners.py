@@ -125,6 +125,7 @@ def _host(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def make_fop(n: int, evaluator: BatchEvaluator) -> SamplingPlanner:
-    """FOP over the cubic grid with n samples (125, 216, 512, 1000) or the 19040 expert grid."""
-    return SamplingPlanner(GridSampler(SamplingGrid.for_n(n)), evaluator, name=f"FOP-{n}")
+def make_fop(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None) -> SamplingPlanner:
+    """FOP over the cubic grid with n samples (125, 216, 512, 1000) or the dense expert grid
+    (19040 over the paper's box), over ``box`` (default: the paper's sampling box)."""
+    return SamplingPlanner(GridSampler(SamplingGrid.for_n(n, box=box)), evaluator, name=f"FOP-{n}")

@@ -52,6 +52,8 @@ class PlanResult:
     n_validated: int = 0  # candidates checked for feasibility / collision this cycle
     n_feasible: int = 0  # feasible among the evaluated candidates (where known)
     fallback: bool = False  # the plan came from the fallback sampler (Sparse Planner)
+    layer: Optional[str] = None  # which layer made the plan: "planner" or a safety layer (warp_sp.safety.LAYERS)
+    planner_failed: bool = False  # the planner itself (incl. its fallback) found nothing feasible
     timings: dict = field(default_factory=dict)  # [s] stage name -> wall time
     info: dict = field(default_factory=dict)
 

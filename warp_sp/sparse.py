@@ -101,12 +101,14 @@ class CVAESampler:
 
 
 def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
-                        include_mean: bool = False, model: Optional[CVAE] = None) -> SamplingPlanner:
-    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5)."""
+                        include_mean: bool = False, model: Optional[CVAE] = None,
+                        fallback_box: Optional[SamplingGrid] = None) -> SamplingPlanner:
+    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
+    ``fallback_box`` (default: the paper's box)."""
     if model is None:
         model, _, _ = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT, device=_torch_device(evaluator))
     sampler = CVAESampler(model, n, include_mean=include_mean)
-    fallback = GridSampler(SamplingGrid.for_n(fallback_n)) if fallback_n else None
+    fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
     return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}")
 
 

@@ -1,0 +1,218 @@
+"""The safety layer: previous-plan continuation, stopping candidates, emergency stop, records.
+
+References: the evaluator's own trajectory of the previous plan (the continuation must be the
+same curve), the float64 oracle for which stopping horizons are admissible, and hand-built
+straight-road problems with a parked car."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from warp_sp.closed_loop import Episode
+from warp_sp.containers import REJECT_COLLISION, TRAJ, EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.evaluator import BatchEvaluator
+from warp_sp.params import EvalConfig
+from warp_sp.planners import make_fop
+from warp_sp.planning import PlanContext, PlanResult
+from warp_sp.reference import evaluate_reference
+from warp_sp.refpath import straight_path
+from warp_sp.registry import PlannerOptions, PlannerSpec, get_spec, make_planner, planner_specs, register, unregister
+from warp_sp.safety import LAYER_CODE, SafePlanner, SafetyConfig
+
+
+@pytest.fixture(scope="module")
+def ev():
+    return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+
+
+def _problem(ego: EgoState, parked_at=None, t0=0, n_steps=200):
+    path = straight_path(300.0)
+    obs = ObstaclePrediction.empty(n_steps) if parked_at is None else \
+        ObstaclePrediction.static([[parked_at, 0.0, 0.0, 4.5, 1.8]], n_steps)
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+class Switchable:
+    """The real FOP-125 planner that can be told to report 'nothing feasible'."""
+
+    def __init__(self, ev):
+        self.inner = make_fop(125, ev)
+        self.evaluator = ev
+        self.name = "switchable"
+        self.fail = False
+
+    def reset(self):
+        self.inner.reset()
+
+    def plan(self, ctx):
+        if self.fail:
+            return PlanResult(success=False, n_evaluated=125)
+        return self.inner.plan(ctx)
+
+
+def _ctx(problem):
+    return PlanContext(problem=problem, step=problem.t0)
+
+
+def test_safety_config_is_validated():
+    with pytest.raises(ValueError):
+        SafetyConfig(stop_t_range=(2.0, 1.0))
+    with pytest.raises(ValueError):
+        SafetyConfig(stop_t_step=0.0)
+    assert np.allclose(SafetyConfig().stop_horizons(5.0)[[0, -1]], [1.0, 5.0])
+
+
+def test_previous_plan_is_continued_exactly(ev):
+    """After executing row 1 of a plan, the rest of that plan is the same curve (uniqueness of the
+    quintic / quartic through its boundary conditions)."""
+    inner = Switchable(ev)
+    sp = SafePlanner(inner)
+    sp.reset()
+    p0 = _problem(EgoState(s=10, s_d=8, s_dd=0.5, d=0.3, d_d=0.1, d_dd=0))
+    first = sp.plan(_ctx(p0))
+    assert first.success and first.layer == "planner" and not first.planner_failed
+    # execute three steps of that plan without re-planning: the ego is on row 3
+    r3 = first.trajectory[3]
+    ego3 = EgoState(s=r3[TRAJ["s"]], s_d=r3[TRAJ["s_d"]], s_dd=r3[TRAJ["s_dd"]], d=r3[TRAJ["d"]],
+                    d_d=r3[TRAJ["d_d"]], d_dd=r3[TRAJ["d_dd"]])
+    inner.fail = True
+    res = sp.plan(_ctx(_problem(ego3, t0=3)))
+    assert res.success and res.layer == "previous" and res.planner_failed
+    assert res.end_state[2] == pytest.approx(first.end_state[2] - 0.3, abs=1e-5)
+    k = len(res.trajectory)
+    for name in ("x", "y", "s", "s_d", "d", "d_d", "theta", "v"):
+        np.testing.assert_allclose(res.trajectory[:, TRAJ[name]], first.trajectory[3:3 + k, TRAJ[name]],
+                                   atol=2e-3, err_msg=name)
+
+
+def test_stop_layer_stops_before_a_parked_car(ev):
+    sp = SafePlanner(Switchable(ev))
+    sp.reset()
+    sp.inner.fail = True
+    p = _problem(EgoState(s=10, s_d=10, s_dd=0, d=0, d_d=0, d_dd=0), parked_at=45.0)
+    res = sp.plan(_ctx(p))
+    assert res.success and res.layer == "stop" and res.planner_failed
+    assert res.end_state[1] == 0.0
+    tr = res.trajectory
+    assert tr[-1, TRAJ["s_d"]] < 0.5  # (nearly) stopped at the end of the plan
+    assert tr[:, TRAJ["x"]].max() + 4.569 / 2 < 45.0 - 4.5 / 2  # stays behind the parked car
+    # independent check: the oracle finds the chosen stop feasible
+    ref = evaluate_reference(p, res.end_state[None], EvalConfig())
+    assert int(ref["reasons"][0]) == 0
+
+
+def test_emergency_layer_brakes_hardest_when_every_stop_collides(ev):
+    sp = SafePlanner(Switchable(ev))
+    sp.reset()
+    sp.inner.fail = True
+    p = _problem(EgoState(s=10, s_d=10, s_dd=0, d=0, d_d=0, d_dd=0), parked_at=19.0)
+    res = sp.plan(_ctx(p))
+    assert res.success and res.layer == "emergency"
+    # oracle: every stopping candidate collides; the chosen horizon is the shortest one whose
+    # only violation is the collision
+    cfg = SafetyConfig()
+    Ts = cfg.stop_horizons(5.0)
+    cand = np.stack([np.zeros_like(Ts), np.zeros_like(Ts), Ts], 1)
+    ref = evaluate_reference(p, cand, EvalConfig())
+    reasons = np.asarray(ref["reasons"])
+    assert np.all(reasons != 0)
+    admissible = Ts[(reasons & ~REJECT_COLLISION) == 0]
+    assert len(admissible) and res.end_state[2] == pytest.approx(admissible.min(), abs=1e-6)
+
+
+def test_disabled_safety_layer_reports_the_failure(ev):
+    sp = SafePlanner(Switchable(ev), SafetyConfig(enabled=False))
+    sp.inner.fail = True
+    res = sp.plan(_ctx(_problem(EgoState(s=10, s_d=10, s_dd=0, d=0, d_d=0, d_dd=0))))
+    assert not res.success and res.planner_failed and res.layer is None
+
+
+class _FakeScene:
+    """The parts of a Scene the Episode needs, on a straight road with no obstacles."""
+
+    def __init__(self, n_steps=40):
+        self.scenario_id = "fake"
+        self.path = straight_path(400.0)
+        self.obstacles = ObstaclePrediction.empty(n_steps + 60)
+        self.initial_state = EgoState(s=10, s_d=8, s_dd=0, d=0, d_d=0, d_dd=0)
+        self.initial_pose = (10.0, 0.0, 0.0, 8.0)
+        self.v_target = 13.5
+        self.n_steps = n_steps
+        self.t_start = 0
+        self.dt = 0.1
+        self.capped = False
+        self.s_route_end = 1e9
+        self.goal_reachable = True
+
+    def problem(self, ego, t0):
+        return PlanningProblem(self.path, self.obstacles, ego, self.v_target, t0)
+
+
+def test_episode_records_layers_and_the_papers_failure(ev, monkeypatch):
+    import warp_sp.closed_loop as cl
+    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
+    for enabled in (True, False):
+        inner = Switchable(ev)
+        planner = SafePlanner(inner, SafetyConfig(enabled=enabled))
+        planner.reset()
+        ep = Episode(_FakeScene(), "x")
+        while not ep.done:
+            inner.fail = ep.n_cycles >= 5
+            ep.advance(planner.plan(ep.context()), 1.0)
+        rec = ep.record()
+        assert rec["planner_failed"] and rec["first_fail_cycle"] == 5
+        if enabled:
+            assert rec["reason"] == "timeout" and rec["n_cycles"] == 40
+            assert rec["layers"].startswith("PPPPP" + LAYER_CODE["previous"])
+            assert rec["n_layers"]["planner"] == 5 and sum(rec["n_layers"].values()) == 40
+            assert rec["safety_share"] == pytest.approx(35 / 40)
+        else:
+            assert rec["reason"] == "no_feasible_trajectory" and rec["n_cycles"] == 5
+
+
+def test_registry_builds_every_planner_with_the_horizon_box(ev):
+    from warp_sp.params import sampling_box
+    opts = PlannerOptions(box=sampling_box(t_range=(1.0, 5.0)), adaptive_speed=False)
+    fop = make_planner("fop", 125, ev, opts)
+    assert isinstance(fop, SafePlanner)
+    assert fop.inner.sampler.grid.t_range == (1.0, 5.0)
+    assert fop.inner.sampler.candidates[:, 2].min() == pytest.approx(1.0)
+    assert make_planner("fiss", 125, ev, opts).inner.grid.t_range == (1.0, 5.0)
+
+
+def test_speed_box_adapts_to_fast_scenes_only(ev):
+    opts = PlannerOptions()
+    assert opts.box_for(5.0) is opts.box and opts.box_for(11.2).v_range == (0.0, 14.0)
+    assert opts.box_for(24.0).v_range == (0.0, 30.0)
+    assert opts.box_for(80.0).v_range == (0.0, opts.speed_cap)
+    fop = make_planner("fop", 125, ev, opts)
+
+    class S:  # a scene stand-in: only the initial speed matters
+        def __init__(self, v0):
+            self.initial_pose = (0.0, 0.0, 0.0, v0)
+
+    fast = PlanContext(problem=_problem(EgoState(s=10, s_d=24, s_dd=0, d=0, d_d=0, d_dd=0)), step=0, scene=S(24.0))
+    res = fop.plan(fast)
+    assert res.success and res.end_state[1] > 14.0  # keeps up instead of braking to the paper's 14 m/s
+    slow = PlanContext(problem=_problem(EgoState(s=10, s_d=5, s_dd=0, d=0, d_d=0, d_dd=0)), step=0, scene=S(5.0))
+    assert fop.plan(slow).end_state[1] <= 14.0
+    assert sorted(fop.inner._by_top) == [14.0, 30.0]
+    with pytest.raises(ValueError, match="not a cube"):
+        make_planner("fop", 130, ev)
+    with pytest.raises(ValueError, match="unknown planner"):
+        get_spec("nope")
+
+
+def test_a_registered_planner_is_built_by_name(ev):
+    spec = register(PlannerSpec("cvfop", "CV-FOP", lambda n, e, o: make_fop(125, e), default_n=(125,),
+                                paper_n=(125,)))
+    try:
+        assert spec in planner_specs()
+        p = make_planner("cvfop", 125, ev)
+        res = p.plan(_ctx(_problem(EgoState(s=10, s_d=8, s_dd=0, d=0, d_d=0, d_dd=0))))
+        assert res.success and res.layer == "planner"
+    finally:
+        unregister("cvfop")
