@@ -44,6 +44,35 @@ def n_points(T: float, dt: float, k_max: int) -> int:
     return n
 
 
+@wp.func
+def obstacle_discs(g: wp.vec4) -> int:
+    """Disc count of an obstacle cover g = (r, first offset o0, spacing ds, bound): the discs sit
+    at o0 + i ds, i < n, symmetric about the centre, so n = 1 - 2 o0 / ds (1 when ds = 0)."""
+    n = int(1)
+    if g[2] > 0.0:
+        n = int(1.5 - 2.0 * g[1] / g[2])
+    return n
+
+
+@wp.func
+def disc_hits_cover(px: float, py: float, op: wp.vec4, g: wp.vec4, rr: float) -> bool:
+    """True if the disc centred at (px, py) overlaps a disc of the obstacle cover g at pose op =
+    (x, y, cos h, sin h), i.e. |p - c_i|^2 < rr = (r_ego + r_obs)^2 for some disc centre c_i.
+    The centres are equally spaced on the obstacle's axis, so only the one nearest to the
+    projection of p can be the closest: one test per ego disc instead of one per disc pair."""
+    ex = px - op[0]
+    ey = py - op[1]
+    t = ex * op[2] + ey * op[3]
+    n = obstacle_discs(g)
+    i = int(0)
+    if n > 1:
+        i = wp.clamp(int(wp.floor((t - g[1]) / g[2] + 0.5)), 0, n - 1)
+    oo = g[1] + float(i) * g[2]
+    qx = op[0] + oo * op[2] - px
+    qy = op[1] + oo * op[3] - py
+    return qx * qx + qy * qy < rr
+
+
 @wp.kernel
 def lateral_profiles(
     src: wp.array2d(dtype=float),  # (P*R, 3) rows [d_f, *, T] (column 1 unused)
@@ -230,7 +259,6 @@ def combine_candidates(
     obs_geom: wp.array2d(dtype=wp.vec4),  # (P, M) [disc radius, first disc offset, disc spacing, bounding radius]
     obs_steps: int,  # S
     n_obs: wp.array(dtype=int),  # (P,) obstacles in use for problem p (<= M)
-    n_obs_discs: int,
     ego_r: float,  # ego disc radius
     ego_o0: float,  # ego first disc offset
     ego_do: float,  # ego disc spacing
@@ -333,18 +361,12 @@ def combine_candidates(
                     best = wp.min(best, d2)
                     g = obs_geom[p, j]
                     reach = ego_bound + g[3]
-                    if d2 < reach * reach:
+                    if d2 < reach * reach and (flag & COLLISION) == 0:
                         rr = (ego_r + g[0]) * (ego_r + g[0])
                         for ie in range(n_ego_discs):
                             oe = ego_o0 + float(ie) * ego_do
-                            px = x + oe * hx
-                            py = y + oe * hy
-                            for io in range(n_obs_discs):
-                                oo = g[1] + float(io) * g[2]
-                                qx = op[0] + oo * op[2] - px
-                                qy = op[1] + oo * op[3] - py
-                                if qx * qx + qy * qy < rr:
-                                    flag = flag | COLLISION
+                            if disc_hits_cover(x + oe * hx, y + oe * hy, op, g, rr):
+                                flag = flag | COLLISION
             if best < 1.0e29:
                 obs_acc = obs_acc + wp.exp(-w_dist * wp.sqrt(best))
         if want_traj != 0:

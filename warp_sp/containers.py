@@ -112,7 +112,7 @@ class ObstaclePrediction:
     Step index j is absolute scenario time step j; the evaluator reads steps t0 + k for a plan
     starting at step t0.  Obstacles absent at a step have valid = False there and are skipped.
     Each obstacle footprint is a length x width rectangle centred on center, rotated by heading;
-    the evaluator covers it with ``VehicleParams.n_discs``-style discs (see ``disc_cover``)."""
+    the evaluator covers it with ``disc_count(length, width)`` discs (see ``warp_sp.params.disc_cover``)."""
 
     center: np.ndarray  # (S, M, 2) [m] footprint centre in world coordinates
     heading: np.ndarray  # (S, M) [rad]

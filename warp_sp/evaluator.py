@@ -141,10 +141,9 @@ class BatchEvaluator:
         self.cpu_threads = max(int(cpu_threads), 1)
         self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
         veh = config.vehicle
-        r, off = disc_cover(veh.length, veh.width, veh.n_discs)
-        self._ego = (float(r), float(off[0]), float(off[1] - off[0]) if len(off) > 1 else 0.0, int(veh.n_discs),
+        r, off = veh.cover()
+        self._ego = (float(r), float(off[0]), float(off[1] - off[0]) if len(off) > 1 else 0.0, len(off),
                      float(r + np.abs(off).max()))
-        self._n_obs_discs = 3
         self._main = _Buffers(self.device)
         self._aux = _Buffers(self.device)
         self._static = _Buffers(self.device)
@@ -235,9 +234,9 @@ class BatchEvaluator:
             pose[i, :s, :m, 2] = np.cos(o.heading)
             pose[i, :s, :m, 3] = np.sin(o.heading)
             valid[i, :s, :m] = o.valid
-            for j in range(m):
-                r, offs = disc_cover(float(o.length[j]), float(o.width[j]), self._n_obs_discs)
-                geom[i, j] = (r, offs[0], offs[1] - offs[0], r + abs(offs[0]))
+            for j in range(m):  # per-obstacle cover, disc_count(l, w) discs; the kernel derives the count
+                r, offs = disc_cover(float(o.length[j]), float(o.width[j]))
+                geom[i, j] = (r, offs[0], offs[1] - offs[0] if len(offs) > 1 else 0.0, r + abs(offs[0]))
         self._obs_steps = S
         self._obs_pose = wp.array(pose.reshape(P * S, M, 4), dtype=wp.vec4, device=self.device)
         self._obs_valid = wp.array(valid.reshape(P * S, M), dtype=int, device=self.device)
@@ -404,7 +403,7 @@ class BatchEvaluator:
         w = cfg.weights
         inputs = [cand, N, identity, lat_idx, lon_idx, n_lat, n_lon, lat_tab, lat_sum, lon_a, lon_b, lon_c,
                   lon_sum, lon_flag, lon_list, lon_cnt, L, self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom,
-                  self._obs_steps, self._n_obs, self._n_obs_discs, er, eo0, edo, ne, eb, cfg.dt, Kmax,
+                  self._obs_steps, self._n_obs, er, eo0, edo, ne, eb, cfg.dt, Kmax,
                   cfg.vehicle.v_max, cfg.vehicle.kappa_max, int(cfg.check_curvature),
                   cfg.min_speed_for_dprime, w.w_v, w.w_a, w.w_j, w.w_d, w.w_dist, w.w_t, w.w_lc, int(want_traj)]
         chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1

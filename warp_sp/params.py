@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -31,30 +32,48 @@ class VehicleParams:
     v_max: float = 41.7  # [m/s] speed limit on the Cartesian speed
     a_max: float = 11.5  # [m/s^2] limit on |longitudinal acceleration| (s_dd)
     kappa_max: float = 0.345  # [1/m] = sin(delta_max) / wheelbase, 1.023 rad / 2.472 m
-    n_discs: int = 3  # discs covering the footprint, placed along the length
+    n_discs: Optional[int] = None  # discs covering the footprint along its length; None: disc_count(length, width)
 
     def __post_init__(self) -> None:
         _finite("VehicleParams", self.length, self.width, self.v_max, self.a_max, self.kappa_max)
         _check(self.length > 0 and self.width > 0, "VehicleParams: length and width must be > 0")
         _check(self.v_max > 0 and self.a_max > 0 and self.kappa_max > 0, "VehicleParams: limits must be > 0")
-        _check(isinstance(self.n_discs, int) and 1 <= self.n_discs <= 8, "VehicleParams: n_discs must be in 1..8")
+        _check(self.n_discs is None or (isinstance(self.n_discs, int) and 1 <= self.n_discs <= MAX_DISCS),
+               f"VehicleParams: n_discs must be None or in 1..{MAX_DISCS}")
 
     @property
-    def disc_radius(self) -> float:
-        """[m] radius of each of the n_discs discs that cover the length x width rectangle."""
-        return disc_cover(self.length, self.width, self.n_discs)[0]
+    def discs(self) -> int:
+        """Number of discs of the ego cover (n_discs, or the disc_count rule when it is None)."""
+        return disc_count(self.length, self.width) if self.n_discs is None else int(self.n_discs)
 
-    @property
-    def disc_offsets(self) -> np.ndarray:
-        """(n_discs,) [m] disc centres along the heading, relative to the footprint centre."""
-        return disc_cover(self.length, self.width, self.n_discs)[1]
+    def cover(self) -> tuple[float, np.ndarray]:
+        """(radius [m], offsets (discs,) [m]) of the ego's disc cover, see ``disc_cover``."""
+        return disc_cover(self.length, self.width, self.discs)
 
 
-def disc_cover(length: float, width: float, n: int = 3) -> tuple[float, np.ndarray]:
+#: Upper bound of discs per footprint (a 20 m bus still gets a cover with r <= hypot(1.25, w / 2)).
+MAX_DISCS = 16
+
+
+def disc_count(length: float, width: float) -> int:
+    """Discs of the cover of a length x width footprint: ceil(length / width) + 1, in 1..MAX_DISCS.
+
+    With n discs the radius is hypot(length / 2n, width / 2), so this rule keeps the lateral
+    overshoot r - width / 2 below about 0.21 width (car 4.5 x 1.8: 4 discs, r = 1.06 m;
+    truck 12 x 2.7: 6 discs, r = 1.68 m; bike 2 x 0.8: 4 discs, r = 0.47 m)."""
+    n = int(math.ceil(float(length) / float(width) - 1e-9)) + 1
+    return max(1, min(n, MAX_DISCS))
+
+
+def disc_cover(length: float, width: float, n: Optional[int] = None) -> tuple[float, np.ndarray]:
     """Cover a length x width rectangle with n equal discs whose centres lie on its long axis.
 
     Each disc circumscribes one of n equal sub-rectangles (length/n x width), so the union
-    contains the rectangle.  Returns (radius [m], offsets (n,) [m] from the centre)."""
+    contains the rectangle (a conservative cover: rectangles that overlap always have an
+    overlapping disc pair).  n = None uses ``disc_count``.  Returns (radius [m], offsets (n,) [m]
+    from the centre, along the heading)."""
+    if n is None:
+        n = disc_count(length, width)
     seg = length / n
     radius = math.hypot(0.5 * seg, 0.5 * width)
     offsets = -0.5 * length + seg * (np.arange(n) + 0.5)

@@ -40,6 +40,21 @@ def _poly_derivs(c, t, nder):
     return out
 
 
+def covers_overlap(c1, h1: float, cover1, c2, h2: float, cover2) -> bool:
+    """True if any disc of footprint 1 overlaps (strictly) any disc of footprint 2.
+
+    c: (2,) [m] footprint centre, h: [rad] heading, cover: (radius, offsets) from
+    ``warp_sp.params.disc_cover``; disc centres lie at c + offset (cos h, sin h)."""
+    r1, o1 = cover1
+    r2, o2 = cover2
+    o1 = np.asarray(o1, np.float64)
+    o2 = np.asarray(o2, np.float64)
+    p1 = np.stack([c1[0] + o1 * np.cos(h1), c1[1] + o1 * np.sin(h1)], -1)
+    p2 = np.stack([c2[0] + o2 * np.cos(h2), c2[1] + o2 * np.sin(h2)], -1)
+    gap = np.linalg.norm(p1[:, None, :] - p2[None, :, :], axis=-1)
+    return bool(np.any(gap < r1 + r2))
+
+
 def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig = EvalConfig(),
                        v_reverse: float = 0.1) -> dict:
     """Evaluate (N, 3) candidates for one problem in float64.
@@ -52,8 +67,8 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
     veh = config.vehicle
     w = config.weights
     dt = config.dt
-    er, eoff = disc_cover(veh.length, veh.width, veh.n_discs)
-    geoms = [disc_cover(float(l), float(wd), 3) for l, wd in zip(obs.length, obs.width)]
+    er, eoff = veh.cover()
+    geoms = [disc_cover(float(l), float(wd)) for l, wd in zip(obs.length, obs.width)]
     N = len(cand)
     cost = np.full(N, np.inf)
     reasons = np.zeros(N, np.int64)
@@ -110,13 +125,9 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
                 continue
             dists = np.hypot(obs.center[step, present, 0] - x[k], obs.center[step, present, 1] - y[k])
             prox += np.exp(-w.w_dist * dists.min())
-            ego_discs = np.stack([x[k] + eoff * np.cos(theta[k]), y[k] + eoff * np.sin(theta[k])], -1)
             for j in present:
-                ro, ooff = geoms[j]
-                h = obs.heading[step, j]
-                od = np.stack([obs.center[step, j, 0] + ooff * np.cos(h), obs.center[step, j, 1] + ooff * np.sin(h)], -1)
-                gap = np.linalg.norm(ego_discs[:, None, :] - od[None, :, :], axis=-1)
-                if np.any(gap < er + ro):
+                if covers_overlap((x[k], y[k]), theta[k], (er, eoff), obs.center[step, j], obs.heading[step, j],
+                                  geoms[j]):
                     flag |= REJECT_COLLISION
         terms[0, i] = w.w_v * np.sum((problem.v_target - sd) ** 2) * dt
         terms[1, i] = w.w_a * np.sum(sdd ** 2 + ddd ** 2) * dt
