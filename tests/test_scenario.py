@@ -14,9 +14,17 @@ from warp_sp.containers import ObstaclePrediction
 from warp_sp.refpath import frenet_to_cartesian_xy, interpolate, project, reference_path_from_polyline
 from warp_sp.scenario import (ScenarioError, build_scene, collides, is_goal_reached, load_scenario,
                               min_obstacle_distance, obstacle_boxes, reached_path_end)
+from warp_sp.splits import SHARED_SCENARIOS
 
 DATA = Path(__file__).resolve().parent.parent / "data" / "scenarios"
 FILES = sorted(DATA.glob("*.xml.gz"))
+
+
+def _shared(name: str) -> Path:
+    p = SHARED_SCENARIOS / name
+    if not p.is_file():
+        pytest.skip(f"{name} not in the scenario collection")
+    return p
 
 pytestmark = pytest.mark.skipif(len(FILES) < 3, reason="bundled scenarios missing")
 
@@ -79,8 +87,9 @@ def test_scene_fields(scenes):
         assert S >= sc.n_steps + 50  # every plan's 5 s horizon stays inside the table
         assert 30 <= sc.n_steps - sc.t_start <= 150
         assert sc.path.ds == pytest.approx(0.1)
-        # the path extends >= 30 m beyond the route end, and the start is on it
-        assert sc.path.s[-1] - sc.s_route_end >= 25.0
+        # the path extends beyond the route end by the longest plan (>= 14 m/s * 5 s + 20 m), and
+        # the start is on it
+        assert sc.path.s[-1] - sc.s_route_end >= max(sc.initial_pose[3], 14.0) * 5.0 + 20.0
         x, y, th, v = sc.initial_pose
         xy = frenet_to_cartesian_xy(sc.path, sc.initial_state.s, sc.initial_state.d)
         assert np.hypot(xy[0] - x, xy[1] - y) < 0.02
@@ -310,3 +319,498 @@ def test_effective_dt_header_fix():
             assert dt == scenario.dt and ratio == 1.0  # SUMO / NGSIM headers are right
         if f.name.startswith("CHN_SIND"):
             assert scenario.dt == pytest.approx(0.1) and dt == pytest.approx(0.5)  # SinD: 0.5 s steps
+
+
+# =============================================================================================
+# synthetic CommonRoad scenarios (hand-built objects written as XML)
+# =============================================================================================
+
+LANE_W = 3.5
+
+
+def _lanelet(lid, center, **kw):
+    from commonroad.scenario.lanelet import Lanelet
+
+    c = np.asarray(center, dtype=float)
+    t = np.gradient(c, axis=0)
+    n = np.stack([-t[:, 1], t[:, 0]], -1) / np.linalg.norm(t, axis=1)[:, None]
+    return Lanelet(c + 0.5 * LANE_W * n, c, c - 0.5 * LANE_W * n, lid, **kw)
+
+
+def _straight_lanes(n_lanes, length, start_id=100):
+    """n parallel lanes along +x from x = 0 to ``length``, lane i centred at y = 3.5 i."""
+    out = []
+    for i in range(n_lanes):
+        xs = np.linspace(0.0, length, int(length // 5) + 2)
+        kw = {}
+        if i + 1 < n_lanes:
+            kw.update(adjacent_left=start_id + i + 1, adjacent_left_same_direction=True)
+        if i > 0:
+            kw.update(adjacent_right=start_id + i - 1, adjacent_right_same_direction=True)
+        out.append(_lanelet(start_id + i, np.stack([xs, np.full_like(xs, LANE_W * i)], -1), **kw))
+    return out
+
+
+def _vehicle(oid, xs, ys, vs, t0=0, length=4.5, width=1.8):
+    """A car with recorded states k = 0.. at (xs[k], ys[k]), heading +x, velocity attribute vs[k]."""
+    from commonroad.geometry.shape import Rectangle
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.state import InitialState, KSState
+    from commonroad.scenario.trajectory import Trajectory
+
+    sts = [KSState(position=np.array([xs[k], ys[k]], dtype=float), orientation=0.0, velocity=float(vs[k]),
+                   steering_angle=0.0, time_step=t0 + k) for k in range(len(xs))]
+    init = InitialState(position=sts[0].position, orientation=0.0, velocity=sts[0].velocity, time_step=t0,
+                        yaw_rate=0.0, slip_angle=0.0, acceleration=0.0)
+    shape = Rectangle(length, width)
+    return DynamicObstacle(oid, ObstacleType.CAR, shape, init, TrajectoryPrediction(Trajectory(t0 + 1, sts[1:]), shape))
+
+
+def _moving(oid, x0, lane, v_true, dt_true, v_attr=None, n=60):
+    """A car moving at v_true [m/s] with states every dt_true [s], velocity attribute v_attr."""
+    k = np.arange(n)
+    return _vehicle(oid, x0 + v_true * dt_true * k, np.full(n, LANE_W * lane), np.full(n, v_attr or v_true))
+
+
+def _scenario(lanelets, obstacles, dt=0.1):
+    from commonroad.scenario.lanelet import LaneletNetwork
+    from commonroad.scenario.scenario import Scenario, ScenarioID
+
+    sc = Scenario(dt, ScenarioID(country_id="DEU", map_name="Synth", map_id=1))
+    sc.add_objects(LaneletNetwork.create_from_lanelet_list(lanelets))
+    for o in obstacles:
+        sc.add_objects(o)
+    return sc
+
+
+def _problem(pid, xy, heading, v0, goal_states):
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.planning.planning_problem import PlanningProblem
+    from commonroad.scenario.state import InitialState
+
+    init = InitialState(position=np.array(xy, dtype=float), orientation=float(heading), velocity=float(v0),
+                        time_step=0, yaw_rate=0.0, slip_angle=0.0, acceleration=0.0)
+    return PlanningProblem(pid, init, GoalRegion(goal_states))
+
+
+def _goal(t=(40, 60), rect=None, velocity=None, orientation=None):
+    """A goal state: time interval (source steps), optional Rectangle (length, width, (cx, cy)),
+    velocity interval and orientation interval."""
+    from commonroad.common.util import AngleInterval, Interval
+    from commonroad.geometry.shape import Rectangle
+    from commonroad.scenario.state import CustomState
+
+    kw = {"time_step": Interval(*t)}
+    if rect is not None:
+        kw["position"] = Rectangle(rect[0], rect[1], np.asarray(rect[2], dtype=float))
+    if velocity is not None:
+        kw["velocity"] = Interval(*velocity)
+    if orientation is not None:
+        kw["orientation"] = AngleInterval(*orientation)
+    return CustomState(**kw)
+
+
+def _write(path, scenario, problems):
+    import warnings
+
+    from commonroad.common.file_writer import CommonRoadFileWriter
+    from commonroad.common.writer.file_writer_interface import OverwriteExistingFile
+    from commonroad.planning.planning_problem import PlanningProblemSet
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        CommonRoadFileWriter(scenario, PlanningProblemSet(problems), author="test", affiliation="test",
+                             source="test", tags=set()).write_to_file(str(path), OverwriteExistingFile.ALWAYS)
+    return path
+
+
+def _road_file(tmp_path, name="road.xml", n_lanes=2, length=300.0, v0=10.0, start=(20.0, 0.0), goals=None,
+               obstacles=(), dt=0.1, extra_problems=()):
+    lanes = _straight_lanes(n_lanes, length)
+    sc = _scenario(lanes, list(obstacles), dt)
+    pps = [_problem(1, start, 0.0, v0, goals or [_goal()])] + list(extra_problems)
+    return _write(tmp_path / name, sc, pps)
+
+
+# --- 1. dt repair ---------------------------------------------------------------------------
+
+def test_dt_repaired_when_data_move_in_0p2_s_steps(tmp_path):
+    """Header 0.1 s, trajectories sampled every 0.2 s (highD-like): repaired to 0.2 s, the
+    obstacles are resampled to 0.1 s and the goal window is rescaled."""
+    from warp_sp.scenario import estimate_dt
+
+    obs = [_moving(10 + i, 60.0 + 25 * i, i % 2, v, 0.2) for i, v in enumerate((8.0, 10.0, 12.0, 14.0))]
+    est = estimate_dt(_scenario(_straight_lanes(2, 300.0), obs))
+    assert est.repaired and est.dt == 0.2 and est.dt_header == pytest.approx(0.1)
+    assert est.ratio == pytest.approx(2.0, rel=1e-6) and est.agree == 1.0 and est.n_vehicles == 4
+    assert "repaired to 0.2 s" in est.note
+    f = _road_file(tmp_path, obstacles=obs, goals=[_goal(t=(20, 40))])
+    sc = build_scene(f)
+    assert sc.dt_source == 0.2 and sc.dt_header == pytest.approx(0.1) and "repaired" in sc.dt_note
+    assert sc.n_steps == 80  # goal end 40 source steps = 8 s
+    m = int(np.nonzero(sc.obstacles.ids == 10)[0][0])
+    for j in (0, 4, 10):  # source step j is 0.1 s step 2 j; odd steps are the midpoints
+        np.testing.assert_allclose(sc.obstacles.center[2 * j, m], [60.0 + 8.0 * 0.2 * j, 0.0], atol=1e-9)
+        np.testing.assert_allclose(sc.obstacles.center[2 * j + 1, m], [60.0 + 8.0 * 0.2 * (j + 0.5), 0.0], atol=1e-9)
+
+
+def test_dt_kept_for_sumo_like_slow_vehicles_with_inconsistent_velocities():
+    """Header 0.1 s and data at 0.1 s, but the slow vehicles' velocity attributes are too small by
+    the factors 1.1 - 1.47 seen in SUMO files: the median ratio 1.17 would give 0.117 s, which is no
+    recording step, so the header is kept (the old heuristic set 0.117 s)."""
+    from warp_sp.scenario import effective_dt, estimate_dt
+
+    ratios = (1.10, 1.14, 1.17, 1.25, 1.47)
+    speeds = (3.5, 4.0, 4.5, 5.0, 6.0)
+    obs = [_moving(10 + i, 40.0 + 20 * i, i % 2, v, 0.1, v_attr=v / r) for i, (v, r) in enumerate(zip(speeds, ratios))]
+    est = estimate_dt(_scenario(_straight_lanes(2, 300.0), obs))
+    assert est.ratio == pytest.approx(1.17, rel=1e-6)
+    assert not est.repaired and est.dt == pytest.approx(0.1)
+    assert "no plausible step" in est.note and "0.117" in est.note
+    assert effective_dt(_scenario(_straight_lanes(2, 300.0), obs)) == (pytest.approx(0.1), 1.0)
+    # slower than 3 m/s: no evidence at all, header kept for that reason
+    slow = [_moving(10 + i, 40.0 + 20 * i, 0, 2.5, 0.1, v_attr=2.5 / 1.3) for i in range(4)]
+    est = estimate_dt(_scenario(_straight_lanes(2, 300.0), slow))
+    assert not est.repaired and "too little evidence" in est.note
+
+
+def test_dt_kept_when_vehicles_disagree_or_evidence_is_thin():
+    from warp_sp.scenario import estimate_dt
+
+    lanes = _straight_lanes(2, 300.0)
+    # 3 vehicles move in 0.2 s steps, 2 in 0.1 s steps: median 2.0 snaps to 0.2 s, but only 60 % agree
+    obs = [_moving(10 + i, 40.0 + 20 * i, 0, 10.0, 0.2 if i < 3 else 0.1) for i in range(5)]
+    est = estimate_dt(_scenario(lanes, obs))
+    assert not est.repaired and est.dt == pytest.approx(0.1)
+    assert est.agree == pytest.approx(0.6) and "agree" in est.note
+    # one vehicle alone proves nothing
+    est = estimate_dt(_scenario(lanes, [_moving(10, 40.0, 0, 10.0, 0.2)]))
+    assert not est.repaired and "too little evidence" in est.note
+    # the same 0.2 s data, all vehicles agreeing: repaired (the tests above are what blocks it)
+    est = estimate_dt(_scenario(lanes, [_moving(10 + i, 40.0 + 20 * i, 0, 10.0, 0.2) for i in range(5)]))
+    assert est.repaired and est.dt == 0.2
+
+
+def test_dt_real_files():
+    """DEU_Flensburg-36_1_T-1 (SUMO, 0.1 s): its vehicles split between ratios 1.0 and 0.85, the
+    median gives 0.085 s: kept at 0.1 s.  The bundled SinD file (header 0.1 s, data 0.5 s): repaired."""
+    from warp_sp.scenario import estimate_dt
+
+    scenario, _ = load_scenario(_shared("DEU_Flensburg-36_1_T-1.xml.gz"))
+    est = estimate_dt(scenario)
+    assert not est.repaired and est.dt == pytest.approx(0.1) and "no plausible step" in est.note
+    sind = [f for f in FILES if f.name.startswith("CHN_SIND")]
+    if sind:
+        est = estimate_dt(load_scenario(sind[0])[0])
+        assert est.repaired and est.dt == 0.5 and est.agree >= 0.75
+
+
+# --- 2. reference path extension ------------------------------------------------------------
+
+def test_extension_needed_formula():
+    from warp_sp.scenario import EXTENSION_M, extension_needed
+
+    # the last plan dominates: max(v0, 14) * 5 + 20
+    assert extension_needed(10.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(14.0 * 5 + 20)
+    assert extension_needed(30.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(30.0 * 5 + 20)
+    # a short route ahead of a fast ego: v0 * 5 + 20 - route_ahead
+    assert extension_needed(30.0, 5.0, 20.0, route_ahead_m=-100.0) == pytest.approx(270.0)
+    assert extension_needed(0.0, 5.0, 0.0, route_ahead_m=100.0, v_plan_max=0.0) == EXTENSION_M
+
+
+def test_short_route_fast_ego_is_usable(tmp_path):
+    """A 90 m road, ego at x = 20 with v0 = 20 m/s: 70 m of route ahead, v0 * 5 s + 20 m = 120 m
+    needed.  The old fixed 30 m extension gave 100 m ("reference path too short"); now the path
+    reaches v0 * 5 + 20 m ahead of the ego and the longest plan beyond the route end, straight."""
+    from warp_sp.scenario import extension_needed
+
+    f = _road_file(tmp_path, n_lanes=1, length=90.0, v0=20.0, goals=[_goal(t=(30, 40))])
+    sc = build_scene(f)
+    ahead = sc.path.s[-1] - sc.initial_state.s
+    assert ahead >= 20.0 * 5 + 20.0
+    assert sc.path.s[-1] - sc.s_route_end >= 20.0 * 5 + 20.0
+    assert sc.s_route_end - sc.initial_state.s == pytest.approx(70.0, abs=0.5)
+    assert sc.s_route_end - sc.initial_state.s + 30.0 < 120.0  # what the old extension gave
+    assert extension_needed(20.0, 5.0, 20.0, 70.0) > 30.0
+    beyond = sc.path.s > sc.s_route_end + 5.0
+    assert np.max(np.abs(sc.path.kappa[beyond])) < 1e-6 and np.ptp(sc.path.y[beyond]) < 1e-6
+
+
+# --- 3. planning problems, goal speeds ------------------------------------------------------
+
+def test_several_planning_problems(tmp_path):
+    from warp_sp.scenario import planning_problem_ids
+
+    other = _problem(7, (40.0, LANE_W), 0.0, 6.0, [_goal()])
+    f = _road_file(tmp_path, extra_problems=[other])
+    assert planning_problem_ids(f) == [1, 7]
+    a = build_scene(f)
+    assert a.planning_problem_id == 1 and a.n_planning_problems == 2
+    assert a.initial_pose[:2] == pytest.approx((20.0, 0.0)) and a.initial_pose[3] == pytest.approx(10.0)
+    b = build_scene(f, planning_problem_id=7)
+    assert b.planning_problem_id == 7 and b.planning_problem is not a.planning_problem
+    assert b.initial_pose[:2] == pytest.approx((40.0, LANE_W)) and b.initial_pose[3] == pytest.approx(6.0)
+    assert b.route_lanelet_ids[0] == 101  # its own lane
+    with pytest.raises(ScenarioError, match=r"no planning problem with id 3 \(ids: \[1, 7\]\)"):
+        build_scene(f, planning_problem_id=3)
+
+
+def test_goal_speed_above_the_box(tmp_path):
+    """Goal speed interval [20, 30] m/s: v_target is clipped to the box's 14 m/s (unclipped value
+    kept in v_target_goal; v_target_max=None keeps it), and the goal counts as unreachable."""
+    from warp_sp.scenario import V_BOX_MAX
+
+    f = _road_file(tmp_path, goals=[_goal(t=(40, 60), rect=(10.0, 3.0, (100.0, 0.0)), velocity=(20.0, 30.0))])
+    sc = build_scene(f)
+    assert V_BOX_MAX == 14.0
+    assert sc.v_target == 14.0 and sc.v_target_goal == pytest.approx(30.0)
+    assert sc.goal_reachable is False and "speed interval [20.0, 30.0]" in sc.goal_reason
+    assert build_scene(f, v_target_max=None).v_target == pytest.approx(30.0)
+    # an interval that reaches into the box: clipped target, reachable
+    f2 = _road_file(tmp_path, "road2.xml", goals=[_goal(t=(40, 60), rect=(10.0, 3.0, (100.0, 0.0)), velocity=(5.0, 30.0))])
+    sc2 = build_scene(f2)
+    assert sc2.v_target == 14.0 and sc2.goal_reachable is True
+    # below the box: kept as it is
+    f3 = _road_file(tmp_path, "road3.xml", goals=[_goal(t=(40, 60), rect=(10.0, 3.0, (100.0, 0.0)), velocity=(5.0, 9.0))])
+    assert build_scene(f3).v_target == pytest.approx(9.0)
+
+
+# --- 4. route start direction (ESP_Ceuta-11_1_T-1) ------------------------------------------
+
+def _crossing_file(tmp_path):
+    """Main lane 100 along +x (x 0 .. 200) and a short lanelet 200 that crosses it at 60 deg
+    through the ego position (30, 0), ending 15 m further; time-only goal.  The route planner's
+    shortest (survival) route starts on the crossing lanelet."""
+    main = _straight_lanes(1, 200.0)
+    a = math.radians(60.0)
+    u = np.linspace(-15.0, 15.0, 7)
+    cross = _lanelet(200, np.stack([30.0 + u * math.cos(a), u * math.sin(a)], -1))
+    sc = _scenario(main + [cross], [])
+    return _write(tmp_path / "cross.xml", sc, [_problem(1, (30.0, 0.0), 0.0, 8.0, [_goal(t=(40, 60))])])
+
+
+def test_route_starts_on_a_lanelet_along_the_ego_heading(tmp_path):
+    import logging
+
+    from commonroad_route_planner.reference_path_planner import ReferencePathPlanner
+    from commonroad_route_planner.route_planner import RoutePlanner
+
+    f = _crossing_file(tmp_path)
+    scenario, pps = load_scenario(f)
+    pp = pps.planning_problem_dict[1]
+    routes = RoutePlanner(scenario.lanelet_network, pp, scenario=scenario, logging_level=logging.CRITICAL).plan_routes()
+    raw = ReferencePathPlanner(scenario.lanelet_network, pp, routes, logging_level=logging.CRITICAL) \
+        .plan_shortest_reference_path(retrieve_shortest=True, consider_least_lance_changes=True)
+    assert list(raw.lanelet_ids) == [200]  # what the route planner alone picks: the crossing lanelet
+    sc = build_scene(f)
+    assert sc.route_lanelet_ids == [100] and "[200] dropped" in sc.route_note
+    assert sc.start_heading_error < 0.01
+    assert sc.initial_state.s_d == pytest.approx(8.0, rel=0.01) and abs(sc.initial_state.d_d) < 0.1
+
+
+def test_esp_ceuta_reference_path_follows_the_ego():
+    """ESP_Ceuta-11_1_T-1: three lanelets overlap at the start; the route used to begin on 71070
+    (1.04 rad, the ego heads 2.49 rad), so the ego's Frenet speed was s_d = -0.8, d_d = 8.5 m/s
+    and all 1000 FOP candidates broke the speed and curvature limits at cycle 0."""
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.params import EvalConfig, SamplingGrid
+
+    sc = build_scene(_shared("ESP_Ceuta-11_1_T-1.xml.gz"))
+    assert sc.route_lanelet_ids[0] == 69620 and 71070 not in sc.route_lanelet_ids
+    assert sc.start_heading_error < 0.1
+    v0 = sc.initial_pose[3]
+    assert sc.initial_state.s_d == pytest.approx(v0, rel=0.1) and abs(sc.initial_state.d_d) < 0.5
+    near = (sc.path.s > sc.initial_state.s - 5) & (sc.path.s < sc.initial_state.s + 60)
+    # the real left turn: lanelet 69620's centre line reaches 0.19 1/m, the vehicle allows 0.345
+    assert np.max(np.abs(sc.path.kappa[near])) < min(0.2, EvalConfig().vehicle.kappa_max)
+    ev = BatchEvaluator(EvalConfig(), device="cpu")
+    ev.set_problem(sc.problem(sc.initial_state, sc.t_start))
+    res = ev.evaluate(SamplingGrid.for_n(1000).candidates().astype(np.float32))
+    reasons = np.asarray(res.reasons)
+    assert np.sum(reasons == 0) >= 500  # most of the FOP-1000 grid is feasible at cycle 0
+    assert np.sum(reasons & 1) == 0  # no speed-limit violation
+
+
+# --- 5. road boundary -----------------------------------------------------------------------
+
+def test_off_road_synthetic(tmp_path):
+    from warp_sp.scenario import EGO_WIDTH, drivable_area, off_road, off_road_distance
+
+    sc = build_scene(_road_file(tmp_path, n_lanes=2, length=300.0))
+    top = LANE_W * 1 + 0.5 * LANE_W  # left edge of the outermost lane, y = 5.25
+    assert not off_road(sc, 100.0, 0.0, 0.0) and not off_road(sc, 100.0, LANE_W, 0.0)
+    assert off_road_distance(sc, 100.0, 0.0, 0.0) == 0.0
+    assert off_road(sc, 100.0, top + 10.0, 0.0)  # 10 m beside the outermost lane
+    assert off_road_distance(sc, 100.0, top + 10.0, 0.0) == pytest.approx(10.0 + 0.5 * EGO_WIDTH, abs=1e-6)
+    # the footprint overhangs the edge by 0.2 m: within the 0.3 m tolerance; by 0.5 m: off road
+    y02 = top - 0.5 * EGO_WIDTH + 0.2
+    y05 = top - 0.5 * EGO_WIDTH + 0.5
+    assert not off_road(sc, 100.0, y02, 0.0) and off_road(sc, 100.0, y02, 0.0, tol=0.1)
+    assert off_road(sc, 100.0, y05, 0.0)
+    assert off_road_distance(sc, 100.0, y05, 0.0) == pytest.approx(0.5, abs=0.02)
+    # turned across the road (90 deg) on the lane border y = 1.75: 4.57 m long, fits in the 7 m
+    # road (y -1.75 .. 5.25); at y = 4 it sticks out by 1 m
+    assert not off_road(sc, 100.0, 1.75, math.pi / 2)
+    assert off_road(sc, 100.0, 4.0, math.pi / 2)
+    # beyond the road's end
+    assert off_road(sc, 305.0, 0.0, 0.0)
+    # the union is built once and cached on the scene
+    g = drivable_area(sc)
+    assert drivable_area(sc) is g and sc.drivable is g
+    assert g.area == pytest.approx(2 * LANE_W * 300.0, rel=1e-3)
+
+
+def test_initial_pose_of_every_bundled_file_is_on_road():
+    """The initial pose of every bundled scenario lies on the lanelet network; 60 m beside the
+    path (to the left or right, whichever is outside the network) it does not."""
+    from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
+    from warp_sp.scenario import off_road
+
+    for f in FILES:
+        sc = build_scene(f)
+        x, y, th, _ = sc.initial_pose
+        assert not off_road(sc, x, y, th), f.name
+        s = sc.initial_state.s + 10.0
+        th_s = float(interpolate(sc.path, s)["theta"])
+        far = [frenet_to_cartesian_xy(sc.path, s, d) for d in (60.0, -60.0)]
+        assert any(off_road(sc, float(p[0]), float(p[1]), th_s) for p in far), f.name
+
+
+# --- 6. exact rectangle overlap -------------------------------------------------------------
+
+def test_rect_overlap_agrees_with_shapely():
+    import shapely
+
+    from warp_sp.scenario import _rect_coords, rect_overlap
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    L1, W1 = rng.uniform(0.5, 12.0, n), rng.uniform(0.5, 3.0, n)
+    L2, W2 = rng.uniform(0.5, 12.0, n), rng.uniform(0.5, 3.0, n)
+    h1, h2 = rng.uniform(-math.pi, math.pi, n), rng.uniform(-math.pi, math.pi, n)
+    x1, y1 = rng.uniform(-5, 5, n), rng.uniform(-5, 5, n)
+    # a third of the pairs uniform, two thirds near contact: rectangle 2 moved along a random
+    # direction until it just touches rectangle 1 (bisection on shapely's distance), then
+    # pushed in / out by 1e-6 .. 1e-2 m
+    x2, y2 = x1 + rng.uniform(-15, 15, n), y1 + rng.uniform(-15, 15, n)
+    near = np.arange(n) >= n // 3
+    phi = rng.uniform(-math.pi, math.pi, n)
+    u = np.stack([np.cos(phi), np.sin(phi)], -1)
+    lo, hi = np.zeros(n), np.full(n, 20.0)
+    P1 = shapely.polygons(_rect_coords(x1, y1, h1, L1, W1))
+    for _ in range(45):
+        mid = 0.5 * (lo + hi)
+        P2 = shapely.polygons(_rect_coords(x1 + mid * u[:, 0], y1 + mid * u[:, 1], h2, L2, W2))
+        hit = shapely.intersects(P1, P2)
+        lo, hi = np.where(hit, mid, lo), np.where(hit, hi, mid)
+    push = rng.choice([-1.0, 1.0], n) * 10 ** rng.uniform(-6, -2, n)
+    r = hi + push
+    x2 = np.where(near, x1 + r * u[:, 0], x2)
+    y2 = np.where(near, y1 + r * u[:, 1], y2)
+    P2 = shapely.polygons(_rect_coords(x2, y2, h2, L2, W2))
+    ref = shapely.intersects(P1, P2)
+    got = rect_overlap(x1, y1, h1, L1, W1, x2, y2, h2, L2, W2)
+    assert got.shape == (n,) and got.dtype == bool
+    assert np.array_equal(got, ref), np.nonzero(got != ref)[0][:10]
+    assert 0.3 < ref[near].mean() < 0.7 and ref[~near].mean() > 0.05  # both outcomes well represented
+    # exactly touching, axis-aligned (exact arithmetic): overlap, like shapely
+    assert rect_overlap(0.0, 0.0, 0.0, 4.0, 2.0, 4.0, 0.0, 0.0, 4.0, 2.0)
+    assert rect_overlap(0.0, 0.0, 0.0, 4.0, 2.0, 4.0, 2.0, 0.0, 4.0, 2.0)  # corner to corner
+    assert not rect_overlap(0.0, 0.0, 0.0, 4.0, 2.0, 4.0 + 1e-9, 0.0, 0.0, 4.0, 2.0)
+    # broadcasting: one ego against many obstacles
+    out = rect_overlap(0.0, 0.0, 0.0, 4.0, 2.0, np.array([0.0, 10.0, 3.9]), 0.0, 0.0, 4.0, 2.0)
+    assert out.tolist() == [True, False, True]
+
+
+def test_collides_agrees_with_shapely_on_a_real_scene(scenes):
+    from warp_sp.scenario import collides_shapely
+
+    sc = max(scenes, key=lambda q: q.n_obstacles)
+    rng = np.random.default_rng(3)
+    x0, y0 = sc.initial_pose[:2]
+    got, ref = [], []
+    for _ in range(1500):
+        x, y, h = x0 + rng.uniform(-25, 25), y0 + rng.uniform(-25, 25), rng.uniform(-math.pi, math.pi)
+        k = int(rng.integers(sc.t_start, sc.n_steps))
+        got.append(collides(sc, x, y, h, k))
+        ref.append(collides_shapely(sc, x, y, h, k))
+    assert got == ref and 10 < sum(ref) < 1490
+    assert not collides(sc, x0, y0, 0.0, -1) and not collides(sc, x0, y0, 0.0, sc.obstacles.n_steps)
+
+
+# --- 7. goal reachability -------------------------------------------------------------------
+
+def _far(v0, a, vcap, tau):
+    """Hand formula: distance accelerating at a from v0 up to vcap."""
+    t1 = (vcap - v0) / a
+    return v0 * tau + 0.5 * a * tau ** 2 if tau <= t1 else v0 * t1 + 0.5 * a * t1 ** 2 + vcap * (tau - t1)
+
+
+def test_goal_reachable_distance_rule(tmp_path):
+    """v0 = 10 m/s, goal window ends 8 s after the start: at most 10 t1 + 1.5 t1^2 + 14 (8 - t1)
+    = 109.3 m (t1 = 4/3 s) can be covered.  A goal rectangle entered 95 m ahead is reachable,
+    one entered 115 m ahead is not."""
+    from warp_sp.scenario import goal_reachable
+
+    reach = _far(10.0, 3.0, 14.0, 8.0)
+    assert reach == pytest.approx(109.33, abs=0.01)
+    # ego at x = 20; rectangle of length 10 centred at 20 + entry + 5
+    ok = build_scene(_road_file(tmp_path, "a.xml", goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (20.0 + 95 + 5, 0.0)))]))
+    no = build_scene(_road_file(tmp_path, "b.xml", goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (20.0 + 115 + 5, 0.0)))]))
+    assert ok.n_steps == 80 and no.n_steps == 80
+    assert ok.goal_reachable is True and goal_reachable(ok)[0] is True
+    assert no.goal_reachable is False and "at most 109.3 m coverable by 8.0 s" in no.goal_reason
+    # the reachable one is really reached: accelerate at 3 m/s^2 up to 14 m/s, check CommonRoad's goal test
+    hit = [k for k in range(1, 81) if is_goal_reached(ok, 20.0 + _far(10.0, 3.0, 14.0, 0.1 * k), 0.0, 0.0,
+                                                      min(10.0 + 0.3 * k, 14.0), k)]
+    assert hit
+    # a stricter vehicle (1 m/s^2, 11 m/s) cannot
+    assert goal_reachable(ok, a_max=1.0, v_max=11.0)[0] is False
+
+
+def test_goal_reachable_braking_time_and_orientation(tmp_path):
+    from warp_sp.scenario import goal_reachable
+
+    # region 5 .. 12 m ahead, window opens at 9 s: braking at 3 m/s^2 from 10 m/s needs 16.7 m, so
+    # the ego is past the region when the window opens ...
+    passed = build_scene(_road_file(tmp_path, "c.xml", goals=[_goal(t=(90, 100), rect=(7.0, 3.0, (20.0 + 8.5, 0.0)))]),
+                         check_start=False)
+    assert passed.goal_reachable is False and "passed before its time window" in passed.goal_reason
+    # ... but a region 14 .. 20 m ahead holds the stopped ego
+    stop = build_scene(_road_file(tmp_path, "d.xml", goals=[_goal(t=(90, 100), rect=(6.0, 3.0, (20.0 + 17.0, 0.0)))]))
+    assert stop.goal_reachable is True
+    assert goal_reachable(stop, a_max=2.0)[0] is False  # 25 m to stop at 2 m/s^2
+    # the goal orientation points against the road
+    back = build_scene(_road_file(tmp_path, "e.xml", goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (80.0, 0.0)),
+                                                               orientation=(3.0, 3.3))]))
+    assert back.goal_reachable is False and "orientation" in back.goal_reason
+    along = build_scene(_road_file(tmp_path, "f.xml", goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (80.0, 0.0)),
+                                                                orientation=(-0.2, 0.2))]))
+    assert along.goal_reachable is True
+    # a region in the neighbouring lane (d = 3.5 m) is inside the box's lateral range (1.7 m)?
+    # no: the ego must change lanes, which the route does not; a region off the road neither
+    off = build_scene(_road_file(tmp_path, "g.xml", goals=[_goal(t=(40, 80), rect=(10.0, 1.0, (80.0, 12.0)))]))
+    assert off.goal_reachable is False and "does not pass the goal region" in off.goal_reason
+
+
+def test_goal_reachable_time_only(tmp_path):
+    # window 4 .. 6 s inside the scene: reachable
+    sc = build_scene(_road_file(tmp_path, "h.xml", goals=[_goal(t=(40, 60))]))
+    assert sc.goal_reachable is True and "time-only" in sc.goal_reason
+    # window 20 .. 21 s after a start capped at 15 s: not within the scene's window
+    capped = build_scene(_road_file(tmp_path, "i.xml", length=600.0, goals=[_goal(t=(200, 210))]))
+    assert capped.capped and capped.goal_reachable is False and "misses" in capped.goal_reason
+    assert build_scene(_road_file(tmp_path, "i.xml", length=600.0, goals=[_goal(t=(200, 210))]),
+                       max_window_steps=None).goal_reachable is True
+    # 40 m of road ahead, window opens at 9 s, v0 = 14 m/s: braking stops after 32.7 m, before the
+    # path end (37 m): reachable; at 18 m/s (54 m) the path end comes first
+    ok = build_scene(_road_file(tmp_path, "j.xml", length=60.0, v0=14.0, goals=[_goal(t=(90, 100))]))
+    assert ok.goal_reachable is True
+    no = build_scene(_road_file(tmp_path, "k.xml", length=60.0, v0=18.0, goals=[_goal(t=(90, 100))]))
+    assert no.goal_reachable is False and "path end" in no.goal_reason
+
+
+def test_bundled_scenes_have_goal_reachability(scenes):
+    for sc in scenes:
+        assert isinstance(sc.goal_reachable, bool) and sc.goal_reason
