@@ -85,7 +85,8 @@ def test_scene_fields(scenes):
         S = sc.obstacles.n_steps
         assert sc.dt == 0.1
         assert S >= sc.n_steps + 50  # every plan's 5 s horizon stays inside the table
-        assert 30 <= sc.n_steps - sc.t_start <= 150
+        assert 30 <= sc.n_steps - sc.t_start <= 300
+        assert sc.capped == (sc.n_steps - sc.t_start == 150) or sc.n_steps - sc.t_start <= 150
         assert sc.path.ds == pytest.approx(0.1)
         # the path extends beyond the route end by the longest plan (>= 14 m/s * 5 s + 20 m), and
         # the start is on it
@@ -279,7 +280,9 @@ def test_splits_by_map():
         assert [(r["file"], r["split"]) for r in again["rows"]] == [(r["file"], r["split"]) for r in rows]
 
 
-def test_usable_csv_covers_bundle():
+def test_usable_csv_covers_bundle(scenes):
+    """data/usable.csv marks the bundled files usable (test split) and was written by the current
+    scene code: its dt, target speed and goal reachability agree with build_scene."""
     import csv
 
     from warp_sp.splits import USABLE_CSV
@@ -287,8 +290,78 @@ def test_usable_csv_covers_bundle():
     rows = {r["file"]: r for r in csv.DictReader(open(USABLE_CSV))}
     for f in FILES:
         assert rows[f.name]["usable"] == "1" and rows[f.name]["split"] == "test"
+    for sc in scenes:
+        r = rows[sc.scenario_id + ".xml.gz"]
+        assert float(r["dt_used"]) == pytest.approx(sc.dt_source) and float(r["dt_header"]) == pytest.approx(sc.dt_header)
+        assert float(r["v_target"]) == pytest.approx(sc.v_target, abs=0.01)
+        assert r["goal_reachable"] == str(int(sc.goal_reachable)) and r["goal_reason"] == sc.goal_reason
+        assert int(r["n_planning_problems"]) == sc.n_planning_problems and r["start_on_road"] == "1"
     bad = [r for r in rows.values() if r["usable"] == "0"]
     assert bad and all(r["reason"] and r["reason"] != "ok" for r in bad)
+    assert all(r["goal_reachable"] in ("0", "1") for r in rows.values() if r["usable"] == "1")
+
+
+def test_population_names():
+    from warp_sp.splits import load_split, population_files, scenario_paths
+
+    usable = load_split("test", usable_only=True)
+    assert population_files("test") == usable == population_files("test-usable")
+    reach, inbox = population_files("test-reachable"), population_files("test-inbox")
+    assert set(reach) <= set(usable) and set(inbox) <= set(usable)
+    assert 0 < len(reach) < len(usable) and 0 < len(inbox) < len(usable)
+    assert [Path(p).name for p in scenario_paths("test-usable")] == usable == [Path(p).name for p in scenario_paths("test")]
+    assert len(scenario_paths("test", usable_only=False)) == len(load_split("test")) > len(usable)
+    with pytest.raises(ValueError, match="unknown population"):
+        population_files("test-nope")
+
+
+def test_population_counts(tmp_path):
+    import csv
+
+    from warp_sp.splits import population_counts, reason_category
+
+    assert reason_category("route end only 12.5 m ahead of the ego (< 20 m: trivial)") == "route end only # m ahead of the ego"
+    splits = tmp_path / "splits.csv"
+    usable = tmp_path / "usable.csv"
+    with open(splits, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["file", "benchmark_id", "map", "split"])
+        for i in range(6):
+            w.writerow([f"f{i}.xml.gz", f"f{i}", f"m{i}", "test" if i < 5 else "train"])
+    cols = ["file", "split", "usable", "reason", "v0", "start_clearance_m", "goal_reachable", "start_on_road",
+            "n_planning_problems"]
+    data = [("f0", 1, "ok", 10.0, 2.0, 1, 1, 1), ("f1", 1, "ok", 20.0, 2.0, 1, 0, 2), ("f2", 1, "ok", 5.0, 0.5, 0, 1, 1),
+            ("f3", 0, "route end only 3.1 m ahead of the ego (< 20 m)", "", "", "", "", 1),
+            ("f4", 0, "cannot parse CommonRoad XML (XMLSyntaxError)", "", "", "", "", ""),
+            ("f5", 1, "ok", 1.0, 9.0, 1, 1, 1)]
+    with open(usable, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for name, ok, reason, v0, clear, reach, road, npp in data:
+            w.writerow([name + ".xml.gz", "", ok, reason, v0, clear, reach, road, npp])
+    c = population_counts(usable, splits)
+    t = c["test"]
+    assert (t["files"], t["loaded"], t["usable"], t["skipped"]) == (5, 4, 3, 2)
+    assert t["skip_reasons"] == {"route end only # m ahead of the ego": 1, "cannot parse CommonRoad XML": 1}
+    assert t["in_box"] == 1  # f1 too fast, f2 too close
+    assert t["goal_reachable"] == 2 and t["start_off_road"] == 1 and t["multi_problem"] == 1
+    assert c["train"]["usable"] == 1 and c["val"]["files"] == 0
+
+
+def test_build_usable_row(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("build_usable", Path(__file__).resolve().parents[1] / "tools" / "build_usable.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ok = mod.check_one((str(_road_file(tmp_path, goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (120.0, 0.0)))])), 30))
+    assert set(ok) == set(mod.FIELDS) and ok["usable"] == 1 and ok["reason"] == "ok"
+    assert ok["goal_reachable"] == 1 and ok["n_planning_problems"] == 1 and ok["start_on_road"] == 1
+    assert ok["dt_header"] == pytest.approx(0.1) and ok["dt_used"] == pytest.approx(0.1) and ok["v0"] == 10.0
+    # the ego 5 m before the road's end: skipped, and what is known about the file is still filled in
+    bad = mod.check_one((str(_road_file(tmp_path, "short.xml", length=25.0)), 30))
+    assert bad["usable"] == 0 and bad["reason"].startswith("route end only")
+    assert bad["n_planning_problems"] == 1 and bad["dt_header"] == pytest.approx(0.1) and bad["v0"] == ""
 
 
 def test_obstacle_speeds_match_recorded_velocity(scenes):
@@ -798,11 +871,18 @@ def test_goal_reachable_time_only(tmp_path):
     # window 4 .. 6 s inside the scene: reachable
     sc = build_scene(_road_file(tmp_path, "h.xml", goals=[_goal(t=(40, 60))]))
     assert sc.goal_reachable is True and "time-only" in sc.goal_reason
-    # window 20 .. 21 s after a start capped at 15 s: not within the scene's window
-    capped = build_scene(_road_file(tmp_path, "i.xml", length=600.0, goals=[_goal(t=(200, 210))]))
-    assert capped.capped and capped.goal_reachable is False and "misses" in capped.goal_reason
-    assert build_scene(_road_file(tmp_path, "i.xml", length=600.0, goals=[_goal(t=(200, 210))]),
-                       max_window_steps=None).goal_reachable is True
+    # window 35 .. 36 s: the scene is capped at 15 s, the goal is not within the scene's window
+    f = _road_file(tmp_path, "i.xml", length=600.0, goals=[_goal(t=(350, 360))])
+    capped = build_scene(f)
+    assert capped.capped and capped.n_steps == 150
+    assert capped.goal_reachable is False and "misses" in capped.goal_reason
+    assert build_scene(f, max_window_steps=None).goal_reachable is True
+    # window 15.5 .. 16.5 s (CHN_Sha-*): a finite goal ending within 30 s is not cut by the cap
+    f = _road_file(tmp_path, "i2.xml", length=600.0, goals=[_goal(t=(155, 165))])
+    sha = build_scene(f)
+    assert not sha.capped and sha.n_steps == 165 and sha.goal_reachable is True
+    cut = build_scene(f, max_goal_window_steps=None)
+    assert cut.capped and cut.n_steps == 150 and cut.goal_reachable is False
     # 40 m of road ahead, window opens at 9 s, v0 = 14 m/s: braking stops after 32.7 m, before the
     # path end (37 m): reachable; at 18 m/s (54 m) the path end comes first
     ok = build_scene(_road_file(tmp_path, "j.xml", length=60.0, v0=14.0, goals=[_goal(t=(90, 100))]))

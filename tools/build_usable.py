@@ -1,26 +1,35 @@
 #!/usr/bin/env python
 """Build ``data/usable.csv``: which scenarios load, route and last >= 3 s at 0.1 s.
 
-For every file of the manifest, ``warp_sp.scenario.build_scene`` is run (2 worker processes,
-a per-file timeout via SIGALRM so one huge file cannot stall the run).  Columns:
-file, split, usable (1/0), reason (the ScenarioError message without the path, or "ok"),
-n_steps (time budget in 0.1 s steps from the start), capped (1 if the budget was cut to the
-15 s window), dt_header (the file's dt), dt_source (the step the trajectories really use,
-``warp_sp.scenario.effective_dt``), path_length_m (route length ahead of the ego), n_obstacles,
-v0 (initial speed [m/s]), v_target, start_clearance_m (rectangle distance ego - nearest
-obstacle at the start [m]; below ~0.9 m the evaluator's disc covers already overlap, so every
-candidate is infeasible in the first cycle), load_s (seconds for load + route + tables).
+For every file of the manifest, ``warp_sp.scenario.build_scene`` is run (``--workers`` processes,
+default 1; a per-file timeout via SIGALRM so one huge file cannot stall the run).  Columns:
 
-Long recordings: ``build_scene`` caps the time budget at 150 steps (15 s) from the start, so every
-scenario is a 3-15 s window as in the paper; reaching the end of a capped window without failure
-counts as success "window_end" in the closed loop (reported separately from goal / path end).
+* file, split, usable (1/0), reason (the ScenarioError message without the path, or "ok");
+* n_planning_problems (in the file), planning_problem_id (the one used: the smallest id);
+* n_steps (time budget in 0.1 s steps from the start), capped (1 if the budget was cut to the
+  15 s window);
+* dt_header (the file's dt), dt_used (the step the trajectories are taken to use,
+  ``warp_sp.scenario.estimate_dt``), dt_note (why);
+* path_length_m (route length ahead of the ego), n_obstacles, v0 (initial speed [m/s]),
+  v_target (the planner's target, clipped to the box's 14 m/s), v_target_goal (the goal's);
+* start_clearance_m (rectangle distance ego - nearest obstacle at the start [m]; below ~0.9 m
+  the evaluator's disc covers already overlap);
+* start_on_road (1/0, ``off_road`` of the initial pose), start_off_road_m
+  (``off_road_distance``), start_heading_error_deg (ego heading vs path heading), route_note;
+* goal_reachable (1/0, ``warp_sp.scenario.goal_reachable``), goal_reason;
+* load_s (seconds for load + route + tables).
 
-Usage: python tools/build_usable.py [--workers 2] [--timeout 30] [--limit N] [--out data/usable.csv]
+For files that are not usable, n_planning_problems and dt_header are still filled when the file
+parses.  At the end the per-split counts (``warp_sp.splits.population_counts``) are printed.
+
+Usage: python tools/build_usable.py [--workers 1] [--timeout 60] [--limit N] [--out data/usable.csv]
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import json
+import math
 import os
 import signal
 import sys
@@ -31,11 +40,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from warp_sp.scenario import ScenarioError, build_scene, min_obstacle_distance  # noqa: E402
-from warp_sp.splits import DEFAULT_MANIFEST, SPLITS_CSV, split_of_files, write_splits  # noqa: E402
+from warp_sp.scenario import (ScenarioError, build_scene, load_scenario, min_obstacle_distance,  # noqa: E402
+                              off_road, off_road_distance)
+from warp_sp.splits import DEFAULT_MANIFEST, SPLITS_CSV, population_counts, split_of_files, write_splits  # noqa: E402
 
-FIELDS = ["file", "split", "usable", "reason", "n_steps", "capped", "dt_header", "dt_source", "path_length_m",
-          "n_obstacles", "v0", "v_target", "start_clearance_m", "load_s"]
+FIELDS = ["file", "split", "usable", "reason", "n_planning_problems", "planning_problem_id", "n_steps", "capped",
+          "dt_header", "dt_used", "dt_note", "path_length_m", "n_obstacles", "v0", "v_target", "v_target_goal",
+          "start_clearance_m", "start_on_road", "start_off_road_m", "start_heading_error_deg", "route_note",
+          "goal_reachable", "goal_reason", "load_s"]
 
 
 class _Timeout(Exception):
@@ -56,10 +68,16 @@ def check_one(args) -> dict:
     signal.alarm(int(timeout))
     try:
         sc = build_scene(path)
-        row.update(usable=1, reason="ok", n_steps=sc.n_steps - sc.t_start, capped=int(sc.capped),
-                   dt_header=sc.dt_header, dt_source=sc.dt_source, path_length_m=round(sc.path_length_m, 1),
-                   n_obstacles=sc.n_obstacles, v0=round(sc.initial_pose[3], 2), v_target=round(sc.v_target, 2))
-        x, y, th, _ = sc.initial_pose
+        x, y, th, v0 = sc.initial_pose
+        row.update(usable=1, reason="ok", n_planning_problems=sc.n_planning_problems,
+                   planning_problem_id=sc.planning_problem_id, n_steps=sc.n_steps - sc.t_start, capped=int(sc.capped),
+                   dt_header=sc.dt_header, dt_used=sc.dt_source, dt_note=sc.dt_note,
+                   path_length_m=round(sc.path_length_m, 1), n_obstacles=sc.n_obstacles, v0=round(v0, 2),
+                   v_target=round(sc.v_target, 2), v_target_goal=round(sc.v_target_goal, 2),
+                   start_on_road=int(not off_road(sc, x, y, th)),
+                   start_off_road_m=round(off_road_distance(sc, x, y, th), 2),
+                   start_heading_error_deg=round(math.degrees(sc.start_heading_error), 1), route_note=sc.route_note,
+                   goal_reachable=int(bool(sc.goal_reachable)), goal_reason=sc.goal_reason)
         row["start_clearance_m"] = round(min(min_obstacle_distance(sc, x, y, th, sc.t_start), 999.0), 2)
     except _Timeout:
         row.update(usable=0, reason=f"timeout after {timeout} s")
@@ -70,19 +88,32 @@ def check_one(args) -> dict:
         row.update(usable=0, reason=f"unexpected {type(e).__name__}: {str(e)[:150]}")
     finally:
         signal.alarm(0)
+    if row["usable"] == 0:  # what can still be said about a skipped file
+        try:
+            scenario, pps = load_scenario(path)
+            row.update(n_planning_problems=len(pps.planning_problem_dict), dt_header=float(scenario.dt))
+        except ScenarioError:
+            pass
     row["load_s"] = round(time.perf_counter() - t, 3)
-    row["reason"] = row["reason"].replace("\n", " ")
+    for k in ("reason", "dt_note", "route_note", "goal_reason"):
+        row[k] = str(row[k]).replace("\n", " ")
     return row
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--manifest", default=str(DEFAULT_MANIFEST))
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--timeout", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--timeout", type=int, default=60)
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--out", default=str(ROOT / "data" / "usable.csv"))
     a = ap.parse_args()
+    if not Path(a.manifest).is_file():
+        print(f"build_usable: manifest {a.manifest} not found", file=sys.stderr)
+        sys.exit(2)
+    if a.workers < 1 or a.timeout < 1:
+        print("build_usable: --workers and --timeout must be >= 1", file=sys.stderr)
+        sys.exit(2)
     if not SPLITS_CSV.exists():
         write_splits(a.manifest)
     split = split_of_files()
@@ -96,10 +127,17 @@ def main() -> None:
     rows = {}
     t0 = time.time()
     tmp = a.out + ".partial"
-    with Pool(a.workers, maxtasksperchild=50) as pool, open(tmp, "w", newline="") as fp:
+    def results():
+        if a.workers == 1:
+            yield from map(check_one, jobs)
+        else:
+            with Pool(a.workers, maxtasksperchild=50) as pool:
+                yield from pool.imap_unordered(check_one, jobs, chunksize=1)
+
+    with open(tmp, "w", newline="") as fp:
         w = csv.DictWriter(fp, fieldnames=FIELDS)
         w.writeheader()
-        for i, row in enumerate(pool.imap_unordered(check_one, jobs, chunksize=1)):
+        for i, row in enumerate(results()):
             row["split"] = split.get(row["file"], "")
             rows[row["file"]] = row
             w.writerow(row)
@@ -115,6 +153,7 @@ def main() -> None:
     os.unlink(tmp)
     n_ok = sum(int(r["usable"]) for r in rows.values())
     print(f"{n_ok}/{len(rows)} usable, {time.time() - t0:.0f} s")
+    print(json.dumps(population_counts(a.out), indent=1))
 
 
 if __name__ == "__main__":

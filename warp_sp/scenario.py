@@ -22,9 +22,11 @@ Conventions
   inside their recorded time span (no extrapolation).
 * Time budget ``Scene.n_steps`` (absolute end step, exclusive loop bound): the end of the goal time
   interval if finite, else the last obstacle step, **capped** at ``t_start + max_window_steps``
-  (default 150 = 15 s).  Long recordings (highD / SinD / exiD windows whose goal interval runs
-  for hundreds of seconds) thereby become a 3-15 s window from the start, like the paper's
-  scenarios.  ``Scene.capped`` says whether the cap was applied; the closed loop then treats
+  (default 150 = 15 s) unless the goal interval is finite and ends within
+  ``max_goal_window_steps`` (default 300 = 30 s) of the start (SUMO scenes such as CHN_Sha-*
+  whose goal opens at 15.5 s keep their goal).  Long recordings (highD / SinD / exiD windows
+  whose goal interval runs for hundreds of seconds) thereby become a 3-15 s window from the
+  start, like the paper's scenarios.  ``Scene.capped`` says whether the cap was applied; the closed loop then treats
   reaching the end of the window without failure as success ("window_end", reported separately),
   because the goal's time interval can lie beyond the window.  Scenes shorter than 3 s
   (``n_steps - t_start < 30``) are rejected.
@@ -66,6 +68,7 @@ DT = 0.1  #: [s] the planner's step
 DEFAULT_V_TARGET = 13.5  #: [m/s] target speed when the goal has no velocity interval ([FP])
 MIN_DURATION_STEPS = 30  #: scenes shorter than 3 s are rejected
 MAX_WINDOW_STEPS = 150  #: [steps] cap of the time budget (15 s window from the start)
+MAX_GOAL_WINDOW_STEPS = 300  #: [steps] a finite goal interval ending within 30 s of the start is never cut
 HORIZON_PAD = 51  #: [steps] obstacle table steps beyond n_steps (5 s horizon + 1)
 PATH_END_TOL = 3.0  #: [m] "reached the path end" tolerance ([FP])
 EXTENSION_M = 30.0  #: [m] minimum extension of the reference path beyond the route end (see extension_needed)
@@ -625,10 +628,13 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
                 max_window_steps: Optional[int] = MAX_WINDOW_STEPS, horizon_s: float = 5.0,
                 min_margin_m: float = 20.0, planning_problem_id: Optional[int] = None,
                 min_route_ahead_m: float = 20.0, check_start: bool = True, fix_dt: bool = True,
-                v_target_max: Optional[float] = V_BOX_MAX) -> Scene:
+                v_target_max: Optional[float] = V_BOX_MAX,
+                max_goal_window_steps: Optional[int] = MAX_GOAL_WINDOW_STEPS) -> Scene:
     """Load a CommonRoad file (or XML / gzip bytes) and build the planner-ready ``Scene``.
 
-    max_window_steps: cap of the time budget in steps from the start (None: no cap).
+    max_window_steps: cap of the time budget in steps from the start (None: no cap); not applied
+    when the goal's time interval is finite and ends within max_goal_window_steps steps of the
+    start (None: always applied), so that a goal the recording covers stays reachable.
     planning_problem_id: which planning problem of the file to use; None takes the one with the
     smallest id (``planning_problem_ids`` lists them; build one scene per id to run them all).
     ``Scene.planning_problem_id`` / ``Scene.n_planning_problems`` record the choice.
@@ -696,7 +702,9 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     budget_src = goal_end if goal_end is not None else last_obs
     n_steps = int(math.floor(budget_src * r + 1e-6))
     capped = False
-    if max_window_steps is not None and n_steps - t_start > max_window_steps:
+    keep_goal = (goal_end is not None and max_goal_window_steps is not None
+                 and n_steps - t_start <= int(max_goal_window_steps))
+    if max_window_steps is not None and n_steps - t_start > max_window_steps and not keep_goal:
         n_steps, capped = t_start + int(max_window_steps), True
     if n_steps - t_start < MIN_DURATION_STEPS:
         raise ScenarioError(f"{name}: scenario too short ({(n_steps - t_start) * DT:.1f} s < 3 s at dt {DT} s; "
@@ -1130,4 +1138,4 @@ __all__ = ["ScenarioError", "Scene", "DtEstimate", "load_scenario", "load_scenar
            "planning_problem_ids", "build_obstacles", "obstacle_boxes", "ego_duplicate_ids", "estimate_dt",
            "effective_dt", "extension_needed", "goal_reachable", "is_goal_reached", "reached_path_end", "collides",
            "collides_shapely", "rect_overlap", "min_obstacle_distance", "min_center_distance", "drivable_area", "off_road",
-           "off_road_distance", "scenario_id_of", "DT", "MAX_WINDOW_STEPS", "PLAUSIBLE_DT", "V_BOX_MAX", "A_REACH"]
+           "off_road_distance", "scenario_id_of", "DT", "MAX_WINDOW_STEPS", "MAX_GOAL_WINDOW_STEPS", "PLAUSIBLE_DT", "V_BOX_MAX", "A_REACH"]

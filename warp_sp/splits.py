@@ -99,14 +99,30 @@ def load_split(name: str, splits_csv: Union[str, Path] = SPLITS_CSV, usable_only
     return files
 
 
-#: The evaluation population ("in-box" scenarios).  The paper's sampling box tops out at
-#: s_d = 14 m/s, so an ego that starts far faster must brake hard and is rear-ended by the
-#: recorded (non-reacting) traffic whatever it samples; and where the disc covers already
-#: overlap an obstacle at the start (rectangle gap < ~0.9 m) every candidate is infeasible in
-#: the first cycle.  Neither says anything about the samplers, so both are left out of the
-#: dataset and of the N-table (and listed in data/usable.csv for anyone who wants them).
+#: The in-box view (a second view; the headline population is the whole usable split).  The
+#: paper's sampling box tops out at s_d = 14 m/s, and where the disc covers already overlap an
+#: obstacle at the start (rectangle gap < ~0.9 m) every candidate is infeasible in the first
+#: cycle.  This subset keeps the starts inside the box (v0 <= 15 m/s) and clear by >= 0.9 m.
+#: On unseen data, starts above 15 m/s did not fail more often, so it is no longer the
+#: evaluation population.
 IN_BOX_MAX_V0 = 15.0  # [m/s]
 IN_BOX_MIN_CLEARANCE = 0.9  # [m]
+
+#: Population names accepted by ``scenario_paths`` / ``population_files``, after "<split>-":
+#:   usable     every usable file of the split (what "<split>" alone means there too),
+#:   reachable  the usable files whose goal can be reached inside the scene's window
+#:              (``warp_sp.scenario.goal_reachable``: the population of the goal-reached rate),
+#:   inbox      the usable files inside the sampling box (``in_box_files``).
+POPULATIONS = ("usable", "reachable", "inbox")
+
+
+def _usable_rows(usable_csv: Union[str, Path] = USABLE_CSV) -> dict:
+    with open(usable_csv, newline="") as f:
+        return {r["file"]: r for r in csv.DictReader(f)}
+
+
+def _true(v) -> bool:
+    return str(v) in ("1", "True", "true")
 
 
 def in_box_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV, splits_csv: Union[str, Path] = SPLITS_CSV,
@@ -115,26 +131,47 @@ def in_box_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV, splits_cs
     is clear of every obstacle by at least ``min_clearance`` metres."""
     files = set(load_split(name, splits_csv, usable_only=True, usable_csv=usable_csv))
     out = []
-    with open(usable_csv, newline="") as f:
-        for r in csv.DictReader(f):
-            if r["file"] not in files:
-                continue
-            try:
-                v0, clear = float(r["v0"]), float(r["start_clearance_m"] or "inf")
-            except (KeyError, ValueError):
-                continue
-            if v0 <= max_v0 and clear >= min_clearance:
-                out.append(r["file"])
+    for r in _usable_rows(usable_csv).values():
+        if r["file"] not in files:
+            continue
+        try:
+            v0, clear = float(r["v0"]), float(r["start_clearance_m"] or "inf")
+        except (KeyError, ValueError):
+            continue
+        if v0 <= max_v0 and clear >= min_clearance:
+            out.append(r["file"])
     return sorted(out)
+
+
+def reachable_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV,
+                    splits_csv: Union[str, Path] = SPLITS_CSV) -> list:
+    """Usable files of a split whose goal is reachable (``goal_reachable`` column)."""
+    files = set(load_split(name, splits_csv, usable_only=True, usable_csv=usable_csv))
+    return sorted(f for f, r in _usable_rows(usable_csv).items() if f in files and _true(r.get("goal_reachable")))
+
+
+def population_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV,
+                     splits_csv: Union[str, Path] = SPLITS_CSV) -> list:
+    """File names of a population: "<split>" or "<split>-usable" (all usable files of the split),
+    "<split>-reachable", "<split>-inbox"; see ``POPULATIONS``."""
+    split, _, pop = name.partition("-")
+    pop = pop or "usable"
+    if pop not in POPULATIONS:
+        raise ValueError(f"unknown population {name!r}: expected <split> or <split>-{{{','.join(POPULATIONS)}}}")
+    if pop == "inbox":
+        return in_box_files(split, usable_csv, splits_csv)
+    if pop == "reachable":
+        return reachable_files(split, usable_csv, splits_csv)
+    return load_split(split, splits_csv, usable_only=True, usable_csv=usable_csv)
 
 
 def scenario_paths(name: str, root: Union[str, Path] = DEFAULT_MANIFEST.parent, usable_only: bool = True,
                    limit: Optional[int] = None) -> list:
-    """Full paths of a split's files under ``root``.  ``name`` is a split ("test"), or
-    "<split>-inbox" for its in-box population (``in_box_files``); usable_only keeps the
-    usable ones."""
-    if name.endswith("-inbox"):
-        files = in_box_files(name[: -len("-inbox")])
+    """Full paths of a population's files under ``root``.  ``name`` is a split ("test": its
+    usable files, or every file with usable_only=False) or "<split>-usable" / "<split>-reachable"
+    / "<split>-inbox" (``population_files``)."""
+    if "-" in name:
+        files = population_files(name)
     else:
         files = load_split(name, usable_only=usable_only)
     if limit is not None:
@@ -142,8 +179,55 @@ def scenario_paths(name: str, root: Union[str, Path] = DEFAULT_MANIFEST.parent, 
     return [str(Path(root) / f) for f in files]
 
 
+def reason_category(reason: str) -> str:
+    """A skip reason without its numbers and details, for counting ("route end only # m ahead of
+    the ego", "no route found", ...)."""
+    import re
+
+    head = reason.split(" (", 1)[0]
+    return re.sub(r"-?\d+(\.\d+)?", "#", head).strip()
+
+
+def population_counts(usable_csv: Union[str, Path] = USABLE_CSV, splits_csv: Union[str, Path] = SPLITS_CSV) -> dict:
+    """Per split: files, loaded (parsed as CommonRoad), usable, skipped with reason counts,
+    in_box, goal_reachable (of the usable), start_off_road (usable files whose initial pose is
+    off the lanelet network), multi_problem (files with several planning problems)."""
+    rows = _usable_rows(usable_csv)
+    split = split_of_files(splits_csv)
+    out = {}
+    for s in SPLITS:
+        mine = [r for f, r in rows.items() if split.get(f) == s]
+        unparsed = [r for r in mine if not _true(r["usable"]) and
+                    r["reason"].startswith(("cannot parse", "file not found", "corrupt gzip"))]
+        usable = [r for r in mine if _true(r["usable"])]
+        skipped: dict = {}
+        for r in mine:
+            if not _true(r["usable"]):
+                c = reason_category(r["reason"])
+                skipped[c] = skipped.get(c, 0) + 1
+        out[s] = {"files": len(mine), "loaded": len(mine) - len(unparsed), "usable": len(usable),
+                  "skipped": len(mine) - len(usable), "skip_reasons": dict(sorted(skipped.items(), key=lambda kv: -kv[1])),
+                  "in_box": len(in_box_files(s, usable_csv, splits_csv)),
+                  "goal_reachable": sum(_true(r.get("goal_reachable")) for r in usable),
+                  "start_off_road": sum(r.get("start_on_road") == "0" for r in usable),
+                  "multi_problem": sum(int(r.get("n_planning_problems") or 1) > 1 for r in mine)}
+    return out
+
+
 if __name__ == "__main__":
+    import argparse
+    import json
     import sys
 
-    r = write_splits(sys.argv[1] if len(sys.argv) > 1 else DEFAULT_MANIFEST)
+    ap = argparse.ArgumentParser(description="recompute data/splits.csv from a manifest, or print population counts")
+    ap.add_argument("manifest", nargs="?", default=str(DEFAULT_MANIFEST))
+    ap.add_argument("--counts", action="store_true", help="print per-split counts from data/usable.csv instead")
+    a = ap.parse_args()
+    if a.counts:
+        print(json.dumps(population_counts(), indent=1))
+        sys.exit(0)
+    if not Path(a.manifest).is_file():
+        print(f"warp_sp.splits: manifest {a.manifest} not found", file=sys.stderr)
+        sys.exit(2)
+    r = write_splits(a.manifest)
     print(r["counts"])
