@@ -5,6 +5,7 @@ Writes PNG and PDF into ``figures/`` (or ``--out``):
   runtime_variability per-scenario mean vs std of the cycle time, FISS+ and SP (paper Fig. 4)
   qualitative         two scenarios: road, obstacles, executed paths of FOP, FISS+ and SP (Fig. 2)
   fallback_failure    SP fallback rate and every planner's failure rate against N
+  outcomes            how the runs ended (goal, collision, off road, ...) and the safety layer's share
 """
 from __future__ import annotations
 
@@ -17,6 +18,18 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 COLORS = {"FOP": "tab:blue", "FISS+": "tab:orange", "SP": "tab:green"}
+_EXTRA = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+
+
+def _color(label: str) -> str:
+    """The planner's colour; planners added through warp_sp.registry get the next free one."""
+    if label not in COLORS:
+        COLORS[label] = _EXTRA[(len(COLORS) - 3) % len(_EXTRA)]
+    return COLORS[label]
+
+
+def _planners(summary: dict) -> list:
+    return list(dict.fromkeys(r["planner"] for r in summary["rows"]))
 
 
 def _plt():
@@ -39,14 +52,14 @@ def _save(fig, out: Path, name: str, prefix: str) -> list:
 def cost_vs_runtime(summary: dict, out: Path, prefix: str):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for p in ("FOP", "FISS+", "SP"):
+    for p in _planners(summary):
         rows = sorted([r for r in summary["rows"] if r["planner"] == p and r["J_bar"] is not None
                        and r["t_mean_ms"] is not None], key=lambda r: r["N"])
         if not rows:
             continue
         t = [r["t_mean_ms"] for r in rows]
         j = [r["J_bar"] for r in rows]
-        ax.plot(t, j, "o-", color=COLORS[p], label=p)
+        ax.plot(t, j, "o-", color=_color(p), label=p)
         for r in rows:
             ax.annotate(str(r["N"]), (r["t_mean_ms"], r["J_bar"]), textcoords="offset points", xytext=(4, 4),
                         fontsize=8)
@@ -71,7 +84,7 @@ def runtime_variability(run: dict, out: Path, prefix: str):
                if not r.get("skipped") and r.get("cycle_times_ms")]
         if pts:
             a = np.asarray(pts)
-            ax.scatter(a[:, 0], a[:, 1], s=18, alpha=0.7, color=COLORS[label], label=f"{label} (N={key[1]})")
+            ax.scatter(a[:, 0], a[:, 1], s=18, alpha=0.7, color=_color(label), label=f"{label} (N={key[1]})")
     ax.set_xlabel("mean cycle time per scenario [ms]")
     ax.set_ylabel("std of cycle time per scenario [ms]")
     ax.set_title("Runtime variability (one point per scenario)")
@@ -83,19 +96,21 @@ def runtime_variability(run: dict, out: Path, prefix: str):
 def fallback_failure(summary: dict, out: Path, prefix: str):
     plt = _plt()
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
-    sp = sorted([r for r in summary["rows"] if r["planner"] == "SP" and r["p_B"] is not None], key=lambda r: r["N"])
-    if sp:
-        axs[0].plot([r["N"] for r in sp], [100 * r["p_B"] for r in sp], "o-", color=COLORS["SP"])
+    for p in _planners(summary):
+        sp = sorted([r for r in summary["rows"] if r["planner"] == p and r["p_B"] is not None], key=lambda r: r["N"])
+        if sp:
+            axs[0].plot([r["N"] for r in sp], [100 * r["p_B"] for r in sp], "o-", color=_color(p), label=p)
     axs[0].set_xscale("log")
     axs[0].set_xlabel("samples N (log)")
-    axs[0].set_ylabel("SP fallback rate p_B [%]")
+    axs[0].set_ylabel("fallback rate p_B [%]")
+    axs[0].set_ylim(bottom=0)
     axs[0].set_title("Fallback rate")
     axs[0].grid(True, alpha=0.3)
-    for p in ("FOP", "FISS+", "SP"):
+    for p in _planners(summary):
         rows = sorted([r for r in summary["rows"] if r["planner"] == p and r["N_fail"] is not None],
                       key=lambda r: r["N"])
         if rows:
-            axs[1].plot([r["N"] for r in rows], [100 * r["N_fail"] for r in rows], "o-", color=COLORS[p], label=p)
+            axs[1].plot([r["N"] for r in rows], [100 * r["N_fail"] for r in rows], "o-", color=_color(p), label=p)
     axs[1].set_xscale("log")
     axs[1].set_xlabel("samples N (log)")
     axs[1].set_ylabel("failed scenarios N_fail [%]")
@@ -187,12 +202,13 @@ def qualitative(run: dict, manifest: dict, out: Path, prefix: str, scenario_dir:
                 ax.text(0.02, 0.02, f"map not drawn: {e}", transform=ax.transAxes, fontsize=7)
         for (kind, n), r in sorted(recs.items()):
             ex = np.asarray(r["executed"], float)
-            label = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}[kind]
-            ax.plot(ex[:, 1], ex[:, 2], "-", color=COLORS[label], lw=1.5, alpha=0.8,
+            from warp_sp.registry import label_of
+            label = label_of(kind)
+            ax.plot(ex[:, 1], ex[:, 2], "-", color=_color(label), lw=1.5, alpha=0.8,
                     label=f"{label}-{n} ({r.get('reason')})")
             for frac in (0.0, 0.5, 1.0):
                 i = int(frac * (len(ex) - 1))
-                ax.plot(ex[i, 1], ex[i, 2], "o", color=COLORS[label], ms=3)
+                ax.plot(ex[i, 1], ex[i, 2], "o", color=_color(label), ms=3)
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal")
@@ -202,6 +218,44 @@ def qualitative(run: dict, manifest: dict, out: Path, prefix: str, scenario_dir:
         ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
     return _save(fig, out, "qualitative", prefix)
+
+
+def outcomes(summary: dict, out: Path, prefix: str):
+    """How each run ended (stacked bars per planner and N) and the safety layer's share of the
+    executed steps (paper-style failure reasons plus ours)."""
+    from eval.sweep import OUTCOMES
+    plt = _plt()
+    rows = summary["rows"]
+    if not rows:
+        return []
+    colors = {"goal_reached": "tab:green", "path_end": "yellowgreen", "window_end": "khaki", "collision": "tab:red",
+              "off_road": "tab:brown", "timeout": "tab:gray", "no_feasible_trajectory": "tab:purple",
+              "planner_error": "black"}
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 2]})
+    labels = [f"{r['planner']}-{r['N']}" for r in rows]
+    x = np.arange(len(rows))
+    bottom = np.zeros(len(rows))
+    for k in OUTCOMES:
+        v = np.array([100.0 * r.get("outcomes", {}).get(k, 0) / max(r["n_scenarios"], 1) for r in rows])
+        if v.any():
+            ax.bar(x, v, bottom=bottom, color=colors[k], label=k.replace("_", " "))
+            bottom += v
+    ax.set_xticks(x, labels, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("runs [%]")
+    ax.set_ylim(0, 100)
+    ax.set_title("How the runs ended")
+    ax.legend(fontsize=7, loc="lower left", framealpha=0.9)
+    share = [100.0 * (r.get("safety_share") or 0.0) for r in rows]
+    nfail = [100.0 * (r.get("N_fail") or 0.0) for r in rows]
+    ax2.bar(x - 0.2, nfail, 0.4, color="tab:purple", label="N_fail: planner found nothing in some cycle")
+    ax2.bar(x + 0.2, share, 0.4, color="tab:cyan", label="executed steps planned by the safety layer")
+    ax2.set_xticks(x, labels, rotation=45, ha="right", fontsize=8)
+    ax2.set_ylabel("[%]")
+    ax2.set_ylim(0, max(max(nfail + share, default=0) * 1.25, 5))
+    ax2.set_title("Planner failures and safety layer")
+    ax2.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, out, "outcomes", prefix)
 
 
 def make_figures(run_dir, out=None, prefix=None) -> list:
@@ -215,7 +269,8 @@ def make_figures(run_dir, out=None, prefix=None) -> list:
     manifest = json.loads((run_dir / "manifest.json").read_text()) if (run_dir / "manifest.json").exists() else {}
     paths = []
     for fn in (lambda: cost_vs_runtime(summary, out, prefix), lambda: runtime_variability(run, out, prefix),
-               lambda: fallback_failure(summary, out, prefix), lambda: qualitative(run, manifest, out, prefix)):
+               lambda: fallback_failure(summary, out, prefix), lambda: qualitative(run, manifest, out, prefix),
+               lambda: outcomes(summary, out, prefix)):
         try:
             paths += fn()
         except Exception as e:  # noqa: BLE001  one broken figure does not lose the others

@@ -584,9 +584,12 @@ def test_dt_real_files():
 def test_extension_needed_formula():
     from warp_sp.scenario import EXTENSION_M, extension_needed
 
-    # the last plan dominates: max(v0, 14) * 5 + 20
+    from warp_sp.params import adaptive_top_speed
+
+    # the last plan dominates: max(v0, top speed of the scene's box) * 5 + 20
     assert extension_needed(10.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(14.0 * 5 + 20)
-    assert extension_needed(30.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(30.0 * 5 + 20)
+    assert adaptive_top_speed(30.0) == 38.0
+    assert extension_needed(30.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(38.0 * 5 + 20)
     # a short route ahead of a fast ego: v0 * 5 + 20 - route_ahead
     assert extension_needed(30.0, 5.0, 20.0, route_ahead_m=-100.0) == pytest.approx(270.0)
     assert extension_needed(0.0, 5.0, 0.0, route_ahead_m=100.0, v_plan_max=0.0) == EXTENSION_M

@@ -38,16 +38,11 @@ from .params import CostWeights
 from .planning import PlanContext
 from .safety import LAYER_CODE, LAYERS
 from .scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides, is_goal_reached,
-                       min_center_distance, min_obstacle_distance, reached_path_end, scenario_id_of)
-from . import scenario as _scenario
+                       min_center_distance, min_obstacle_distance, off_road, reached_path_end, scenario_id_of)
 
 SUCCESS_REASONS = ("goal_reached", "path_end", "window_end")
 FAILURE_REASONS = ("collision", "off_road", "timeout", "no_feasible_trajectory", "planner_error")
 
-
-def off_road(scene, x, y, heading, ego_length, ego_width) -> bool:
-    fn = getattr(_scenario, "off_road", None)  # provided by warp_sp.scenario (road-boundary check)
-    return bool(fn(scene, x, y, heading, ego_length, ego_width)) if fn is not None else False
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,

@@ -217,6 +217,23 @@ class SamplingGrid:
 SAMPLING_BOX = SamplingGrid(1, 1, 1)
 
 
+#: Defaults of the speed-adaptive sampling box (``adaptive_top_speed``).
+SPEED_MARGIN = 1.25
+SPEED_CAP = 40.0  # [m/s] below the vehicle's v_max (41.7)
+
+
+def adaptive_top_speed(v0: float, base_top: float = 14.0, margin: float = SPEED_MARGIN, cap: float = SPEED_CAP) -> float:
+    """[m/s] top end speed of the sampling box of a scene whose ego starts at v0.
+
+    The paper's box tops out at 14 m/s, which makes a planner brake on a highway and be
+    rear-ended by the recorded (non-reacting) traffic.  The adaptive box keeps the paper's top
+    for scenes starting below base_top / margin (11.2 m/s) and widens it to
+    min(cap, ceil(margin * v0)) for faster ones."""
+    if not math.isfinite(v0):
+        return float(base_top)
+    return float(max(base_top, min(cap, math.ceil(margin * max(v0, 0.0)))))
+
+
 def sampling_box(t_range: tuple = (3.0, 5.0), d_range: tuple = (-1.7, 1.7), v_range: tuple = (0.0, 14.0)) -> SamplingGrid:
     """A sampling box (a 1 x 1 x 1 ``SamplingGrid`` that only carries the ranges)."""
     return SamplingGrid(1, 1, 1, d_range=tuple(map(float, d_range)), v_range=tuple(map(float, v_range)),

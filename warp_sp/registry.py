@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Callable, Optional
 
-from .params import SAMPLING_BOX, SamplingGrid
+from .params import SAMPLING_BOX, SPEED_CAP, SPEED_MARGIN, SamplingGrid, adaptive_top_speed
 from .safety import SafePlanner, SafetyConfig
 
 
@@ -36,8 +36,8 @@ class PlannerOptions:
     checkpoint: Optional[str] = None
     fallback_n: int = 125
     adaptive_speed: bool = True  # widen the speed range for fast scenes (see box_for)
-    speed_margin: float = 1.25  # top speed of the box = margin * the scene's initial speed ...
-    speed_cap: float = 40.0  # [m/s] ... at most this (below the vehicle's v_max)
+    speed_margin: float = SPEED_MARGIN  # top speed of the box = margin * the scene's initial speed ...
+    speed_cap: float = SPEED_CAP  # [m/s] ... at most this (below the vehicle's v_max)
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
@@ -59,8 +59,8 @@ class PlannerOptions:
         becomes max(box top, min(speed_cap, ceil(speed_margin * v0))): scenes starting below
         14 / 1.25 = 11.2 m/s keep the paper's box exactly; faster ones get room to keep up."""
         lo, hi = self.box.v_range
-        if self.adaptive_speed and math.isfinite(v0):
-            hi = max(hi, min(self.speed_cap, float(math.ceil(self.speed_margin * max(v0, 0.0)))))
+        if self.adaptive_speed:
+            hi = adaptive_top_speed(v0, hi, self.speed_margin, self.speed_cap)
         if hi == self.box.v_range[1]:
             return self.box
         return SamplingGrid(1, 1, 1, d_range=self.box.d_range, v_range=(lo, hi), t_range=self.box.t_range)

@@ -61,7 +61,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from .containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
-from .params import SAMPLING_BOX
+from .params import SAMPLING_BOX, adaptive_top_speed
 from .refpath import frenet_state_from_cartesian, interpolate, project, reference_path_from_polyline
 
 DT = 0.1  #: [s] the planner's step
@@ -181,6 +181,7 @@ class Scene:
     start_heading_error: float = 0.0  # [rad] |ego heading - path heading| at the start
     goal_reachable: Optional[bool] = None  # goal_reachable(scene)[0], set by build_scene
     goal_reason: str = ""  # goal_reachable(scene)[1]
+    spawn_conflict: str = ""  # why the start is not clear within the first second (``spawn_conflicts``), "" if it is
     drivable: object = field(default=None, init=False, repr=False, compare=False)  # drivable_area(scene), lazy
     _drivable_buffered: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -413,20 +414,41 @@ def build_obstacles(scenario, n_total: int, dt_source: float, dt: float = DT,
     return ObstaclePrediction(center, heading, valid, length, width, ids)
 
 
-def ego_duplicate_ids(scenario, init, tol_m: float = 0.5) -> list:
+def ego_duplicate_ids(scenario, init, tol_m: float = 0.5, dt: Optional[float] = None, late_tol_m: float = 1.5,
+                      late_window_s: float = 3.0, heading_tol: float = 0.2) -> list:
     """Ids of dynamic obstacles that *are* the ego: recorded data sets (highD) keep the vehicle
     chosen as ego among the obstacles, starting exactly at the planning problem's initial state
-    (same step, position within ``tol_m``).  They must be removed or the ego collides at step 0."""
+    (same step, position within ``tol_m``).  They must be removed or the ego collides at step 0.
+
+    Some files let that copy enter a few steps later instead (it appears where the ego, driving on
+    at its initial velocity, would be).  With ``dt`` (the file's real time step) an obstacle that
+    first appears within ``late_window_s`` after the start, within ``late_tol_m`` of that
+    constant-velocity extrapolation and with a heading within ``heading_tol`` of the ego's, is
+    removed too: no real vehicle materialises inside the ego."""
     t0 = init.time_step.start if hasattr(init.time_step, "start") else init.time_step
     p0 = np.asarray(init.position, dtype=float)[:2]
+    th0 = float(init.orientation.start if hasattr(init.orientation, "start") else init.orientation)
+    v_raw = getattr(init, "velocity", None)
+    v0 = float(v_raw.start if hasattr(v_raw, "start") else (v_raw if v_raw is not None else 0.0))
     out = []
     for ob in scenario.dynamic_obstacles:
         st = ob.initial_state
         ts = st.time_step.start if hasattr(st.time_step, "start") else st.time_step
         pos = getattr(st, "position", None)
-        if pos is None or not hasattr(pos, "__len__") or ts != t0:
+        if pos is None or not hasattr(pos, "__len__"):
             continue
-        if float(np.linalg.norm(np.asarray(pos, dtype=float)[:2] - p0)) < tol_m:
+        pos = np.asarray(pos, dtype=float)[:2]
+        if ts == t0:
+            if float(np.linalg.norm(pos - p0)) < tol_m:
+                out.append(int(ob.obstacle_id))
+            continue
+        if dt is None or ts is None or t0 is None or not (0 < (ts - t0) * dt <= late_window_s):
+            continue
+        ahead = p0 + v0 * (ts - t0) * dt * np.array([math.cos(th0), math.sin(th0)])
+        h = getattr(st, "orientation", None)
+        h = float(h.start if hasattr(h, "start") else h) if h is not None else th0
+        dh = abs((h - th0 + math.pi) % (2 * math.pi) - math.pi)
+        if float(np.linalg.norm(pos - ahead)) < late_tol_m and dh < heading_tol:
             out.append(int(ob.obstacle_id))
     return out
 
@@ -573,7 +595,7 @@ def extension_needed(v0: float, horizon_s: float, min_margin_m: float, route_ahe
     end); (b) the last plan, started just before the path-end test fires (3 m before the route
     end), is at most max(v0, v_plan_max) * horizon_s long (v_plan_max: the sampling box's top
     speed, 14 m/s), plus the margin.  Never less than ``EXTENSION_M`` (30 m)."""
-    vmax = max(float(v0), V_BOX_MAX if v_plan_max is None else float(v_plan_max))
+    vmax = max(float(v0), adaptive_top_speed(float(v0)) if v_plan_max is None else float(v_plan_max))
     a = v0 * horizon_s + min_margin_m - route_ahead_m
     b = vmax * horizon_s + min_margin_m
     return float(max(EXTENSION_M, a, b))
@@ -628,7 +650,7 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
                 max_window_steps: Optional[int] = MAX_WINDOW_STEPS, horizon_s: float = 5.0,
                 min_margin_m: float = 20.0, planning_problem_id: Optional[int] = None,
                 min_route_ahead_m: float = 20.0, check_start: bool = True, fix_dt: bool = True,
-                v_target_max: Optional[float] = V_BOX_MAX,
+                v_target_max: Union[float, str, None] = "adaptive",
                 max_goal_window_steps: Optional[int] = MAX_GOAL_WINDOW_STEPS) -> Scene:
     """Load a CommonRoad file (or XML / gzip bytes) and build the planner-ready ``Scene``.
 
@@ -639,8 +661,10 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
     smallest id (``planning_problem_ids`` lists them; build one scene per id to run them all).
     ``Scene.planning_problem_id`` / ``Scene.n_planning_problems`` record the choice.
     v_target_max: the planner's target speed is the goal velocity interval's upper end (13.5 m/s
-    without one), clipped to v_target_max (default the sampling box's top speed, 14 m/s): the box
-    cannot sample end speeds above it, and a target far above (highD goals of 30-45 m/s) would
+    without one), clipped to v_target_max; "adaptive" (default) is the top speed of the scene's
+    speed-adaptive sampling box (``warp_sp.params.adaptive_top_speed(v0)``: 14 m/s, the paper's,
+    for scenes starting below 11.2 m/s, up to 40 m/s for fast ones): the box cannot sample end
+    speeds above it, and a target far above (highD goals of 30-45 m/s) would
     only turn the speed term into a constant push to the box's edge.  None keeps the goal's value.
     ``Scene.v_target_goal`` is the unclipped value.  Whether such a goal can be met at all is
     ``Scene.goal_reachable`` (``goal_reachable``).
@@ -742,7 +766,7 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
 
     # --- obstacles ------------------------------------------------------------------------------
     try:
-        ego_dups = ego_duplicate_ids(scenario, init)
+        ego_dups = ego_duplicate_ids(scenario, init, dt=dt_src)
         obstacles = build_obstacles(scenario, n_steps + HORIZON_PAD, dt_src, DT, exclude_ids=ego_dups)
     except Exception as e:  # noqa: BLE001
         raise ScenarioError(f"{name}: obstacles cannot be read ({type(e).__name__}: {e})") from None
@@ -757,6 +781,8 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
         pass
 
     v_goal = _goal_v_target(goal)
+    if v_target_max == "adaptive":
+        v_target_max = adaptive_top_speed(v0)
     v_target = v_goal if v_target_max is None else min(v_goal, float(v_target_max))
     sc = Scene(scenario_id=scenario_id, scenario=scenario, planning_problem=pp, path=path,
                route_lanelet_ids=lanelet_ids, obstacles=obstacles, initial_state=ego,
@@ -776,7 +802,61 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
             raise ScenarioError(f"{name}: the ego overlaps an obstacle at the initial state "
                                 f"(min distance {min_obstacle_distance(sc, x0, y0, th0, t_start):.2f} m)")
     sc.goal_reachable, sc.goal_reason = goal_reachable(sc)
+    sc.spawn_conflict = spawn_conflicts(sc)
+    if sc.spawn_conflict and sc.goal_reachable:
+        sc.goal_reachable, sc.goal_reason = False, f"start not clear: {sc.spawn_conflict}"
     return sc
+
+
+def spawn_conflicts(scene: Scene, window_s: float = 1.0, min_gap_m: float = 1.0, brake: float = 8.0) -> str:
+    """Why the start is not clear, or "".  Two data artefacts make a start unsolvable whatever
+    the planner does (the recorded traffic does not react):
+
+    1. an obstacle first appears (enters the recording) within ``window_s`` after the start
+       closer than ``min_gap_m`` (exact rectangles) to where the ego would be driving on at its
+       initial velocity: in highD-style files vehicles materialise at the edge of the recorded
+       area, sometimes inside or right in front of an ego that starts there;
+    2. braking straight at ``brake`` m/s^2 from the start, the ego still overlaps an obstacle
+       within ``window_s`` (e.g. a start 0.3 m behind a slower car).
+    Such scenes are reported apart from the reachable population instead of counted as planner
+    failures."""
+    ob = scene.obstacles
+    x0, y0, th0, v0 = (float(u) for u in scene.initial_pose)
+    t0 = int(scene.t_start)
+    k_end = min(t0 + int(round(window_s / scene.dt)), ob.n_steps - 1)
+    c, s_ = math.cos(th0), math.sin(th0)
+    for k in range(t0 + 1, k_end + 1):
+        tau = (k - t0) * scene.dt
+        t_stop = min(tau, v0 / brake)
+        dist = v0 * t_stop - 0.5 * brake * t_stop ** 2
+        v = ob.valid[k]
+        if v.any():
+            hit = rect_overlap(x0 + dist * c, y0 + dist * s_, th0, EGO_LENGTH, EGO_WIDTH, ob.center[k, v, 0],
+                               ob.center[k, v, 1], ob.heading[k, v], ob.length[v], ob.width[v])
+            if hit.any():
+                j = int(np.nonzero(v)[0][np.argmax(hit)])
+                oid = int(ob.ids[j]) if ob.ids is not None else j
+                return f"braking at {brake:g} m/s^2 from the start still hits obstacle {oid} {tau:.1f} s after the start"
+        new = np.nonzero(ob.valid[k] & ~ob.valid[k - 1])[0]
+        if len(new) == 0:
+            continue
+        tau = (k - t0) * scene.dt
+        ex, ey = x0 + v0 * tau * math.cos(th0), y0 + v0 * tau * math.sin(th0)
+        for j in new:
+            d = _rect_distance(ex, ey, th0, EGO_LENGTH, EGO_WIDTH, ob.center[k, j, 0], ob.center[k, j, 1],
+                               ob.heading[k, j], ob.length[j], ob.width[j])
+            if d < min_gap_m:
+                oid = int(ob.ids[j]) if ob.ids is not None else j
+                return f"obstacle {oid} appears {tau:.1f} s after the start {d:.2f} m from the ego's path"
+    return ""
+
+
+def _rect_distance(x1, y1, h1, l1, w1, x2, y2, h2, l2, w2) -> float:
+    import shapely
+
+    a = shapely.polygons(_rect_coords(x1, y1, h1, l1, w1))
+    b = shapely.polygons(_rect_coords(x2, y2, h2, l2, w2))
+    return float(shapely.distance(a, b))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -847,15 +927,16 @@ def _travel_bounds(v0: float, tau: np.ndarray, a: float, v_cap: float) -> tuple[
     return lo, hi
 
 
-def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: float = V_BOX_MAX,
+def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: Optional[float] = None,
                    heading_tol: float = 0.25) -> tuple[bool, str]:
     """Can the goal be reached inside the scene's time window by a vehicle within the planner's
     limits?  -> (reachable, reason).  This decides the population on which "reach the goal" is
     measured; the rule is deliberately optimistic (necessary conditions only).
 
     The ego moves forward along the reference path (its arc length s), from v0, with
-    |acceleration| <= ``a_max`` (3 m/s^2) and speed <= max(v0, ``v_max``) (14 m/s, the sampling
-    box's top speed; an ego faster than that is allowed to keep v0).  At absolute step k, i.e.
+    |acceleration| <= ``a_max`` (3 m/s^2) and speed <= max(v0, ``v_max``) (default: the top speed
+    of the scene's speed-adaptive sampling box, ``warp_sp.params.adaptive_top_speed(v0)``; an ego
+    faster than that is allowed to keep v0).  At absolute step k, i.e.
     tau = (k - t_start) * 0.1 s after the start, it can then be anywhere in
     [s0 + braking-to-a-stop distance, s0 + full-acceleration distance] (``_travel_bounds``; it may
     stop and wait).  The closed loop checks the goal after each move, at steps
@@ -873,6 +954,8 @@ def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: float = V_BOX_MA
     sc = scene
     s0 = float(sc.initial_state.s)
     v0 = float(sc.initial_pose[3])
+    if v_max is None:
+        v_max = adaptive_top_speed(v0)
     v_cap = max(v0, float(v_max))
     s_stop = float(sc.s_route_end) - PATH_END_TOL  # the path-end test fires at s >= s_stop
     k_first, k_last = int(sc.t_start) + 1, int(sc.n_steps)
