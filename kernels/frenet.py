@@ -1,25 +1,41 @@
 """Warp kernels of the batched Frenet candidate evaluator, and their host launchers.
 
-Every kernel is a pure function of its array arguments.  Each kernel has exactly one host
-launcher (``launch_*``) that owns the launch dimension and the device and names the outputs
-it writes.  The kernels use only the Warp API subset shared by Warp 1.5 (GPU machine) and the
-newest Warp (CI, CPU): plain ``wp.array`` / ``wp.array2d`` / ``wp.array3d`` annotations,
-32-bit atomics, no tiles.
+Every kernel is a pure function of its arguments; each has exactly one host launcher
+(``launch_*``) that owns the launch dimension and names what it writes.  The parameters are
+grouped in ``@wp.struct`` s (road, obstacles, start states, ego discs, limits, cost weights,
+candidate layout, profile tables, outputs) and the sub-steps are ``@wp.func`` s shared by all
+kernels (polynomials, reference-path lookup, Frenet -> Cartesian, disc collision, trajectory
+row).  Only the Warp API shared by Warp 1.5 (GPU machine) and the newest Warp (CI, CPU) is used:
+plain ``wp.array`` annotations, 32-bit atomics (add / min / max), no tiles.
 
 Data layout for a batch of P problems with N candidates each (candidate t = p * N + i):
 
-* lateral profiles (P * N_lat): quintic d(t) per (d_f, T); table ``lat_tab[row, k]`` =
-  (d, d_d, d_dd, d_ddd) and per-row sums (sum d_dd^2, sum d_ddd^2, sum d^2);
-* longitudinal profiles (P * N_lon): quartic s(t) per (s_d_f, T) with the reference-path
+* lateral profiles (P * N_lat rows): quintic d(t) per (d_f, T); ``Tables.lat[row, k]`` =
+  (d, d_d, d_dd, d_ddd);
+* longitudinal profiles (P * N_lon rows): quartic s(t) per (s_d_f, T) with the reference-path
   lookup at s(t_k): ``lon_a`` = (s, s_d, s_dd, s_ddd), ``lon_b`` = (x_r, y_r, cos th_r, sin th_r),
-  ``lon_c`` = (th_r, kappa_r, dkappa_r, 0); per-row sums and flags;
+  ``lon_c`` = (th_r, kappa_r, dkappa_r, 0);
 * a candidate combines lateral row p * N_lat + lat_idx[i] with longitudinal row
-  p * N_lon + lon_idx[i]; with ``identity`` set, both indices are i (arbitrary samples).
-  For grids the two profile sets are shared by many candidates (the "factorised" path).
+  p * N_lon + lon_idx[i]; with ``Layout.identity`` set both indices are i (arbitrary samples).
+
+Two launch shapes compute the same quantities with the same ``wp.func`` s:
+
+* **rows** (the CPU shape): one thread per profile row / candidate walks all its time steps.
+  Grids use lateral_rows + longitudinal_rows (with per-point obstacle shortlists) +
+  combine_rows; arbitrary samples use one fused kernel, direct_rows.  best_rows is a serial
+  argmin per problem.
+* **steps** (the GPU shape, for latency): one thread per (row, time step) / (candidate, time
+  step): lateral_steps, longitudinal_steps, candidate_steps; then candidate_sums reduces each
+  candidate's steps (serially, so the sums are deterministic) and argmin_cost picks the best
+  with 32-bit atomics.
+
+best_trajectory writes the argmin candidate's trajectory and a summary row for every problem.
 """
 from __future__ import annotations
 
 import warp as wp
+
+wp.set_module_options({"enable_backward": False})  # forward only: no adjoint code to compile
 
 # Rejection bits (mirrors warp_sp.containers.REJECT_*).
 SPEED = wp.constant(1)
@@ -29,9 +45,128 @@ OFFPATH = wp.constant(8)
 COLLISION = wp.constant(16)
 INVALID = wp.constant(32)
 
-N_TERMS = 6  # rows of the (term, N) cost array: speed, accel, jerk, obstacle, lateral, time
-N_TRAJ = 15  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
+N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
+N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
+#: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, index (-1: none).
+N_BEST = wp.constant(12)
+NO_OBSTACLE = wp.constant(1.0e30)
 
+
+# --- parameter groups -------------------------------------------------------------------------
+
+@wp.struct
+class Road:
+    """Reference-path tables of P problems, concatenated."""
+
+    table: wp.array2d(dtype=float)  # (sum M_p, 6) [x, y, theta, kappa, dkappa, 0]
+    first: wp.array(dtype=int)  # (P,) first row of problem p
+    rows: wp.array(dtype=int)  # (P,) rows of problem p (>= 2)
+    s0: wp.array(dtype=float)  # (P,) [m] arc length of the first row
+    ds: wp.array(dtype=float)  # (P,) [m] table spacing
+
+
+@wp.struct
+class Obstacles:
+    """Predicted obstacle poses per absolute scenario step and their disc covers."""
+
+    pose: wp.array2d(dtype=wp.vec4)  # (P * S, M) [x, y, cos h, sin h]
+    valid: wp.array2d(dtype=int)  # (P * S, M) 1 if present
+    geom: wp.array2d(dtype=wp.vec4)  # (P, M) [disc radius, first disc offset, disc spacing, bounding radius]
+    count: wp.array(dtype=int)  # (P,) obstacles in use for problem p (<= M)
+    steps: int  # S
+
+
+@wp.struct
+class Starts:
+    """Per-problem start: state[p] = [s, s_d, s_dd, d, d_d, d_dd, v_target, t0] (t0 as float)."""
+
+    state: wp.array2d(dtype=float)  # (P, 8)
+
+
+@wp.struct
+class EgoDiscs:
+    radius: float  # [m]
+    first: float  # [m] offset of the first disc along the heading
+    spacing: float  # [m]
+    count: int
+    bound: float  # [m] bounding radius of the cover
+
+
+@wp.struct
+class Limits:
+    dt: float  # [s]
+    k_max: int  # step capacity
+    v_max: float  # [m/s] Cartesian speed
+    a_max: float  # [m/s^2] |s_dd|
+    kappa_max: float  # [1/m]
+    check_kappa: int
+    min_sd: float  # [m/s] below, d' = d_d / s_d is taken as 0
+    v_reverse: float  # [m/s] s_d below -v_reverse is rejected (SPEED)
+
+
+@wp.struct
+class Weights:
+    """CostWeights (warp_sp.params), Eq. 7."""
+
+    w_v: float
+    w_a: float
+    w_j: float
+    w_d: float
+    w_dist: float
+    w_t: float
+    w_lc: float
+
+
+@wp.struct
+class Layout:
+    """Candidates and their profile rows."""
+
+    cand: wp.array2d(dtype=float)  # (P * N, 3) [d_f, s_d_f, T]
+    n: int  # candidates per problem
+    identity: int  # 1: profile row = candidate index
+    lat_idx: wp.array(dtype=int)  # (N,) lateral profile of candidate i (grids)
+    lon_idx: wp.array(dtype=int)  # (N,) longitudinal profile of candidate i (grids)
+    n_lat: int  # lateral rows per problem
+    n_lon: int  # longitudinal rows per problem
+    lat_src: wp.array2d(dtype=float)  # (P * n_lat, 3) rows [d_f, *, T]
+    lon_src: wp.array2d(dtype=float)  # (P * n_lon, 3) rows [*, s_d_f, T]
+
+
+@wp.struct
+class Tables:
+    """Profile tables (intermediate results)."""
+
+    lat: wp.array2d(dtype=wp.vec4)  # (P * n_lat, K) (d, d_d, d_dd, d_ddd)
+    lat_sum: wp.array(dtype=wp.vec3)  # (P * n_lat,) (sum d_dd^2, sum d_ddd^2, sum d^2)   [rows shape]
+    lat_dmax: wp.array(dtype=float)  # (P,) max |d| over all lateral rows              [rows shape]
+    lon_a: wp.array2d(dtype=wp.vec4)  # (P * n_lon, K) (s, s_d, s_dd, s_ddd)
+    lon_b: wp.array2d(dtype=wp.vec4)  # (x_r, y_r, cos th_r, sin th_r)
+    lon_c: wp.array2d(dtype=wp.vec4)  # (th_r, kappa_r, dkappa_r, 0)
+    lon_sum: wp.array(dtype=wp.vec3)  # (P * n_lon,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2) [rows shape]
+    lon_flag: wp.array(dtype=int)  # (P * n_lon,) rejection bits                        [rows shape]
+    lon_kflag: wp.array2d(dtype=int)  # (P * n_lon, K) rejection bits per point          [steps shape]
+    near: wp.array2d(dtype=int)  # (P * n_lon, K * cap) obstacle shortlist per point   [rows shape]
+    near_n: wp.array2d(dtype=int)  # (P * n_lon, K) shortlist length, -1 = all obstacles [rows shape]
+    near_cap: int
+
+
+@wp.struct
+class Outputs:
+    cost: wp.array(dtype=float)  # (P * N,) total cost, +inf if infeasible
+    reasons: wp.array(dtype=int)  # (P * N,) rejection bits
+    terms: wp.array2d(dtype=float)  # (N_TERMS, P * N)
+    npts: wp.array(dtype=int)  # (P * N,) points per candidate
+    want_traj: int
+    traj: wp.array3d(dtype=float)  # (P * N, K, N_TRAJ) if want_traj
+    kflag: wp.array2d(dtype=int)  # (P * N, K) rejection bits per point        [steps shape]
+    kprox: wp.array2d(dtype=float)  # (P * N, K) exp(-w_dist min dist) per point  [steps shape]
+    best_cost: wp.array(dtype=float)  # (P,)
+    best_idx: wp.array(dtype=int)  # (P,) argmin, N if none feasible
+    best_info: wp.array2d(dtype=float)  # (P, N_BEST)
+    best_traj: wp.array3d(dtype=float)  # (P, K, N_TRAJ)
+
+
+# --- sub-steps ----------------------------------------------------------------------------------
 
 @wp.func
 def n_points(T: float, dt: float, k_max: int) -> int:
@@ -42,6 +177,137 @@ def n_points(T: float, dt: float, k_max: int) -> int:
     if n > k_max:
         n = 0
     return n
+
+
+@wp.func
+def quintic(d0: float, v0: float, a0: float, d1: float, T: float) -> wp.vec3:
+    """(c3, c4, c5) of d(t) = d0 + v0 t + a0/2 t^2 + c3 t^3 + c4 t^4 + c5 t^5 with
+    d(T) = d1, d'(T) = d''(T) = 0."""
+    c2 = 0.5 * a0
+    T2 = T * T
+    T3 = T2 * T
+    h = d1 - (d0 + v0 * T + c2 * T2)
+    b = -(v0 + 2.0 * c2 * T)
+    c = -2.0 * c2
+    c3 = (10.0 * h - 4.0 * b * T + 0.5 * c * T2) / T3
+    c4 = (-15.0 * h + 7.0 * b * T - c * T2) / (T3 * T)
+    c5 = (6.0 * h - 3.0 * b * T + 0.5 * c * T2) / (T3 * T2)
+    return wp.vec3(c3, c4, c5)
+
+
+@wp.func
+def quintic_point(d0: float, v0: float, a0: float, c: wp.vec3, t: float) -> wp.vec4:
+    """(d, d_d, d_dd, d_ddd) at t."""
+    c2 = 0.5 * a0
+    d = d0 + t * (v0 + t * (c2 + t * (c[0] + t * (c[1] + t * c[2]))))
+    dd = v0 + t * (2.0 * c2 + t * (3.0 * c[0] + t * (4.0 * c[1] + t * 5.0 * c[2])))
+    ddd = 2.0 * c2 + t * (6.0 * c[0] + t * (12.0 * c[1] + t * 20.0 * c[2]))
+    dddd = 6.0 * c[0] + t * (24.0 * c[1] + t * 60.0 * c[2])
+    return wp.vec4(d, dd, ddd, dddd)
+
+
+@wp.func
+def quartic(v0: float, a0: float, v1: float, T: float) -> wp.vec2:
+    """(c3, c4) of s(t) = s0 + v0 t + a0/2 t^2 + c3 t^3 + c4 t^4 with s'(T) = v1, s''(T) = 0."""
+    A = v1 - v0 - a0 * T
+    B = -a0
+    c3 = A / (T * T) - B / (3.0 * T)
+    c4 = B / (4.0 * T * T) - A / (2.0 * T * T * T)
+    return wp.vec2(c3, c4)
+
+
+@wp.func
+def quartic_point(s0: float, v0: float, a0: float, c: wp.vec2, t: float) -> wp.vec4:
+    """(s, s_d, s_dd, s_ddd) at t."""
+    c2 = 0.5 * a0
+    s = s0 + t * (v0 + t * (c2 + t * (c[0] + t * c[1])))
+    sv = v0 + t * (2.0 * c2 + t * (3.0 * c[0] + t * 4.0 * c[1]))
+    sa = 2.0 * c2 + t * (6.0 * c[0] + t * 12.0 * c[1])
+    sj = 6.0 * c[0] + t * 24.0 * c[1]
+    return wp.vec4(s, sv, sa, sj)
+
+
+@wp.func
+def path_u(road: Road, p: int, s: float) -> float:
+    """Fractional table row of arc length s (outside [0, rows - 1] when off the path)."""
+    return (s - road.s0[p]) / road.ds[p]
+
+
+@wp.func
+def path_row(road: Road, p: int, u: float, col: int) -> float:
+    """Column col of problem p's table, linearly interpolated at the clamped row u."""
+    m = road.rows[p]
+    uc = wp.clamp(u, 0.0, float(m - 1))
+    i = wp.min(int(uc), m - 2)
+    f = uc - float(i)
+    j = road.first[p] + i
+    return (1.0 - f) * road.table[j, col] + f * road.table[j + 1, col]
+
+
+@wp.func
+def lon_point_flags(a: wp.vec4, u: float, m: int, lim: Limits) -> int:
+    """Longitudinal rejection bits of one point: |s_dd|, reversing, off the path's range."""
+    flag = int(0)
+    if wp.abs(a[2]) > lim.a_max:
+        flag = flag | ACCEL
+    if a[1] < -lim.v_reverse:
+        flag = flag | SPEED
+    if u < 0.0 or u > float(m - 1):
+        flag = flag | OFFPATH
+    return flag
+
+
+@wp.func
+def frenet_slope(la: wp.vec4, a: wp.vec4, kr: float, min_sd: float) -> wp.vec4:
+    """(q, d', d'', q_raw): q = 1 - kappa_r d (clamped to >= 1e-3), d' = dd/ds, d'' = d^2 d/ds^2."""
+    q_raw = 1.0 - kr * la[0]
+    q = q_raw
+    if q <= 1.0e-3:
+        q = 1.0e-3
+    dp = float(0.0)
+    dpp = float(0.0)
+    sd = a[1]
+    if wp.abs(sd) > min_sd:
+        dp = la[1] / sd
+        dpp = (la[2] - dp * a[2]) / (sd * sd)
+    return wp.vec4(q, dp, dpp, q_raw)
+
+
+@wp.func
+def cartesian_motion(la: wp.vec4, a: wp.vec4, c: wp.vec4, sl: wp.vec4) -> wp.vec4:
+    """(kappa, v, cos dth, sin dth) of the Cartesian point, dth = atan2(d', q) (exact Frenet formulas)."""
+    d = la[0]
+    q = sl[0]
+    dp = sl[1]
+    kr = c[1]
+    dkr = c[2]
+    hyp = wp.sqrt(q * q + dp * dp)
+    cdt = q / hyp
+    sdt = dp / hyp
+    tdt = dp / q
+    kappa = ((sl[2] + (dkr * d + kr * dp) * tdt) * cdt * cdt / q + kr) * cdt / q
+    v = wp.sqrt(q * q * a[1] * a[1] + la[1] * la[1])
+    return wp.vec4(kappa, v, cdt, sdt)
+
+
+@wp.func
+def cartesian_pose(la: wp.vec4, b: wp.vec4, mo: wp.vec4) -> wp.vec4:
+    """(x, y, cos theta, sin theta): position d to the left of the reference point, heading th_r + dth."""
+    d = la[0]
+    return wp.vec4(b[0] - d * b[3], b[1] + d * b[2], b[2] * mo[2] - b[3] * mo[3], b[3] * mo[2] + b[2] * mo[3])
+
+
+@wp.func
+def point_flags(sl: wp.vec4, mo: wp.vec4, lim: Limits) -> int:
+    """Per-point rejection bits of the Cartesian point: 1 - kappa_r d <= 0, speed, curvature."""
+    flag = int(0)
+    if sl[3] <= 1.0e-3:
+        flag = flag | OFFPATH
+    if mo[1] > lim.v_max:
+        flag = flag | SPEED
+    if lim.check_kappa != 0 and wp.abs(mo[0]) > lim.kappa_max:
+        flag = flag | CURV
+    return flag
 
 
 @wp.func
@@ -60,9 +326,7 @@ def disc_hits_cover(px: float, py: float, op: wp.vec4, g: wp.vec4, rr: float) ->
     (x, y, cos h, sin h), i.e. |p - c_i|^2 < rr = (r_ego + r_obs)^2 for some disc centre c_i.
     The centres are equally spaced on the obstacle's axis, so only the one nearest to the
     projection of p can be the closest: one test per ego disc instead of one per disc pair."""
-    ex = px - op[0]
-    ey = py - op[1]
-    t = ex * op[2] + ey * op[3]
+    t = (px - op[0]) * op[2] + (py - op[1]) * op[3]
     n = obstacle_discs(g)
     i = int(0)
     if n > 1:
@@ -73,328 +337,121 @@ def disc_hits_cover(px: float, py: float, op: wp.vec4, g: wp.vec4, rr: float) ->
     return qx * qx + qy * qy < rr
 
 
-@wp.kernel
-def lateral_profiles(
-    src: wp.array2d(dtype=float),  # (P*R, 3) rows [d_f, *, T] (column 1 unused)
-    rows_per_problem: int,
-    ego: wp.array2d(dtype=float),  # (P, 6) [s, s_d, s_dd, d, d_d, d_dd]
-    dt: float,
-    k_max: int,
-    lat_tab: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (d, d_d, d_dd, d_ddd)
-    lat_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum d_dd^2, sum d_ddd^2, sum d^2)
-    lat_dmax: wp.array(dtype=float),  # out (P,) max |d| over all rows and points (zeroed by the launcher)
-):
-    r = wp.tid()
-    p = r // rows_per_problem
-    d1 = src[r, 0]
-    T = src[r, 2]
-    n = n_points(T, dt, k_max)
-    if not wp.isfinite(d1):
-        n = 0
-    d0 = ego[p, 3]
-    v0 = ego[p, 4]
-    a0 = ego[p, 5]
-    c2 = 0.5 * a0
-    acc = wp.vec3(0.0, 0.0, 0.0)
-    dabs = float(0.0)
-    if n > 0:
-        T2 = T * T
-        T3 = T2 * T
-        h = d1 - (d0 + v0 * T + c2 * T2)
-        b = -(v0 + 2.0 * c2 * T)
-        c = -2.0 * c2
-        c3 = (10.0 * h - 4.0 * b * T + 0.5 * c * T2) / T3
-        c4 = (-15.0 * h + 7.0 * b * T - c * T2) / (T3 * T)
-        c5 = (6.0 * h - 3.0 * b * T + 0.5 * c * T2) / (T3 * T2)
-        for k in range(n):
-            t = float(k) * dt
-            d = d0 + t * (v0 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
-            dd = v0 + t * (2.0 * c2 + t * (3.0 * c3 + t * (4.0 * c4 + t * 5.0 * c5)))
-            ddd = 2.0 * c2 + t * (6.0 * c3 + t * (12.0 * c4 + t * 20.0 * c5))
-            dddd = 6.0 * c3 + t * (24.0 * c4 + t * 60.0 * c5)
-            lat_tab[r, k] = wp.vec4(d, dd, ddd, dddd)
-            acc = acc + wp.vec3(ddd * ddd, dddd * dddd, d * d)
-            dabs = wp.max(dabs, wp.abs(d))
-    lat_sum[r] = acc
-    wp.atomic_max(lat_dmax, p, dabs)
+@wp.func
+def ego_hits_obstacle(pose: wp.vec4, op: wp.vec4, g: wp.vec4, d2: float, ego: EgoDiscs) -> int:
+    """COLLISION if a disc of the ego cover at pose (x, y, cos th, sin th) overlaps the obstacle's
+    cover; d2 = squared centre distance (the bounding-radius test comes first)."""
+    reach = ego.bound + g[3]
+    hit = int(0)
+    if d2 < reach * reach:
+        rr = (ego.radius + g[0]) * (ego.radius + g[0])
+        for ie in range(ego.count):
+            oe = ego.first + float(ie) * ego.spacing
+            if disc_hits_cover(pose[0] + oe * pose[2], pose[1] + oe * pose[3], op, g, rr):
+                hit = COLLISION
+    return hit
 
 
-@wp.kernel
-def longitudinal_profiles(
-    src: wp.array2d(dtype=float),  # (P*R, 3) rows [*, s_d_f, T] (column 0 unused)
-    rows_per_problem: int,
-    ego: wp.array2d(dtype=float),  # (P, 6)
-    v_target: wp.array(dtype=float),  # (P,) [m/s]
-    path: wp.array2d(dtype=float),  # (sum M_p, 6) [x, y, theta, kappa, dkappa, 0]
-    path_off: wp.array(dtype=int),  # (P,) first row of problem p's table
-    path_len: wp.array(dtype=int),  # (P,) rows of problem p's table (>= 2)
-    path_s0: wp.array(dtype=float),  # (P,) [m] arc length of the first row
-    path_ds: wp.array(dtype=float),  # (P,) [m] table spacing
-    dt: float,
-    k_max: int,
-    a_max: float,
-    v_reverse: float,  # [m/s] s_d below -v_reverse is rejected (SPEED)
-    lat_dmax: wp.array(dtype=float),  # (P,) bound on |d| of every lateral profile
-    t0: wp.array(dtype=int),  # (P,) absolute scenario step of the plan start
-    obs_pose: wp.array2d(dtype=wp.vec4),  # (P*S, M) [x, y, cos h, sin h]
-    obs_valid: wp.array2d(dtype=int),  # (P*S, M)
-    obs_geom: wp.array2d(dtype=wp.vec4),  # (P, M) [disc r, first offset, spacing, bounding r]
-    obs_steps: int,
-    n_obs: wp.array(dtype=int),  # (P,)
-    ego_bound: float,  # [m] ego bounding radius
-    list_cap: int,  # L, shortlist capacity per point
-    lon_a: wp.array2d(dtype=wp.vec4),  # out (P*R, K_max) (s, s_d, s_dd, s_ddd)
-    lon_b: wp.array2d(dtype=wp.vec4),  # out (x_r, y_r, cos th_r, sin th_r)
-    lon_c: wp.array2d(dtype=wp.vec4),  # out (th_r, kappa_r, dkappa_r, 0)
-    lon_sum: wp.array(dtype=wp.vec3),  # out (P*R,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2)
-    lon_flag: wp.array(dtype=int),  # out (P*R,) rejection bits
-    lon_list: wp.array2d(dtype=int),  # out (P*R, K_max*L) obstacle shortlist per point
-    lon_cnt: wp.array2d(dtype=int),  # out (P*R, K_max) shortlist length, -1 = use all obstacles
-):
-    r = wp.tid()
-    p = r // rows_per_problem
-    v1 = src[r, 1]
-    T = src[r, 2]
-    n = n_points(T, dt, k_max)
-    flag = int(0)
-    if n == 0 or not wp.isfinite(v1):
-        n = 0
-        flag = INVALID
-    s0 = ego[p, 0]
-    sv0 = ego[p, 1]
-    sa0 = ego[p, 2]
-    vt = v_target[p]
-    off = path_off[p]
-    m = path_len[p]
-    ps0 = path_s0[p]
-    ds = path_ds[p]
-    D = lat_dmax[p] + 1.0e-3
-    tstart = t0[p]
-    m_obs = n_obs[p]
-    c2 = 0.5 * sa0
-    acc = wp.vec3(0.0, 0.0, 0.0)
-    if n > 0:
-        A = v1 - sv0 - sa0 * T
-        B = -sa0
-        c3 = A / (T * T) - B / (3.0 * T)
-        c4 = B / (4.0 * T * T) - A / (2.0 * T * T * T)
-        for k in range(n):
-            t = float(k) * dt
-            s = s0 + t * (sv0 + t * (c2 + t * (c3 + t * c4)))
-            sv = sv0 + t * (2.0 * c2 + t * (3.0 * c3 + t * 4.0 * c4))
-            sa = 2.0 * c2 + t * (6.0 * c3 + t * 12.0 * c4)
-            sj = 6.0 * c3 + t * 24.0 * c4
-            if wp.abs(sa) > a_max:
-                flag = flag | ACCEL
-            if sv < -v_reverse:
-                flag = flag | SPEED
-            u = (s - ps0) / ds
-            if u < 0.0 or u > float(m - 1):
-                flag = flag | OFFPATH
-            u = wp.clamp(u, 0.0, float(m - 1))
-            i = wp.min(int(u), m - 2)
-            f = u - float(i)
-            g = 1.0 - f
-            j = off + i
-            xr = g * path[j, 0] + f * path[j + 1, 0]
-            yr = g * path[j, 1] + f * path[j + 1, 1]
-            th = g * path[j, 2] + f * path[j + 1, 2]
-            kr = g * path[j, 3] + f * path[j + 1, 3]
-            dkr = g * path[j, 4] + f * path[j + 1, 4]
-            lon_a[r, k] = wp.vec4(s, sv, sa, sj)
-            lon_b[r, k] = wp.vec4(xr, yr, wp.cos(th), wp.sin(th))
-            lon_c[r, k] = wp.vec4(th, kr, dkr, 0.0)
-            # Obstacle shortlist for this point.  Every ego position at this step is
-            # P = R + d n with |d| <= D, so |P - O| lies in [|R - O| - D, |R - O| + D].
-            # Keep the obstacles that can be the nearest (|R - O| - D <= min(|R - O'| + D))
-            # and those within collision reach (|R - O| <= D + ego_bound + obstacle bound).
-            cnt = int(0)
-            step = tstart + k
-            if step < obs_steps and m_obs > 0:
-                row = p * obs_steps + step
-                upper = float(1.0e30)
-                for j in range(m_obs):
-                    if obs_valid[row, j] != 0:
-                        op = obs_pose[row, j]
-                        upper = wp.min(upper, wp.length(wp.vec2(op[0] - xr, op[1] - yr)) + D)
-                for j in range(m_obs):
-                    if obs_valid[row, j] != 0:
-                        op = obs_pose[row, j]
-                        dist = wp.length(wp.vec2(op[0] - xr, op[1] - yr))
-                        if dist - D <= upper or dist <= D + ego_bound + obs_geom[p, j][3]:
-                            if cnt >= 0 and cnt < list_cap:
-                                lon_list[r, k * list_cap + cnt] = j
-                                cnt = cnt + 1
-                            else:
-                                cnt = -1
-            lon_cnt[r, k] = cnt
-            e = vt - sv
-            acc = acc + wp.vec3(e * e, sa * sa, sj * sj)
-    lon_sum[r] = acc
-    lon_flag[r] = flag
+@wp.func
+def obstacles_at(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDiscs, test: int) -> wp.vec2:
+    """(min squared centre distance (NO_OBSTACLE if none present), COLLISION bit) of one ego pose
+    against every obstacle present at absolute step ``step``; disc tests only when test != 0."""
+    best = float(NO_OBSTACLE)
+    hit = int(0)
+    if step < obs.steps:
+        row = p * obs.steps + step
+        for j in range(obs.count[p]):
+            if obs.valid[row, j] != 0:
+                op = obs.pose[row, j]
+                ex = op[0] - pose[0]
+                ey = op[1] - pose[1]
+                d2 = ex * ex + ey * ey
+                best = wp.min(best, d2)
+                if test != 0 and hit == 0:
+                    hit = ego_hits_obstacle(pose, op, obs.geom[p, j], d2, ego)
+    return wp.vec2(best, float(hit))
 
 
-@wp.kernel
-def combine_candidates(
-    cand: wp.array2d(dtype=float),  # (P*N, 3) [d_f, s_d_f, T]
-    n_per_problem: int,
-    identity: int,  # 1: lateral/longitudinal row = candidate index
-    lat_idx: wp.array(dtype=int),  # (N,) lateral profile of candidate i (grids)
-    lon_idx: wp.array(dtype=int),  # (N,) longitudinal profile of candidate i (grids)
-    n_lat: int,  # lateral rows per problem
-    n_lon: int,  # longitudinal rows per problem
-    lat_tab: wp.array2d(dtype=wp.vec4),
-    lat_sum: wp.array(dtype=wp.vec3),
-    lon_a: wp.array2d(dtype=wp.vec4),
-    lon_b: wp.array2d(dtype=wp.vec4),
-    lon_c: wp.array2d(dtype=wp.vec4),
-    lon_sum: wp.array(dtype=wp.vec3),
-    lon_flag: wp.array(dtype=int),
-    lon_list: wp.array2d(dtype=int),
-    lon_cnt: wp.array2d(dtype=int),
-    list_cap: int,
-    t0: wp.array(dtype=int),  # (P,) absolute scenario step of the plan start
-    obs_pose: wp.array2d(dtype=wp.vec4),  # (P*S, M) [x, y, cos h, sin h] at absolute step
-    obs_valid: wp.array2d(dtype=int),  # (P*S, M) 1 if present
-    obs_geom: wp.array2d(dtype=wp.vec4),  # (P, M) [disc radius, first disc offset, disc spacing, bounding radius]
-    obs_steps: int,  # S
-    n_obs: wp.array(dtype=int),  # (P,) obstacles in use for problem p (<= M)
-    ego_r: float,  # ego disc radius
-    ego_o0: float,  # ego first disc offset
-    ego_do: float,  # ego disc spacing
-    n_ego_discs: int,
-    ego_bound: float,  # ego bounding radius
-    dt: float,
-    k_max: int,
-    v_max: float,
-    kappa_max: float,
-    check_kappa: int,
-    min_sd: float,
-    w_v: float,
-    w_a: float,
-    w_j: float,
-    w_d: float,
-    w_dist: float,
-    w_t: float,
-    w_lc: float,
-    want_traj: int,
-    cost: wp.array(dtype=float),  # out (P*N,) total cost, +inf if infeasible
-    reasons: wp.array(dtype=int),  # out (P*N,) rejection bits
-    terms: wp.array2d(dtype=float),  # out (6, P*N) per-term cost
-    npts: wp.array(dtype=int),  # out (P*N,) points per candidate
-    traj: wp.array3d(dtype=float),  # out (P*N or 1, K_max, 15) if want_traj
-    tid_offset: int,  # first candidate of this launch (CPU launches split across threads)
-):
-    tid = wp.tid() + tid_offset
-    p = tid // n_per_problem
-    i = tid - p * n_per_problem
+@wp.func
+def traj_row(traj: wp.array3d(dtype=float), r: int, k: int, t: float, la: wp.vec4, a: wp.vec4, b: wp.vec4,
+             c: wp.vec4, sl: wp.vec4, mo: wp.vec4, pose: wp.vec4):
+    """Write trajectory row traj[r, k, :] (warp_sp.containers.TRAJ_FIELDS)."""
+    d = la[0]
+    sd = a[1]
+    q = sl[0]
+    dp = sl[1]
+    kr = c[1]
+    dkr = c[2]
+    cdt = mo[2]
+    kappa = mo[0]
+    ac = a[2] * q / cdt + sd * sd / cdt * (dp * (q * kappa / cdt - kr) - (dkr * d + kr * dp))
+    traj[r, k, 0] = t
+    traj[r, k, 1] = pose[0]
+    traj[r, k, 2] = pose[1]
+    traj[r, k, 3] = c[0] + wp.atan2(dp, q)
+    traj[r, k, 4] = kappa
+    traj[r, k, 5] = mo[1]
+    traj[r, k, 6] = ac
+    traj[r, k, 7] = a[0]
+    traj[r, k, 8] = sd
+    traj[r, k, 9] = a[2]
+    traj[r, k, 10] = d
+    traj[r, k, 11] = la[1]
+    traj[r, k, 12] = la[2]
+    traj[r, k, 13] = a[3]
+    traj[r, k, 14] = la[3]
+
+
+@wp.func
+def lat_row_of(lay: Layout, tid: int) -> int:
+    p = tid // lay.n
+    i = tid - p * lay.n
     li = i
+    if lay.identity == 0:
+        li = lay.lat_idx[i]
+    return p * lay.n_lat + li
+
+
+@wp.func
+def lon_row_of(lay: Layout, tid: int) -> int:
+    p = tid // lay.n
+    i = tid - p * lay.n
     lo = i
-    if identity == 0:
-        li = lat_idx[i]
-        lo = lon_idx[i]
-    lr = p * n_lat + li
-    orow = p * n_lon + lo
-    T = cand[tid, 2]
-    n = n_points(T, dt, k_max)
-    flag = lon_flag[orow]
-    if n == 0 or not (wp.isfinite(cand[tid, 0]) and wp.isfinite(cand[tid, 1])):
+    if lay.identity == 0:
+        lo = lay.lon_idx[i]
+    return p * lay.n_lon + lo
+
+
+@wp.func
+def candidate_points(lay: Layout, tid: int, lim: Limits) -> int:
+    """Points of candidate tid (0 if its row is not finite or T is out of range)."""
+    n = n_points(lay.cand[tid, 2], lim.dt, lim.k_max)
+    if not (wp.isfinite(lay.cand[tid, 0]) and wp.isfinite(lay.cand[tid, 1])):
         n = 0
-        flag = flag | INVALID
-    tstart = t0[p]
-    m_obs = n_obs[p]
-    obs_acc = float(0.0)
-    for k in range(n):
-        la = lat_tab[lr, k]
-        a = lon_a[orow, k]
-        b = lon_b[orow, k]
-        c = lon_c[orow, k]
-        d = la[0]
-        dd = la[1]
-        ddd = la[2]
-        sd = a[1]
-        sdd = a[2]
-        kr = c[1]
-        dkr = c[2]
-        x = b[0] - d * b[3]
-        y = b[1] + d * b[2]
-        q = 1.0 - kr * d
-        if q <= 1.0e-3:
-            flag = flag | OFFPATH
-            q = 1.0e-3
-        dp = float(0.0)
-        dpp = float(0.0)
-        if wp.abs(sd) > min_sd:
-            dp = dd / sd
-            dpp = (ddd - dp * sdd) / (sd * sd)
-        # Heading offset dth = atan2(dp, q) without trigonometry.
-        hyp = wp.sqrt(q * q + dp * dp)
-        cdt = q / hyp
-        sdt = dp / hyp
-        tdt = dp / q
-        kappa = ((dpp + (dkr * d + kr * dp) * tdt) * cdt * cdt / q + kr) * cdt / q
-        v = wp.sqrt(q * q * sd * sd + dd * dd)
-        if v > v_max:
-            flag = flag | SPEED
-        if check_kappa != 0 and wp.abs(kappa) > kappa_max:
-            flag = flag | CURV
-        # Ego heading direction = rotate (cos th_r, sin th_r) by dth.
-        hx = b[2] * cdt - b[3] * sdt
-        hy = b[3] * cdt + b[2] * sdt
-        step = tstart + k
-        cnt = lon_cnt[orow, k]
-        if step < obs_steps and cnt != 0:
-            row = p * obs_steps + step
-            best = float(1.0e30)
-            n_loop = cnt
-            if cnt < 0:
-                n_loop = m_obs
-            for jj in range(n_loop):
-                j = jj
-                if cnt > 0:
-                    j = lon_list[orow, k * list_cap + jj]
-                if obs_valid[row, j] != 0:
-                    op = obs_pose[row, j]
-                    ex = op[0] - x
-                    ey = op[1] - y
-                    d2 = ex * ex + ey * ey
-                    best = wp.min(best, d2)
-                    g = obs_geom[p, j]
-                    reach = ego_bound + g[3]
-                    if d2 < reach * reach and (flag & COLLISION) == 0:
-                        rr = (ego_r + g[0]) * (ego_r + g[0])
-                        for ie in range(n_ego_discs):
-                            oe = ego_o0 + float(ie) * ego_do
-                            if disc_hits_cover(x + oe * hx, y + oe * hy, op, g, rr):
-                                flag = flag | COLLISION
-            if best < 1.0e29:
-                obs_acc = obs_acc + wp.exp(-w_dist * wp.sqrt(best))
-        if want_traj != 0:
-            ac = sdd * q / cdt + sd * sd / cdt * (dp * (q * kappa / cdt - kr) - (dkr * d + kr * dp))
-            tr = tid
-            traj[tr, k, 0] = float(k) * dt
-            traj[tr, k, 1] = x
-            traj[tr, k, 2] = y
-            traj[tr, k, 3] = c[0] + wp.atan2(dp, q)
-            traj[tr, k, 4] = kappa
-            traj[tr, k, 5] = v
-            traj[tr, k, 6] = ac
-            traj[tr, k, 7] = a[0]
-            traj[tr, k, 8] = sd
-            traj[tr, k, 9] = sdd
-            traj[tr, k, 10] = d
-            traj[tr, k, 11] = dd
-            traj[tr, k, 12] = ddd
-            traj[tr, k, 13] = a[3]
-            traj[tr, k, 14] = la[3]
-    ls = lat_sum[lr]
-    os = lon_sum[orow]
-    t_speed = w_v * os[0] * dt
-    t_acc = w_a * (os[1] + ls[0]) * dt
-    t_jerk = w_j * (os[2] + ls[1]) * dt
-    t_obs = w_d * obs_acc * dt
-    t_lat = w_lc * ls[2] * dt
-    t_time = w_t * T
+    return n
+
+
+@wp.func
+def ref_b(road: Road, p: int, u: float) -> wp.vec4:
+    th = path_row(road, p, u, 2)
+    return wp.vec4(path_row(road, p, u, 0), path_row(road, p, u, 1), wp.cos(th), wp.sin(th))
+
+
+@wp.func
+def ref_c(road: Road, p: int, u: float) -> wp.vec4:
+    return wp.vec4(path_row(road, p, u, 2), path_row(road, p, u, 3), path_row(road, p, u, 4), 0.0)
+
+
+@wp.func
+def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
+                s_acc: float, s_jerk: float, s_prox: float, s_lat: float):
+    """Weighted Eq. 7 terms (CostTerm order), total cost (inf unless feasible), bits, points."""
+    t_speed = w.w_v * s_speed * dt
+    t_acc = w.w_a * s_acc * dt
+    t_jerk = w.w_j * s_jerk * dt
+    t_obs = w.w_d * s_prox * dt
+    t_lat = w.w_lc * s_lat * dt
+    t_time = w.w_t * T
     if n == 0:
         t_speed = 0.0
         t_acc = 0.0
@@ -402,51 +459,429 @@ def combine_candidates(
         t_obs = 0.0
         t_lat = 0.0
         t_time = 0.0
-    terms[0, tid] = t_speed
-    terms[1, tid] = t_acc
-    terms[2, tid] = t_jerk
-    terms[3, tid] = t_obs
-    terms[4, tid] = t_lat
-    terms[5, tid] = t_time
+    out.terms[0, tid] = t_speed
+    out.terms[1, tid] = t_acc
+    out.terms[2, tid] = t_jerk
+    out.terms[3, tid] = t_obs
+    out.terms[4, tid] = t_lat
+    out.terms[5, tid] = t_time
     total = t_speed + t_acc + t_jerk + t_obs + t_lat + t_time
     if flag != 0 or not wp.isfinite(total):
         total = wp.inf
-    cost[tid] = total
-    reasons[tid] = flag
-    npts[tid] = n
+    out.cost[tid] = total
+    out.reasons[tid] = flag
+    out.npts[tid] = n
+
+
+# --- rows shape (CPU) ---------------------------------------------------------------------------
+
+@wp.kernel
+def lateral_rows(lay: Layout, st: Starts, lim: Limits, tab: Tables):
+    r = wp.tid()
+    p = r // lay.n_lat
+    d1 = lay.lat_src[r, 0]
+    T = lay.lat_src[r, 2]
+    n = n_points(T, lim.dt, lim.k_max)
+    if not wp.isfinite(d1):
+        n = 0
+    d0 = st.state[p, 3]
+    v0 = st.state[p, 4]
+    a0 = st.state[p, 5]
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    dabs = float(0.0)
+    if n > 0:
+        c = quintic(d0, v0, a0, d1, T)
+        for k in range(n):
+            la = quintic_point(d0, v0, a0, c, float(k) * lim.dt)
+            tab.lat[r, k] = la
+            acc = acc + wp.vec3(la[2] * la[2], la[3] * la[3], la[0] * la[0])
+            dabs = wp.max(dabs, wp.abs(la[0]))
+    tab.lat_sum[r] = acc
+    wp.atomic_max(tab.lat_dmax, p, dabs)
 
 
 @wp.kernel
-def reset_best(n_per_problem: int, best_cost: wp.array(dtype=float), best_idx: wp.array(dtype=int)):
+def longitudinal_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDiscs, lim: Limits,
+                      tab: Tables):
+    r = wp.tid()
+    p = r // lay.n_lon
+    v1 = lay.lon_src[r, 1]
+    T = lay.lon_src[r, 2]
+    n = n_points(T, lim.dt, lim.k_max)
+    flag = int(0)
+    if n == 0 or not wp.isfinite(v1):
+        n = 0
+        flag = INVALID
+    s0 = st.state[p, 0]
+    sv0 = st.state[p, 1]
+    sa0 = st.state[p, 2]
+    vt = st.state[p, 6]
+    tstart = int(st.state[p, 7])
+    m = road.rows[p]
+    D = tab.lat_dmax[p] + 1.0e-3
+    m_obs = obs.count[p]
+    cap = tab.near_cap
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    if n > 0:
+        c = quartic(sv0, sa0, v1, T)
+        for k in range(n):
+            a = quartic_point(s0, sv0, sa0, c, float(k) * lim.dt)
+            u = path_u(road, p, a[0])
+            flag = flag | lon_point_flags(a, u, m, lim)
+            b = ref_b(road, p, u)
+            tab.lon_a[r, k] = a
+            tab.lon_b[r, k] = b
+            tab.lon_c[r, k] = ref_c(road, p, u)
+            # Obstacle shortlist for this point.  Every ego position at this step is
+            # P = R + d n with |d| <= D, so |P - O| lies in [|R - O| - D, |R - O| + D].
+            # Keep the obstacles that can be the nearest (|R - O| - D <= min(|R - O'| + D))
+            # and those within collision reach (|R - O| <= D + ego bound + obstacle bound).
+            cnt = int(0)
+            step = tstart + k
+            if step < obs.steps and m_obs > 0:
+                row = p * obs.steps + step
+                upper = float(1.0e30)
+                for j in range(m_obs):
+                    if obs.valid[row, j] != 0:
+                        op = obs.pose[row, j]
+                        upper = wp.min(upper, wp.length(wp.vec2(op[0] - b[0], op[1] - b[1])) + D)
+                for j in range(m_obs):
+                    if obs.valid[row, j] != 0:
+                        op = obs.pose[row, j]
+                        dist = wp.length(wp.vec2(op[0] - b[0], op[1] - b[1]))
+                        if dist - D <= upper or dist <= D + ego.bound + obs.geom[p, j][3]:
+                            if cnt >= 0 and cnt < cap:
+                                tab.near[r, k * cap + cnt] = j
+                                cnt = cnt + 1
+                            else:
+                                cnt = -1
+            tab.near_n[r, k] = cnt
+            e = vt - a[1]
+            acc = acc + wp.vec3(e * e, a[2] * a[2], a[3] * a[3])
+    tab.lon_sum[r] = acc
+    tab.lon_flag[r] = flag
+
+
+@wp.kernel
+def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
+                 out: Outputs, tid_offset: int):
+    """Per candidate (grid profiles): Cartesian transform, limits, collision, cost terms.
+    tid_offset: first candidate of this launch (CPU launches split across threads)."""
+    tid = wp.tid() + tid_offset
+    p = tid // lay.n
+    lr = lat_row_of(lay, tid)
+    orow = lon_row_of(lay, tid)
+    T = lay.cand[tid, 2]
+    n = candidate_points(lay, tid, lim)
+    flag = tab.lon_flag[orow]
+    if n == 0:
+        flag = flag | INVALID
+    tstart = int(st.state[p, 7])
+    m_obs = obs.count[p]
+    cap = tab.near_cap
+    prox = float(0.0)
+    for k in range(n):
+        la = tab.lat[lr, k]
+        a = tab.lon_a[orow, k]
+        b = tab.lon_b[orow, k]
+        c = tab.lon_c[orow, k]
+        sl = frenet_slope(la, a, c[1], lim.min_sd)
+        mo = cartesian_motion(la, a, c, sl)
+        pose = cartesian_pose(la, b, mo)
+        flag = flag | point_flags(sl, mo, lim)
+        step = tstart + k
+        cnt = tab.near_n[orow, k]
+        if step < obs.steps and cnt != 0:
+            row = p * obs.steps + step
+            best = float(NO_OBSTACLE)
+            n_loop = cnt
+            if cnt < 0:
+                n_loop = m_obs
+            for jj in range(n_loop):
+                j = jj
+                if cnt > 0:
+                    j = tab.near[orow, k * cap + jj]
+                if obs.valid[row, j] != 0:
+                    op = obs.pose[row, j]
+                    ex = op[0] - pose[0]
+                    ey = op[1] - pose[1]
+                    d2 = ex * ex + ey * ey
+                    best = wp.min(best, d2)
+                    if (flag & COLLISION) == 0:
+                        flag = flag | ego_hits_obstacle(pose, op, obs.geom[p, j], d2, ego)
+            if best < NO_OBSTACLE:
+                prox = prox + wp.exp(-w.w_dist * wp.sqrt(best))
+        if out.want_traj != 0:
+            traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
+    ls = tab.lat_sum[lr]
+    os = tab.lon_sum[orow]
+    write_terms(out, tid, n, T, flag, w, lim.dt, os[0], os[1] + ls[0], os[2] + ls[1], prox, ls[2])
+
+
+@wp.kernel
+def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights,
+                out: Outputs, tid_offset: int):
+    """Per arbitrary candidate, everything in one pass (no profile tables): both polynomials,
+    the reference-path lookup, the Cartesian transform, limits, collision and cost terms."""
+    tid = wp.tid() + tid_offset
+    p = tid // lay.n
+    d1 = lay.cand[tid, 0]
+    v1 = lay.cand[tid, 1]
+    T = lay.cand[tid, 2]
+    n = candidate_points(lay, tid, lim)
+    flag = int(0)
+    if n == 0:
+        flag = INVALID
+    s0 = st.state[p, 0]
+    sv0 = st.state[p, 1]
+    sa0 = st.state[p, 2]
+    d0 = st.state[p, 3]
+    dv0 = st.state[p, 4]
+    da0 = st.state[p, 5]
+    vt = st.state[p, 6]
+    tstart = int(st.state[p, 7])
+    m = road.rows[p]
+    s_speed = float(0.0)
+    s_acc = float(0.0)
+    s_jerk = float(0.0)
+    s_lat = float(0.0)
+    prox = float(0.0)
+    if n > 0:
+        cl = quintic(d0, dv0, da0, d1, T)
+        co = quartic(sv0, sa0, v1, T)
+        for k in range(n):
+            t = float(k) * lim.dt
+            la = quintic_point(d0, dv0, da0, cl, t)
+            a = quartic_point(s0, sv0, sa0, co, t)
+            u = path_u(road, p, a[0])
+            flag = flag | lon_point_flags(a, u, m, lim)
+            b = ref_b(road, p, u)
+            c = ref_c(road, p, u)
+            sl = frenet_slope(la, a, c[1], lim.min_sd)
+            mo = cartesian_motion(la, a, c, sl)
+            pose = cartesian_pose(la, b, mo)
+            flag = flag | point_flags(sl, mo, lim)
+            test = int(1)
+            if (flag & COLLISION) != 0:
+                test = 0
+            oc = obstacles_at(obs, p, tstart + k, pose, ego, test)
+            flag = flag | int(oc[1])
+            if oc[0] < NO_OBSTACLE:
+                prox = prox + wp.exp(-w.w_dist * wp.sqrt(oc[0]))
+            e = vt - a[1]
+            s_speed = s_speed + e * e
+            s_acc = s_acc + a[2] * a[2] + la[2] * la[2]
+            s_jerk = s_jerk + a[3] * a[3] + la[3] * la[3]
+            s_lat = s_lat + la[0] * la[0]
+            if out.want_traj != 0:
+                traj_row(out.traj, tid, k, t, la, a, b, c, sl, mo, pose)
+    write_terms(out, tid, n, T, flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat)
+
+
+@wp.kernel
+def best_rows(n_per_problem: int, out: Outputs):
+    """Serial argmin of problem p's feasible costs (lowest index on ties; N if none)."""
     p = wp.tid()
-    best_cost[p] = wp.inf
-    best_idx[p] = n_per_problem
+    best = float(wp.inf)
+    idx = n_per_problem
+    base = p * n_per_problem
+    for i in range(n_per_problem):
+        c = out.cost[base + i]
+        if c < best:
+            best = c
+            idx = i
+    out.best_cost[p] = best
+    out.best_idx[p] = idx
 
+
+# --- steps shape (GPU) --------------------------------------------------------------------------
 
 @wp.kernel
-def min_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.array(dtype=float)):
+def lateral_steps(lay: Layout, st: Starts, lim: Limits, tab: Tables, out: Outputs, n_problems: int):
+    """One thread per (lateral row, step).  Threads 0..P-1 also reset the argmin of this pass."""
     tid = wp.tid()
-    c = cost[tid]
-    if c < wp.inf:
-        wp.atomic_min(best_cost, tid // n_per_problem, c)
+    K = lim.k_max
+    r = tid // K
+    k = tid - r * K
+    if tid < n_problems:
+        out.best_cost[tid] = wp.inf
+        out.best_idx[tid] = lay.n
+    if r >= n_problems * lay.n_lat:
+        return
+    p = r // lay.n_lat
+    d1 = lay.lat_src[r, 0]
+    T = lay.lat_src[r, 2]
+    n = n_points(T, lim.dt, lim.k_max)
+    if not wp.isfinite(d1):
+        n = 0
+    if k < n:
+        d0 = st.state[p, 3]
+        v0 = st.state[p, 4]
+        a0 = st.state[p, 5]
+        tab.lat[r, k] = quintic_point(d0, v0, a0, quintic(d0, v0, a0, d1, T), float(k) * lim.dt)
 
 
 @wp.kernel
-def argmin_cost(cost: wp.array(dtype=float), n_per_problem: int, best_cost: wp.array(dtype=float),
-                best_idx: wp.array(dtype=int)):
+def longitudinal_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables):
+    """One thread per (longitudinal row, step): quartic, path lookup, longitudinal bits."""
+    tid = wp.tid()
+    K = lim.k_max
+    r = tid // K
+    k = tid - r * K
+    p = r // lay.n_lon
+    v1 = lay.lon_src[r, 1]
+    T = lay.lon_src[r, 2]
+    n = n_points(T, lim.dt, lim.k_max)
+    if not wp.isfinite(v1):
+        n = 0
+    if k < n:
+        sv0 = st.state[p, 1]
+        sa0 = st.state[p, 2]
+        a = quartic_point(st.state[p, 0], sv0, sa0, quartic(sv0, sa0, v1, T), float(k) * lim.dt)
+        u = path_u(road, p, a[0])
+        tab.lon_kflag[r, k] = lon_point_flags(a, u, road.rows[p], lim)
+        tab.lon_a[r, k] = a
+        tab.lon_b[r, k] = ref_b(road, p, u)
+        tab.lon_c[r, k] = ref_c(road, p, u)
+
+
+@wp.kernel
+def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
+                    out: Outputs):
+    """One thread per (candidate, step): Cartesian point, per-point bits, collision and proximity."""
+    gid = wp.tid()
+    K = lim.k_max
+    tid = gid // K
+    k = gid - tid * K
+    n = candidate_points(lay, tid, lim)
+    if k < n:
+        p = tid // lay.n
+        lr = lat_row_of(lay, tid)
+        orow = lon_row_of(lay, tid)
+        la = tab.lat[lr, k]
+        a = tab.lon_a[orow, k]
+        b = tab.lon_b[orow, k]
+        c = tab.lon_c[orow, k]
+        sl = frenet_slope(la, a, c[1], lim.min_sd)
+        mo = cartesian_motion(la, a, c, sl)
+        pose = cartesian_pose(la, b, mo)
+        flag = point_flags(sl, mo, lim) | tab.lon_kflag[orow, k]
+        oc = obstacles_at(obs, p, int(st.state[p, 7]) + k, pose, ego, 1)
+        flag = flag | int(oc[1])
+        prox = float(0.0)
+        if oc[0] < NO_OBSTACLE:
+            prox = wp.exp(-w.w_dist * wp.sqrt(oc[0]))
+        out.kflag[tid, k] = flag
+        out.kprox[tid, k] = prox
+        if out.want_traj != 0:
+            traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
+
+
+@wp.kernel
+def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables, out: Outputs):
+    """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost."""
+    tid = wp.tid()
+    p = tid // lay.n
+    lr = lat_row_of(lay, tid)
+    orow = lon_row_of(lay, tid)
+    n = candidate_points(lay, tid, lim)
+    flag = int(0)
+    if n == 0:
+        flag = INVALID
+    vt = st.state[p, 6]
+    s_speed = float(0.0)
+    s_acc = float(0.0)
+    s_jerk = float(0.0)
+    s_lat = float(0.0)
+    prox = float(0.0)
+    for k in range(n):
+        la = tab.lat[lr, k]
+        a = tab.lon_a[orow, k]
+        flag = flag | out.kflag[tid, k]
+        prox = prox + out.kprox[tid, k]
+        e = vt - a[1]
+        s_speed = s_speed + e * e
+        s_acc = s_acc + a[2] * a[2] + la[2] * la[2]
+        s_jerk = s_jerk + a[3] * a[3] + la[3] * la[3]
+        s_lat = s_lat + la[0] * la[0]
+    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat)
+    c = out.cost[tid]
+    if c < wp.inf:
+        wp.atomic_min(out.best_cost, p, c)
+
+
+@wp.kernel
+def argmin_cost(n_per_problem: int, out: Outputs):
     tid = wp.tid()
     p = tid // n_per_problem
-    c = cost[tid]
-    if c < wp.inf and c == best_cost[p]:
-        wp.atomic_min(best_idx, p, tid - p * n_per_problem)
+    c = out.cost[tid]
+    if c < wp.inf and c == out.best_cost[p]:
+        wp.atomic_min(out.best_idx, p, tid - p * n_per_problem)
+
+
+# --- the chosen plan ------------------------------------------------------------------------------
+
+@wp.kernel
+def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outputs):
+    """One thread per (problem, step): the argmin candidate's trajectory row, recomputed from its
+    end state with the same functions (zeros past its last point or if none is feasible), and
+    the problem's summary row best_info[p] = (cost, terms, d_f, s_d_f, T, n_steps, index or -1)."""
+    tid = wp.tid()
+    K = lim.k_max
+    p = tid // K
+    k = tid - p * K
+    i = out.best_idx[p]
+    n = int(0)
+    ci = p * lay.n + i
+    if i < lay.n:
+        n = candidate_points(lay, ci, lim)
+    if k < n:
+        d1 = lay.cand[ci, 0]
+        v1 = lay.cand[ci, 1]
+        T = lay.cand[ci, 2]
+        s0 = st.state[p, 0]
+        sv0 = st.state[p, 1]
+        sa0 = st.state[p, 2]
+        d0 = st.state[p, 3]
+        dv0 = st.state[p, 4]
+        da0 = st.state[p, 5]
+        t = float(k) * lim.dt
+        la = quintic_point(d0, dv0, da0, quintic(d0, dv0, da0, d1, T), t)
+        a = quartic_point(s0, sv0, sa0, quartic(sv0, sa0, v1, T), t)
+        u = path_u(road, p, a[0])
+        b = ref_b(road, p, u)
+        c = ref_c(road, p, u)
+        sl = frenet_slope(la, a, c[1], lim.min_sd)
+        mo = cartesian_motion(la, a, c, sl)
+        traj_row(out.best_traj, p, k, t, la, a, b, c, sl, mo, cartesian_pose(la, b, mo))
+    else:
+        for f in range(N_TRAJ):
+            out.best_traj[p, k, f] = 0.0
+    if k == 0:
+        if i < lay.n:
+            out.best_info[p, 0] = out.cost[ci]
+            for j in range(N_TERMS):
+                out.best_info[p, 1 + j] = out.terms[j, ci]
+            out.best_info[p, N_TERMS + 1] = lay.cand[ci, 0]
+            out.best_info[p, N_TERMS + 2] = lay.cand[ci, 1]
+            out.best_info[p, N_TERMS + 3] = lay.cand[ci, 2]
+            out.best_info[p, N_TERMS + 4] = float(n)
+            out.best_info[p, N_TERMS + 5] = float(i)
+        else:
+            out.best_info[p, 0] = wp.inf
+            for j in range(N_TERMS + 4):
+                out.best_info[p, 1 + j] = 0.0
+            out.best_info[p, N_TERMS + 5] = -1.0
 
 
 # ---------------------------------------------------------------------------------------------
 # Host launchers: each owns its kernel's dim and device and names the outputs it writes.
 #
-# Packing ~50 kernel arguments costs ~1 ms of Python per wp.launch on a small CPU, more than
-# the kernels themselves for small N.  ``LaunchCache`` records each launch once
-# (``record_cmd=True``) and afterwards re-packs only the arguments that changed.
+# ``LaunchCache`` records each launch once (``record_cmd=True``) and afterwards re-packs only
+# the arguments that changed.  Struct arguments: ``pack_arg`` hands a recorded launch the
+# struct instance's own ctypes object (Warp 1.5.1 and 1.20 alike), so changing a field of the
+# same instance is seen by the next launch without re-packing; a different instance is
+# re-packed here.  A captured CUDA graph, however, keeps the values it was captured with.
 
 class LaunchCache:
     """Recorded launches keyed by (kernel, slot); only changed arguments are re-packed."""
@@ -469,9 +904,10 @@ class LaunchCache:
         for i, (new, prev) in enumerate(zip(args, old)):
             if new is prev:
                 continue
-            if isinstance(new, wp.array) or isinstance(prev, wp.array) or new != prev:
-                cmd.set_param_at_index(i, new)
-                old[i] = new
+            if type(new) is type(prev) and isinstance(new, (int, float)) and new == prev:
+                continue  # equal scalars (arrays and struct instances are compared by identity)
+            cmd.set_param_at_index(i, new)
+            old[i] = new
         if dim != odim:
             cmd.set_dim(dim)
             hit[2] = dim
@@ -479,54 +915,80 @@ class LaunchCache:
 
 
 def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0) -> None:
+    if dim <= 0:
+        return
     if cache is None:
         wp.launch(kernel, dim=dim, inputs=args, device=device)
     else:
         cache.launch(kernel, dim, args, device, slot)
 
 
-def launch_lateral_profiles(n_rows, src, rows_per_problem, ego, dt, k_max, *, lat_tab, lat_sum, lat_dmax, device,
-                            cache=None):
-    """Writes lat_tab (P*R, K_max), lat_sum (P*R,) and lat_dmax (P,) for the first n_rows rows of src."""
-    lat_dmax.zero_()
-    _launch(lateral_profiles, n_rows, [src, rows_per_problem, ego, dt, k_max, lat_tab, lat_sum, lat_dmax], device,
-            cache)
-
-
-def launch_longitudinal_profiles(n_rows, inputs, *, lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt,
-                                 device, cache=None):
-    """Writes lon_a/lon_b/lon_c (P*R, K_max), lon_sum, lon_flag (P*R,), and the obstacle
-    shortlists lon_list (P*R, K_max*L) / lon_cnt (P*R, K_max) for the first n_rows rows.
-
-    ``inputs`` is the ordered argument list of ``longitudinal_profiles`` up to ``list_cap``."""
-    _launch(longitudinal_profiles, n_rows, list(inputs) + [lon_a, lon_b, lon_c, lon_sum, lon_flag, lon_list, lon_cnt],
-            device, cache)
-
-
-def launch_combine_candidates(n_total, inputs, *, cost, reasons, terms, npts, traj, device, pool=None, chunks=1,
-                              cache=None):
-    """Writes cost, reasons, terms (6, n_total), npts and (if requested) traj for n_total candidates.
-
-    ``inputs`` is the ordered argument list of ``combine_candidates`` up to ``want_traj``.
-    On the CPU, ``pool`` (a ThreadPoolExecutor) and ``chunks`` > 1 split the launch into
-    contiguous candidate ranges run on several threads (Warp releases the GIL in CPU kernels)."""
-    outputs = [cost, reasons, terms, npts, traj]
+def _chunked(kernel, n_total, args, device, pool, chunks, cache) -> None:
+    """args + [tid_offset]; on the CPU with a pool, contiguous ranges run on several threads
+    (Warp releases the GIL in CPU kernels); the launches are packed in this thread."""
     if pool is None or chunks <= 1 or not device.is_cpu:
-        _launch(combine_candidates, n_total, list(inputs) + outputs + [0], device, cache)
+        _launch(kernel, n_total, list(args) + [0], device, cache)
         return
-    bounds = [n_total * c // chunks for c in range(chunks + 1)]
     cache = cache if cache is not None else LaunchCache()
-    # Pack every chunk's launch in this thread; only the native kernel calls run concurrently.
-    cmds = [cache.prepare(combine_candidates, b - a, list(inputs) + outputs + [a], device, ("chunk", c))
+    bounds = [n_total * c // chunks for c in range(chunks + 1)]
+    cmds = [cache.prepare(kernel, b - a, list(args) + [a], device, ("chunk", c))
             for c, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])) if b > a]
     futs = [pool.submit(cmd.launch) for cmd in cmds]
     for f in futs:
         f.result()
 
 
-def launch_best(n_total, cost, n_per_problem, n_problems, *, best_cost, best_idx, device, cache=None):
-    """Writes best_cost (P,) and best_idx (P,): argmin over the first n_total entries of cost
-    (feasible candidates only; best_idx = N if none)."""
-    _launch(reset_best, n_problems, [n_per_problem, best_cost, best_idx], device, cache)
-    _launch(min_cost, n_total, [cost, n_per_problem, best_cost], device, cache)
-    _launch(argmin_cost, n_total, [cost, n_per_problem, best_cost, best_idx], device, cache)
+def launch_lateral_rows(n_rows, lay, st, lim, tab, *, device, cache=None):
+    """Writes tab.lat, tab.lat_sum for n_rows lateral rows and tab.lat_dmax (zeroed here)."""
+    tab.lat_dmax.zero_()
+    _launch(lateral_rows, n_rows, [lay, st, lim, tab], device, cache)
+
+
+def launch_longitudinal_rows(n_rows, lay, st, road, obs, ego, lim, tab, *, device, cache=None):
+    """Writes tab.lon_a/b/c, lon_sum, lon_flag and the shortlists short / near_n (needs lat_dmax)."""
+    _launch(longitudinal_rows, n_rows, [lay, st, road, obs, ego, lim, tab], device, cache)
+
+
+def launch_combine_rows(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, pool=None, chunks=1, cache=None):
+    """Writes out.cost, reasons, terms, npts (and traj if out.want_traj) from the profile tables."""
+    _chunked(combine_rows, n_total, [lay, st, obs, ego, lim, w, tab, out], device, pool, chunks, cache)
+
+
+def launch_direct_rows(n_total, lay, st, road, obs, ego, lim, w, out, *, device, pool=None, chunks=1, cache=None):
+    """Writes out.cost, reasons, terms, npts (and traj) for arbitrary candidates, no tables."""
+    _chunked(direct_rows, n_total, [lay, st, road, obs, ego, lim, w, out], device, pool, chunks, cache)
+
+
+def launch_best_rows(n_problems, n_per_problem, out, *, device, cache=None):
+    """Writes out.best_cost and out.best_idx (serial argmin per problem)."""
+    _launch(best_rows, n_problems, [n_per_problem, out], device, cache)
+
+
+def launch_lateral_steps(n_rows, n_problems, lay, st, lim, tab, out, *, device, cache=None):
+    """Writes tab.lat for n_rows lateral rows x K steps; resets out.best_cost / best_idx."""
+    _launch(lateral_steps, max(n_rows, n_problems) * lim.k_max, [lay, st, lim, tab, out, n_problems], device, cache)
+
+
+def launch_longitudinal_steps(n_rows, lay, st, road, lim, tab, *, device, cache=None):
+    """Writes tab.lon_a/b/c and tab.lon_kflag for n_rows longitudinal rows x K steps."""
+    _launch(longitudinal_steps, n_rows * lim.k_max, [lay, st, road, lim, tab], device, cache)
+
+
+def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
+    """Writes out.kflag, out.kprox (and traj) for n_total candidates x K steps."""
+    _launch(candidate_steps, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out], device, cache)
+
+
+def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
+    """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost."""
+    _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache)
+
+
+def launch_argmin(n_total, n_per_problem, out, *, device, cache=None):
+    """Writes out.best_idx (lowest index of the minimum cost; needs out.best_cost)."""
+    _launch(argmin_cost, n_total, [n_per_problem, out], device, cache)
+
+
+def launch_best_trajectory(n_problems, lay, st, road, lim, out, *, device, cache=None):
+    """Writes out.best_traj (P, K, N_TRAJ) and out.best_info (P, N_BEST) from out.best_idx."""
+    _launch(best_trajectory, n_problems * lim.k_max, [lay, st, road, lim, out], device, cache)

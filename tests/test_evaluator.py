@@ -19,6 +19,8 @@ from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_
 
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# (device, launch shape): both shapes on the CPU, the GPU's default shape on CUDA
+CONFIGS = [("cpu", "rows"), ("cpu", "steps")] + ([("cuda:0", "steps")] if wp.get_cuda_device_count() > 0 else [])
 
 
 def random_problem(rng, n_obs=6, steps=80, t0=0):
@@ -62,13 +64,13 @@ def assert_matches(res, ref, rtol=1e-3, atol=1e-3):
     assert res.best == ref["best"] or math.isclose(ref["cost"][res.best], ref["cost"][ref["best"]], rel_tol=1e-4)
 
 
-@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("device,shape", CONFIGS)
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_random_problems_match_oracle(device, seed):
+def test_random_problems_match_oracle(device, shape, seed):
     rng = np.random.default_rng(seed)
     prob = random_problem(rng, t0=int(rng.integers(0, 20)))
     cand = random_candidates(rng, 64)
-    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
     ev.set_problem(prob)
     res = ev.evaluate(cand, traj=True, output="numpy")
     ref = evaluate_reference(prob, cand)
@@ -81,27 +83,26 @@ def test_random_problems_match_oracle(device, seed):
         assert np.all(res.traj[i, k:] == 0)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_grid_factorisation_matches_oracle(device):
+@pytest.mark.parametrize("device,shape", CONFIGS)
+def test_grid_factorisation_matches_oracle(device, shape):
     rng = np.random.default_rng(5)
     prob = random_problem(rng)
     grid = SamplingGrid.uniform(5).candidates()
-    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
     ev.set_problem(prob)
-    res_f = ev.evaluate(grid, factors=factorize(grid), output="numpy")
-    cost_f = np.array(res_f.cost)
+    factors = factorize(grid)
+    cost_f = np.array(ev.evaluate(grid, factors=factors, output="numpy").cost)
     res_i = ev.evaluate(grid, output="numpy")
     np.testing.assert_allclose(cost_f, np.asarray(res_i.cost), rtol=1e-6)
-    assert_matches(res_f if False else ev.evaluate(grid, factors=factorize(grid), output="numpy"),
-                   evaluate_reference(prob, grid))
+    assert_matches(ev.evaluate(grid, factors=factors, output="numpy"), evaluate_reference(prob, grid))
 
 
-@pytest.mark.parametrize("device", DEVICES)
-def test_batch_of_problems_equals_single_problems(device):
+@pytest.mark.parametrize("device,shape", CONFIGS)
+def test_batch_of_problems_equals_single_problems(device, shape):
     rng = np.random.default_rng(7)
     probs = [random_problem(rng, n_obs=int(rng.integers(0, 8)), steps=int(rng.integers(40, 90))) for _ in range(4)]
     cand = np.stack([random_candidates(rng, 50) for _ in probs])
-    ev = BatchEvaluator(EvalConfig(), device=device)
+    ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
     ev.set_problems(probs)
     res = ev.evaluate(cand, output="numpy")
     cost_b, reasons_b, best_b = np.array(res.cost), np.array(res.reasons), np.array(res.best)
@@ -252,3 +253,52 @@ def test_buffers_are_reused_between_calls():
     for _ in range(3):
         ev.evaluate(cand)
     assert ids == {k: a.ptr for k, a in ev._main._arrays.items()}
+
+
+@pytest.mark.parametrize("device,shape", CONFIGS)
+@pytest.mark.parametrize("grid", [False, True])
+def test_best_plan_is_the_argmin_and_its_trajectory(device, shape, grid):
+    rng = np.random.default_rng(21)
+    probs = [random_problem(rng, n_obs=5, t0=int(rng.integers(0, 10))) for _ in range(3)]
+    if grid:
+        g = SamplingGrid.uniform(5).candidates()
+        cand, factors = np.stack([g] * 3), factorize(g)
+    else:
+        cand, factors = np.stack([random_candidates(rng, 80) for _ in probs]), None
+    ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
+    ev.set_problems(probs)
+    res = ev.evaluate(cand, factors=factors, output="numpy")
+    cost = np.array(res.cost)
+    bp = ev.best_plan()
+    for p, prob in enumerate(probs):
+        ref = evaluate_reference(prob, cand[p])
+        assert bp.index[p] == res.best[p]
+        if ref["best"] < 0:
+            assert bp.index[p] == -1 and bp.trajectory(p) is None
+            continue
+        i = bp.index[p]
+        assert np.isclose(ref["cost"][i], ref["cost"][ref["best"]], rtol=1e-4)
+        assert bp.cost[p] == cost[p, i]
+        np.testing.assert_allclose(bp.terms[p], np.asarray(res.terms)[:, p, i], rtol=1e-6)
+        np.testing.assert_array_equal(bp.end_state[p], cand[p, i])
+        k = ref["n_steps"][i]
+        assert bp.n_steps[p] == k and np.all(bp.traj[p, k:] == 0)
+        np.testing.assert_allclose(bp.trajectory(p), ref["traj"][i], rtol=1e-3, atol=2e-3)
+    # the single-problem rollout (separate buffers) gives the same trajectory
+    ev.set_problem(probs[0])
+    res0 = ev.evaluate(cand[0], factors=factors)
+    b0 = ev.best_plan()
+    roll = ev.rollout(cand[0][res0.best][None])
+    np.testing.assert_allclose(b0.trajectory(0), roll.traj[0, : roll.n_steps[0]], rtol=1e-5, atol=1e-5)
+
+
+def test_candidates_on_the_wrong_problem_count_raise():
+    ev = BatchEvaluator(EvalConfig())
+    rng = np.random.default_rng(0)
+    ev.set_problems([random_problem(rng) for _ in range(2)])
+    with pytest.raises(ValueError, match="problems"):
+        ev.evaluate(random_candidates(rng, 5)[None].repeat(3, 0))
+    with pytest.raises(RuntimeError, match="evaluate first"):
+        BatchEvaluator(EvalConfig()).best_plan()
+    with pytest.raises(ValueError, match="shape"):
+        BatchEvaluator(EvalConfig(), shape="tiles")

@@ -5,7 +5,7 @@ Four kinds of data are kept apart:
 * ``ReferencePath``    the static road: a fine arc-length table of the reference line;
 * ``ObstaclePrediction`` the predicted obstacle footprints per scenario step;
 * ``EgoState``          the ego's Frenet start state;
-* ``CandidateResults``  the evaluator's outputs for N candidates.
+* ``CandidateResults``  the evaluator's outputs for N candidates; ``BestPlan`` its chosen plans.
 
 Shapes and units are written where each field is declared.  Arrays are float32 unless noted
 (float64 is accepted and converted where the evaluator uploads them).
@@ -184,23 +184,67 @@ class PlanningProblem:
     t0: int = 0  # absolute scenario step of the plan start (index into obstacles)
 
 
-@dataclass
 class CandidateResults:
     """Evaluator outputs for N candidates (per problem when batched: a leading (P,) axis).
 
-    The arrays are views of the evaluator's reusable buffers: numpy on the CPU, torch on
-    CUDA when the candidates were a torch tensor.  They are overwritten by the next call;
-    copy what you keep."""
+    Every field is read lazily, on first access, from the evaluator's reusable buffers: as
+    numpy (views on the CPU, a copy from CUDA), torch (views, CPU or CUDA) or Warp arrays
+    (whole buffers, not cut to N), as the call's ``output`` asked.  Nothing is read from the
+    device before a field is accessed (``best`` reads one int per problem).  The buffers are
+    overwritten by the next call; copy what you keep.
 
-    cost: object  # (N,) float32, +inf where infeasible
-    feasible: object  # (N,) bool
-    reasons: object  # (N,) int32 bitmask of REJECT_* (0 = feasible)
-    terms: object  # (len(COST_TERMS), N) float32, raw cost per term (feasible or not)
-    best: object  # int (or (P,) int32 when batched): argmin of cost, -1 if none feasible
-    n_steps: object  # (N,) int32 points per candidate, t_k < T
-    traj: Optional[object] = None  # (N, K_max, len(TRAJ_FIELDS)) float32 if requested; rows >= n_steps are 0
+    cost     (N,) float32, +inf where infeasible
+    feasible (N,) bool
+    reasons  (N,) int32 bitmask of REJECT_* (0 = feasible)
+    terms    (len(COST_TERMS), N) float32, raw cost per term (feasible or not)
+    best     int (or (P,) int64 when batched): argmin of cost, -1 if none feasible
+    n_steps  (N,) int32 points per candidate, t_k < T
+    traj     (N, K_max, len(TRAJ_FIELDS)) float32 if requested (else None); rows >= n_steps are 0
+    """
+
+    _FIELDS = ("cost", "feasible", "reasons", "terms", "best", "n_steps", "traj")
+
+    def __init__(self, reader):
+        self._reader = reader  # name -> value, supplied by the evaluator
+        self._cache: dict = {}
+
+    def _get(self, name: str):
+        if name not in self._cache:
+            self._cache[name] = self._reader(name)
+        return self._cache[name]
+
+    cost = property(lambda self: self._get("cost"))
+    feasible = property(lambda self: self._get("feasible"))
+    reasons = property(lambda self: self._get("reasons"))
+    terms = property(lambda self: self._get("terms"))
+    best = property(lambda self: self._get("best"))
+    n_steps = property(lambda self: self._get("n_steps"))
+    traj = property(lambda self: self._get("traj"))
 
     @property
     def total(self):
         """(N,) raw total cost (sum of terms), also for infeasible candidates."""
         return self.terms.sum(0) if self.terms.ndim == 2 else self.terms.sum(-2)
+
+    def __repr__(self) -> str:
+        return f"CandidateResults(read={sorted(self._cache)})"
+
+
+@dataclass
+class BestPlan:
+    """The cheapest feasible candidate of each of P problems, read from the device in one copy.
+
+    ``index`` is -1 (and cost inf, the rest 0) for a problem without a feasible candidate."""
+
+    index: np.ndarray  # (P,) int64 candidate index, -1 if none feasible
+    cost: np.ndarray  # (P,) float64 total cost
+    terms: np.ndarray  # (P, len(COST_TERMS)) float64
+    end_state: np.ndarray  # (P, 3) float64 [d_f [m], s_d_f [m/s], T [s]]
+    n_steps: np.ndarray  # (P,) int64 points of the trajectory
+    traj: np.ndarray  # (P, K_max, len(TRAJ_FIELDS)) float64, rows >= n_steps are 0
+
+    def trajectory(self, p: int = 0) -> Optional[np.ndarray]:
+        """(n_steps, len(TRAJ_FIELDS)) of problem p, or None if it has no feasible candidate."""
+        if self.index[p] < 0:
+            return None
+        return self.traj[p, : int(self.n_steps[p])]

@@ -2,23 +2,34 @@
 
 Usage (any sampler)::
 
-    ev = BatchEvaluator(EvalConfig(), device="cpu")        # or "cuda:0"
+    ev = BatchEvaluator(EvalConfig(), device="cpu")        # or "cuda:0"; graph=True on CUDA
     ev.set_problem(problem)                                 # road, predictions, ego state
     res = ev.evaluate(candidates)                          # (N, 3) torch / numpy / warp
-    res.best, res.cost[res.best], res.terms[:, res.best]
+    res.best, res.cost[res.best], res.terms[:, res.best]   # read lazily
+    plan = ev.best_plan()                                  # the argmin's trajectory, one copy
 
 Buffers are allocated on first use with a capacity and reused by every later call (they
 grow only when a call needs more).  Road and obstacle uploads are cached: calling
 ``set_problem`` again with the same ``ReferencePath`` / ``ObstaclePrediction`` objects only
-uploads the ego state, the start step and the target speed.
+uploads the start state (ego state, target speed, start step).
+
+``evaluate`` issues the kernels and returns without waiting for them (``CandidateResults``
+reads its fields lazily).  With ``graph=True`` on CUDA, one cycle (start-state upload ->
+evaluation -> argmin -> chosen trajectory -> copy of the chosen plan to pinned host memory)
+is captured once per shape and replayed with ``wp.capture_launch``.
+
+Launch shapes (``shape``): "rows" walks the time steps of a candidate in one thread (the CPU
+default: cheapest there, with obstacle shortlists for grids and one fused kernel for arbitrary
+samples); "steps" runs one thread per (candidate, time step) and reduces afterwards (the CUDA
+default: latency).  Both give the same results (tested against the float64 oracle).
 """
 from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
@@ -26,8 +37,7 @@ import warp as wp
 
 from kernels import frenet as K
 
-from .containers import (TRAJ_FIELDS, CandidateResults, EgoState, ObstaclePrediction, PlanningProblem,
-                         ReferencePath)
+from .containers import TRAJ_FIELDS, BestPlan, CandidateResults, ObstaclePrediction, PlanningProblem, ReferencePath
 from .params import COST_TERMS, EvalConfig, disc_cover
 
 try:  # torch is a dependency, but keep the evaluator importable without it
@@ -36,6 +46,8 @@ except ImportError:  # pragma: no cover
     torch = None
 
 _initialised = False
+_SMALL = 4096  # CPU numpy candidates up to this many rows are copied into an owned buffer
+SHAPES = ("auto", "rows", "steps")
 
 
 def init_warp(quiet: bool = True) -> None:
@@ -81,14 +93,21 @@ def factorize(candidates: np.ndarray) -> GridFactors:
 
 
 class _Buffers:
-    """Reusable device buffers of one evaluator; ``get`` grows an array only when needed."""
+    """Reusable device buffers of one evaluator pass, with their parameter structs.
+    ``get`` grows an array only when needed and bumps ``generation`` when it reallocates."""
 
     def __init__(self, device):
         self.device = device
         self._arrays: dict = {}
         self.launches = K.LaunchCache()
+        self.generation = 0
+        self.lay = K.Layout()
+        self.tab = K.Tables()
+        self.out = K.Outputs()
+        self.sizes = None  # the sizes the structs were last wired for
+        self.last = None  # what the last pass computed (see BatchEvaluator._run)
 
-    def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0):
+    def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
         a = self._arrays.get(name)
         dtype = {float: wp.float32, int: wp.int32}.get(dtype, dtype)
@@ -101,9 +120,21 @@ class _Buffers:
             cap = [max(c, h) for c, h in zip(cap, a.shape)]
             if a.shape[grow_axis] < shape[grow_axis]:
                 cap[grow_axis] = max(shape[grow_axis], int(1.5 * a.shape[grow_axis]))
-        a = wp.zeros(tuple(cap), dtype=dtype, device=self.device)
+        if pinned:
+            a = wp.zeros(tuple(cap), dtype=dtype, device="cpu", pinned=True)
+        else:
+            a = wp.zeros(tuple(cap), dtype=dtype, device=self.device)
         self._arrays[name] = a
+        self.generation += 1
         return a
+
+
+def _set(struct, name: str, value) -> None:
+    """Set a struct field only when it changes (arrays by identity, scalars by value)."""
+    cur = getattr(struct, name)
+    if cur is value or (not isinstance(value, wp.array) and cur == value):
+        return
+    setattr(struct, name, value)
 
 
 def _to_problem_list(problems) -> list:
@@ -122,35 +153,102 @@ class BatchEvaluator:
     """Evaluates (P, N, 3) candidate end states [d_f, s_d_f, T] for P planning problems.
 
     device: "cpu" or a CUDA device ("cuda", "cuda:0").  The same kernels run on both.
+    cpu_threads: CPU threads that split large launches (default min(cpu_count, 8)).
+    list_cap: obstacle shortlist capacity per point (rows shape, grids).
+    graph: capture one evaluation cycle as a CUDA graph and replay it (CUDA only; ignored on the CPU).
+    shape: "auto" (rows on the CPU, steps on CUDA), "rows" or "steps" (see the module docstring).
     """
 
     def __init__(self, config: EvalConfig = EvalConfig(), device: str = "cpu", v_reverse: float = 0.1,
-                 cpu_threads: Optional[int] = None, list_cap: int = 8):
+                 cpu_threads: Optional[int] = None, list_cap: int = 8, graph: bool = False, shape: str = "auto"):
         if not isinstance(config, EvalConfig):
             raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
+        if shape not in SHAPES:
+            raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+        if list_cap < 1:
+            raise ValueError("list_cap must be >= 1")
         init_warp()
         self.config = config
         self.device = wp.get_device(device)
         self.k_max = config.max_steps
         self.v_reverse = float(v_reverse)
-        if list_cap < 1:
-            raise ValueError("list_cap must be >= 1")
         self.list_cap = int(list_cap)
         if cpu_threads is None:
             cpu_threads = min(os.cpu_count() or 1, 8)
         self.cpu_threads = max(int(cpu_threads), 1)
+        self.shape = ("rows" if self.device.is_cpu else "steps") if shape == "auto" else shape
+        self.graph = bool(graph) and self.device.is_cuda
         self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
-        veh = config.vehicle
-        r, off = veh.cover()
-        self._ego = (float(r), float(off[0]), float(off[1] - off[0]) if len(off) > 1 else 0.0, len(off),
-                     float(r + np.abs(off).max()))
+        self._ego = self._ego_discs(config)
+        self._lim = self._limits(config, self.v_reverse)
+        self._w = self._weights(config)
         self._main = _Buffers(self.device)
         self._aux = _Buffers(self.device)
         self._static = _Buffers(self.device)
+        for B in (self._main, self._aux):
+            self._wire_dummies(B)
+        self._road = K.Road()
+        self._obs = K.Obstacles()
+        self._starts = K.Starts()
         self._problems: Optional[list] = None
         self._static_key = None
+        self._static_gen = 0
         self._factors_cache: dict = {}
-        self._host: dict = {}
+        self._torch_alias: dict = {}
+        self._inflight = False  # async device work may still read the pinned staging buffers
+        self._graph_exec = None
+        self._graph_key = None
+        self._graph_src = None  # candidates object uploaded into the graph's buffer (grids)
+
+    # -- parameter structs --------------------------------------------------------------------
+    @staticmethod
+    def _ego_discs(cfg: EvalConfig):
+        r, off = cfg.vehicle.cover()
+        e = K.EgoDiscs()
+        e.radius = float(r)
+        e.first = float(off[0])
+        e.spacing = float(off[1] - off[0]) if len(off) > 1 else 0.0
+        e.count = int(len(off))
+        e.bound = float(r + np.abs(off).max())
+        return e
+
+    @staticmethod
+    def _limits(cfg: EvalConfig, v_reverse: float):
+        lim = K.Limits()
+        lim.dt = float(cfg.dt)
+        lim.k_max = int(cfg.max_steps)
+        lim.v_max = float(cfg.vehicle.v_max)
+        lim.a_max = float(cfg.vehicle.a_max)
+        lim.kappa_max = float(cfg.vehicle.kappa_max)
+        lim.check_kappa = int(cfg.check_curvature)
+        lim.min_sd = float(cfg.min_speed_for_dprime)
+        lim.v_reverse = float(v_reverse)
+        return lim
+
+    @staticmethod
+    def _weights(cfg: EvalConfig):
+        w = K.Weights()
+        for name in ("w_v", "w_a", "w_j", "w_d", "w_dist", "w_t", "w_lc"):
+            setattr(w, name, float(getattr(cfg.weights, name)))
+        return w
+
+    def _wire_dummies(self, B: _Buffers) -> None:
+        """Give every struct array a valid (1-element) array until a pass wires the real one."""
+        S = self._static
+        f2 = S.get("dummy_f2", (1, 1), float)
+        i1 = S.get("dummy_i1", (1,), int)
+        i2 = S.get("dummy_i2", (1, 1), int)
+        v2 = S.get("dummy_v2", (1, 1), wp.vec4)
+        for name, a in (("cand", f2), ("lat_idx", i1), ("lon_idx", i1), ("lat_src", f2), ("lon_src", f2)):
+            setattr(B.lay, name, a)
+        for name, a in (("lat", v2), ("lat_sum", S.get("dummy_v3", (1,), wp.vec3)),
+                        ("lat_dmax", S.get("dummy_f1", (1,), float)), ("lon_a", v2), ("lon_b", v2), ("lon_c", v2),
+                        ("lon_sum", S.get("dummy_v3", (1,), wp.vec3)), ("lon_flag", i1), ("lon_kflag", i2),
+                        ("near", i2), ("near_n", i2)):
+            setattr(B.tab, name, a)
+        B.tab.near_cap = self.list_cap
+        for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float))):
+            setattr(B.out, name, a)
 
     # -- problems ---------------------------------------------------------------------------
     @property
@@ -162,62 +260,64 @@ class BatchEvaluator:
 
     def set_problems(self, problems: Sequence[PlanningProblem]) -> None:
         """Upload a batch of problems.  Roads and predictions are re-uploaded only when the
-        objects differ from the previous call; ego states, start steps and target speeds are
-        uploaded every time."""
+        objects differ from the previous call; the start states (ego state, target speed,
+        start step) are written every time (on CUDA into pinned memory, copied by the next
+        evaluation or, with ``graph=True``, by the captured graph)."""
         problems = _to_problem_list(problems)
         P = len(problems)
         key = tuple((id(p.path), id(p.obstacles)) for p in problems)
-        if key != self._static_key:
-            self._upload_static(problems)
-            self._static_key = key
-        ego = np.zeros((P, 6), np.float32)
-        vt = np.zeros(P, np.float32)
-        t0 = np.zeros(P, np.int32)
+        state = np.empty((P, 8), np.float32)
         for i, p in enumerate(problems):
             e = p.ego.as_array()
             if not np.all(np.isfinite(e)):
                 raise ValueError(f"problem {i}: ego state contains NaN or inf: {p.ego}")
             if not (math.isfinite(p.v_target) and p.v_target >= 0):
                 raise ValueError(f"problem {i}: v_target must be finite and >= 0, got {p.v_target}")
-            if not (isinstance(p.t0, (int, np.integer)) and p.t0 >= 0):
-                raise ValueError(f"problem {i}: t0 must be an int >= 0, got {p.t0!r}")
-            ego[i], vt[i], t0[i] = e, p.v_target, p.t0
-        self._ego_arr = self._static.get("ego", (P, 6), float)
-        self._vt_arr = self._static.get("vt", (P,), float)
-        self._t0_arr = self._static.get("t0", (P,), int)
-        self._copy_in(self._ego_arr, ego)
-        self._copy_in(self._vt_arr, vt)
-        self._copy_in(self._t0_arr, t0)
+            if not (isinstance(p.t0, (int, np.integer)) and 0 <= p.t0 < 2 ** 24):
+                raise ValueError(f"problem {i}: t0 must be an int in [0, 2^24), got {p.t0!r}")
+            state[i, :6] = e
+            state[i, 6] = p.v_target
+            state[i, 7] = p.t0
+        if key != self._static_key:
+            self._upload_static(problems)
+            self._static_key = key
+        S = self._static
+        dev_state = S.get("state", (P, 8), float)
+        if dev_state is not self._starts.state:
+            self._starts.state = dev_state
+            self._static_gen += 1
+        if self.device.is_cpu:
+            dev_state.numpy()[:P] = state
+        else:
+            self._wait_host()
+            host = S.get("state_host", dev_state.shape, float, pinned=True)
+            host.numpy()[:P] = state
         self._problems = problems
 
-    def _copy_in(self, dst, src: np.ndarray) -> None:
-        if self.device.is_cpu:  # the warp array's memory is a numpy view on the CPU
-            view = dst.numpy()
-            view.reshape(-1)[: src.size] = src.reshape(-1)
-        else:
-            host = self._host.get(dst.ptr)
-            if host is None or host.shape != dst.shape:
-                host = wp.zeros(dst.shape, dtype=dst.dtype, device="cpu", pinned=True)
-                self._host[dst.ptr] = host
-            host.numpy().reshape(-1)[: src.size] = src.reshape(-1)
-            wp.copy(dst, host, count=int(src.size))
+    def _wait_host(self) -> None:
+        """Before rewriting a pinned staging buffer, wait for device work that may still read it."""
+        if self._inflight:
+            wp.synchronize_device(self.device)
+            self._inflight = False
 
     def _upload_static(self, problems: list) -> None:
         paths = [p.path for p in problems]
         for i, path in enumerate(paths):
             if not isinstance(path, ReferencePath):
                 raise TypeError(f"problem {i}: path must be a ReferencePath")
-        tables = [pth.table() for pth in paths]
-        off = np.cumsum([0] + [len(t) for t in tables[:-1]]).astype(np.int32)
-        self._path = wp.array(np.concatenate(tables), dtype=float, device=self.device)
-        self._path_off = wp.array(off, dtype=int, device=self.device)
-        self._path_len = wp.array(np.array([len(t) for t in tables], np.int32), dtype=int, device=self.device)
-        self._path_s0 = wp.array(np.array([pth.s[0] for pth in paths], np.float32), dtype=float, device=self.device)
-        self._path_ds = wp.array(np.array([pth.ds for pth in paths], np.float32), dtype=float, device=self.device)
         obs = [p.obstacles for p in problems]
         for i, o in enumerate(obs):
             if not isinstance(o, ObstaclePrediction):
                 raise TypeError(f"problem {i}: obstacles must be an ObstaclePrediction")
+        self._wait_host()
+        d = self.device
+        tables = [pth.table() for pth in paths]
+        road = K.Road()
+        road.table = wp.array(np.concatenate(tables), dtype=float, device=d)
+        road.first = wp.array(np.cumsum([0] + [len(t) for t in tables[:-1]]).astype(np.int32), dtype=int, device=d)
+        road.rows = wp.array(np.array([len(t) for t in tables], np.int32), dtype=int, device=d)
+        road.s0 = wp.array(np.array([pth.s[0] for pth in paths], np.float32), dtype=float, device=d)
+        road.ds = wp.array(np.array([pth.ds for pth in paths], np.float32), dtype=float, device=d)
         P = len(problems)
         S = max(max(o.n_steps for o in obs), 1)
         M = max(max(o.n_obstacles for o in obs), 1)
@@ -237,31 +337,30 @@ class BatchEvaluator:
             for j in range(m):  # per-obstacle cover, disc_count(l, w) discs; the kernel derives the count
                 r, offs = disc_cover(float(o.length[j]), float(o.width[j]))
                 geom[i, j] = (r, offs[0], offs[1] - offs[0] if len(offs) > 1 else 0.0, r + abs(offs[0]))
-        self._obs_steps = S
-        self._obs_pose = wp.array(pose.reshape(P * S, M, 4), dtype=wp.vec4, device=self.device)
-        self._obs_valid = wp.array(valid.reshape(P * S, M), dtype=int, device=self.device)
-        self._obs_geom = wp.array(geom, dtype=wp.vec4, device=self.device)
-        self._n_obs = wp.array(n_obs, dtype=int, device=self.device)
-
-    def update_state(self, ego: EgoState, t0: int, index: int = 0) -> None:
-        """Change only problem ``index``'s start state and step (the closed loop's per-cycle update)."""
-        if self._problems is None:
-            raise RuntimeError("update_state: call set_problem first")
-        p = self._problems[index]
-        self._problems[index] = PlanningProblem(p.path, p.obstacles, ego, p.v_target, int(t0))
-        self.set_problems(self._problems)
+        ob = K.Obstacles()
+        ob.pose = wp.array(pose.reshape(P * S, M, 4), dtype=wp.vec4, device=d)
+        ob.valid = wp.array(valid.reshape(P * S, M), dtype=int, device=d)
+        ob.geom = wp.array(geom, dtype=wp.vec4, device=d)
+        ob.count = wp.array(n_obs, dtype=int, device=d)
+        ob.steps = S
+        self._road, self._obs = road, ob  # new instances: recorded launches re-pack them
+        self._static_gen += 1
 
     # -- candidates ---------------------------------------------------------------------------
-    def _as_warp(self, candidates, P: int, validate: bool):
-        """(P*N, 3) float32 warp array on the evaluator's device, zero-copy where possible."""
-        kind = "numpy"
+    def _as_warp(self, candidates, P: int, validate: bool, B: Optional[_Buffers] = None):
+        """(arr, N, kind): a float32 warp array on the evaluator's device whose first P * N
+        rows are the candidates, zero-copy where possible (small CPU numpy inputs are copied
+        into an owned buffer, which is cheaper than wrapping them)."""
+        B = B or self._main
         if torch is not None and isinstance(candidates, torch.Tensor):
-            kind = "torch"
             t = candidates
             if t.dim() not in (2, 3) or t.shape[-1] != 3:
                 raise ValueError(f"candidates must have shape (N, 3) or (P, N, 3), got {tuple(t.shape)}")
-            dev = wp.device_from_torch(t.device)
-            if dev != self.device:
+            if t.dim() == 3 and t.shape[0] != P:
+                raise ValueError(f"candidates: {t.shape[0]} problems given, set_problems has P = {P}; pass (N, 3) "
+                                 f"for one problem or (P, N, 3)")
+            if t.device.type != ("cpu" if self.device.is_cpu else "cuda") or (
+                    self.device.is_cuda and t.device.index not in (None, self.device.ordinal)):
                 raise ValueError(f"candidates are on {t.device}, the evaluator on {self.device}")
             if t.dtype != torch.float32 or not t.is_contiguous():
                 t = t.to(torch.float32).contiguous()
@@ -269,9 +368,15 @@ class BatchEvaluator:
             flat = t.reshape(-1, 3)
             if validate:
                 self._validate_torch(flat)
-            arr = wp.from_torch(flat, dtype=wp.float32)
+            key = (flat.data_ptr(), flat.shape[0])
+            arr = self._torch_alias.get(key)
+            if arr is None:
+                if len(self._torch_alias) > 16:
+                    self._torch_alias.clear()
+                arr = wp.from_torch(flat, dtype=wp.float32)
+                self._torch_alias[key] = arr
+            total, kind = flat.shape[0], "torch"
         elif isinstance(candidates, wp.array):
-            kind = "warp"
             a = candidates
             if a.dtype == wp.vec3:
                 a = wp.array(ptr=a.ptr, dtype=float, shape=(a.shape[0], 3), device=a.device, copy=False)
@@ -279,27 +384,37 @@ class BatchEvaluator:
                 raise ValueError(f"warp candidates must be float32 (N, 3) or vec3 (N,), got {a.dtype} {a.shape}")
             if a.device != self.device:
                 raise ValueError(f"candidates are on {a.device}, the evaluator on {self.device}")
-            N = a.shape[0] // P
             if validate:
                 self._validate_numpy(a.numpy())
-            arr = a
+            N, total, kind, arr = a.shape[0] // P, a.shape[0], "warp", a
         else:
             c = np.asarray(candidates)
             if c.ndim not in (2, 3) or c.shape[-1] != 3:
                 raise ValueError(f"candidates must have shape (N, 3) or (P, N, 3), got {c.shape}")
+            if c.ndim == 3 and c.shape[0] != P:
+                raise ValueError(f"candidates: {c.shape[0]} problems given, set_problems has P = {P}; pass (N, 3) "
+                                 f"for one problem or (P, N, 3)")
             N = c.shape[-2]
-            flat = np.ascontiguousarray(c.reshape(-1, 3), dtype=np.float32)
+            flat = c.reshape(-1, 3)
+            total, kind = flat.shape[0], "numpy"
             if validate:
                 self._validate_numpy(flat)
-            if self.device.is_cpu:
+            if self.device.is_cpu and total > _SMALL:
+                flat = np.ascontiguousarray(flat, dtype=np.float32)
                 arr = wp.array(flat, dtype=float, device="cpu", copy=False)
                 self._keepalive = flat
-            else:
-                arr = wp.array(flat, dtype=float, device=self.device)  # host -> device copy
-        total = arr.shape[0]
+            elif self.device.is_cpu:
+                arr = B.get("cand", (total, 3), float)
+                arr.numpy()[:total] = flat
+            else:  # host -> pinned staging -> device (asynchronous)
+                self._wait_host()
+                host = B.get("cand_host", (total, 3), float, pinned=True)
+                host.numpy()[:total] = flat
+                arr = B.get("cand", host.shape, float)
+                wp.copy(arr, host, count=total * 3)
         if total == 0:
             raise ValueError("candidates: N = 0, nothing to evaluate")
-        if total != P * N or (kind != "warp" and getattr(candidates, "ndim", 2) == 3 and candidates.shape[0] != P):
+        if total != P * N:
             raise ValueError(f"candidates: {total} rows for {P} problems; pass (N, 3) for one problem "
                              f"or (P, N, 3) with P = {P}")
         return arr, N, kind
@@ -337,82 +452,198 @@ class BatchEvaluator:
         CUDA this costs one small synchronisation).  Without it, invalid candidates are
         marked REJECT_INVALID (32) in the kernel and never crash it.
         output: "numpy", "torch" or "warp" (default: torch for torch input, else numpy).
+
+        Returns without waiting for the device; ``best_plan()`` gives the chosen trajectory.
         """
+        if output not in (None, "numpy", "torch", "warp"):
+            raise ValueError(f"output must be 'numpy', 'torch' or 'warp', got {output!r}")
+        if self.graph and not traj:
+            return self._run_graph(candidates, factors, validate, output)
         return self._run(self._main, candidates, factors, traj, validate, output)
 
     def rollout(self, candidates, validate: bool = True, output: str = "numpy") -> CandidateResults:
         """Evaluate a few candidates with trajectories, into separate buffers, so that the
-        results of the last ``evaluate`` call stay valid (e.g. to roll out the chosen plan)."""
+        results of the last ``evaluate`` call stay valid."""
         return self._run(self._aux, candidates, None, True, validate, output)
+
+    def _prepare(self, B: _Buffers, cand, N: int, factors, want_traj: bool):
+        """Wire B's structs for this pass (P problems x N candidates); returns the pass description."""
+        if self._problems is None:
+            raise RuntimeError("evaluate: call set_problem(s) first")
+        P = len(self._problems)
+        n_total = P * N
+        Kmax = self.k_max
+        if factors is not None:
+            if not isinstance(factors, GridFactors):
+                raise TypeError(f"factors must be GridFactors, got {type(factors).__name__}")
+            if factors.n != N:
+                raise ValueError(f"factors describe {factors.n} candidates, got N = {N}")
+            lat_src, lon_src, lat_idx, lon_idx = self._factor_arrays(factors, P)
+            n_lat, n_lon = factors.lat_src.shape[0], factors.lon_src.shape[0]
+        else:
+            lat_src = lon_src = cand
+            lat_idx = lon_idx = B.lay.lat_idx
+            n_lat = n_lon = N
+        factorised = factors is not None
+        direct = self.shape == "rows" and not factorised
+        lay, tab, out = B.lay, B.tab, B.out
+        _set(lay, "cand", cand)
+        _set(lay, "n", N)
+        _set(lay, "identity", 0 if factorised else 1)
+        _set(lay, "lat_idx", lat_idx)
+        _set(lay, "lon_idx", lon_idx)
+        _set(lay, "n_lat", n_lat)
+        _set(lay, "n_lon", n_lon)
+        _set(lay, "lat_src", lat_src)
+        _set(lay, "lon_src", lon_src)
+        sizes = (P, N, n_lat, n_lon, want_traj, direct)
+        if sizes != B.sizes:
+            nT = len(COST_TERMS)
+            if not direct:
+                _set(tab, "lat", B.get("lat", (P * n_lat, Kmax), wp.vec4))
+                _set(tab, "lon_a", B.get("lon_a", (P * n_lon, Kmax), wp.vec4))
+                _set(tab, "lon_b", B.get("lon_b", (P * n_lon, Kmax), wp.vec4))
+                _set(tab, "lon_c", B.get("lon_c", (P * n_lon, Kmax), wp.vec4))
+            if self.shape == "rows" and factorised:
+                _set(tab, "lat_sum", B.get("lat_sum", (P * n_lat,), wp.vec3))
+                _set(tab, "lat_dmax", B.get("lat_dmax", (P,), float))
+                _set(tab, "lon_sum", B.get("lon_sum", (P * n_lon,), wp.vec3))
+                _set(tab, "lon_flag", B.get("lon_flag", (P * n_lon,), int))
+                _set(tab, "near", B.get("near", (P * n_lon, Kmax * self.list_cap), int))
+                _set(tab, "near_n", B.get("near_n", (P * n_lon, Kmax), int))
+            if self.shape == "steps":
+                _set(tab, "lon_kflag", B.get("lon_kflag", (P * n_lon, Kmax), int))
+                _set(out, "kflag", B.get("kflag", (n_total, Kmax), int))
+                _set(out, "kprox", B.get("kprox", (n_total, Kmax), float))
+            _set(out, "cost", B.get("cost", (n_total,), float))
+            _set(out, "reasons", B.get("reasons", (n_total,), int))
+            _set(out, "terms", B.get("terms", (nT, n_total), float, grow_axis=1))
+            _set(out, "npts", B.get("npts", (n_total,), int))
+            _set(out, "best_cost", B.get("best_cost", (P,), float))
+            _set(out, "best_idx", B.get("best_idx", (P,), int))
+            _set(out, "best_info", B.get("best_info", (P, K.N_BEST), float))
+            _set(out, "best_traj", B.get("best_traj", (P, Kmax, len(TRAJ_FIELDS)), float))
+            if want_traj:
+                _set(out, "traj", B.get("traj", (n_total, Kmax, len(TRAJ_FIELDS)), float))
+            B.sizes = sizes
+        _set(out, "want_traj", int(want_traj))
+        return P, N, n_total, n_lat, n_lon, factorised, direct
+
+    def _issue(self, B: _Buffers, desc, want_traj: bool, chosen: bool, readback: bool) -> None:
+        """Issue one pass on the device (no host synchronisation)."""
+        P, N, n_total, n_lat, n_lon, factorised, direct = desc
+        dev, cache = self.device, B.launches
+        lay, tab, out = B.lay, B.tab, B.out
+        st, road, obs, ego, lim, w = self._starts, self._road, self._obs, self._ego, self._lim, self._w
+        if self.device.is_cuda:  # the start states (32 bytes per problem), from pinned memory
+            wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
+        if want_traj:
+            out.traj.zero_()
+        if self.shape == "rows":
+            chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
+            if direct:
+                K.launch_direct_rows(n_total, lay, st, road, obs, ego, lim, w, out, device=dev, pool=self._pool,
+                                     chunks=chunks, cache=cache)
+            else:
+                K.launch_lateral_rows(P * n_lat, lay, st, lim, tab, device=dev, cache=cache)
+                K.launch_longitudinal_rows(P * n_lon, lay, st, road, obs, ego, lim, tab, device=dev, cache=cache)
+                K.launch_combine_rows(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, pool=self._pool,
+                                      chunks=chunks, cache=cache)
+            K.launch_best_rows(P, N, out, device=dev, cache=cache)
+        else:
+            K.launch_lateral_steps(P * n_lat, P, lay, st, lim, tab, out, device=dev, cache=cache)
+            K.launch_longitudinal_steps(P * n_lon, lay, st, road, lim, tab, device=dev, cache=cache)
+            K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
+            K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
+            K.launch_argmin(n_total, N, out, device=dev, cache=cache)
+        if chosen:
+            K.launch_best_trajectory(P, lay, st, road, lim, out, device=dev, cache=cache)
+        if readback:
+            info_h, traj_h = self._host_best(B, P)
+            wp.copy(info_h, out.best_info, count=P * K.N_BEST)
+            wp.copy(traj_h, out.best_traj, count=P * self.k_max * len(TRAJ_FIELDS))
+
+    def _host_best(self, B: _Buffers, P: int):
+        return (B.get("best_info_host", (P, K.N_BEST), float, pinned=True),
+                B.get("best_traj_host", (P, self.k_max, len(TRAJ_FIELDS)), float, pinned=True))
 
     def _run(self, B: _Buffers, candidates, factors, want_traj, validate, output) -> CandidateResults:
         if self._problems is None:
             raise RuntimeError("evaluate: call set_problem(s) first")
-        cfg = self.config
         P = len(self._problems)
-        cand, N, kind = self._as_warp(candidates, P, validate)
+        cand, N, kind = self._as_warp(candidates, P, validate, B)
+        desc = self._prepare(B, cand, N, factors, want_traj)
+        self._issue(B, desc, want_traj, chosen=False, readback=False)
+        self._inflight = self.device.is_cuda
+        B.last = {"P": P, "N": N, "chosen": False, "readback": False}
+        return self._results(B, kind if output is None else output, P, N, want_traj)
+
+    def _run_graph(self, candidates, factors, validate, output) -> CandidateResults:
+        """One captured cycle: the first call of a shape runs eagerly (allocation, module load)
+        and captures; later calls copy the candidates into the graph's buffer (skipped for the
+        same grid object) and replay."""
+        B = self._main
+        if self._problems is None:
+            raise RuntimeError("evaluate: call set_problem(s) first")
+        P = len(self._problems)
+        key = self._graph_key
+        if (factors is not None and candidates is self._graph_src and self._graph_exec is not None
+                and key[0][:2] == (P, factors.n) and key[1:] == (B.generation, self._static_gen, id(factors))):
+            # the same grid as captured: nothing to upload but the start states (inside the graph)
+            wp.capture_launch(self._graph_exec)
+            self._inflight = True
+            B.last = {"P": P, "N": factors.n, "chosen": True, "readback": True}
+            return self._results(B, self._graph_kind if output is None else output, P, factors.n, False)
+        src, N, kind = self._as_warp(candidates, P, validate, B)
         n_total = P * N
-        Kmax = self.k_max
-        dev = self.device
-        if factors is not None:
-            if factors.n != N:
-                raise ValueError(f"factors describe {factors.n} candidates, got N = {N}")
-            lat_src, lon_src, lat_idx, lon_idx = self._factor_arrays(factors, P)
-            n_lat, n_lon, identity = factors.lat_src.shape[0], factors.lon_src.shape[0], 0
+        own = B.get("cand_graph", (n_total, 3), float)
+        desc = self._prepare(B, own, N, factors, False)
+        if src.ptr != own.ptr:
+            wp.copy(own, src, count=n_total * 3)
+        key = (desc, B.generation, self._static_gen, id(factors))
+        if key != self._graph_key or self._graph_exec is None:
+            self._issue(B, desc, False, chosen=True, readback=True)  # this call's results, eagerly
+            wp.synchronize_device(self.device)
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._issue(B, desc, False, chosen=True, readback=True)
+            self._graph_exec = cap.graph
+            self._graph_key = (desc, B.generation, self._static_gen, id(factors))  # buffers may have grown
         else:
-            lat_src = lon_src = cand
-            lat_idx = lon_idx = self._static.get("dummy_idx", (1,), int)
-            n_lat = n_lon = N
-            identity = 1
-        lat_tab = B.get("lat_tab", (P * n_lat, Kmax), wp.vec4)
-        lat_sum = B.get("lat_sum", (P * n_lat,), wp.vec3)
-        lon_a = B.get("lon_a", (P * n_lon, Kmax), wp.vec4)
-        lon_b = B.get("lon_b", (P * n_lon, Kmax), wp.vec4)
-        lon_c = B.get("lon_c", (P * n_lon, Kmax), wp.vec4)
-        lon_sum = B.get("lon_sum", (P * n_lon,), wp.vec3)
-        lon_flag = B.get("lon_flag", (P * n_lon,), int)
-        cost = B.get("cost", (n_total,), float)
-        reasons = B.get("reasons", (n_total,), int)
-        terms = B.get("terms", (len(COST_TERMS), n_total), float, grow_axis=1)
-        npts = B.get("npts", (n_total,), int)
-        tr = B.get("traj", (n_total, Kmax, len(TRAJ_FIELDS)), float) if want_traj else \
-            self._static.get("traj_dummy", (1, 1, len(TRAJ_FIELDS)), float)
-        best_cost = B.get("best_cost", (P,), float)
-        best_idx = B.get("best_idx", (P,), int)
-        if want_traj:
-            tr.zero_()
+            wp.capture_launch(self._graph_exec)
+        self._graph_src = candidates if factors is not None else None
+        self._graph_kind = kind
+        self._inflight = True
+        B.last = {"P": P, "N": N, "chosen": True, "readback": True}
+        return self._results(B, kind if output is None else output, P, N, False)
 
-        lat_dmax = B.get("lat_dmax", (P,), float)
-        L = self.list_cap
-        lon_list = B.get("lon_list", (P * n_lon, Kmax * L), int)
-        lon_cnt = B.get("lon_cnt", (P * n_lon, Kmax), int)
-        er, eo0, edo, ne, eb = self._ego
-
-        # 1. lateral quintics, one per distinct (d_f, T) row
-        K.launch_lateral_profiles(P * n_lat, lat_src, n_lat, self._ego_arr, cfg.dt, Kmax, lat_tab=lat_tab,
-                                  lat_sum=lat_sum, lat_dmax=lat_dmax, device=dev, cache=B.launches)
-        # 2. longitudinal quartics + reference-path lookup + obstacle shortlists, per (s_d_f, T) row
-        lon_inputs = [lon_src, n_lon, self._ego_arr, self._vt_arr, self._path, self._path_off, self._path_len,
-                      self._path_s0, self._path_ds, cfg.dt, Kmax, cfg.vehicle.a_max, self.v_reverse, lat_dmax,
-                      self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom, self._obs_steps, self._n_obs,
-                      eb, L]
-        K.launch_longitudinal_profiles(P * n_lon, lon_inputs, lon_a=lon_a, lon_b=lon_b, lon_c=lon_c,
-                                       lon_sum=lon_sum, lon_flag=lon_flag, lon_list=lon_list, lon_cnt=lon_cnt,
-                                       device=dev, cache=B.launches)
-        # 3. per candidate: Cartesian transform, limits, collision, cost terms
-        w = cfg.weights
-        inputs = [cand, N, identity, lat_idx, lon_idx, n_lat, n_lon, lat_tab, lat_sum, lon_a, lon_b, lon_c,
-                  lon_sum, lon_flag, lon_list, lon_cnt, L, self._t0_arr, self._obs_pose, self._obs_valid, self._obs_geom,
-                  self._obs_steps, self._n_obs, er, eo0, edo, ne, eb, cfg.dt, Kmax,
-                  cfg.vehicle.v_max, cfg.vehicle.kappa_max, int(cfg.check_curvature),
-                  cfg.min_speed_for_dprime, w.w_v, w.w_a, w.w_j, w.w_d, w.w_dist, w.w_t, w.w_lc, int(want_traj)]
-        chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
-        K.launch_combine_candidates(n_total, inputs, cost=cost, reasons=reasons, terms=terms, npts=npts, traj=tr,
-                                    device=dev, pool=self._pool, chunks=chunks, cache=B.launches)
-        # 4. best feasible candidate per problem
-        K.launch_best(n_total, cost, N, P, best_cost=best_cost, best_idx=best_idx, device=dev, cache=B.launches)
-        return self._results(kind if output is None else output, P, N, cost, reasons, terms, npts, best_idx,
-                             tr if want_traj else None)
+    def best_plan(self) -> BestPlan:
+        """The cheapest feasible candidate of each problem of the last ``evaluate`` call, with its
+        trajectory (written on the device by a small follow-up kernel, or by the captured graph),
+        read in one device -> host copy.  Waits for the device."""
+        B = self._main
+        if B.last is None:
+            raise RuntimeError("best_plan: call evaluate first")
+        P = B.last["P"]
+        if not B.last["chosen"]:
+            K.launch_best_trajectory(P, B.lay, self._starts, self._road, self._lim, B.out, device=self.device,
+                                     cache=B.launches)
+            B.last["chosen"] = True
+        if self.device.is_cpu:
+            info = B.out.best_info.numpy()[:P]
+            traj = B.out.best_traj.numpy()[:P]
+        else:
+            info_h, traj_h = self._host_best(B, P)
+            if not B.last["readback"]:
+                wp.copy(info_h, B.out.best_info, count=P * K.N_BEST)
+                wp.copy(traj_h, B.out.best_traj, count=P * self.k_max * len(TRAJ_FIELDS))
+                B.last["readback"] = True
+            wp.synchronize_device(self.device)
+            self._inflight = False
+            info, traj = info_h.numpy()[:P], traj_h.numpy()[:P]
+        nT = len(COST_TERMS)
+        return BestPlan(index=info[:, K.N_BEST - 1].astype(np.int64), cost=info[:, 0].astype(np.float64),
+                        terms=info[:, 1:1 + nT].astype(np.float64), end_state=info[:, 1 + nT:4 + nT].astype(np.float64),
+                        n_steps=info[:, 4 + nT].astype(np.int64), traj=traj.astype(np.float64))
 
     def _factor_arrays(self, f: GridFactors, P: int):
         key = (id(f), P)
@@ -427,42 +658,47 @@ class BatchEvaluator:
             self._factors_cache[key] = hit
         return hit[1:]
 
-    def _results(self, output, P, N, cost, reasons, terms, npts, best_idx, tr) -> CandidateResults:
+    def _results(self, B: _Buffers, output, P, N, want_traj) -> CandidateResults:
         n = P * N
-        if output == "warp":
-            conv = lambda a: a  # noqa: E731
-        elif output == "torch":
-            if torch is None:
-                raise RuntimeError("output='torch' needs torch")
-            conv = wp.to_torch
-        elif output == "numpy":
-            conv = lambda a: a.numpy()  # noqa: E731  (zero-copy view on the CPU, a copy from CUDA)
-        else:
-            raise ValueError(f"output must be 'numpy', 'torch' or 'warp', got {output!r}")
-        if output == "warp":
-            c, r, t, k, b = cost, reasons, terms, npts, best_idx
-            feas = None
-            best = b
-            traj = tr
-        else:
-            c = conv(cost)[:n]
-            r = conv(reasons)[:n]
-            t = conv(terms)[:, :n]
-            k = conv(npts)[:n]
-            b = conv(best_idx)[:P]
-            feas = r == 0
-            traj = conv(tr)[:n] if tr is not None else None
-            if output == "torch":
-                b_host = b.cpu().numpy()
+        out = B.out
+        last = B.last
+        if output == "torch" and torch is None:
+            raise RuntimeError("output='torch' needs torch")
+        conv = {"warp": lambda a: a, "torch": wp.to_torch, "numpy": lambda a: a.numpy()}[output]
+        dev = self.device
+
+        def best_host():
+            if last.get("readback") and dev.is_cuda:
+                wp.synchronize_device(dev)
+                self._inflight = False
+                b = self._host_best(B, P)[0].numpy()[:P, K.N_BEST - 1].astype(np.int64)
             else:
-                b_host = np.asarray(b)
-            b_host = np.where(b_host >= N, -1, b_host).astype(np.int64)
-            if P > 1:
-                c, r, k, feas = (x.reshape(P, N) for x in (c, r, k, feas))
-                t = t.reshape(len(COST_TERMS), P, N)
-                if traj is not None:
-                    traj = traj.reshape(P, N, *traj.shape[1:])
-                best = b_host
-            else:
-                best = int(b_host[0])
-        return CandidateResults(cost=c, feasible=feas, reasons=r, terms=t, best=best, n_steps=k, traj=traj)
+                b = out.best_idx.numpy()[:P].astype(np.int64)  # one small copy (and wait) on CUDA
+                b = np.where(b >= N, -1, b)
+            return b
+
+        def read(name):
+            if output == "warp":
+                if name == "best":
+                    return out.best_idx
+                if name == "feasible":
+                    return None
+                return {"cost": out.cost, "reasons": out.reasons, "terms": out.terms, "n_steps": out.npts,
+                        "traj": out.traj if want_traj else None}[name]
+            if name == "best":
+                b = best_host()
+                return int(b[0]) if P == 1 else b
+            if name == "feasible":
+                return read("reasons") == 0
+            if name == "traj":
+                if not want_traj:
+                    return None
+                t = conv(out.traj)[:n]
+                return t.reshape(P, N, *t.shape[1:]) if P > 1 else t
+            if name == "terms":
+                t = conv(out.terms)[:, :n]
+                return t.reshape(len(COST_TERMS), P, N) if P > 1 else t
+            a = conv({"cost": out.cost, "reasons": out.reasons, "n_steps": out.npts}[name])[:n]
+            return a.reshape(P, N) if P > 1 else a
+
+        return CandidateResults(read)

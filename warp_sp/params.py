@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Optional
 
 import numpy as np
@@ -82,13 +83,13 @@ def disc_cover(length: float, width: float, n: Optional[int] = None) -> tuple[fl
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the FISS+ cost (Sparse Planner paper, Eq. 7)."""
+    """Weights of the FISS+ cost (Sparse Planner paper, Eq. 7); the terms are ``CostTerm``."""
 
     w_v: float = 0.1  # speed deviation (v_target - s_d)^2
     w_a: float = 10.0  # acceleration s_dd^2 + d_dd^2
     w_j: float = 10.0  # jerk s_ddd^2 + d_ddd^2
     w_d: float = 100.0  # obstacle proximity max_i exp(-w_dist * dist_i)
-    w_dist: float = 0.1  # [1/m] decay of the proximity term
+    w_dist: float = 0.1  # [1/m] decay of the proximity term (a shape parameter, not a term weight)
     w_t: float = 1.0  # [1/s] horizon T
     w_lc: float = 10.0  # lateral offset d^2
 
@@ -100,8 +101,44 @@ class CostWeights:
         return (self.w_v, self.w_a, self.w_j, self.w_d, self.w_dist, self.w_t, self.w_lc)
 
 
-#: Row names of the (term, N) cost array, in order.  J = sum of the rows.
-COST_TERMS = ("speed", "accel", "jerk", "obstacle", "lateral", "time")
+class CostTerm(IntEnum):
+    """The terms of Eq. 7, in the row order of every (term, N) cost array.  J = sum of the terms.
+
+    ``term.weight`` names its ``CostWeights`` field, ``term.doc`` says what it sums
+    (per trajectory point t_k, times dt, unless noted).  The one NumPy implementation is
+    ``warp_sp.cost.cost_terms``; the Warp kernels (``kernels.frenet``) write the rows in this order."""
+
+    SPEED = 0
+    ACCEL = 1
+    JERK = 2
+    OBSTACLE = 3
+    LATERAL = 4
+    TIME = 5
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+    @property
+    def weight(self) -> str:
+        return _TERM_INFO[self][0]
+
+    @property
+    def doc(self) -> str:
+        return _TERM_INFO[self][1]
+
+
+_TERM_INFO = {
+    CostTerm.SPEED: ("w_v", "(v_target - s_d)^2"),
+    CostTerm.ACCEL: ("w_a", "s_dd^2 + d_dd^2"),
+    CostTerm.JERK: ("w_j", "s_ddd^2 + d_ddd^2"),
+    CostTerm.OBSTACLE: ("w_d", "exp(-w_dist * min_i |p - o_i|), obstacle centres present at the step"),
+    CostTerm.LATERAL: ("w_lc", "d^2"),
+    CostTerm.TIME: ("w_t", "the horizon T [s] (once, not per point)"),
+}
+
+#: Row names of the (term, N) cost array, in order (``CostTerm`` labels).  J = sum of the rows.
+COST_TERMS = tuple(t.label for t in CostTerm)
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ import numpy as np
 
 from .containers import (REJECT_ACCEL, REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_OFF_PATH,
                          REJECT_SPEED, TRAJ, TRAJ_FIELDS, PlanningProblem)
-from .params import EvalConfig, disc_cover, n_steps
+from .cost import cost_terms
+from .params import CostTerm, EvalConfig, disc_cover, n_steps
 from .refpath import interpolate
 
 
@@ -59,7 +60,8 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
                        v_reverse: float = 0.1) -> dict:
     """Evaluate (N, 3) candidates for one problem in float64.
 
-    Returns dict(cost (N,), reasons (N,), terms (6, N), n_steps (N,), traj list of (K, F))."""
+    Returns dict(cost (N,), reasons (N,), terms (len(CostTerm), N) by ``warp_sp.cost.cost_terms``,
+    n_steps (N,), traj list of (K, F), best)."""
     cand = np.asarray(candidates, dtype=np.float64).reshape(-1, 3)
     e = problem.ego.as_array()
     path = problem.path
@@ -72,7 +74,7 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
     N = len(cand)
     cost = np.full(N, np.inf)
     reasons = np.zeros(N, np.int64)
-    terms = np.zeros((6, N))
+    terms = np.zeros((len(CostTerm), N))
     npts = np.zeros(N, np.int64)
     trajs = []
     s_lo, s_hi = path.s[0], path.s[-1]
@@ -115,7 +117,7 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
             flag |= REJECT_SPEED
         if config.check_curvature and np.any(np.abs(kappa) > veh.kappa_max):
             flag |= REJECT_CURVATURE
-        prox = 0.0
+        min_dist = np.full(K, np.inf)
         for k in range(K):
             step = problem.t0 + k
             if step >= obs.n_steps:
@@ -123,18 +125,12 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
             present = np.nonzero(obs.valid[step])[0]
             if len(present) == 0:
                 continue
-            dists = np.hypot(obs.center[step, present, 0] - x[k], obs.center[step, present, 1] - y[k])
-            prox += np.exp(-w.w_dist * dists.min())
+            min_dist[k] = np.hypot(obs.center[step, present, 0] - x[k], obs.center[step, present, 1] - y[k]).min()
             for j in present:
                 if covers_overlap((x[k], y[k]), theta[k], (er, eoff), obs.center[step, j], obs.heading[step, j],
                                   geoms[j]):
                     flag |= REJECT_COLLISION
-        terms[0, i] = w.w_v * np.sum((problem.v_target - sd) ** 2) * dt
-        terms[1, i] = w.w_a * np.sum(sdd ** 2 + ddd ** 2) * dt
-        terms[2, i] = w.w_j * np.sum(sddd ** 2 + dddd ** 2) * dt
-        terms[3, i] = w.w_d * prox * dt
-        terms[4, i] = w.w_lc * np.sum(d ** 2) * dt
-        terms[5, i] = w.w_t * T
+        terms[:, i] = cost_terms(sd, sdd, d, ddd, sddd, dddd, min_dist, problem.v_target, w, dt, horizon=T)
         reasons[i] = flag
         npts[i] = K
         if flag == 0:
