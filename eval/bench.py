@@ -17,6 +17,14 @@ Rows (``kind``):
   batch  P problems (distinct ego states and start steps) x N candidates in one call; mode
          "grid" ((P, N, 3) tiled grid + shared factors) or "random" ((P, N, 3) samples).
   plan   one ``SamplingPlanner.plan`` cycle of our FOP (set_problem + evaluate + select + rollout).
+  cycle  one evaluator cycle as a planner can run it: set_problem + evaluate (grid) + best_plan()
+         (the chosen trajectory, one device -> host copy).
+  lean   one small ``evaluate`` of random samples with validate=False, reading only res.best
+         (FISS+-style calls; the fixed cost per call).
+
+``exec`` of eval / batch / cycle rows: "eager" (launches per call) or "graph" (CUDA only:
+``BatchEvaluator(graph=True)``, one captured cycle replayed per call), measured in the same run.
+CPU launches are split over ``--cpu-threads`` threads (recorded in the JSON's config).
   fiss   one ``warp_sp.fiss`` FISS+ cycle (warm: history kept; cold: ``reset()`` before each
          call, outside the timed region); ``generated`` = PlanResult.n_evaluated.
   peer   one ``Planner.plan`` call of the C++ peer (``eval.peer``); ``generated`` =
@@ -77,9 +85,13 @@ LANES = (0.0, 3.5, -3.5)
 TARGETS = (
     ("cpu_n1000_obs20", "cpu", {"kind": "eval", "mode": "grid", "n": 1000, "obstacles": 20}, 10.0, 31.0),
     ("cpu_n19040_obs20", "cpu", {"kind": "eval", "mode": "grid", "n": 19040, "obstacles": 20}, 60.0, 684.0),
+    ("cpu_lean_n1", "cpu", {"kind": "lean", "n": 1}, 0.05, None),
     ("gpu_n19040_obs20", "cuda", {"kind": "eval", "mode": "grid", "n": 19040, "obstacles": 20}, 0.1, None),
-    ("gpu_batch256_n19040", "cuda", {"kind": "batch", "mode": "grid", "n": 19040, "problems": 256}, 20.0, None),
+    ("gpu_n1000_obs20", "cuda", {"kind": "eval", "mode": "grid", "n": 1000, "obstacles": 20}, 0.05, None),
+    ("gpu_batch256_n19040", "cuda", {"kind": "batch", "mode": "grid", "n": 19040, "problems": 256}, 10.0, None),
+    ("gpu_cycle_n19040_obs20", "cuda", {"kind": "cycle", "n": 19040, "obstacles": 20}, 0.3, None),
 )
+LEAN_N = (1, 8, 64)
 
 
 # --- scene ------------------------------------------------------------------------------------
@@ -284,13 +296,15 @@ class Bench:
         return time_calls(fn, sync, repeats or a.repeats, warmup=a.warmup, max_case_s=a.max_case_s, before=before)
 
     # our evaluator, single problem
-    def run_eval(self, dev: str, ev: BatchEvaluator):
+    def run_eval(self, dev: str, evs: dict):
         a = self.args
-        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
-        tdev = "cpu" if ev.device.is_cpu else f"cuda:{ev.device.ordinal}"
+        ev0 = evs["eager"]
+        sync = lambda: wp.synchronize_device(ev0.device)  # noqa: E731
+        tdev = "cpu" if ev0.device.is_cpu else f"cuda:{ev0.device.ordinal}"
         for m in a.obstacles:
             sc = self.scene(m)
-            ev.set_problem(sc.problem)
+            for ev in evs.values():
+                ev.set_problem(sc.problem)
             for n in a.n:
                 modes = [md for md in a.modes if md != "grid" or is_grid_n(n)]
                 for mode in modes:
@@ -306,19 +320,54 @@ class Bench:
                             cand = torch.from_numpy(cand_np).to(tdev)
                         else:
                             cand = cand_np
-                        fn = lambda c=cand, f=factors: ev.evaluate(c, factors=f)  # noqa: E731
-                        times, res = self._timing(fn, sync)
-                        steps = _to_int(res.n_steps)
-                        st = summarize(times)
-                        self.add({"kind": "eval", "device": dev, "mode": mode, "input": inp,
-                                  "output": "torch" if inp == "torch" else "numpy", "n": n, "problems": 1,
-                                  "obstacles": m, **st, "cand_steps": steps,
-                                  "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
-                                  "n_feasible": _to_int(res.feasible), "best": int(res.best)})
+                        for ex, ev in evs.items():
+                            fn = lambda c=cand, f=factors, e=ev: e.evaluate(c, factors=f)  # noqa: E731
+                            times, res = self._timing(fn, sync)
+                            steps = _to_int(res.n_steps)
+                            st = summarize(times)
+                            self.add({"kind": "eval", "device": dev, "exec": ex, "mode": mode, "input": inp,
+                                      "output": "torch" if inp == "torch" else "numpy", "n": n, "problems": 1,
+                                      "obstacles": m, **st, "cand_steps": steps,
+                                      "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
+                                      "n_feasible": _to_int(res.feasible), "best": int(res.best)})
+
+    # small calls of random samples, validate=False, reading only the argmin (FISS+-style)
+    def run_lean(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
+        m = 20 if 20 in a.obstacles else max(a.obstacles)
+        sc = self.scene(m)
+        ev.set_problem(sc.problem)
+        for n in a.lean_n:
+            cand = random_candidates(n, sc, a.seed)
+            fn = lambda c=cand: ev.evaluate(c, validate=False).best  # noqa: E731
+            times, best = self._timing(fn, sync)
+            self.add({"kind": "lean", "device": dev, "exec": "eager", "mode": "random", "input": "numpy", "n": n,
+                      "problems": 1, "obstacles": m, **summarize(times), "best": int(best)})
+
+    # one evaluator cycle: state upload, evaluation, the chosen trajectory on the host
+    def run_cycle(self, dev: str, evs: dict):
+        a = self.args
+        sync = lambda: wp.synchronize_device(evs["eager"].device)  # noqa: E731
+        for m in a.obstacles:
+            sc = self.scene(m)
+            for n in a.plan_n:
+                gs = GridSampler(SamplingGrid.for_n(n))
+                for ex, ev in evs.items():
+                    def fn(e=ev, g=gs):
+                        e.set_problem(sc.problem)
+                        e.evaluate(g.candidates, factors=g.factors)
+                        return e.best_plan()
+
+                    times, bp = self._timing(fn, sync)
+                    self.add({"kind": "cycle", "device": dev, "exec": ex, "mode": "grid", "input": "numpy", "n": n,
+                              "problems": 1, "obstacles": m, **summarize(times), "best": int(bp.index[0]),
+                              "plan_steps": int(bp.n_steps[0])})
 
     # our evaluator, P problems in one call
-    def run_batch(self, dev: str, ev: BatchEvaluator):
+    def run_batch(self, dev: str, evs: dict):
         a = self.args
+        ev = evs["eager"]
         sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
         is_cpu = ev.device.is_cpu
         tdev = "cpu" if is_cpu else f"cuda:{ev.device.ordinal}"
@@ -332,7 +381,8 @@ class Bench:
             self.notes.append("batch random mode skipped on CPU (pass --cpu-batch-random)")
         gs = GridSampler(SamplingGrid.for_n(n)) if is_grid_n(n) else None
         for P in Ps:
-            ev.set_problems(batch_problems(sc, P))
+            for e in evs.values():
+                e.set_problems(batch_problems(sc, P))
             for mode in modes:
                 if mode == "grid":
                     cand_np, factors = np.tile(gs.candidates[None], (P, 1, 1)), gs.factors
@@ -347,16 +397,18 @@ class Bench:
                             continue
                 cand = torch.from_numpy(cand_np).to(tdev) if torch is not None else cand_np
                 inp = "torch" if torch is not None else "numpy"
-                fn = lambda c=cand, f=factors: ev.evaluate(c, factors=f)  # noqa: E731
-                times, res = self._timing(fn, sync, repeats=a.batch_repeats or a.repeats)
-                steps = _to_int(res.n_steps)
-                st = summarize(times)
-                best = np.asarray(res.best).reshape(-1)
-                self.add({"kind": "batch", "device": dev, "mode": mode, "input": inp, "output": inp, "n": n,
-                          "problems": P, "obstacles": m, **st, "cand_steps": steps,
-                          "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
-                          "n_feasible": _to_int(res.feasible), "n_solved": int((best >= 0).sum())})
-                del cand, res
+                for ex, e in evs.items():
+                    fn = lambda c=cand, f=factors, e=e: e.evaluate(c, factors=f)  # noqa: E731
+                    times, res = self._timing(fn, sync, repeats=a.batch_repeats or a.repeats)
+                    steps = _to_int(res.n_steps)
+                    st = summarize(times)
+                    best = np.asarray(res.best).reshape(-1)
+                    self.add({"kind": "batch", "device": dev, "exec": ex, "mode": mode, "input": inp, "output": inp,
+                              "n": n, "problems": P, "obstacles": m, **st, "cand_steps": steps,
+                              "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
+                              "n_feasible": _to_int(res.feasible), "n_solved": int((best >= 0).sum())})
+                    del res
+                del cand
 
     # our FOP planning cycle
     def run_fop_plan(self, dev: str, ev: BatchEvaluator):
@@ -478,12 +530,13 @@ def check_targets(rows: list, devices: dict) -> list:
         else:
             best = min(match, key=lambda r: r["median_ms"])
             entry.update(measured=True, median_ms=best["median_ms"], p95_ms=best["p95_ms"], input=best["input"],
+                         exec=best.get("exec", "eager"),
                          device=best["device"], device_name=devices.get(best["device"], {}).get("name"),
                          met=bool(best["median_ms"] <= limit),
-                         all={r["input"]: r["median_ms"] for r in match})
+                         all={f"{r['input']}/{r.get('exec', 'eager')}": r["median_ms"] for r in match})
             if dtype == "cuda" and "H100" not in str(entry["device_name"]):
                 entry["note"] = "target is stated for an H100"
-        if dtype == "cpu":
+        if dtype == "cpu" and "obstacles" in sel:
             pr = [r for r in rows if r["kind"] == "peer" and r["planner"] == "fop" and r["n"] == sel["n"]
                   and r["obstacles"] == sel["obstacles"] and r.get("threads") == 1]
             if pr:
@@ -497,7 +550,9 @@ HEADER = (f"{'device':<7} {'kind':<5} {'mode/planner':<14} {'input':<5} {'N':>6}
 
 
 def format_row(r: dict) -> str:
-    label = r["mode"] if r["kind"] in ("eval", "batch") else r.get("planner", "")
+    label = r["mode"] if r["kind"] in ("eval", "batch", "cycle", "lean") else r.get("planner", "")
+    if r.get("exec") == "graph":
+        label += "/graph"
     if r.get("variant"):
         label += f"/{r['variant']}"
     if r["kind"] == "peer" and r.get("threads", 1) != 1:
@@ -521,7 +576,7 @@ def print_report(result: dict) -> None:
         peer = f", peer fop now {t['peer_fop_median_ms_now']:.1f} ms" if "peer_fop_median_ms_now" in t else ""
         ref = f" (peer earlier {t['peer_reference_ms']} ms)" if t["peer_reference_ms"] else ""
         print(f"  {t['name']:<22} <= {t['limit_ms']} ms: {'MET' if t['met'] else 'NOT met'} "
-              f"median {t['median_ms']:.4f} ms [{t['input']}, {t['device_name']}]{peer}{ref}"
+              f"median {t['median_ms']:.4f} ms [{t['input']}/{t['exec']}, {t['device_name']}]{peer}{ref}"
               + (f"  ({t['note']})" if t.get("note") else ""))
     for n in result["notes"]:
         print("note:", n)
@@ -563,6 +618,11 @@ def parse_args(argv=None):
     p.add_argument("--peer-n", type=_ints, default=None, help=f"peer grids (default {','.join(map(str, PEER_N))})")
     p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"])
     p.add_argument("--peer-threads", type=_ints, default=[1])
+    p.add_argument("--cpu-threads", type=int, default=min(os.cpu_count() or 1, 8),
+                   help="threads that split large CPU launches (default min(cpu_count, 8))")
+    p.add_argument("--no-graph", action="store_true", help="skip the captured-graph (CUDA) rows")
+    p.add_argument("--lean-n", type=_ints, default=None, help=f"N of the lean rows (default {','.join(map(str, LEAN_N))})")
+    p.add_argument("--no-cycle", action="store_true", help="skip the evaluator-cycle rows")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--quick", action="store_true", help="tiny subset (CI): N 8,125; obstacles 0,5; batch P 1,2 of N=125")
     p.add_argument("--out", default=None, help="JSON path (default results/bench/bench_<device>_<date>.json)")
@@ -578,6 +638,9 @@ def parse_args(argv=None):
         a.peer_n = a.peer_n or [125]
         a.devices = a.devices or ["cpu"]
     a.n = a.n or list(FULL_N)
+    a.lean_n = a.lean_n or list(LEAN_N)
+    if a.cpu_threads < 1:
+        p.error("--cpu-threads must be >= 1")
     a.obstacles = a.obstacles if a.obstacles is not None else list(FULL_OBS)
     a.batch_n = a.batch_n or 19040
     a.plan_n = a.plan_n or [125, 1000, 19040]
@@ -607,6 +670,14 @@ def resolve_devices(req: Optional[list], notes: list) -> list:
     return out
 
 
+def make_evaluators(dev: str, a) -> dict:
+    """{"eager": evaluator} plus {"graph": a graph=True evaluator} on CUDA (unless --no-graph)."""
+    evs = {"eager": BatchEvaluator(EvalConfig(), device=dev, cpu_threads=a.cpu_threads)}
+    if wp.get_device(dev).is_cuda and not a.no_graph:
+        evs["graph"] = BatchEvaluator(EvalConfig(), device=dev, cpu_threads=a.cpu_threads, graph=True)
+    return evs
+
+
 def run_fiss_isolated(b: Bench, a, dev: str) -> None:
     """Our FISS+ rows in a child process (``--section fiss``): the planner is new and a crash
     there must not take the whole benchmark down."""
@@ -617,7 +688,7 @@ def run_fiss_isolated(b: Bench, a, dev: str) -> None:
         cmd = [sys.executable, "-m", "eval.bench", "--section", "fiss", "--devices", dev, "--out", str(out),
                "--obstacles", ",".join(map(str, a.obstacles)), "--plan-n", ",".join(map(str, a.plan_n)),
                "--repeats", str(a.repeats), "--warmup", str(a.warmup), "--max-case-s", str(a.max_case_s),
-               "--seed", str(a.seed)] + (["-v"] if a.verbose else [])
+               "--seed", str(a.seed), "--cpu-threads", str(a.cpu_threads)] + (["-v"] if a.verbose else [])
         try:
             r = subprocess.run(cmd, cwd=_REPO, capture_output=True, text=True, timeout=a.fiss_timeout_s)
         except subprocess.TimeoutExpired:
@@ -645,19 +716,22 @@ def main(argv=None) -> dict:
     dev_info = {d: device_info(d) for d in devices}
     if a.section == "fiss":  # child process of run_fiss_isolated: only our FISS+ rows
         for d in devices:
-            b.run_fiss(d, BatchEvaluator(EvalConfig(), device=d))
+            b.run_fiss(d, BatchEvaluator(EvalConfig(), device=d, cpu_threads=a.cpu_threads))
         Path(a.out).write_text(json.dumps({"rows": b.rows, "notes": b.notes}, default=_json_default))
         return {"rows": b.rows, "notes": b.notes}
     for d in devices:
-        ev = BatchEvaluator(EvalConfig(), device=d)
-        b.run_eval(d, ev)
+        evs = make_evaluators(d, a)
+        b.run_eval(d, evs)
+        b.run_lean(d, evs["eager"])
+        if not a.no_cycle:
+            b.run_cycle(d, evs)
         if not a.no_plan:
-            b.run_fop_plan(d, ev)
-        del ev
+            b.run_fop_plan(d, evs["eager"])
+        del evs
         if not a.no_plan and not a.no_fiss:
             run_fiss_isolated(b, a, d)
         if not a.no_batch:
-            evb = BatchEvaluator(EvalConfig(), device=d)
+            evb = make_evaluators(d, a)
             b.run_batch(d, evb)
             del evb
     if not a.no_peer:
@@ -680,7 +754,8 @@ def main(argv=None) -> dict:
                   "box": {"d": [-1.7, 1.7], "s_d": [0.0, 14.0], "T": [3.0, 5.0]}, "lanes": list(LANES),
                   "prediction_steps": 120, "dt": 0.1, "seed": a.seed},
         "timing": {"warmup": a.warmup, "sync": "wp.synchronize_device after every call", "clock": "time.perf_counter",
-                   "max_case_s": a.max_case_s},
+                   "max_case_s": a.max_case_s, "cpu_threads": a.cpu_threads,
+                   "torch_threads": None if torch is None else torch.get_num_threads()},
         "rows": b.rows,
         "targets": check_targets(b.rows, dev_info),
         "notes": b.notes,

@@ -6,7 +6,10 @@ selection) on CPU or CUDA, from an exported planning scene (no commonroad needed
 
 The cycles re-plan from the scenario's initial state at successive start steps (t0 = 0, 1, …),
 so every cycle sees a different obstacle configuration; it is a timing harness, not a closed loop.
-Writes JSON (device, versions, commit) with median / p95 per stage.
+``--exec eager,graph`` (default on CUDA: both, in the same run) times the planner on an eager
+evaluator and on ``BatchEvaluator(graph=True)`` (the evaluation cycle captured as a CUDA graph).
+Warm-up cycles (``--warmup``) are not timed; torch and evaluator threads are set explicitly.
+Writes JSON (device, versions, commit, threads) with median / p95 per stage.
 """
 from __future__ import annotations
 
@@ -56,6 +59,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--n", default="1,8,16,64,125")
     ap.add_argument("--cycles", type=int, default=60)
+    ap.add_argument("--warmup", type=int, default=5, help="untimed cycles per row (>= 1)")
+    ap.add_argument("--exec", default=None, help="eager,graph (default: eager on the CPU, both on CUDA)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads and evaluator CPU threads")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.export:
@@ -63,27 +69,36 @@ def main(argv=None) -> int:
         return 0
     if not args.problem:
         ap.error("--problem (or --export) is required")
+    import platform
+
     import torch
     import warp as wp
 
-    from eval.sweep import device_name, git_commit, versions
     from warp_sp.containers import PlanningProblem
+    from warp_sp.provenance import git_commit
     from warp_sp.cvae import load_checkpoint
     from warp_sp.evaluator import BatchEvaluator
     from warp_sp.params import EvalConfig
     from warp_sp.planning import PlanContext
     from warp_sp.sparse import DEFAULT_CHECKPOINT, make_sparse_planner
 
+    if args.warmup < 1 or args.threads < 1:
+        ap.error("--warmup and --threads must be >= 1")
+    torch.set_num_threads(args.threads)
     rp, obs, ego, vt, t_start, n_steps, pose, bs, sid = load_problem(args.problem)
     dev = args.device
+    execs = (args.exec or ("eager,graph" if dev.startswith("cuda") else "eager")).split(",")
+    if not set(execs) <= {"eager", "graph"}:
+        ap.error(f"--exec: unknown {sorted(set(execs) - {'eager', 'graph'})}")
     model, cfg, _ = load_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT, device=dev)
-    ev = BatchEvaluator(EvalConfig(), device=dev)
+    evs = {ex: BatchEvaluator(EvalConfig(), device=dev, cpu_threads=args.threads, graph=(ex == "graph"))
+           for ex in execs}
     rows = []
-    for n in [int(v) for v in args.n.split(",")]:
-        planner = make_sparse_planner(n, ev, model=model)
+    for n, ex in [(int(v), ex) for v in args.n.split(",") for ex in execs]:
+        planner = make_sparse_planner(n, evs[ex], model=model)
         stages: dict = {}
         totals = []
-        for c in range(args.cycles + 5):
+        for c in range(args.cycles + args.warmup):
             t0 = min(t_start + c, max(obs.n_steps - 1, 0))
             prob = PlanningProblem(rp, obs, ego, vt, t0)
             ctx = PlanContext(prob, t0, ego_poses=np.asarray([pose]), scene=bs)
@@ -94,19 +109,23 @@ def main(argv=None) -> int:
             if dev.startswith("cuda"):
                 wp.synchronize_device(dev)
             el = time.perf_counter() - t
-            if c < 5:
+            if c < args.warmup:
                 continue  # warm-up
             totals.append(el * 1e3)
             for k, v in res.timings.items():
                 stages.setdefault(k, []).append(v * 1e3)
-        row = {"N": n, "cycle_ms_median": float(np.median(totals)), "cycle_ms_p95": float(np.percentile(totals, 95)),
+        row = {"N": n, "exec": ex, "cycle_ms_median": float(np.median(totals)), "cycle_ms_p95": float(np.percentile(totals, 95)),
                "stages_ms_median": {k: float(np.median(v)) for k, v in stages.items()},
                "stages_ms_p95": {k: float(np.percentile(v, 95)) for k, v in stages.items()}}
         rows.append(row)
         st = row["stages_ms_median"]
-        print(f"SP N={n:5d} cycle {row['cycle_ms_median']:.2f} ms (p95 {row['cycle_ms_p95']:.2f}): "
+        print(f"SP N={n:5d} {ex:<5} cycle {row['cycle_ms_median']:.2f} ms (p95 {row['cycle_ms_p95']:.2f}): "
               + ", ".join(f"{k} {v:.3f}" for k, v in st.items()))
-    out = {"device": dev, "device_name": device_name(dev), "versions": versions(), "commit": git_commit(),
+    name = torch.cuda.get_device_name(0) if dev.startswith("cuda") else platform.processor() or platform.machine()
+    vers = {"python": platform.python_version(), "torch": torch.__version__, "warp": wp.config.version,
+            "numpy": np.__version__}
+    out = {"device": dev, "device_name": name, "versions": vers, "commit": git_commit(),
+           "threads": args.threads, "warmup": args.warmup, "cycles": args.cycles,
            "scenario": sid, "cvae_width_mult": cfg.width_mult, "rows": rows,
            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")

@@ -17,51 +17,12 @@ from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
+from .helpers import assert_matches, random_candidates, random_problem
+
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 # (device, launch shape): both shapes on the CPU, the GPU's default shape on CUDA
 CONFIGS = [("cpu", "rows"), ("cpu", "steps")] + ([("cuda:0", "steps")] if wp.get_cuda_device_count() > 0 else [])
-
-
-def random_problem(rng, n_obs=6, steps=80, t0=0):
-    # a curvy road from a noisy polyline, smoothed by the library
-    u = np.linspace(0, 1, 30)
-    xy = np.stack([300 * u, 25 * np.sin(3 * u) + rng.normal(0, 0.05, u.size)], -1)
-    path = reference_path_from_polyline(xy)
-    s0 = rng.uniform(10, 40)
-    ego = EgoState(s=s0, s_d=rng.uniform(2, 12), s_dd=rng.uniform(-1, 1), d=rng.uniform(-1, 1),
-                   d_d=rng.uniform(-0.5, 0.5), d_dd=rng.uniform(-0.3, 0.3))
-    # moving obstacles near the path, some absent at some steps
-    from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
-    center = np.zeros((steps, n_obs, 2))
-    heading = np.zeros((steps, n_obs))
-    valid = np.ones((steps, n_obs), bool)
-    for j in range(n_obs):
-        sj = s0 + rng.uniform(5, 60)
-        vj = rng.uniform(0, 10)
-        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-0.5, 0.5)
-        ss = sj + vj * 0.1 * np.arange(steps)
-        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
-        heading[:, j] = interpolate(path, ss)["theta"]
-        a, b = sorted(rng.integers(0, steps, 2))
-        if j % 2 == 0:
-            valid[a:b, j] = False
-    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5, n_obs), rng.uniform(1.6, 2.1, n_obs))
-    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
-
-
-def random_candidates(rng, n):
-    return np.stack([rng.uniform(-1.7, 1.7, n), rng.uniform(0, 14, n), rng.uniform(3, 5, n)], -1).astype(np.float32)
-
-
-def assert_matches(res, ref, rtol=1e-3, atol=1e-3):
-    np.testing.assert_array_equal(np.asarray(res.reasons), ref["reasons"])
-    np.testing.assert_array_equal(np.asarray(res.n_steps), ref["n_steps"])
-    np.testing.assert_allclose(np.asarray(res.terms), ref["terms"], rtol=rtol, atol=atol)
-    fin = np.isfinite(ref["cost"])
-    np.testing.assert_array_equal(np.isfinite(np.asarray(res.cost)), fin)
-    np.testing.assert_allclose(np.asarray(res.cost)[fin], ref["cost"][fin], rtol=rtol, atol=atol)
-    assert res.best == ref["best"] or math.isclose(ref["cost"][res.best], ref["cost"][ref["best"]], rel_tol=1e-4)
 
 
 @pytest.mark.parametrize("device,shape", CONFIGS)
@@ -302,3 +263,34 @@ def test_candidates_on_the_wrong_problem_count_raise():
         BatchEvaluator(EvalConfig()).best_plan()
     with pytest.raises(ValueError, match="shape"):
         BatchEvaluator(EvalConfig(), shape="tiles")
+
+
+def test_graph_cycle_bookkeeping_on_cpu(monkeypatch):
+    # The capture itself needs CUDA (tests/test_cuda.py compares it with eager results there).
+    # Here the capture is replaced by re-running the issued work, which checks what the graph
+    # path uploads and replays per call: same grid object (no upload), new samples (copied into
+    # the graph's own buffer), a new shape (a new capture).
+    ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    ref_ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    captures = []
+    monkeypatch.setattr(ev, "_capture", lambda issue: captures.append(issue) or issue)
+    ev.graph = True
+    rng = np.random.default_rng(2)
+    base = random_problem(rng)
+    grid = SamplingGrid.uniform(5).candidates()
+    factors = factorize(grid)
+    for c in range(3):
+        prob = PlanningProblem(base.path, base.obstacles, EgoState(20 + c, 8 - c, 0, 0.3 * c, 0, 0), 13.5, t0=c)
+        for e in (ev, ref_ev):
+            e.set_problem(prob)
+        got, want = ev.evaluate(grid, factors=factors), ref_ev.evaluate(grid, factors=factors)
+        np.testing.assert_array_equal(got.cost, want.cost)
+        np.testing.assert_array_equal(ev.best_plan().traj, ref_ev.best_plan().traj)
+    assert len(captures) == 1
+    for n in (40, 40, 41):
+        cand = random_candidates(rng, n)
+        got, want = ev.evaluate(cand), ref_ev.evaluate(cand)
+        np.testing.assert_array_equal(got.reasons, want.reasons)
+        assert got.best == want.best
+        np.testing.assert_array_equal(ev.best_plan().traj, ref_ev.best_plan().traj)
+    assert len(captures) == 3  # 40 (once) and 41

@@ -120,7 +120,7 @@ class _Buffers:
             cap = [max(c, h) for c, h in zip(cap, a.shape)]
             if a.shape[grow_axis] < shape[grow_axis]:
                 cap[grow_axis] = max(shape[grow_axis], int(1.5 * a.shape[grow_axis]))
-        if pinned:
+        if pinned and self.device.is_cuda:
             a = wp.zeros(tuple(cap), dtype=dtype, device="cpu", pinned=True)
         else:
             a = wp.zeros(tuple(cap), dtype=dtype, device=self.device)
@@ -195,10 +195,10 @@ class BatchEvaluator:
         self._static_gen = 0
         self._factors_cache: dict = {}
         self._torch_alias: dict = {}
+        self._torch_streams: dict = {}
         self._inflight = False  # async device work may still read the pinned staging buffers
-        self._graph_exec = None
-        self._graph_key = None
-        self._graph_src = None  # candidates object uploaded into the graph's buffer (grids)
+        self._graphs: dict = {}  # pass key -> replay of its captured graph
+        self._graph_fast: dict = {}  # grid key -> (candidates object, replay, input kind)
 
     # -- parameter structs --------------------------------------------------------------------
     @staticmethod
@@ -367,7 +367,9 @@ class BatchEvaluator:
             N = t.shape[-2]
             flat = t.reshape(-1, 3)
             if validate:
-                self._validate_torch(flat)
+                self._validate_torch(flat)  # waits for the tensor
+            elif self.device.is_cuda:  # the kernels (on Warp's stream) wait for torch's stream
+                self.device.stream.wait_stream(self._torch_stream())
             key = (flat.data_ptr(), flat.shape[0])
             arr = self._torch_alias.get(key)
             if arr is None:
@@ -418,6 +420,14 @@ class BatchEvaluator:
             raise ValueError(f"candidates: {total} rows for {P} problems; pass (N, 3) for one problem "
                              f"or (P, N, 3) with P = {P}")
         return arr, N, kind
+
+    def _torch_stream(self):
+        """torch's current CUDA stream on this device, as a Warp stream (cached per stream)."""
+        ts = torch.cuda.current_stream(self.device.ordinal)
+        hit = self._torch_streams.get(ts.cuda_stream)
+        if hit is None:
+            hit = self._torch_streams[ts.cuda_stream] = wp.stream_from_torch(ts)
+        return hit
 
     def _check_values(self, finite: bool, t_min: float, t_max: float) -> None:
         if not finite:
@@ -579,21 +589,19 @@ class BatchEvaluator:
         return self._results(B, kind if output is None else output, P, N, want_traj)
 
     def _run_graph(self, candidates, factors, validate, output) -> CandidateResults:
-        """One captured cycle: the first call of a shape runs eagerly (allocation, module load)
-        and captures; later calls copy the candidates into the graph's buffer (skipped for the
-        same grid object) and replay."""
+        """One captured cycle.  The first call of a shape runs eagerly (allocation, module load)
+        and captures; later calls copy the candidates into the graph's own buffer and replay.
+        Calls with the same grid object (``factors`` given) as at capture upload nothing but the
+        start states, which the graph copies itself.  Up to 4 shapes keep their graphs (e.g. SP
+        and its fallback grid)."""
         B = self._main
         if self._problems is None:
             raise RuntimeError("evaluate: call set_problem(s) first")
         P = len(self._problems)
-        key = self._graph_key
-        if (factors is not None and candidates is self._graph_src and self._graph_exec is not None
-                and key[0][:2] == (P, factors.n) and key[1:] == (B.generation, self._static_gen, id(factors))):
-            # the same grid as captured: nothing to upload but the start states (inside the graph)
-            wp.capture_launch(self._graph_exec)
-            self._inflight = True
-            B.last = {"P": P, "N": factors.n, "chosen": True, "readback": True}
-            return self._results(B, self._graph_kind if output is None else output, P, factors.n, False)
+        if factors is not None:
+            hit = self._graph_fast.get((P, factors.n, id(factors), B.generation, self._static_gen))
+            if hit is not None and hit[0] is candidates:
+                return self._replayed(B, hit[1], hit[2], P, factors.n, output)
         src, N, kind = self._as_warp(candidates, P, validate, B)
         n_total = P * N
         own = B.get("cand_graph", (n_total, 3), float)
@@ -601,20 +609,34 @@ class BatchEvaluator:
         if src.ptr != own.ptr:
             wp.copy(own, src, count=n_total * 3)
         key = (desc, B.generation, self._static_gen, id(factors))
-        if key != self._graph_key or self._graph_exec is None:
-            self._issue(B, desc, False, chosen=True, readback=True)  # this call's results, eagerly
-            wp.synchronize_device(self.device)
-            with wp.ScopedCapture(device=self.device) as cap:
-                self._issue(B, desc, False, chosen=True, readback=True)
-            self._graph_exec = cap.graph
-            self._graph_key = (desc, B.generation, self._static_gen, id(factors))  # buffers may have grown
-        else:
-            wp.capture_launch(self._graph_exec)
-        self._graph_src = candidates if factors is not None else None
-        self._graph_kind = kind
+        replay = self._graphs.get(key)
+        if replay is not None:
+            return self._replayed(B, replay, kind, P, N, output)
+        self._issue(B, desc, False, chosen=True, readback=True)  # this call's results, eagerly
+        wp.synchronize_device(self.device)
+        replay = self._capture(lambda: self._issue(B, desc, False, chosen=True, readback=True))
+        if len(self._graphs) >= 4:
+            self._graphs.clear()
+            self._graph_fast.clear()
+        self._graphs[(desc, B.generation, self._static_gen, id(factors))] = replay  # buffers may have grown
+        if factors is not None:
+            self._graph_fast[(P, N, id(factors), B.generation, self._static_gen)] = (candidates, replay, kind)
         self._inflight = True
         B.last = {"P": P, "N": N, "chosen": True, "readback": True}
         return self._results(B, kind if output is None else output, P, N, False)
+
+    def _replayed(self, B: _Buffers, replay, kind, P, N, output) -> CandidateResults:
+        replay()
+        self._inflight = True
+        B.last = {"P": P, "N": N, "chosen": True, "readback": True}
+        return self._results(B, kind if output is None else output, P, N, False)
+
+    def _capture(self, issue):
+        """Capture the device work of ``issue()`` as a CUDA graph; returns its replay."""
+        with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+            issue()
+        graph = cap.graph
+        return lambda: wp.capture_launch(graph)
 
     def best_plan(self) -> BestPlan:
         """The cheapest feasible candidate of each problem of the last ``evaluate`` call, with its
@@ -664,8 +686,16 @@ class BatchEvaluator:
         last = B.last
         if output == "torch" and torch is None:
             raise RuntimeError("output='torch' needs torch")
-        conv = {"warp": lambda a: a, "torch": wp.to_torch, "numpy": lambda a: a.numpy()}[output]
         dev = self.device
+        synced = []
+
+        def to_torch(a):
+            if dev.is_cuda and not synced:  # torch's stream waits for the kernels on Warp's stream
+                self._torch_stream().wait_stream(dev.stream)
+                synced.append(True)
+            return wp.to_torch(a)
+
+        conv = {"warp": lambda a: a, "torch": to_torch, "numpy": lambda a: a.numpy()}[output]
 
         def best_host():
             if last.get("readback") and dev.is_cuda:

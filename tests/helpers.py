@@ -1,0 +1,47 @@
+"""Shared test helpers (no pytest import: the CUDA checks also run without pytest)."""
+import math
+
+import numpy as np
+
+from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.refpath import frenet_to_cartesian_xy, interpolate, reference_path_from_polyline
+
+
+def random_problem(rng, n_obs=6, steps=80, t0=0):
+    # a curvy road from a noisy polyline, smoothed by the library
+    u = np.linspace(0, 1, 30)
+    xy = np.stack([300 * u, 25 * np.sin(3 * u) + rng.normal(0, 0.05, u.size)], -1)
+    path = reference_path_from_polyline(xy)
+    s0 = rng.uniform(10, 40)
+    ego = EgoState(s=s0, s_d=rng.uniform(2, 12), s_dd=rng.uniform(-1, 1), d=rng.uniform(-1, 1),
+                   d_d=rng.uniform(-0.5, 0.5), d_dd=rng.uniform(-0.3, 0.3))
+    # moving obstacles near the path, some absent at some steps
+    center = np.zeros((steps, n_obs, 2))
+    heading = np.zeros((steps, n_obs))
+    valid = np.ones((steps, n_obs), bool)
+    for j in range(n_obs):
+        sj = s0 + rng.uniform(5, 60)
+        vj = rng.uniform(0, 10)
+        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-0.5, 0.5)
+        ss = sj + vj * 0.1 * np.arange(steps)
+        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
+        heading[:, j] = interpolate(path, ss)["theta"]
+        a, b = sorted(rng.integers(0, steps, 2))
+        if j % 2 == 0:
+            valid[a:b, j] = False
+    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5, n_obs), rng.uniform(1.6, 2.1, n_obs))
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+def random_candidates(rng, n):
+    return np.stack([rng.uniform(-1.7, 1.7, n), rng.uniform(0, 14, n), rng.uniform(3, 5, n)], -1).astype(np.float32)
+
+
+def assert_matches(res, ref, rtol=1e-3, atol=1e-3):
+    np.testing.assert_array_equal(np.asarray(res.reasons), ref["reasons"])
+    np.testing.assert_array_equal(np.asarray(res.n_steps), ref["n_steps"])
+    np.testing.assert_allclose(np.asarray(res.terms), ref["terms"], rtol=rtol, atol=atol)
+    fin = np.isfinite(ref["cost"])
+    np.testing.assert_array_equal(np.isfinite(np.asarray(res.cost)), fin)
+    np.testing.assert_allclose(np.asarray(res.cost)[fin], ref["cost"][fin], rtol=rtol, atol=atol)
+    assert res.best == ref["best"] or math.isclose(ref["cost"][res.best], ref["cost"][ref["best"]], rel_tol=1e-4)

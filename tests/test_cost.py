@@ -1,0 +1,62 @@
+"""Eq. 7 in one place: CostTerm (names, order, weight fields) and warp_sp.cost.cost_terms."""
+import math
+from dataclasses import fields, replace
+
+import numpy as np
+import pytest
+
+from warp_sp.cost import cost_terms, terms_dict
+from warp_sp.params import COST_TERMS, CostTerm, CostWeights
+
+
+def test_cost_term_table():
+    assert COST_TERMS == ("speed", "accel", "jerk", "obstacle", "lateral", "time")
+    assert [t.value for t in CostTerm] == list(range(len(COST_TERMS)))
+    names = {f.name for f in fields(CostWeights)}
+    assert all(t.weight in names for t in CostTerm) and all(t.doc for t in CostTerm)
+    assert len({t.weight for t in CostTerm}) == len(CostTerm)
+
+
+def test_hand_computed_terms():
+    w = CostWeights()
+    j = cost_terms(s_d=[8.0, 9.0], s_dd=[1.0, 0.0], d=[0.5, 0.0], d_dd=[0.0, 2.0], s_ddd=[3.0, 0.0],
+                   d_ddd=[0.0, 1.0], min_center_dist=[10.0, math.inf], v_target=10.0, weights=w, dt=0.1)
+    expect = [0.1 * (4 + 1) * 0.1, 10 * (1 + 4) * 0.1, 10 * (9 + 1) * 0.1, 100 * math.exp(-1.0) * 0.1,
+              10 * 0.25 * 0.1, 0.2]
+    np.testing.assert_allclose(j, expect, rtol=1e-12)
+    d = terms_dict(j)
+    assert d["total"] == pytest.approx(sum(expect)) and d["obstacle"] == pytest.approx(expect[3])
+    # the time term is the plan's horizon when given (a candidate), n dt otherwise (an executed run)
+    assert cost_terms([1.0], [0], [0], [0], [0], [0], [np.inf], 1.0, w, 0.1, horizon=3.0)[CostTerm.TIME] == 3.0
+
+
+@pytest.mark.parametrize("term", list(CostTerm))
+def test_each_weight_scales_only_its_term(term):
+    rng = np.random.default_rng(int(term))
+    a = [rng.normal(size=20) for _ in range(6)] + [rng.uniform(1, 30, 20)]
+    w = CostWeights()
+    base = cost_terms(*a, v_target=12.0, weights=w, dt=0.1)
+    w2 = replace(w, **{term.weight: 3.0 * getattr(w, term.weight)})
+    new = cost_terms(*a, v_target=12.0, weights=w2, dt=0.1)
+    np.testing.assert_allclose(new[term], 3.0 * base[term], rtol=1e-12)
+    others = [t for t in CostTerm if t != term]
+    np.testing.assert_array_equal(new[others], base[others])
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="same length"):
+        cost_terms([1.0, 2.0], [0.0], [0.0], [0.0], [0.0], [0.0], [1.0], 10.0)
+    with pytest.raises(TypeError, match="CostWeights"):
+        cost_terms([1.0], [0.0], [0.0], [0.0], [0.0], [0.0], [1.0], 10.0, weights=(0.1,))
+
+
+def test_executed_cost_of_the_closed_loop_agrees():
+    # the closed loop's executed-run cost must price a run exactly as cost_terms does
+    closed_loop = pytest.importorskip("warp_sp.closed_loop")
+    rng = np.random.default_rng(4)
+    a = [rng.normal(size=30) for _ in range(6)] + [np.where(rng.random(30) < 0.2, np.inf, rng.uniform(1, 40, 30))]
+    w = CostWeights(w_v=0.3, w_d=50.0)
+    ref = closed_loop.executed_cost(11.0, *a, weights=w, dt=0.1)
+    got = terms_dict(cost_terms(*a, v_target=11.0, weights=w, dt=0.1))
+    for k, v in ref.items():
+        assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-12)

@@ -1,0 +1,160 @@
+"""CUDA checks of the evaluator: the float64 oracle on the GPU (both launch shapes), and the
+captured graph (``BatchEvaluator(graph=True)``) against eager evaluation, bit for bit.
+
+Skipped where there is no CUDA device (CI).  Runs under pytest, or without it on the GPU
+machine: ``python -m tests.test_cuda`` (prints PASS / FAIL per check, exit code 1 on failure).
+"""
+import sys
+import traceback
+
+import numpy as np
+import warp as wp
+
+from warp_sp.containers import PlanningProblem
+from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
+from warp_sp.params import EvalConfig, SamplingGrid
+from warp_sp.reference import evaluate_reference
+
+from .helpers import assert_matches, random_candidates, random_problem
+
+init_warp()
+HAS_CUDA = wp.get_cuda_device_count() > 0
+DEV = "cuda:0"
+
+try:
+    import pytest
+
+    pytestmark = pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
+except ImportError:  # the GPU machine may have no pytest
+    pytest = None
+
+
+def _host(x):
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def test_oracle_on_cuda_both_shapes():
+    for shape in ("steps", "rows"):
+        for seed in (0, 1, 2):
+            rng = np.random.default_rng(seed)
+            prob = random_problem(rng, t0=int(rng.integers(0, 20)))
+            cand = random_candidates(rng, 64)
+            ev = BatchEvaluator(EvalConfig(), device=DEV, shape=shape)
+            ev.set_problem(prob)
+            res = ev.evaluate(cand, traj=True, output="numpy")
+            ref = evaluate_reference(prob, cand)
+            assert_matches(res, ref)
+            for i in range(0, 64, 9):
+                k = ref["n_steps"][i]
+                np.testing.assert_allclose(res.traj[i, :k], ref["traj"][i], rtol=1e-3, atol=2e-3)
+        grid = SamplingGrid.uniform(5).candidates()
+        ev = BatchEvaluator(EvalConfig(), device=DEV, shape=shape)
+        prob = random_problem(np.random.default_rng(5))
+        ev.set_problem(prob)
+        assert_matches(ev.evaluate(grid, factors=factorize(grid), output="numpy"), evaluate_reference(prob, grid))
+
+
+def _cycles(rng, n=5):
+    base = random_problem(rng, n_obs=8, steps=120)
+    out = []
+    for c in range(n):
+        e = base.ego
+        ego = type(e)(e.s + 1.3 * c, e.s_d + 0.2 * c, e.s_dd, e.d + 0.05 * c, e.d_d, e.d_dd)
+        out.append(PlanningProblem(base.path, base.obstacles, ego, base.v_target, t0=3 * c))
+    return out
+
+
+def _same(a, b):
+    for name in ("cost", "reasons", "terms", "n_steps"):
+        np.testing.assert_array_equal(_host(getattr(a, name)), _host(getattr(b, name)), err_msg=name)
+    assert np.array_equal(np.asarray(a.best), np.asarray(b.best))
+
+
+def _same_plan(p, q):
+    for name in ("index", "cost", "terms", "end_state", "n_steps", "traj"):
+        np.testing.assert_array_equal(getattr(p, name), getattr(q, name), err_msg=name)
+
+
+def test_graph_equals_eager_grid_numpy_and_torch():
+    import torch
+
+    rng = np.random.default_rng(11)
+    probs = _cycles(rng)
+    eager = BatchEvaluator(EvalConfig(), device=DEV)
+    graph = BatchEvaluator(EvalConfig(), device=DEV, graph=True)
+    grid = SamplingGrid.for_n(1000).candidates()
+    factors = factorize(grid)
+    for prob in probs:  # the same grid object every cycle: the replay path without any upload
+        for ev in (eager, graph):
+            ev.set_problem(prob)
+        re, rg = eager.evaluate(grid, factors=factors), graph.evaluate(grid, factors=factors)
+        _same(re, rg)
+        pe, pg = eager.best_plan(), graph.best_plan()
+        _same_plan(pe, pg)
+        ref = evaluate_reference(prob, grid[:: 97])
+        np.testing.assert_array_equal(_host(re.reasons)[:: 97], ref["reasons"])
+    assert len(graph._graphs) == 1 and len(graph._graph_fast) == 1
+    for kind in ("numpy", "torch"):  # new random candidates every cycle
+        for c, prob in enumerate(probs):
+            cand = random_candidates(rng, 300)
+            x = torch.from_numpy(cand).to(DEV) if kind == "torch" else cand
+            for ev in (eager, graph):
+                ev.set_problem(prob)
+            re, rg = eager.evaluate(x), graph.evaluate(x)
+            _same(re, rg)
+            _same_plan(eager.best_plan(), graph.best_plan())
+            if c == 0:
+                ref = evaluate_reference(prob, cand)
+                np.testing.assert_array_equal(_host(rg.reasons), ref["reasons"])
+
+
+def test_graph_batch_of_problems():
+    rng = np.random.default_rng(3)
+    probs = [random_problem(rng, n_obs=4) for _ in range(6)]
+    grid = SamplingGrid.uniform(6).candidates()
+    cand = np.stack([grid] * len(probs))
+    factors = factorize(grid)
+    eager = BatchEvaluator(EvalConfig(), device=DEV)
+    graph = BatchEvaluator(EvalConfig(), device=DEV, graph=True)
+    for _ in range(3):
+        for ev in (eager, graph):
+            ev.set_problems(probs)
+        _same(eager.evaluate(cand, factors=factors), graph.evaluate(cand, factors=factors))
+        _same_plan(eager.best_plan(), graph.best_plan())
+
+
+def test_rows_and_steps_agree_on_cuda():
+    rng = np.random.default_rng(8)
+    prob = random_problem(rng, n_obs=10)
+    grid = SamplingGrid.dense_expert().candidates()
+    f = factorize(grid)
+    out = {}
+    for shape in ("rows", "steps"):
+        ev = BatchEvaluator(EvalConfig(), device=DEV, shape=shape)
+        ev.set_problem(prob)
+        r = ev.evaluate(grid, factors=f, output="numpy")
+        out[shape] = (np.array(r.reasons), np.array(r.cost), r.best)
+    np.testing.assert_array_equal(out["rows"][0], out["steps"][0])
+    fin = np.isfinite(out["rows"][1])
+    np.testing.assert_allclose(out["rows"][1][fin], out["steps"][1][fin], rtol=1e-5)
+
+
+def main() -> int:
+    if not HAS_CUDA:
+        print("no CUDA device: skipped")
+        return 0
+    tests = [(k, v) for k, v in sorted(globals().items()) if k.startswith("test_") and callable(v)]
+    failed = 0
+    for name, fn in tests:
+        try:
+            fn()
+            print(f"PASS {name}", flush=True)
+        except Exception:  # noqa: BLE001
+            failed += 1
+            print(f"FAIL {name}\n{traceback.format_exc()}", flush=True)
+    print(f"{len(tests) - failed} passed, {failed} failed")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

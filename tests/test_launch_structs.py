@@ -1,0 +1,49 @@
+"""Recorded launches (kernels.frenet.LaunchCache, wp.launch(record_cmd=True)) with struct
+arguments: a changed field of the same instance and a new instance both reach the kernel.
+
+Warp 1.5.1 (GPU machine) and 1.20 (CI) share the mechanism this relies on: ``pack_arg`` returns
+the struct instance's own ctypes object, which ``setattr`` updates in place (only 1.20 runs here)."""
+import numpy as np
+import warp as wp
+
+from kernels.frenet import LaunchCache
+from warp_sp.evaluator import init_warp
+
+init_warp()
+
+
+@wp.struct
+class Scaled:
+    scale: float
+    data: wp.array(dtype=float)
+
+
+@wp.kernel
+def scale_kernel(s: Scaled, offset: int, out: wp.array(dtype=float)):
+    i = wp.tid()
+    out[i] = s.scale * s.data[i] + float(offset)
+
+
+def test_recorded_launch_sees_struct_changes():
+    cache = LaunchCache()
+    out = wp.zeros(3, dtype=float, device="cpu")
+    s = Scaled()
+    s.scale = 2.0
+    s.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [2, 4, 6])
+    s.scale = 3.0  # same instance, scalar field changed
+    cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [3, 6, 9])
+    s.data = wp.array([1.0, 1.0, 1.0], dtype=float, device="cpu")  # same instance, array field replaced
+    cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [3, 3, 3])
+    t = Scaled()  # a new instance is re-packed
+    t.scale = -1.0
+    t.data = wp.array([4.0, 5.0, 6.0], dtype=float, device="cpu")
+    cache.launch(scale_kernel, 3, [t, 1, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [-3, -4, -5])
+    out.zero_()
+    cache.launch(scale_kernel, 2, [t, 1, out], "cpu")  # a new dimension
+    np.testing.assert_array_equal(out.numpy(), [-3, -4, 0])
+    assert len(cache._cmds) == 1  # one recorded launch served every call
