@@ -69,3 +69,16 @@ def test_scene_obstacles_nested_and_deterministic():
     lanes = set(a.center[0, :, 1].round(3))
     assert lanes == {0.0, 3.5, -3.5}
     assert (a.center[0, :, 0] > 10).any() and (a.center[0, :, 0] < 10).any()  # ahead and behind the ego
+
+
+def test_lean_and_cycle_rows(result):
+    _, js = result
+    lean = [r for r in js["rows"] if r["kind"] == "lean"]
+    assert sorted(r["n"] for r in lean) == sorted(bench.LEAN_N)
+    cycle = [r for r in js["rows"] if r["kind"] == "cycle"]
+    assert {r["obstacles"] for r in cycle} == set(bench.QUICK_OBS)
+    for r in lean + cycle:
+        assert r["exec"] == "eager" and r["median_ms"] > 0 and r["p95_ms"] >= r["median_ms"] - 1e-9
+    assert all(r["plan_steps"] >= 30 and r["best"] >= 0 for r in cycle)  # the chosen plan came back
+    assert js["timing"]["cpu_threads"] >= 1
+    assert {r.get("exec") for r in js["rows"] if r["kind"] in ("eval", "batch")} == {"eager"}  # no graph on CPU
