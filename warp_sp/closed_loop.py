@@ -34,6 +34,7 @@ from typing import Callable, Iterable, Optional, Union
 import numpy as np
 
 from .containers import TRAJ, EgoState
+from .cost import cost_terms, terms_dict
 from .params import CostWeights
 from .planning import PlanContext
 from .safety import LAYER_CODE, LAYERS
@@ -47,32 +48,13 @@ FAILURE_REASONS = ("collision", "off_road", "timeout", "no_feasible_trajectory",
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
                   weights: CostWeights = CostWeights(), dt: float = 0.1) -> dict:
-    """Eq. 7 of the executed trajectory (n executed 0.1 s states).
-
-    J = w_V sum (v_t - s_d)^2 dt + w_A sum (s_dd^2 + d_dd^2) dt + w_J sum (s_ddd^2 + d_ddd^2) dt
-      + w_D sum max_i exp(-w_dist dist_i) dt + w_LC sum d^2 dt + w_T t_f,     t_f = n dt.
+    """Eq. 7 of the executed trajectory (n executed 0.1 s states), with the one NumPy
+    implementation of the cost terms (``warp_sp.cost.cost_terms``) that the oracle uses too.
 
     All inputs are (n,) arrays per executed step [SI units]; min_center_dist is the smallest
-    ego-obstacle centre distance at that step [m] (inf where no obstacle is present, giving 0;
-    max_i exp(-w dist_i) = exp(-w min_i dist_i)).  Returns the terms (named as
-    ``warp_sp.params.COST_TERMS``) and "total"."""
-    w = weights
-    a = [np.asarray(x, dtype=np.float64).reshape(-1) for x in (s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist)]
-    n = len(a[0])
-    if any(len(x) != n for x in a):
-        raise ValueError("executed_cost: all arrays must have the same length")
-    s_d, s_dd, d, d_dd, s_ddd, d_ddd, dist = a
-    prox = np.where(np.isfinite(dist), np.exp(-w.w_dist * np.where(np.isfinite(dist), dist, 0.0)), 0.0)
-    terms = {
-        "speed": w.w_v * float(np.sum((v_target - s_d) ** 2)) * dt,
-        "accel": w.w_a * float(np.sum(s_dd ** 2 + d_dd ** 2)) * dt,
-        "jerk": w.w_j * float(np.sum(s_ddd ** 2 + d_ddd ** 2)) * dt,
-        "obstacle": w.w_d * float(np.sum(prox)) * dt,
-        "lateral": w.w_lc * float(np.sum(d ** 2)) * dt,
-        "time": w.w_t * n * dt,
-    }
-    terms["total"] = float(sum(terms.values()))
-    return terms
+    ego-obstacle centre distance at that step [m] (inf where no obstacle is present, giving 0).
+    The time term is n dt.  Returns the terms (named as ``warp_sp.params.COST_TERMS``) and "total"."""
+    return terms_dict(cost_terms(s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist, v_target, weights, dt))
 
 
 def _stats(ms: list) -> dict:

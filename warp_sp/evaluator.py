@@ -176,7 +176,7 @@ class BatchEvaluator:
         if cpu_threads is None:
             cpu_threads = min(os.cpu_count() or 1, 8)
         self.cpu_threads = max(int(cpu_threads), 1)
-        self.shape = ("rows" if self.device.is_cpu else "steps") if shape == "auto" else shape
+        self.shape = shape  # "auto": chosen per pass by ``shape_for``
         self.graph = bool(graph) and self.device.is_cuda
         self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
         self._ego = self._ego_discs(config)
@@ -495,7 +495,8 @@ class BatchEvaluator:
             lat_idx = lon_idx = B.lay.lat_idx
             n_lat = n_lon = N
         factorised = factors is not None
-        direct = self.shape == "rows" and not factorised
+        shape = self.shape_for(n_total)
+        direct = shape == "rows" and not factorised
         lay, tab, out = B.lay, B.tab, B.out
         _set(lay, "cand", cand)
         _set(lay, "n", N)
@@ -506,7 +507,7 @@ class BatchEvaluator:
         _set(lay, "n_lon", n_lon)
         _set(lay, "lat_src", lat_src)
         _set(lay, "lon_src", lon_src)
-        sizes = (P, N, n_lat, n_lon, want_traj, direct)
+        sizes = (P, N, n_lat, n_lon, want_traj, direct, shape)
         if sizes != B.sizes:
             nT = len(COST_TERMS)
             if not direct:
@@ -514,14 +515,14 @@ class BatchEvaluator:
                 _set(tab, "lon_a", B.get("lon_a", (P * n_lon, Kmax), wp.vec4))
                 _set(tab, "lon_b", B.get("lon_b", (P * n_lon, Kmax), wp.vec4))
                 _set(tab, "lon_c", B.get("lon_c", (P * n_lon, Kmax), wp.vec4))
-            if self.shape == "rows" and factorised:
+            if shape == "rows" and factorised:
                 _set(tab, "lat_sum", B.get("lat_sum", (P * n_lat,), wp.vec3))
                 _set(tab, "lat_dmax", B.get("lat_dmax", (P,), float))
                 _set(tab, "lon_sum", B.get("lon_sum", (P * n_lon,), wp.vec3))
                 _set(tab, "lon_flag", B.get("lon_flag", (P * n_lon,), int))
                 _set(tab, "near", B.get("near", (P * n_lon, Kmax * self.list_cap), int))
                 _set(tab, "near_n", B.get("near_n", (P * n_lon, Kmax), int))
-            if self.shape == "steps":
+            if shape == "steps":
                 _set(tab, "lon_kflag", B.get("lon_kflag", (P * n_lon, Kmax), int))
                 _set(out, "kflag", B.get("kflag", (n_total, Kmax), int))
                 _set(out, "kprox", B.get("kprox", (n_total, Kmax), float))
@@ -537,11 +538,24 @@ class BatchEvaluator:
                 _set(out, "traj", B.get("traj", (n_total, Kmax, len(TRAJ_FIELDS)), float))
             B.sizes = sizes
         _set(out, "want_traj", int(want_traj))
-        return P, N, n_total, n_lat, n_lon, factorised, direct
+        return P, N, n_total, n_lat, n_lon, factorised, direct, shape
+
+    #: "auto" on CUDA: one thread per (candidate, step) up to this many candidates per pass (the
+    #: latency case: one or a few problems), one thread per candidate above it (the throughput case:
+    #: 256 x 19040 took 36 ms with steps and 17 ms with rows on an H200).
+    AUTO_STEPS_MAX = 65536
+
+    def shape_for(self, n_total: int) -> str:
+        """The launch shape of a pass over n_total candidates (see ``shape``)."""
+        if self.shape != "auto":
+            return self.shape
+        if self.device.is_cpu:
+            return "rows"
+        return "steps" if n_total <= self.AUTO_STEPS_MAX else "rows"
 
     def _issue(self, B: _Buffers, desc, want_traj: bool, chosen: bool, readback: bool) -> None:
         """Issue one pass on the device (no host synchronisation)."""
-        P, N, n_total, n_lat, n_lon, factorised, direct = desc
+        P, N, n_total, n_lat, n_lon, factorised, direct, shape = desc
         dev, cache = self.device, B.launches
         lay, tab, out = B.lay, B.tab, B.out
         st, road, obs, ego, lim, w = self._starts, self._road, self._obs, self._ego, self._lim, self._w
@@ -549,7 +563,7 @@ class BatchEvaluator:
             wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
         if want_traj:
             out.traj.zero_()
-        if self.shape == "rows":
+        if shape == "rows":
             chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
             if direct:
                 K.launch_direct_rows(n_total, lay, st, road, obs, ego, lim, w, out, device=dev, pool=self._pool,

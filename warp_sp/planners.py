@@ -37,12 +37,12 @@ class SamplingPlanner:
     if none is feasible and a fallback sampler is given, evaluate the fallback's candidates.
 
     plan() stages:
-      1. propose candidates (sampler)            -> timings["sample"]
-      2. upload the problem state (evaluator)    -> timings["setup"]
-      3. evaluate all candidates in one launch   -> timings["evaluate"]
-      4. select the cheapest feasible            -> timings["select"]
-      5. fallback sampler if nothing is feasible -> timings["fallback"]
-      6. roll out the chosen plan                -> timings["rollout"]
+      1. upload the problem state (evaluator)               -> timings["setup"]
+      2. propose candidates (sampler)                       -> timings["sample"]
+      3. evaluate all candidates in one pass                -> timings["evaluate"]
+      4. select: the argmin and its trajectory, written on the device by the same pass and read
+         back in one copy (``BatchEvaluator.best_plan``)    -> timings["select"]
+      5. fallback sampler if nothing is feasible (2-4 again) -> timings["fallback"]
     """
 
     def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
@@ -57,56 +57,45 @@ class SamplingPlanner:
             if s is not None and hasattr(s, "reset"):
                 s.reset()
 
-    def _evaluate(self, sampler, ctx, timings, key):
+    def _propose_evaluate_select(self, sampler, ctx, timings, key):
         t = time.perf_counter()
         cand = sampler.propose(ctx)
         timings[f"{key}sample"] = time.perf_counter() - t
         for k, v in getattr(sampler, "last_timings", {}).items():
             timings[f"{key}{k}"] = v
         t = time.perf_counter()
-        factors = getattr(sampler, "factors", None)
-        res = self.evaluator.evaluate(cand, factors=factors)
+        res = self.evaluator.evaluate(cand, factors=getattr(sampler, "factors", None))
         timings[f"{key}evaluate"] = time.perf_counter() - t
-        return cand, res
+        t = time.perf_counter()
+        best = self.evaluator.best_plan()  # the one wait for the device
+        n_eval = int(len(cand))
+        n_feas = _count(res.feasible)
+        timings[f"{key}select"] = time.perf_counter() - t
+        return res, best, n_eval, n_feas
 
     def plan(self, ctx: PlanContext) -> PlanResult:
         timings: dict = {}
-        # 1-2. state upload (roads and predictions are cached by the evaluator)
+        # 1. state upload (roads and predictions are cached by the evaluator)
         t = time.perf_counter()
         self.evaluator.set_problem(ctx.problem)
         timings["setup"] = time.perf_counter() - t
-        # 3. propose + evaluate
-        cand, res = self._evaluate(self.sampler, ctx, timings, "")
-        # 4. select
-        t = time.perf_counter()
-        best = res.best
-        n_eval = int(res.cost.shape[-1])
-        n_feas = int(_count(res.feasible))
-        timings["select"] = time.perf_counter() - t
+        # 2-4. propose, evaluate, select
+        res, best, n_eval, n_feas = self._propose_evaluate_select(self.sampler, ctx, timings, "")
         fallback = False
         # 5. fallback
-        if best < 0 and self.fallback is not None:
+        if best.index[0] < 0 and self.fallback is not None:
             fallback = True
             t = time.perf_counter()
-            cand, res = self._evaluate(self.fallback, ctx, timings, "fallback_")
-            best = res.best
-            n_eval += int(res.cost.shape[-1])
-            n_feas += int(_count(res.feasible))
+            res, best, n_fb, n_fb_feas = self._propose_evaluate_select(self.fallback, ctx, timings, "fallback_")
+            n_eval += n_fb
+            n_feas += n_fb_feas
             timings["fallback"] = time.perf_counter() - t
-        if best < 0:
+        if best.index[0] < 0:
             return PlanResult(success=False, n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas,
                               fallback=fallback, timings=timings)
-        # 6. roll out the chosen plan (separate buffers; one candidate)
-        t = time.perf_counter()
-        end = _host(cand[best]).astype(np.float64)
-        terms = _host(res.terms[:, best]).astype(np.float64)  # one device -> host copy
-        cost = float(_host(res.cost[best]))
-        roll = self.evaluator.rollout(end[None, :].astype(np.float32))
-        traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
-        timings["rollout"] = time.perf_counter() - t
-        return PlanResult(success=True, trajectory=traj, end_state=end, cost=cost, terms=terms,
-                          n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas, fallback=fallback,
-                          timings=timings)
+        return PlanResult(success=True, trajectory=best.trajectory(0), end_state=best.end_state[0].copy(),
+                          cost=float(best.cost[0]), terms=best.terms[0].copy(), n_evaluated=n_eval,
+                          n_validated=n_eval, n_feasible=n_feas, fallback=fallback, timings=timings)
 
 
 def _count(mask) -> int:
