@@ -216,3 +216,18 @@ def test_a_registered_planner_is_built_by_name(ev):
         assert res.success and res.layer == "planner"
     finally:
         unregister("cvfop")
+
+
+def test_the_planners_weights_price_the_executed_run(monkeypatch):
+    """run_scenario prices the executed run with the planner's own EvalConfig weights."""
+    import warp_sp.closed_loop as cl
+    from warp_sp.params import CostWeights
+    for name in ("collides", "is_goal_reached", "off_road"):
+        monkeypatch.setattr(cl, name, lambda *a, **k: False)
+    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
+    recs = {}
+    for w_t in (1.0, 5.0):
+        ev = BatchEvaluator(EvalConfig(weights=CostWeights(w_t=w_t)), device="cpu", cpu_threads=1)
+        recs[w_t] = cl.run_scenario(_FakeScene(n_steps=10), make_fop(125, ev))
+    assert recs[1.0]["J_terms"]["time"] == pytest.approx(1.0 * 10 * 0.1)
+    assert recs[5.0]["J_terms"]["time"] == pytest.approx(5.0 * 10 * 0.1)

@@ -240,7 +240,7 @@ class Episode:
 
 
 def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
-                 weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
+                 weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True,
                  keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None) -> dict:
     """Run ``planner`` closed loop on ``scene``; returns a JSON-serialisable record.
@@ -249,7 +249,8 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
       ``warp_sp.safety.SafePlanner`` for the safety layer (``warp_sp.registry`` does).
     max_cycles: stop after this many cycles (failure "timeout" unless a success came first).
     progress: optional callback(step, record_so_far) after every cycle.
-    weights: cost weights of the executed cost (Eq. 7); pass the planners' ``EvalConfig.weights``.
+    weights: cost weights of the executed cost (Eq. 7); None (default) takes the planner's own
+      (``planner.evaluator.config.weights``), so that plans and the executed run are priced alike.
     window_end_is_success: for capped scenes, reaching n_steps is "window_end" (success)
       instead of "timeout".
     keep_plans: also store every cycle's chosen trajectory (large) under "plans".
@@ -266,6 +267,9 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     executed (list of [step, x, y, heading, v, s, d], initial state first), goal_reached,
     path_end_reached, capped, n_steps, t_start, v_target, error."""
     planner.reset()
+    if weights is None:
+        ev = getattr(planner, "evaluator", None)
+        weights = ev.config.weights if ev is not None else CostWeights()
     ep = Episode(scene, getattr(planner, "name", type(planner).__name__), max_cycles, weights, ego_length,
                  ego_width, window_end_is_success, keep_plans, check_off_road)
     while not ep.done:
