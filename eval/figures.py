@@ -204,15 +204,17 @@ def qualitative(run: dict, manifest: dict, out: Path, prefix: str, scenario_dir:
     return _save(fig, out, "qualitative", prefix)
 
 
-def make_figures(run_dir, out=None, prefix=None) -> list:
-    """Draw every figure of a run folder; returns the written paths."""
-    from eval.sweep import load_run, summarize
+def make_figures(run_dir, out=None, prefix=None, summary=None) -> list:
+    """Draw every figure of a run folder into ``out`` (default ``<run_dir>/figures``); returns the
+    written paths.  ``summary`` is the sweep's table (default: the run's ``table.json``)."""
+    from warp_sp.results import load_manifest, load_run, load_table
     run_dir = Path(run_dir)
-    out = Path(out) if out else REPO / "figures"
-    prefix = prefix if prefix is not None else f"{run_dir.name}_"
+    out = Path(out) if out else run_dir / "figures"
+    if prefix is None:  # inside the run folder no prefix; elsewhere (e.g. figures/) the run's name
+        prefix = "" if out.resolve().is_relative_to(run_dir.resolve()) else f"{run_dir.name}_"
     run = load_run(run_dir)
-    summary = summarize(run)
-    manifest = json.loads((run_dir / "manifest.json").read_text()) if (run_dir / "manifest.json").exists() else {}
+    summary = summary if summary is not None else load_table(run_dir)
+    manifest = load_manifest(run_dir)
     paths = []
     for fn in (lambda: cost_vs_runtime(summary, out, prefix), lambda: runtime_variability(run, out, prefix),
                lambda: fallback_failure(summary, out, prefix), lambda: qualitative(run, manifest, out, prefix)):

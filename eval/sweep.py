@@ -2,13 +2,22 @@
 
 With no arguments it runs on the scenarios bundled in ``data/scenarios`` with the bundled
 checkpoint, on the CPU, with a reduced N list (FOP/FISS+ at 125 and 1000, SP at 16 and 64),
-writes ``results/<date>_<name>/`` and draws the figures into ``figures/``.
+and writes ``results/<date>_<name>/`` with its figures in ``<run>/figures/`` (``--figures-dir``
+puts them elsewhere, e.g. the repository's ``figures/``).
+
+Every planner is warmed up (one throw-away cycle on its first scene) before any cycle is
+timed; the warm-up times, thread counts, settings (``--config``), device, dependency versions
+and commit go into the manifest.  A scenario file that cannot be read is reported, recorded as
+skipped and counted; the sweep goes on.  The exit status is 3 when no scenario run succeeded.
 
 Output folder:
-    manifest.json      planners, grids, checkpoint, scenarios, device, versions, commit
+    manifest.json      status (started / finished / failed), planners, N lists, checkpoint,
+                       scenarios (merged over resumed runs), config, threads, warm-up, device,
+                       versions, commit, counts, skipped files
     records/<planner>-<N>.jsonl   one closed-loop record per scenario (resumable)
     table.md / table.csv / table.json   the N-table
     records.json       every per-scenario record (without the executed states)
+    figures/           the figures (unless --no-figures or --figures-dir)
 """
 from __future__ import annotations
 
@@ -18,14 +27,14 @@ import datetime as _dt
 import json
 import multiprocessing as mp
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from warp_sp.provenance import git_commit  # noqa: F401  (also used by eval.sp_timing)
+from warp_sp.meta import device_name, git_commit, versions  # noqa: F401  (eval.sp_timing imports them from here)
+from warp_sp.results import load_run
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
@@ -35,68 +44,39 @@ DEFAULT_N = {"fop": (125, 1000), "fiss": (125, 1000), "sp": (16, 64)}
 LABEL = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}
 
 
-def device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        try:
-            import torch
-            return torch.cuda.get_device_name(0)
-        except Exception:  # pragma: no cover
-            return device
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip() + f" ({os.cpu_count()} cores)"
-    except OSError:  # pragma: no cover
-        pass
-    return platform.processor() or "cpu"
-
-
-def versions() -> dict:
-    out = {"python": platform.python_version()}
-    for mod in ("warp", "torch", "numpy", "commonroad"):
-        try:
-            m = __import__(mod)
-            out[mod] = getattr(m, "__version__", "?")
-        except Exception:  # pragma: no cover
-            out[mod] = None
-    try:
-        from importlib.metadata import version
-        out["commonroad-io"] = version("commonroad-io")
-    except Exception:  # pragma: no cover
-        pass
-    return out
-
-
 # --- workers ------------------------------------------------------------------------------------
 _W: dict = {}
 
 
-def _init(device: str, checkpoint: str, threads: int) -> None:
-    os.environ.setdefault("WARP_CACHE_PATH", str(REPO / ".warp_cache"))
-    import torch
-    torch.set_num_threads(max(threads, 1))
-    _W.update(device=device, checkpoint=checkpoint, threads=threads, planners={}, scenes={})
+def _init(device: str, checkpoint: str, threads: int, config=None, verbose: bool = False) -> None:
+    from warp_sp.cli import init_warp_quietly, set_threads
+    from warp_sp.config import RunConfig
+
+    init_warp_quietly(verbose)
+    counts = set_threads(threads)
+    _W.update(device=device, checkpoint=checkpoint, threads=threads, thread_counts=counts,
+              config=config or RunConfig(), planners={}, scenes={})
 
 
-def _planner(kind: str, n: int):
+def _planner(kind: str, n: int, scene):
+    """The worker's planner (kind, n), built and warmed up on ``scene`` at its first use.
+    Returns (planner, warm-up info or None)."""
     key = (kind, n)
-    if key not in _W["planners"]:
-        from warp_sp.evaluator import BatchEvaluator
-        from warp_sp.params import EvalConfig
-        ev = BatchEvaluator(EvalConfig(), device=_W["device"], cpu_threads=_W["threads"])
-        if kind == "fop":
-            from warp_sp.planners import make_fop
-            p = make_fop(n, ev)
-        elif kind == "fiss":
-            from warp_sp.fiss import make_fiss
-            p = make_fiss(n, ev)
-        elif kind == "sp":
-            from warp_sp.sparse import make_sparse_planner
-            p = make_sparse_planner(n, ev, checkpoint=_W["checkpoint"])
-        else:
-            raise ValueError(kind)
-        _W["planners"][key] = p
-    return _W["planners"][key]
+    if key in _W["planners"]:
+        return _W["planners"][key], None
+    from warp_sp.cli import CliError, build_planner, warm_up
+    from warp_sp.evaluator import BatchEvaluator
+
+    cfg = _W["config"]
+    try:
+        ev = BatchEvaluator(cfg.evaluator, device=_W["device"], cpu_threads=_W["threads"])
+        p = build_planner(kind, n, ev, checkpoint=_W["checkpoint"], box=cfg.box)
+    except Exception as e:  # noqa: BLE001  the same for every scenario: the sweep stops with one line
+        raise CliError(f"{LABEL[kind]}-{n} cannot be built: {type(e).__name__}: {str(e).splitlines()[0][:300]}") from None
+    s = warm_up(p, scene)
+    _W["planners"][key] = p
+    return p, {"planner": f"{LABEL[kind]}-{n}", "scenario_id": scene.scenario_id, "warmup_s": round(s, 4),
+               "pid": os.getpid(), "threads": _W["thread_counts"]}
 
 
 def _scene(path: str):
@@ -117,30 +97,16 @@ def _job(args):
     try:
         scene = _scene(path)
     except Exception as e:  # noqa: BLE001  a scenario that fails to load is skipped, never fatal
-        return kind, n, {"scenario_id": sid, "skipped": True, "reason": f"{type(e).__name__}: {e}"}
-    rec = run_scenario(scene, _planner(kind, n))
+        return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path),
+                         "reason": f"{type(e).__name__}: {e}"}, None
+    planner, warm = _planner(kind, n, scene)
+    veh = _W["config"].vehicle
+    rec = run_scenario(scene, planner, weights=_W["config"].weights, ego_length=veh.length, ego_width=veh.width)
     rec["planner_kind"], rec["N"] = kind, n
-    return kind, n, rec
+    return kind, n, rec, warm
 
 
 # --- table --------------------------------------------------------------------------------------
-def load_run(run_dir: Path) -> dict:
-    """{(kind, N): [records]} of a run folder (skipped scenarios excluded)."""
-    out = {}
-    for f in sorted((run_dir / "records").glob("*.jsonl")):
-        kind, n = f.stem.rsplit("-", 1)
-        recs = []
-        for line in open(f):
-            line = line.strip()
-            if line:
-                try:
-                    recs.append(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-        out[(kind, int(n))] = recs
-    return out
-
-
 def summarize(run: dict) -> dict:
     """The N-table's numbers.  J_bar is the mean executed cost over the scenarios that every
     planner and N completes successfully (the paper's common-success subset)."""
@@ -230,112 +196,141 @@ def write_outputs(run_dir: Path) -> dict:
     return summary
 
 
-def parse_n(text: str, kinds) -> dict:
-    """"125,1000" for all, or "fop=125,1000;sp=16,64"."""
-    if "=" not in text:
-        vals = tuple(int(v) for v in text.split(",") if v)
-        return {k: vals for k in kinds}
-    out = {}
-    for part in text.split(";"):
-        k, v = part.split("=")
-        out[k.strip()] = tuple(int(x) for x in v.split(",") if x)
-    return out
-
-
 def scenario_files(arg: str | None, limit: int | None) -> list:
-    if arg is None:
-        files = sorted(str(p) for p in BUNDLED.glob("*.xml*"))
-    elif Path(arg).is_dir():
-        files = sorted(str(p) for p in Path(arg).glob("*.xml*"))
-    elif Path(arg).is_file():
-        files = [arg]
-    else:
-        from warp_sp.splits import scenario_paths
-        files = scenario_paths(arg)
-    return files[:limit] if limit else files
+    """The files of ``--scenarios`` (see ``warp_sp.cli.scenario_files``)."""
+    from warp_sp.cli import scenario_files as _files
+    return _files(arg, limit)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from warp_sp.cli import add_common_args, planner_list, positive_int
+
+    ap = argparse.ArgumentParser(
+        prog="eval.sweep", description="Closed-loop N-table of FOP, FISS+ and SP on a set of CommonRoad scenarios.",
+        epilog="Split names (train, val, test, <split>-inbox) are looked up in $WARP_SP_SCENARIOS, else in "
+               "../shared/scenarios beside the checkout.")
+    ap.add_argument("--scenarios", default=None, metavar="PATH|SPLIT",
+                    help="a folder of *.xml / *.xml.gz files, one file, or a split name (default: the bundled "
+                         "data/scenarios)")
+    ap.add_argument("--planners", type=planner_list, default=planner_list("fop,fiss,sp"), metavar="LIST",
+                    help="comma-separated planners among fop, fiss, sp (default: fop,fiss,sp)")
+    ap.add_argument("--n", default=None, metavar="SPEC",
+                    help='N lists: "125,1000" for every planner, or "fop=125,1000;fiss=125;sp=16,64"; FOP and '
+                         'FISS+ take cubes k**3 or 19040, SP any N >= 1; "paper" = the paper\'s full lists '
+                         '(default: fop/fiss 125,1000 and sp 16,64)')
+    ap.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1), metavar="K",
+                    help="worker processes on the CPU (default: min(2, cores)); CUDA runs use one process")
+    ap.add_argument("--checkpoint", default=None, metavar="FILE.pt",
+                    help="SP checkpoint (default: the bundled warp_sp/assets/sp_default.pt)")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="run folder (default: results/<date>_<name>, a new one per run)")
+    ap.add_argument("--name", default="default", help="run name of the default --out (default: default)")
+    ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios")
+    ap.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    ap.add_argument("--figures-dir", default=None, metavar="DIR",
+                    help="where the figures go (default: <run folder>/figures)")
+    add_common_args(ap)
+    return ap
 
 
 def main(argv=None) -> int:
+    from warp_sp.cli import run_main
+    return run_main(_main, argv, prog="eval.sweep")
+
+
+def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    ap = argparse.ArgumentParser(description="closed-loop N-table of FOP, FISS+ and SP")
-    ap.add_argument("--scenarios", default=None, help="folder, file or split name (default: bundled data/scenarios)")
-    ap.add_argument("--planners", default="fop,fiss,sp")
-    ap.add_argument("--n", default=None, help='N list: "125,1000" or "fop=125,1000;fiss=125;sp=16,64"; '
-                                              'default fop/fiss 125,1000 and sp 16,64; "paper" = the full table')
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--checkpoint", default=None, help="SP checkpoint (default: the bundled one)")
-    ap.add_argument("--out", default=None, help="run folder (default results/<date>_<name>)")
-    ap.add_argument("--name", default="default")
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
-    ap.add_argument("--limit", type=int, default=None, help="at most this many scenarios")
-    ap.add_argument("--no-figures", action="store_true")
-    args = ap.parse_args(argv)
+    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, default_threads,
+                             fresh_run_dir, merge_scenarios, now, parse_n_spec, write_json)
+    from warp_sp.config import config_to_dict, load_config
+    from warp_sp.meta import run_metadata
+    from warp_sp.results import holds_records
 
-    kinds = [k.strip() for k in args.planners.split(",") if k.strip()]
-    for k in kinds:
-        if k not in LABEL:
-            ap.error(f"--planners: unknown planner {k!r} (fop, fiss, sp)")
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    kinds = args.planners
     if args.n == "paper":
         nmap = {"fop": PAPER_N_FOP, "fiss": PAPER_N_FOP, "sp": PAPER_N_SP}
     elif args.n:
-        nmap = parse_n(args.n, kinds)
+        try:
+            nmap = parse_n_spec(args.n, kinds)
+        except ValueError as e:
+            ap.error(f"argument --n: {e}")
     else:
         nmap = DEFAULT_N
+    nmap = {k: tuple(nmap.get(k, ())) for k in kinds}
+    missing = [k for k in kinds if not nmap[k]]
+    if missing:
+        ap.error(f"argument --n: no N given for {', '.join(missing)}")
+    cfg = load_config(args.config)
+    device = check_device(args.device, args.verbose, need_torch="sp" in kinds)
     from warp_sp.sparse import DEFAULT_CHECKPOINT
-    ckpt = args.checkpoint or str(DEFAULT_CHECKPOINT)
-    if "sp" in kinds and not Path(ckpt).is_file():
-        ap.error(f"--checkpoint: {ckpt} not found")
+    ckpt = str(args.checkpoint or DEFAULT_CHECKPOINT)
+    if "sp" in kinds:
+        check_checkpoint(ckpt)
     files = scenario_files(args.scenarios, args.limit)
-    if not files:
-        ap.error(f"--scenarios: no scenario files found in {args.scenarios or BUNDLED}")
-    run_dir = Path(args.out) if args.out else REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}"
-    if run_dir.exists() and not args.resume and any((run_dir / "records").glob("*.jsonl")):
-        if args.out:
-            ap.error(f"--out: {run_dir} already holds results; pass --resume to continue it")
-        run_dir = run_dir.with_name(run_dir.name + time.strftime("_%H%M%S"))
+    workers = args.workers if device == "cpu" else 1
+    threads = args.threads or default_threads(workers)
+    run_dir = fresh_run_dir(args.out, REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}",
+                            args.resume, holds_records)
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
-    manifest = {"planners": {k: list(nmap.get(k, ())) for k in kinds}, "fallback": "FOP-125 (5x5x5)",
-                "checkpoint": ckpt if "sp" in kinds else None, "scenarios": [Path(f).name for f in files],
-                "scenario_source": args.scenarios or "bundled", "device": args.device,
-                "device_name": device_name(args.device), "workers": args.workers, "versions": versions(),
-                "commit": git_commit(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
     man_path = run_dir / "manifest.json"
+    manifest = {"status": "started", "started": now(), "command": ["eval.sweep"] + list(argv if argv is not None
+                                                                                       else sys.argv[1:]),
+                "planners": {k: list(nmap[k]) for k in kinds}, "fallback": "FOP-125 (5x5x5)",
+                "checkpoint": ckpt if "sp" in kinds else None, "scenarios": [Path(f).name for f in files],
+                "scenario_source": args.scenarios or "bundled", "workers": workers,
+                "threads": {"per_process": threads, "processes": workers},
+                "config": config_to_dict(cfg), **run_metadata(device)}
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
         old = json.loads(man_path.read_text())
+        old_cfg = {k: v for k, v in (old.get("config") or {}).items() if k != "source"}
+        new_cfg = {k: v for k, v in manifest["config"].items() if k != "source"}
+        if old_cfg and old_cfg != new_cfg:
+            raise CliError(f"--config: the run in {run_dir} used other settings; resume it with the same --config "
+                           f"or start another --out")
         merged = dict(old.get("planners", {}))
         for k, ns in manifest["planners"].items():
             merged[k] = sorted(set(merged.get(k, [])) | set(ns))
         manifest["planners"] = merged
+        manifest["scenarios"] = merge_scenarios(old.get("scenarios", []), manifest["scenarios"])
         manifest["checkpoint"] = manifest["checkpoint"] or old.get("checkpoint")
-        manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in
-                                                                   ("started", "finished", "commit", "wall_s")}]
-    man_path.write_text(json.dumps(manifest, indent=2))
+        manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (
+            "started", "finished", "status", "commit", "wall_s", "warmup", "threads", "device", "command")}]
+        manifest["skipped"] = old.get("skipped", [])
+    write_json(man_path, manifest)
 
     from warp_sp.closed_loop import done_ids
     from warp_sp.scenario import scenario_id_of
     jobs = []
     for k in kinds:
-        for n in nmap.get(k, ()):
+        for n in nmap[k]:
             done = done_ids(run_dir / "records" / f"{k}-{n}.jsonl")
             jobs += [(k, n, p) for p in files if scenario_id_of(p) not in done]
     # scenario-major order keeps each worker's scene cache warm
     jobs.sort(key=lambda j: (j[2], j[0], j[1]))
-    threads = 1 if args.workers > 1 else min(2, os.cpu_count() or 1)
     handles = {}
+    warmups = []
+    skipped = {s["file"]: s for s in manifest.get("skipped", [])}
     t0 = time.perf_counter()
-    with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:
-        if args.workers <= 1 or args.device != "cpu":
-            _init(args.device, ckpt, threads)
-            it = map(_job, jobs)
-            pool = None
-        else:
-            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init, initargs=(args.device, ckpt, threads))
-            it = pool.imap_unordered(_job, jobs, chunksize=1)
-        try:
-            for kind, n, rec in it:
+    pool = None
+    try:
+        with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:
+            if workers <= 1:
+                _init(device, ckpt, threads, cfg, args.verbose)
+                it = map(_job, jobs)
+            else:
+                pool = mp.get_context("spawn").Pool(workers, initializer=_init,
+                                                    initargs=(device, ckpt, threads, cfg, args.verbose))
+                it = pool.imap_unordered(_job, jobs, chunksize=1)
+            for kind, n, rec, warm in it:
                 key = (kind, n)
+                if warm is not None:
+                    warmups.append(warm)
+                if rec.get("skipped") and rec["file"] not in skipped:
+                    skipped[rec["file"]] = {"file": rec["file"], "reason": rec["reason"]}
+                    tqdm.write(f"skipped {rec['file']}: {rec['reason']}", file=sys.stderr)
                 if key not in handles:
                     handles[key] = open(run_dir / "records" / f"{kind}-{n}.jsonl", "a")
                 handles[key].write(json.dumps(rec) + "\n")
@@ -343,20 +338,36 @@ def main(argv=None) -> int:
                 bar.set_postfix_str(f"{LABEL[kind]}-{n} {rec['scenario_id'][:24]} "
                                     f"{'skip' if rec.get('skipped') else rec.get('reason')}")
                 bar.update(1)
-        finally:
-            for h in handles.values():
-                h.close()
-            if pool is not None:
-                pool.terminate()
-    manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    manifest["wall_s"] = time.perf_counter() - t0
-    (run_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    except BaseException as e:
+        manifest.update(status="failed", failed=now(), error=f"{type(e).__name__}: {e}"[:500],
+                        warmup=warmups, skipped=list(skipped.values()), wall_s=time.perf_counter() - t0)
+        write_json(man_path, manifest)
+        raise
+    finally:
+        for h in handles.values():
+            h.close()
+        if pool is not None:
+            pool.terminate()
+    manifest.update(finished=now(), wall_s=time.perf_counter() - t0, warmup=warmups,
+                    warmup_s_total=round(sum(w["warmup_s"] for w in warmups), 4), skipped=list(skipped.values()))
     summary = write_outputs(run_dir)
+    run = load_run(run_dir)
+    recs = [r for v in run.values() for r in v]
+    counts = {"runs": len(recs), "succeeded": sum(1 for r in recs if r.get("success")),
+              "failed": sum(1 for r in recs if not r.get("skipped") and not r.get("success")),
+              "skipped": sum(1 for r in recs if r.get("skipped")), "files_skipped": len(skipped)}
+    manifest.update(status="finished", counts=counts)
+    write_json(man_path, manifest)
     print(markdown_table(summary))
+    print(f"{counts['runs']} scenario runs: {counts['succeeded']} succeeded, {counts['failed']} failed, "
+          f"{counts['skipped']} skipped ({counts['files_skipped']} unreadable files)")
     print(f"results: {run_dir}")
-    if not args.no_figures:
+    if not args.no_figures and counts["succeeded"]:
         from eval.figures import make_figures
-        make_figures(run_dir)
+        make_figures(run_dir, out=args.figures_dir or run_dir / "figures", summary=summary)
+    if counts["succeeded"] == 0:
+        print("eval.sweep: error: no scenario run succeeded (every one was skipped or failed)", file=sys.stderr)
+        return EXIT_NOTHING_RAN
     return 0
 
 

@@ -1,0 +1,69 @@
+"""Reading what a run wrote: the records (JSON lines), a sweep run folder, its manifest and table.
+
+Shared by ``eval.sweep`` (which writes the table) and ``eval.figures`` (which draws it), so that
+neither entry point imports the other.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Union
+
+PathLike = Union[str, os.PathLike]
+
+
+def read_records(path: PathLike) -> list:
+    """Every complete JSON-line record of a file, in order.  A line cut by a kill (invalid
+    JSON) is left out; a missing file gives []."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out
+
+
+def record_files(run_dir: PathLike) -> list:
+    """``records/<planner>-<N>.jsonl`` of a sweep run folder, sorted."""
+    return sorted((Path(run_dir) / "records").glob("*.jsonl"))
+
+
+def holds_records(run_dir: PathLike) -> bool:
+    """Whether a run folder already holds at least one record file."""
+    return any(Path(run_dir, "records").glob("*.jsonl")) if Path(run_dir, "records").is_dir() else False
+
+
+def load_run(run_dir: PathLike) -> dict:
+    """{(kind, N): [records]} of a sweep run folder (skipped scenarios included, marked
+    ``"skipped": true``)."""
+    out = {}
+    for f in record_files(run_dir):
+        kind, n = f.stem.rsplit("-", 1)
+        out[(kind, int(n))] = read_records(f)
+    return out
+
+
+def load_manifest(run_dir: PathLike) -> dict:
+    """The run's manifest.json ({} if there is none)."""
+    p = Path(run_dir) / "manifest.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def load_table(run_dir: PathLike) -> dict:
+    """The run's table.json (the N-table summary written by ``eval.sweep``)."""
+    p = Path(run_dir) / "table.json"
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no table; run `python -m eval.sweep --out {run_dir} --resume` to write it")
+    return json.loads(p.read_text())
+
+
+__all__ = ["read_records", "record_files", "holds_records", "load_run", "load_manifest", "load_table"]
