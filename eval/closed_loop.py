@@ -1,58 +1,215 @@
-"""``python -m eval.closed_loop --planner fop --n 125 --scenarios DIR``: one planner, closed loop.
+"""``python -m eval.closed_loop --planner fop --n 125 [--scenarios PATH|SPLIT]``: one planner, closed loop.
 
-Prints success rate, mean J_total and mean/p95 cycle time; records go to --out (JSON lines,
-resumable)."""
+Runs the planner on every scenario (re-planning every 0.1 s), prints one line per unreadable
+file and a summary (success rate, mean J_total, mean / p95 cycle time), and writes a run folder
+(``--out``, default ``results/closed_loop/<date>_<planner>-<N>``, a new one per run unless
+``--resume``)::
+
+    manifest.json    status, planner, settings (--config), threads, warm-up, device, versions, commit
+    records.jsonl    one closed-loop record per scenario (resumable)
+    plots/<id>.png   with --plot: the run and one cycle's candidate set (--plot-cycle)
+    plots/<id>.gif   with --animate: one frame per cycle (.mp4 with --animate mp4 and ffmpeg)
+
+``--export-solution DIR`` writes each executed trajectory as a CommonRoad solution XML.
+The planner is warmed up (one throw-away cycle on the first scene) before any cycle is timed.
+Exit status: 0 when at least one scenario succeeded, 3 when every one was skipped or failed,
+2 for bad arguments.
+"""
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
+import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from warp_sp.cli import PLANNER_LABELS, add_common_args, n_value, positive_int
+
+    ap = argparse.ArgumentParser(prog="eval.closed_loop", description=__doc__.split("\n")[0].strip("`"),
+                                 epilog="Split names (train, val, test, <split>-inbox) are looked up in "
+                                        "$WARP_SP_SCENARIOS, else in ../shared/scenarios beside the checkout.")
+    ap.add_argument("--planner", default="fop", choices=tuple(PLANNER_LABELS), help="planner (default: fop)")
+    ap.add_argument("--n", type=n_value, default=125, metavar="N",
+                    help="samples per cycle: FOP / FISS+ a cube k**3 (125, 216, 512, 1000, ...) or 19040; "
+                         "SP any N >= 1 (default: 125)")
+    ap.add_argument("--scenarios", default=None, metavar="PATH|SPLIT",
+                    help="a folder of *.xml / *.xml.gz files, one file, or a split name (default: the bundled "
+                         "data/scenarios)")
+    ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios")
+    ap.add_argument("--checkpoint", default=None, metavar="FILE.pt",
+                    help="SP checkpoint (default: the bundled warp_sp/assets/sp_default.pt)")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="run folder (default: results/closed_loop/<date>_<planner>-<N>, a new one per run)")
+    ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
+                    help="stop each scenario after K cycles (a timeout unless it succeeded before)")
+    ap.add_argument("--plot", action="store_true",
+                    help="draw <out>/plots/<scenario>.png: the run, and one cycle's candidates coloured by cost "
+                         "or rejection reason with the chosen plan (records candidates: not a timing run)")
+    ap.add_argument("--plot-cycle", type=int, default=-1, metavar="K",
+                    help="the cycle shown in detail by --plot (default -1: the last one, e.g. the failing cycle)")
+    ap.add_argument("--animate", nargs="?", const="gif", default=None, choices=("gif", "mp4"),
+                    help="write <out>/plots/<scenario>.gif (or .mp4, needs ffmpeg), one frame per cycle")
+    ap.add_argument("--export-solution", default=None, metavar="DIR",
+                    help="write each executed trajectory as a CommonRoad solution XML into DIR")
+    add_common_args(ap)
+    return ap
+
 
 def main(argv=None) -> int:
-    from eval.sweep import scenario_files
-    from warp_sp.closed_loop import run_many
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
+    from warp_sp.cli import run_main
+    return run_main(_main, argv, prog="eval.closed_loop")
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--planner", default="fop", choices=("fop", "fiss", "sp"))
-    ap.add_argument("--n", type=int, default=125)
-    ap.add_argument("--scenarios", default=None, help="folder, file or split (default: bundled)")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--limit", type=int, default=None)
-    ap.add_argument("--no-resume", action="store_true")
+
+def _main(argv=None) -> int:
+    from tqdm import tqdm
+
+    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, PLANNER_LABELS, build_planner, check_checkpoint,
+                             check_device, check_n, default_threads, fresh_run_dir, init_warp_quietly,
+                             merge_scenarios, now, scenario_files, set_threads, warm_up, write_json)
+    from warp_sp.closed_loop import run_scenario
+    from warp_sp.config import config_to_dict, load_config
+    from warp_sp.meta import run_metadata
+    from warp_sp.results import read_records
+    from warp_sp.scenario import build_scene, scenario_id_of
+
+    ap = build_parser()
     args = ap.parse_args(argv)
+    try:
+        check_n(args.planner, args.n)
+    except ValueError as e:
+        ap.error(f"argument --n: {e}")
+    cfg = load_config(args.config)
+    device = check_device(args.device, args.verbose, need_torch=args.planner == "sp")
+    ckpt = None
+    if args.planner == "sp":
+        from warp_sp.sparse import DEFAULT_CHECKPOINT
+        ckpt = check_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
+    if args.animate == "mp4":
+        from matplotlib import animation
+        if not animation.writers.is_available("ffmpeg"):
+            raise CliError("--animate mp4: ffmpeg is not on the PATH; use --animate (gif)")
     files = scenario_files(args.scenarios, args.limit)
-    if not files:
-        ap.error(f"--scenarios: no scenario files in {args.scenarios}")
-    out = Path(args.out or f"results/closed_loop/{args.planner}-{args.n}.jsonl")
+    label = f"{PLANNER_LABELS[args.planner]}-{args.n}"
+    default = REPO / "results" / "closed_loop" / f"{_dt.date.today().isoformat()}_{args.planner}-{args.n}"
+    run_dir = fresh_run_dir(args.out, default, args.resume, lambda d: (d / "records.jsonl").exists())
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rec_path = run_dir / "records.jsonl"
+    man_path = run_dir / "manifest.json"
+    threads = args.threads or default_threads(1)
+    init_warp_quietly(args.verbose)
+    counts = set_threads(threads)
+    recording = bool(args.plot or args.animate)
+    manifest = {"status": "started", "started": now(),
+                "command": ["eval.closed_loop"] + list(argv if argv is not None else sys.argv[1:]),
+                "planner": label, "planner_kind": args.planner, "N": args.n, "checkpoint": ckpt,
+                "scenarios": [Path(f).name for f in files], "scenario_source": args.scenarios or "bundled",
+                "config": config_to_dict(cfg), "max_cycles": args.max_cycles,
+                "recording_candidates": recording, **run_metadata(device, counts)}
+    if args.resume and man_path.exists():
+        old = json.loads(man_path.read_text())
+        if old.get("planner") not in (None, label):
+            raise CliError(f"--resume: {run_dir} holds a {old.get('planner')} run, not {label}")
+        manifest["scenarios"] = merge_scenarios(old.get("scenarios", []), manifest["scenarios"])
+        manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (
+            "started", "finished", "status", "commit", "warmup", "threads", "device", "command")}]
+    write_json(man_path, manifest)
 
-    def make():
-        ev = BatchEvaluator(EvalConfig(), device=args.device)
-        if args.planner == "fop":
-            from warp_sp.planners import make_fop
-            return make_fop(args.n, ev)
-        if args.planner == "fiss":
-            from warp_sp.fiss import make_fiss
-            return make_fiss(args.n, ev)
-        from warp_sp.sparse import make_sparse_planner
-        return make_sparse_planner(args.n, ev, checkpoint=args.checkpoint)
+    done = set()
+    if args.resume:  # keep the complete records (a line cut by a kill is dropped and redone)
+        kept = read_records(rec_path)
+        rec_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        done = {r["scenario_id"] for r in kept if "scenario_id" in r}
+    todo = [f for f in files if scenario_id_of(f) not in done]
 
-    run_many(files, make, out, resume=not args.no_resume)
-    from warp_sp.closed_loop import load_records
-    recs = [r for r in load_records(out) if not r.get("skipped")]
-    ok = [r for r in recs if r["success"]]
-    t = np.concatenate([r["cycle_times_ms"] for r in recs if r["cycle_times_ms"]]) if recs else np.zeros(1)
-    print(f"{args.planner}-{args.n}: {len(ok)}/{len(recs)} succeeded "
-          f"({', '.join(sorted({r['reason'] for r in recs}))}); "
-          f"mean J_total (successes) {np.mean([r['J_total'] for r in ok]) if ok else float('nan'):.2f}; "
-          f"cycle {t.mean():.2f} ms mean, {np.percentile(t, 95):.2f} ms p95")
+    from warp_sp.evaluator import BatchEvaluator
+    evaluator = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
+    tap = None
+    if recording:
+        from warp_sp.viz import CycleRecorder, EvaluatorTap
+        tap = EvaluatorTap(evaluator)
+    try:
+        inner = build_planner(args.planner, args.n, tap or evaluator, checkpoint=ckpt, box=cfg.box)
+    except Exception as e:  # noqa: BLE001  e.g. a checkpoint whose BEV does not match the renderer
+        raise CliError(f"{label} cannot be built: {type(e).__name__}: {str(e).splitlines()[0][:300]}") from None
+    planner = CycleRecorder(inner, tap) if recording else inner
+    veh = cfg.vehicle
+    warm = None
+    skipped = []
+    t0 = time.perf_counter()
+    try:
+        with open(rec_path, "a") as fh:
+            bar = tqdm(todo, desc=label, unit="scn")
+            for path in bar:
+                sid = scenario_id_of(path)
+                try:
+                    scene = build_scene(path)
+                except Exception as e:  # noqa: BLE001  an unreadable file is reported, recorded and skipped
+                    reason = f"{type(e).__name__}: {e}"
+                    tqdm.write(f"skipped {path}: {reason}", file=sys.stderr)
+                    skipped.append({"file": str(path), "reason": reason})
+                    fh.write(json.dumps({"scenario_id": sid, "skipped": True, "file": str(path), "reason": reason})
+                             + "\n")
+                    fh.flush()
+                    continue
+                if warm is None:
+                    warm = {"planner": label, "scenario_id": sid, "warmup_s": round(warm_up(inner, scene), 4)}
+                rec = run_scenario(scene, planner, max_cycles=args.max_cycles, weights=cfg.weights,
+                                   ego_length=veh.length, ego_width=veh.width)
+                rec["planner_kind"], rec["N"] = args.planner, args.n
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                bar.set_postfix_str(f"{sid[:24]} {rec['reason']}")
+                _outputs(args, run_dir, planner, evaluator, scene, rec, cfg)
+    except BaseException as e:
+        manifest.update(status="failed", failed=now(), error=f"{type(e).__name__}: {e}"[:500], warmup=warm,
+                        skipped=skipped, wall_s=time.perf_counter() - t0)
+        write_json(man_path, manifest)
+        raise
+    recs = read_records(rec_path)
+    ran = [r for r in recs if not r.get("skipped")]
+    ok = [r for r in ran if r.get("success")]
+    manifest.update(status="finished", finished=now(), wall_s=time.perf_counter() - t0, warmup=warm,
+                    skipped=skipped, counts={"runs": len(recs), "succeeded": len(ok), "failed": len(ran) - len(ok),
+                                             "skipped": len(recs) - len(ran)})
+    write_json(man_path, manifest)
+    t = np.concatenate([np.asarray(r["cycle_times_ms"], float) for r in ran if r.get("cycle_times_ms")] or [np.zeros(0)])
+    reasons = ", ".join(f"{k} {sum(1 for r in ran if r.get('reason') == k)}" for k in sorted({r.get("reason") for r in ran}))
+    j = f"{np.mean([r['J_total'] for r in ok]):.2f}" if ok else "–"
+    cyc = f"{t.mean():.2f} ms mean, {np.percentile(t, 95):.2f} ms p95" if t.size else "no cycle"
+    print(f"{label}: {len(ok)}/{len(ran)} succeeded ({reasons or 'none ran'}); {len(recs) - len(ran)} skipped; "
+          f"mean J_total (successes) {j}; cycle {cyc}{' (recording candidates)' if recording else ''}")
+    print(f"results: {run_dir}")
+    if not ok:
+        print("eval.closed_loop: error: no scenario succeeded (every one was skipped or failed)", file=sys.stderr)
+        return EXIT_NOTHING_RAN
     return 0
+
+
+def _outputs(args, run_dir: Path, planner, evaluator, scene, rec: dict, cfg) -> None:
+    """--plot / --animate / --export-solution of one scenario (outside every timed region)."""
+    sid = rec["scenario_id"]
+    if args.plot or args.animate:
+        from warp_sp.viz import animate_run, plot_run
+        if args.plot:
+            p = plot_run(planner.trace, scene, rec, run_dir / "plots" / f"{sid}.png", evaluator=evaluator,
+                         vehicle=cfg.vehicle, cycle=args.plot_cycle)
+            print(f"plot: {p}", file=sys.stderr)
+        if args.animate:
+            p = animate_run(planner.trace, scene, run_dir / "plots" / sid, evaluator=evaluator, vehicle=cfg.vehicle,
+                            fmt=args.animate)
+            print(f"animation: {p}", file=sys.stderr)
+    if args.export_solution:
+        from warp_sp.export import write_solution
+        p = write_solution(rec, scene, args.export_solution,
+                           computation_time=float(np.sum(rec.get("cycle_times_ms") or [0.0])) / 1e3)
+        print(f"solution: {p}", file=sys.stderr)
 
 
 if __name__ == "__main__":
