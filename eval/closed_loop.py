@@ -72,7 +72,8 @@ def _main(argv=None) -> int:
 
     from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, PLANNER_LABELS, build_planner, check_checkpoint,
                              check_device, check_n, default_threads, fresh_run_dir, init_warp_quietly,
-                             merge_scenarios, now, scenario_files, set_threads, warm_up, write_json)
+                             merge_scenarios, now, scenario_files, set_threads, skip_reason, warm_up,
+                             write_json)
     from warp_sp.closed_loop import run_scenario
     from warp_sp.config import config_to_dict, load_config
     from warp_sp.meta import run_metadata
@@ -151,7 +152,7 @@ def _main(argv=None) -> int:
                 try:
                     scene = build_scene(path)
                 except Exception as e:  # noqa: BLE001  an unreadable file is reported, recorded and skipped
-                    reason = f"{type(e).__name__}: {e}"
+                    reason = skip_reason(path, e)
                     tqdm.write(f"skipped {path}: {reason}", file=sys.stderr)
                     skipped.append({"file": str(path), "reason": reason})
                     fh.write(json.dumps({"scenario_id": sid, "skipped": True, "file": str(path), "reason": reason})

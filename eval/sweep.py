@@ -97,8 +97,8 @@ def _job(args):
     try:
         scene = _scene(path)
     except Exception as e:  # noqa: BLE001  a scenario that fails to load is skipped, never fatal
-        return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path),
-                         "reason": f"{type(e).__name__}: {e}"}, None
+        from warp_sp.cli import skip_reason
+        return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}, None
     planner, warm = _planner(kind, n, scene)
     veh = _W["config"].vehicle
     rec = run_scenario(scene, planner, weights=_W["config"].weights, ego_length=veh.length, ego_width=veh.width)

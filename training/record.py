@@ -63,14 +63,18 @@ class RecordingPlanner:
 _WORKER = {}
 
 
-def _init_worker(n_grid: int, threads: int) -> None:
-    os.environ.setdefault("WARP_CACHE_PATH", str(REPO / ".warp_cache"))
+def _init_worker(n_grid: int, threads: int, device: str = "cpu", config=None, verbose: bool = False) -> None:
+    from warp_sp.cli import build_planner, init_warp_quietly, set_threads
+    from warp_sp.config import RunConfig
     from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
-    from warp_sp.planners import make_fop
 
-    ev = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=threads)
-    _WORKER["planner"] = RecordingPlanner(make_fop(n_grid, ev))
+    init_warp_quietly(verbose)
+    cfg = config or RunConfig()
+    _WORKER["threads"] = set_threads(threads)
+    _WORKER["config"] = cfg
+    ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
+    _WORKER["planner"] = RecordingPlanner(build_planner("fop", n_grid, ev, box=cfg.box))
+    _WORKER["warm"] = False
 
 
 def _record_one(args):
@@ -84,9 +88,18 @@ def _record_one(args):
     try:
         scene = build_scene(path)
     except (ScenarioError, Exception) as e:  # noqa: BLE001  a bad file is skipped, never fatal
-        return {"scenario_id": sid, "skipped": True, "reason": f"{type(e).__name__}: {e}"}
+        from warp_sp.cli import skip_reason
+        return {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}
     planner = _WORKER["planner"]
-    rec = run_scenario(scene, planner, max_cycles=max_cycles)
+    warm = None
+    if not _WORKER["warm"]:  # one throw-away cycle before the first timed one (kernels, buffers)
+        from warp_sp.cli import warm_up
+        warm = {"scenario_id": sid, "warmup_s": round(warm_up(planner.inner, scene), 4), "pid": os.getpid(),
+                "threads": _WORKER["threads"]}
+        _WORKER["warm"] = True
+    veh = _WORKER["config"].vehicle
+    rec = run_scenario(scene, planner, max_cycles=max_cycles, weights=_WORKER["config"].weights,
+                       ego_length=veh.length, ego_width=veh.width)
     rows = planner.rows
     bs = BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
                                   n_steps=scene.obstacles.n_steps, prediction=scene.obstacles)
@@ -108,6 +121,8 @@ def _record_one(args):
             if k in rec}
     keep.update(n_samples=int(part["feasible"].sum()), n_infeasible=int(n - part["feasible"].sum()),
                 wall_s=time.perf_counter() - t)
+    if warm is not None:
+        keep["warmup"] = warm  # moved into the manifest by main()
     return keep
 
 
@@ -193,91 +208,156 @@ def statistics(out_dir: Path, grid) -> dict:
     return stats
 
 
+def build_parser() -> argparse.ArgumentParser:
+    from warp_sp.cli import add_common_args, positive_int
+
+    ap = argparse.ArgumentParser(
+        prog="training.record", description="Record the dense-FOP expert dataset (labels for the CVAE).",
+        epilog="Split files are looked up in --scenarios, by default $WARP_SP_SCENARIOS, else ../shared/scenarios "
+               "beside the checkout.")
+    ap.add_argument("--splits", default="train,val", metavar="LIST",
+                    help="comma-separated splits among train, val, test (default: train,val)")
+    ap.add_argument("--scenarios", default=None, metavar="DIR",
+                    help="folder of the scenario collection (default: $WARP_SP_SCENARIOS, else ../shared/scenarios)")
+    ap.add_argument("--files", nargs="*", metavar="FILE", help="explicit scenario files instead of --splits")
+    ap.add_argument("--out", default=str(REPO / "datasets" / "expert"), metavar="DIR",
+                    help="dataset folder (default: datasets/expert)")
+    ap.add_argument("--workers", type=positive_int, default=2, metavar="K", help="worker processes (default: 2)")
+    ap.add_argument("--grid", type=positive_int, default=19040, metavar="N",
+                    help="expert grid size: 19040 = 34 x 28 x 20 (default), or a cube k**3")
+    ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios per split")
+    ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
+                    help="stop each scenario after K cycles")
+    ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
+    add_common_args(ap)
+    return ap
+
+
 def main(argv=None) -> int:
+    from warp_sp.cli import run_main
+    return run_main(_main, argv, prog="training.record")
+
+
+def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.params import CostWeights, SamplingGrid
+    from warp_sp.cli import (CliError, check_device, check_n, default_threads, now, scenario_root, split_names,
+                             write_json)
+    from warp_sp.config import config_to_dict, grid_for, load_config
+    from warp_sp.meta import run_metadata
     from warp_sp.scenario import scenario_id_of
-    from warp_sp.splits import load_split, split_of_files
+    from warp_sp.splits import SPLITS, load_split, split_of_files
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--splits", default="train,val", help="comma-separated splits (default train,val)")
-    ap.add_argument("--scenarios", default=str(__import__("warp_sp.splits", fromlist=["x"]).SHARED_SCENARIOS), help="folder of the scenario files")
-    ap.add_argument("--files", nargs="*", help="explicit scenario files instead of --splits")
-    ap.add_argument("--out", default=str(REPO / "datasets" / "expert"))
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--grid", type=int, default=19040, help="expert grid size (19040 = 34 x 28 x 20)")
-    ap.add_argument("--limit", type=int, default=None, help="at most this many scenarios per split")
-    ap.add_argument("--max-cycles", type=int, default=None)
-    ap.add_argument("--no-resume", action="store_true")
-    ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
+    ap = build_parser()
     args = ap.parse_args(argv)
-
+    try:
+        check_n("fop", args.grid)
+    except ValueError as e:
+        ap.error(f"argument --grid: {e}")
+    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    for sp in splits:
+        if sp not in SPLITS:
+            ap.error(f"argument --splits: unknown split {sp!r}; choose from {', '.join(SPLITS)}")
+    cfg = load_config(args.config)
+    device = check_device(args.device, args.verbose)
     out = Path(args.out)
-    (out / "scenes").mkdir(parents=True, exist_ok=True)
-    (out / "parts").mkdir(parents=True, exist_ok=True)
+    jsonl = out / "record.jsonl"
+    if jsonl.exists() and not (args.resume or args.merge_only):
+        raise CliError(f"--out: {out} already holds a recording; pass --resume to continue it or choose another --out")
     sf = split_of_files()
     split_of = {Path(f).name[: -len(".xml.gz")]: sp for f, sp in sf.items()}  # every known file
     if args.files:
         files = list(args.files)
         for f in files:
-            split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
+            if not Path(f).is_file():
+                raise CliError(f"--files: no such file: {f}")
     else:
+        root = Path(args.scenarios) if args.scenarios else scenario_root()
+        if not root.is_dir():
+            raise CliError(f"--scenarios: no such folder: {root}; set WARP_SP_SCENARIOS to the scenario collection "
+                           f"or place it at ../shared/scenarios beside the checkout (split names: "
+                           f"{', '.join(split_names())})")
         files = []
-        for sp in args.splits.split(","):
-            names = load_split(sp.strip(), usable_only=True)
+        for sp in splits:
+            names = load_split(sp, usable_only=True)
             if args.limit:
                 names = names[: args.limit]
-            files += [str(Path(args.scenarios) / n) for n in names]
-        for f in files:
-            split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
-    jsonl = out / "record.jsonl"
+            files += [str(root / n) for n in names]
+    for f in files:
+        split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+    grid = grid_for(args.grid, cfg.box)
     if args.merge_only:
         counts = merge(out, split_of)
-        stats = statistics(out, SamplingGrid.for_n(args.grid))
+        stats = statistics(out, grid)
         print(json.dumps({"counts": counts, "stats": stats}))
         return 0
-    if args.no_resume and jsonl.exists():
-        jsonl.unlink()
     from warp_sp.closed_loop import done_ids
     done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
-    grid = SamplingGrid.for_n(args.grid)
-    manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size,
-                "cost_weights": asdict(CostWeights()), "splits": args.splits, "n_files": len(files),
-                "code_commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)"}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    workers = args.workers if device == "cpu" else 1
+    threads = args.threads or default_threads(workers)
+    man_path = out / "manifest.json"
+    old = json.loads(man_path.read_text()) if (args.resume and man_path.exists()) else {}
+    manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(),
+                "command": ["training.record"] + list(argv if argv is not None else sys.argv[1:]),
+                "grid": asdict(grid), "grid_size": grid.size,
+                "cost_weights": asdict(cfg.weights), "config": config_to_dict(cfg), "splits": args.splits,
+                "n_files": len(files), "code_commit": git_commit(), "created": old.get("created", now()),
+                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "workers": workers, "threads": {"per_process": threads, "processes": workers},
+                **run_metadata(device)}
+    if old:
+        manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (
+            "started", "finished", "status", "commit", "code_commit", "warmup", "threads", "command")}]
+    write_json(man_path, manifest)
     t0 = time.perf_counter()
     n_cycles = 0
-    workers = max(1, args.workers)
-    threads = 1 if workers > 1 else 2
+    warmups, skipped = [], []
     jobs = [(f, str(out), args.max_cycles) for f in todo]
-    with open(jsonl, "a") as fh, tqdm(total=len(jobs), desc="record", unit="scn") as bar:
-        if workers == 1:
-            _init_worker(args.grid, threads)
-            it = map(_record_one, jobs)
-            pool = None
-        else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(args.grid, threads),
-                                               maxtasksperchild=50)
-            it = pool.imap_unordered(_record_one, jobs)
-        for rec in it:
-            fh.write(json.dumps(rec) + "\n")
-            fh.flush()
-            n_cycles += rec.get("n_samples", 0) + rec.get("n_infeasible", 0)
-            el = time.perf_counter() - t0
-            bar.set_postfix(cycles_per_s=f"{n_cycles / max(el, 1e-9):.1f}")
-            bar.update(1)
+    pool = None
+    try:
+        with open(jsonl, "a") as fh, tqdm(total=len(jobs), desc="record", unit="scn") as bar:
+            init = (args.grid, threads, device, cfg, args.verbose)
+            if workers == 1:
+                _init_worker(*init)
+                it = map(_record_one, jobs)
+            else:
+                pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init,
+                                                   maxtasksperchild=50)
+                it = pool.imap_unordered(_record_one, jobs)
+            for rec in it:
+                if "warmup" in rec:
+                    warmups.append(rec.pop("warmup"))
+                if rec.get("skipped"):
+                    skipped.append({"file": rec.get("file"), "reason": rec["reason"]})
+                    tqdm.write(f"skipped {rec.get('file')}: {rec['reason']}", file=sys.stderr)
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                n_cycles += rec.get("n_samples", 0) + rec.get("n_infeasible", 0)
+                el = time.perf_counter() - t0
+                bar.set_postfix(cycles_per_s=f"{n_cycles / max(el, 1e-9):.1f}")
+                bar.update(1)
+            if pool is not None:
+                pool.close()
+                pool.join()
+                pool = None
+    except BaseException as e:
+        manifest.update(status="failed", failed=now(), error=f"{type(e).__name__}: {e}"[:500], warmup=warmups,
+                        skipped=skipped)
+        write_json(man_path, manifest)
+        raise
+    finally:
         if pool is not None:
-            pool.close()
-            pool.join()
+            pool.terminate()
     elapsed = time.perf_counter() - t0
     counts = merge(out, split_of)
     stats = statistics(out, grid)
-    manifest.update(counts=counts, wall_s_this_run=elapsed, cycles_this_run=n_cycles,
-                    cycles_per_s_this_run=n_cycles / max(elapsed, 1e-9), workers=workers)
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    manifest.update(status="finished", finished=now(), counts=counts, wall_s_this_run=elapsed,
+                    cycles_this_run=n_cycles, cycles_per_s_this_run=n_cycles / max(elapsed, 1e-9),
+                    warmup=warmups, skipped=skipped)
+    write_json(man_path, manifest)
     size = sum(p.stat().st_size for p in out.rglob("*.npz") if "parts" not in p.parts)
     print(json.dumps({"counts": counts, "cycles_per_s": manifest["cycles_per_s_this_run"],
                       "dataset_MiB": size / 2 ** 20, "infeasible_cycle_rate": stats["infeasible_cycle_rate"]}))

@@ -174,6 +174,20 @@ def scenario_files(arg: Optional[str], limit: Optional[int] = None) -> list:
     return files[:limit] if limit else files
 
 
+def skip_reason(path, exc: BaseException) -> str:
+    """Why a scenario file was skipped, in one line without repeating the path: a
+    ``ScenarioError``'s own text, else "<ExceptionType>: <message>"."""
+    from .scenario import ScenarioError
+
+    msg = str(exc).strip()
+    for p in (str(path), Path(path).name):
+        if msg.startswith(p + ": "):
+            msg = msg[len(p) + 2:]
+            break
+    msg = msg.splitlines()[0] if msg else ""
+    return msg if isinstance(exc, ScenarioError) else f"{type(exc).__name__}: {msg}"
+
+
 def _scenario_glob(folder: Path) -> list:
     return sorted(str(p) for p in Path(folder).iterdir()
                   if p.is_file() and (p.name.endswith(".xml") or p.name.endswith(".xml.gz")))
@@ -438,6 +452,6 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
 
 
 __all__ = ["CliError", "PLANNER_LABELS", "positive_int", "n_value", "is_grid_n", "check_n", "planner_list",
-           "parse_n_spec", "scenario_root", "split_names", "scenario_files", "init_warp_quietly", "check_device",
+           "parse_n_spec", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
            "check_checkpoint", "default_threads", "set_threads", "build_planner", "warm_up", "write_json",
            "fresh_run_dir", "merge_scenarios", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]
