@@ -71,8 +71,8 @@ def _main(argv=None) -> int:
     from tqdm import tqdm
 
     from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, PLANNER_LABELS, build_planner, check_checkpoint,
-                             check_device, check_n, default_threads, fresh_run_dir, init_warp_quietly,
-                             merge_scenarios, now, scenario_files, set_threads, skip_reason, warm_up,
+                             check_device, check_n, thread_plan, fresh_run_dir, init_warp_quietly,
+                             merge_scenarios, now, scenario_files, apply_threads, skip_reason, warm_up,
                              write_json)
     from warp_sp.closed_loop import run_scenario
     from warp_sp.config import config_to_dict, load_config
@@ -103,9 +103,9 @@ def _main(argv=None) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     rec_path = run_dir / "records.jsonl"
     man_path = run_dir / "manifest.json"
-    threads = args.threads or default_threads(1)
+    threads = thread_plan(args.threads, 1)
     init_warp_quietly(args.verbose)
-    counts = set_threads(threads)
+    counts = apply_threads(threads)
     recording = bool(args.plot or args.animate)
     manifest = {"status": "started", "started": now(),
                 "command": ["eval.closed_loop"] + list(argv if argv is not None else sys.argv[1:]),
@@ -130,7 +130,7 @@ def _main(argv=None) -> int:
     todo = [f for f in files if scenario_id_of(f) not in done]
 
     from warp_sp.evaluator import BatchEvaluator
-    evaluator = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
+    evaluator = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
     tap = None
     if recording:
         from warp_sp.viz import CycleRecorder, EvaluatorTap

@@ -48,13 +48,13 @@ LABEL = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}
 _W: dict = {}
 
 
-def _init(device: str, checkpoint: str, threads: int, config=None, verbose: bool = False) -> None:
-    from warp_sp.cli import init_warp_quietly, set_threads
+def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False) -> None:
+    from warp_sp.cli import apply_threads, init_warp_quietly
     from warp_sp.config import RunConfig
 
     init_warp_quietly(verbose)
-    counts = set_threads(threads)
-    _W.update(device=device, checkpoint=checkpoint, threads=threads, thread_counts=counts,
+    counts = apply_threads(threads)
+    _W.update(device=device, checkpoint=checkpoint, threads=threads["warp_cpu"], thread_counts=counts,
               config=config or RunConfig(), planners={}, scenes={})
 
 
@@ -241,7 +241,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, default_threads,
+    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, thread_plan,
                              fresh_run_dir, merge_scenarios, now, parse_n_spec, write_json)
     from warp_sp.config import config_to_dict, load_config
     from warp_sp.meta import run_metadata
@@ -271,7 +271,7 @@ def _main(argv=None) -> int:
         check_checkpoint(ckpt)
     files = scenario_files(args.scenarios, args.limit)
     workers = args.workers if device == "cpu" else 1
-    threads = args.threads or default_threads(workers)
+    threads = thread_plan(args.threads, workers)
     run_dir = fresh_run_dir(args.out, REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}",
                             args.resume, holds_records)
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
@@ -281,7 +281,7 @@ def _main(argv=None) -> int:
                 "planners": {k: list(nmap[k]) for k in kinds}, "fallback": "FOP-125 (5x5x5)",
                 "checkpoint": ckpt if "sp" in kinds else None, "scenarios": [Path(f).name for f in files],
                 "scenario_source": args.scenarios or "bundled", "workers": workers,
-                "threads": {"per_process": threads, "processes": workers},
+                "threads": {**threads, "processes": workers},
                 "config": config_to_dict(cfg), **run_metadata(device)}
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
         old = json.loads(man_path.read_text())

@@ -63,16 +63,16 @@ class RecordingPlanner:
 _WORKER = {}
 
 
-def _init_worker(n_grid: int, threads: int, device: str = "cpu", config=None, verbose: bool = False) -> None:
-    from warp_sp.cli import build_planner, init_warp_quietly, set_threads
+def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False) -> None:
+    from warp_sp.cli import apply_threads, build_planner, init_warp_quietly
     from warp_sp.config import RunConfig
     from warp_sp.evaluator import BatchEvaluator
 
     init_warp_quietly(verbose)
     cfg = config or RunConfig()
-    _WORKER["threads"] = set_threads(threads)
+    _WORKER["threads"] = apply_threads(threads)
     _WORKER["config"] = cfg
-    ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
+    ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
     _WORKER["planner"] = RecordingPlanner(build_planner("fop", n_grid, ev, box=cfg.box))
     _WORKER["warm"] = False
 
@@ -241,7 +241,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.cli import (CliError, check_device, check_n, default_threads, now, scenario_root, split_names,
+    from warp_sp.cli import (CliError, check_device, check_n, thread_plan, now, scenario_root, split_names,
                              write_json)
     from warp_sp.config import config_to_dict, grid_for, load_config
     from warp_sp.meta import run_metadata
@@ -297,7 +297,7 @@ def _main(argv=None) -> int:
     done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
     workers = args.workers if device == "cpu" else 1
-    threads = args.threads or default_threads(workers)
+    threads = thread_plan(args.threads, workers)
     man_path = out / "manifest.json"
     old = json.loads(man_path.read_text()) if (args.resume and man_path.exists()) else {}
     manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(),
@@ -306,7 +306,7 @@ def _main(argv=None) -> int:
                 "cost_weights": asdict(cfg.weights), "config": config_to_dict(cfg), "splits": args.splits,
                 "n_files": len(files), "code_commit": git_commit(), "created": old.get("created", now()),
                 "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
-                "workers": workers, "threads": {"per_process": threads, "processes": workers},
+                "workers": workers, "threads": {**threads, "processes": workers},
                 **run_metadata(device)}
     if old:
         manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (

@@ -284,17 +284,29 @@ def _short_reason(msg: str, path: str) -> str:
 
 
 def default_threads(workers: int = 1) -> int:
-    """The thread count per process when ``--threads`` is not given: 1 with several worker
-    processes, else min(2, cores)."""
+    """The Warp evaluator's CPU threads per process when ``--threads`` is not given: 1 with
+    several worker processes, else min(2, cores)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 1 if workers > 1 else max(1, min(2, cores))
 
 
+def thread_plan(threads: Optional[int], workers: int = 1) -> dict:
+    """{"torch": n, "warp_cpu": n} for one process.  ``--threads N`` sets both to N.  Without it
+    torch gets 1 thread (the CVAE's small batch-1 convolutions only lose from more: torch's
+    default pool oversubscribes the cores next to the evaluator's threads) and the Warp
+    evaluator ``default_threads(workers)``."""
+    if threads is not None:
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        return {"torch": int(threads), "warp_cpu": int(threads)}
+    return {"torch": 1, "warp_cpu": default_threads(workers)}
+
+
 def set_threads(n: int) -> dict:
-    """Set the CPU thread counts of this process explicitly: torch's intra-op (and, where still
-    possible, inter-op) pool.  Warp's CPU launches are spread by the evaluator's own pool, whose
-    size is the ``cpu_threads`` argument of ``BatchEvaluator`` (pass the same n).  Returns the
-    counts in force, for the manifest."""
+    """Set torch's CPU thread counts explicitly: the intra-op pool to n and, where still
+    possible (before the first parallel work of the process), the inter-op pool.  Warp's CPU
+    launches are spread by the evaluator's own pool, whose size is ``BatchEvaluator``'s
+    ``cpu_threads`` argument.  Returns the torch counts in force."""
     import torch
 
     n = int(n)
@@ -303,10 +315,15 @@ def set_threads(n: int) -> dict:
     torch.set_num_threads(n)
     try:
         torch.set_num_interop_threads(n)
-    except RuntimeError:  # only settable before the first parallel work of the process
+    except RuntimeError:  # already set, or parallel work has started
         pass
-    return {"torch": int(torch.get_num_threads()), "torch_interop": int(torch.get_num_interop_threads()),
-            "warp_cpu": n}
+    return {"torch": int(torch.get_num_threads()), "torch_interop": int(torch.get_num_interop_threads())}
+
+
+def apply_threads(plan: dict) -> dict:
+    """``set_threads(plan["torch"])``; returns every count in force (torch, torch_interop,
+    warp_cpu) for the manifest."""
+    return {**set_threads(plan["torch"]), "warp_cpu": int(plan["warp_cpu"])}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -422,8 +439,8 @@ def add_common_args(ap: argparse.ArgumentParser, timing: bool = True, device: bo
                         help="cpu, cuda or cuda:<index> (default: cpu)")
     if timing:
         ap.add_argument("--threads", type=positive_int, default=None, metavar="N",
-                        help="CPU threads per process for torch and the Warp evaluator "
-                             "(default: 1 with several workers, else min(2, cores)); written into the manifest")
+                        help="CPU threads per process, for torch and for the Warp evaluator (default: torch 1; "
+                             "evaluator 1 with several workers, else min(2, cores)); written into the manifest")
     if resume:
         ap.add_argument("--resume", action="store_true",
                         help="continue the run in --out (without it an --out that holds results is refused)")
@@ -453,5 +470,55 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
 
 __all__ = ["CliError", "PLANNER_LABELS", "positive_int", "n_value", "is_grid_n", "check_n", "planner_list",
            "parse_n_spec", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
-           "check_checkpoint", "default_threads", "set_threads", "build_planner", "warm_up", "write_json",
+           "check_checkpoint", "default_threads", "thread_plan", "set_threads", "apply_threads", "build_planner", "warm_up", "write_json",
            "fresh_run_dir", "merge_scenarios", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]
+
+
+# ------------------------------------------------------------------------------------------------
+# console scripts (pyproject.toml [project.scripts])
+# ------------------------------------------------------------------------------------------------
+#: Console script -> the program module of the checkout whose ``main(argv)`` it runs.
+PROGRAMS = {
+    "warp-sp-sweep": "eval.sweep",
+    "warp-sp-closed-loop": "eval.closed_loop",
+    "warp-sp-figures": "eval.figures",
+    "warp-sp-record": "training.record",
+    "warp-sp-train": "training.train",
+}
+
+
+def run_program(module: str, argv: Optional[list] = None) -> int:
+    """Run ``<module>.main(argv)`` of the source checkout this ``warp_sp`` belongs to.
+
+    Only ``warp_sp`` and ``kernels`` are installed packages; ``eval/`` and ``training/`` are
+    programs of the checkout (their generic names stay out of site-packages).  ``pip install -e .``
+    points ``warp_sp`` at the checkout, so the console scripts find the programs beside it; from
+    a regular install there is no checkout, and the script says so in one line."""
+    import importlib
+
+    root = REPO
+    top = module.split(".")[0]
+    if not (root / top / "__init__.py").is_file():
+        print(f"{module}: this warp_sp is not a source checkout ({root} has no {top}/); install it with "
+              f"`pip install -e .` from the checkout, or run `python -m {module}` there", file=sys.stderr)
+        return EXIT_USAGE
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    main = importlib.import_module(module).main
+    rc = main(argv)
+    return rc if isinstance(rc, int) else 0
+
+
+def _entry(script: str) -> Callable[[], None]:
+    def entry() -> None:
+        sys.exit(run_program(PROGRAMS[script]))
+    entry.__name__ = script.replace("-", "_")
+    entry.__doc__ = f"Console script {script}: ``python -m {PROGRAMS[script]}``."
+    return entry
+
+
+sweep_entry = _entry("warp-sp-sweep")
+closed_loop_entry = _entry("warp-sp-closed-loop")
+figures_entry = _entry("warp-sp-figures")
+record_entry = _entry("warp-sp-record")
+train_entry = _entry("warp-sp-train")
