@@ -283,12 +283,14 @@ def test_manifest_versions_are_real():
 # honest timings: warm-up before the first timed cycle
 # ------------------------------------------------------------------------------------------------
 def test_first_timed_cycle_is_no_outlier(tmp_path):
-    """A fresh process (kernel modules not loaded yet) running every planner on two bundled
-    scenarios: no scenario's first timed cycle may exceed 20x its median cycle (it did by
-    1000x when the kernel load landed in it), and every planner's warm-up is in the manifest."""
+    """A fresh process on a cold kernel cache (the Warp compile has to happen, as on a fresh
+    clone) running every planner on two bundled scenarios: no scenario's first timed cycle may
+    exceed 20x its median cycle (it was ~10000x when the compile landed in it), and every
+    planner's warm-up is in the manifest."""
     out = tmp_path / "run"
     r = _cli(["eval.sweep", "--scenarios", str(DATA), "--limit", "2", "--planners", "fop,fiss,sp", "--n",
-              "fop=125;fiss=125;sp=8", "--workers", "1", "--out", str(out), "--no-figures"])
+              "fop=125;fiss=125;sp=8", "--workers", "1", "--out", str(out), "--no-figures"],
+             env={"WARP_CACHE_PATH": str(tmp_path / "cold_kernel_cache")})
     assert r.returncode == 0, r.stderr[-2000:]
     from warp_sp.results import load_run
     run = load_run(out)
@@ -301,16 +303,20 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert sorted(w["planner"] for w in man["warmup"]) == ["FISS+-125", "FOP-125", "SP-8"]
     assert all(w["warmup_s"] > 0 for w in man["warmup"])
+    assert 1e3 * max(w["warmup_s"] for w in man["warmup"]) > 20 * max(float(np.median(rec["cycle_times_ms"]))
+                                                                     for recs in run.values() for rec in recs)
     assert man["threads"] == {"torch": 1, "warp_cpu": 2 if len(os.sched_getaffinity(0)) >= 2 else 1, "processes": 1}
     assert all(w["threads"]["torch"] == 1 for w in man["warmup"])
     # the Warp banner and CUDA driver warning are silenced by default
-    assert "Warp CUDA warning" not in r.stderr and "initialized:" not in r.stderr
+    assert "Warp CUDA warning" not in r.stderr and "initialized:" not in r.stdout + r.stderr
+    assert "Module kernels.frenet" not in r.stdout + r.stderr
 
 
 def test_verbose_brings_warp_messages_back(tmp_path):
     r = _cli(["eval.closed_loop", "--scenarios", str(QUICK), "--max-cycles", "2", "--out", str(tmp_path / "v"),
               "--verbose"])
-    assert "initialized:" in r.stderr  # Warp's start-up banner
+    assert "initialized:" in r.stdout + r.stderr  # Warp's start-up banner
+    assert "Warp CUDA warning" in r.stderr or __import__("warp").is_cuda_available()
 
 
 # ------------------------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ def test_sweep_table_structure(tmp_path, ckpt):
     assert "J̄" in md and "p_B" in md and "N_fail" in md
     assert (out / "table.csv").exists() and (out / "manifest.json").exists()
     man = json.loads((out / "manifest.json").read_text())
-    assert man["commit"] and man["versions"]["warp"] and man["device"] == "cpu"
+    assert man["commit"] and man["versions"]["warp-lang"] and man["device"] == "cpu"
 
 
 def test_sweep_kill_and_resume(tmp_path):
