@@ -1,15 +1,19 @@
 """``python -m eval.figures RUN_DIR``: the sweep's figures from saved results (never re-runs a planner).
 
-Writes PNG and PDF into ``figures/`` (or ``--out``):
+Writes PNG and PDF into ``<RUN_DIR>/figures/`` (or ``--out``; the repository's committed
+figures are made with ``--out figures``, which prefixes the run's name):
   cost_vs_runtime     J_bar against t_bar per planner, one point per N (paper Fig. 3)
-  runtime_variability per-scenario mean vs std of the cycle time, FISS+ and SP (paper Fig. 4)
-  qualitative         two scenarios: road, obstacles, executed paths of FOP, FISS+ and SP (Fig. 2)
-  fallback_failure    SP fallback rate and every planner's failure rate against N
+  runtime_variability per-scenario mean vs std of the cycle time, one colour per planner (Fig. 4)
+  qualitative         two scenarios x one panel per planner: road, obstacles with their motion,
+                      start, goal and the executed path of every N (Fig. 2), one shared legend
+  fallback_failure    SP fallback rate (axis from 0) and every planner's failure rate against N
+
+The planners are taken from the run's table (``table.json``), so a planner added to the sweep
+appears in every figure.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -17,6 +21,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 COLORS = {"FOP": "tab:blue", "FISS+": "tab:orange", "SP": "tab:green"}
+_EXTRA = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 
 
 def _plt():
@@ -26,6 +31,48 @@ def _plt():
     return plt
 
 
+def planner_labels(summary: dict) -> dict:
+    """{kind: label} in table order (e.g. {"fop": "FOP", "fiss": "FISS+", "sp": "SP"})."""
+    out = {}
+    for r in summary.get("rows", []):
+        out.setdefault(r["kind"], r["planner"])
+    return out
+
+
+def color_of(label: str) -> str:
+    if label in COLORS:
+        return COLORS[label]
+    return _EXTRA[sum(map(ord, label)) % len(_EXTRA)]
+
+
+def _shades(label: str, k: int) -> list:
+    """k shades of the planner's colour, light (small N) to dark (large N)."""
+    import matplotlib.colors as mc
+    base = np.array(mc.to_rgb(color_of(label)))
+    if k <= 1:
+        return [tuple(base)]
+    out = []
+    for f in np.linspace(0.55, -0.35, k):  # > 0 towards white, < 0 towards black
+        c = base + (1 - base) * f if f > 0 else base * (1 + f)
+        out.append(tuple(np.clip(c, 0, 1)))
+    return out
+
+
+def _log_axis(axis, values=None) -> None:
+    """A log axis with plain numbers and no overlapping minor labels; with ``values`` the ticks
+    are exactly those values (e.g. the N of the run)."""
+    from matplotlib.ticker import FixedLocator, LogLocator, NullFormatter, NullLocator, ScalarFormatter
+    if values is not None:
+        axis.set_major_locator(FixedLocator(sorted(set(values))))
+        axis.set_minor_locator(NullLocator())
+    else:
+        axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        axis.set_minor_formatter(NullFormatter())
+    fmt = ScalarFormatter()
+    fmt.set_scientific(False)
+    axis.set_major_formatter(fmt)
+
+
 def _save(fig, out: Path, name: str, prefix: str) -> list:
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -33,75 +80,98 @@ def _save(fig, out: Path, name: str, prefix: str) -> list:
         p = out / f"{prefix}{name}.{ext}"
         fig.savefig(p, dpi=140, bbox_inches="tight")
         paths.append(p)
+    _plt().close(fig)
     return paths
 
 
 def cost_vs_runtime(summary: dict, out: Path, prefix: str):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for p in ("FOP", "FISS+", "SP"):
-        rows = sorted([r for r in summary["rows"] if r["planner"] == p and r["J_bar"] is not None
+    drawn = False
+    for kind, p in planner_labels(summary).items():
+        rows = sorted([r for r in summary["rows"] if r["kind"] == kind and r["J_bar"] is not None
                        and r["t_mean_ms"] is not None], key=lambda r: r["N"])
         if not rows:
             continue
-        t = [r["t_mean_ms"] for r in rows]
-        j = [r["J_bar"] for r in rows]
-        ax.plot(t, j, "o-", color=COLORS[p], label=p)
+        drawn = True
+        ax.plot([r["t_mean_ms"] for r in rows], [r["J_bar"] for r in rows], "o-", color=color_of(p), label=p)
         for r in rows:
             ax.annotate(str(r["N"]), (r["t_mean_ms"], r["J_bar"]), textcoords="offset points", xytext=(4, 4),
                         fontsize=8)
     ax.set_xscale("log")
+    _log_axis(ax.xaxis)
     ax.set_xlabel("mean planning time per cycle t̄ [ms] (log)")
     ax.set_ylabel("mean executed cost J̄ (common-success scenarios)")
     ax.set_title("Cost vs runtime (labels: N)")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    if drawn:
+        ax.legend()
     return _save(fig, out, "cost_vs_runtime", prefix)
 
 
-def runtime_variability(run: dict, out: Path, prefix: str):
+def runtime_variability(run: dict, summary: dict, out: Path, prefix: str):
+    """One point per scenario (mean vs std of its cycle times) for each planner at its reference N
+    (FISS+ 1000, SP 64 when they ran, else the largest N)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for kind, label in (("fiss", "FISS+"), ("sp", "SP")):
+    prefer = {"fiss": 1000, "sp": 64, "fop": 1000}
+    drawn = False
+    for kind, label in planner_labels(summary).items():
         keys = sorted(k for k in run if k[0] == kind)
         if not keys:
             continue
-        key = max(keys, key=lambda k: (k[1] == 64 if kind == "sp" else k[1] == 1000, k[1]))
+        key = max(keys, key=lambda k: (k[1] == prefer.get(kind), k[1]))
         pts = [(np.mean(r["cycle_times_ms"]), np.std(r["cycle_times_ms"])) for r in run[key]
                if not r.get("skipped") and r.get("cycle_times_ms")]
         if pts:
             a = np.asarray(pts)
-            ax.scatter(a[:, 0], a[:, 1], s=18, alpha=0.7, color=COLORS[label], label=f"{label} (N={key[1]})")
+            ax.scatter(a[:, 0], a[:, 1], s=18, alpha=0.7, color=color_of(label), label=f"{label} (N={key[1]})")
+            drawn = True
     ax.set_xlabel("mean cycle time per scenario [ms]")
     ax.set_ylabel("std of cycle time per scenario [ms]")
     ax.set_title("Runtime variability (one point per scenario)")
     ax.grid(True, alpha=0.3)
-    ax.legend()
+    if drawn:
+        ax.legend()
     return _save(fig, out, "runtime_variability", prefix)
 
 
 def fallback_failure(summary: dict, out: Path, prefix: str):
     plt = _plt()
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
-    sp = sorted([r for r in summary["rows"] if r["planner"] == "SP" and r["p_B"] is not None], key=lambda r: r["N"])
+    all_n = [r["N"] for r in summary["rows"]]
+    sp = sorted([r for r in summary["rows"] if r["p_B"] is not None], key=lambda r: r["N"])
     if sp:
-        axs[0].plot([r["N"] for r in sp], [100 * r["p_B"] for r in sp], "o-", color=COLORS["SP"])
-    axs[0].set_xscale("log")
+        pb = [100 * r["p_B"] for r in sp]
+        axs[0].plot([r["N"] for r in sp], pb, "o-", color=color_of("SP"))
+        for r, v in zip(sp, pb):
+            axs[0].annotate(f"{v:.1f}", (r["N"], v), textcoords="offset points", xytext=(0, 6), ha="center",
+                            fontsize=8)
+        axs[0].set_ylim(0, max(10.0, 1.25 * max(pb)))  # from 0: a small change looks small
+        axs[0].set_xscale("log")
+        _log_axis(axs[0].xaxis, [r["N"] for r in sp])
     axs[0].set_xlabel("samples N (log)")
     axs[0].set_ylabel("SP fallback rate p_B [%]")
-    axs[0].set_title("Fallback rate")
+    axs[0].set_title("Fallback rate (share of cycles)")
     axs[0].grid(True, alpha=0.3)
-    for p in ("FOP", "FISS+", "SP"):
-        rows = sorted([r for r in summary["rows"] if r["planner"] == p and r["N_fail"] is not None],
+    drawn = False
+    for kind, p in planner_labels(summary).items():
+        rows = sorted([r for r in summary["rows"] if r["kind"] == kind and r["N_fail"] is not None],
                       key=lambda r: r["N"])
         if rows:
-            axs[1].plot([r["N"] for r in rows], [100 * r["N_fail"] for r in rows], "o-", color=COLORS[p], label=p)
-    axs[1].set_xscale("log")
+            axs[1].plot([r["N"] for r in rows], [100 * r["N_fail"] for r in rows], "o-", color=color_of(p), label=p)
+            drawn = True
+    if all_n:
+        axs[1].set_xscale("log")
+        _log_axis(axs[1].xaxis, all_n)
+    nf = [100 * r["N_fail"] for r in summary["rows"] if r["N_fail"] is not None]
+    axs[1].set_ylim(0, max(10.0, 1.15 * max(nf)) if nf else 10.0)
     axs[1].set_xlabel("samples N (log)")
     axs[1].set_ylabel("failed scenarios N_fail [%]")
     axs[1].set_title("Failure rate")
     axs[1].grid(True, alpha=0.3)
-    axs[1].legend()
+    if drawn:
+        axs[1].legend()
     fig.tight_layout()
     return _save(fig, out, "fallback_failure", prefix)
 
@@ -142,65 +212,100 @@ def _pick_qualitative(run: dict, manifest: dict) -> list:
     return [s for s in (lead, brake) if s]
 
 
-def qualitative(run: dict, manifest: dict, out: Path, prefix: str, scenario_dir: Path | None = None):
-    plt = _plt()
-    from matplotlib.patches import Polygon as MplPolygon
-    ids = _pick_qualitative(run, manifest)
-    if not ids:
-        return []
-    fig, axs = plt.subplots(1, len(ids), figsize=(7 * len(ids), 5.5), squeeze=False)
+def _scenario_source(sid: str, manifest: dict, scenario_dir: Path | None) -> Path | None:
+    from warp_sp.cli import BUNDLED_SCENARIOS, scenario_root
     names = {Path(f).name.split(".xml")[0]: f for f in manifest.get("scenarios", [])}
-    for ax, sid in zip(axs[0], ids):
-        src = None
-        for root in [scenario_dir, REPO / "data" / "scenarios", __import__("warp_sp.splits", fromlist=["x"]).SHARED_SCENARIOS]:
-            if root is None:
+    src = manifest.get("scenario_source")
+    roots = [scenario_dir, Path(src) if src and Path(src).is_dir() else None,
+             Path(src).parent if src and Path(src).is_file() else None, BUNDLED_SCENARIOS, scenario_root()]
+    stem = names.get(sid, sid + ".xml.gz").split(".xml")[0]
+    for root in roots:
+        if root is None:
+            continue
+        for ext in (".xml.gz", ".xml"):
+            cand = Path(root) / (stem + ext)
+            if cand.is_file():
+                return cand
+    return None
+
+
+def _draw_goal(ax, scene) -> None:
+    """Outline of every goal position of the planning problem (where it has a shape)."""
+    for st in scene.planning_problem.goal.state_list:
+        pos = getattr(st, "position", None)
+        shapes = getattr(pos, "shapes", None) or ([pos] if pos is not None else [])
+        for sh in shapes:
+            geom = getattr(sh, "shapely_object", None)
+            if geom is None or geom.is_empty:
                 continue
-            for ext in (".xml.gz", ".xml"):
-                cand = Path(root) / (names.get(sid, sid + ".xml.gz").split(".xml")[0] + ext)
-                if cand.is_file():
-                    src = cand
-                    break
-            if src:
-                break
+            x, y = geom.exterior.xy if hasattr(geom, "exterior") else geom.xy
+            ax.fill(x, y, fc="gold", ec="darkgoldenrod", alpha=0.35, lw=1.0, zorder=1)
+
+
+def qualitative(run: dict, manifest: dict, summary: dict, out: Path, prefix: str,
+                scenario_dir: Path | None = None):
+    """Rows: the two scenarios; columns: one planner each, every N of it in its own shade."""
+    plt = _plt()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from warp_sp.viz import OBSTACLE_COLOR, draw_obstacles, draw_road
+    ids = _pick_qualitative(run, manifest)
+    labels = planner_labels(summary)
+    kinds = [k for k in labels if any(k == kk for kk, _ in run)]
+    if not ids or not kinds:
+        return []
+    fig, axs = plt.subplots(len(ids), len(kinds), figsize=(4.6 * len(kinds), 4.2 * len(ids)), squeeze=False)
+    handles: dict = {}
+    for row, sid in enumerate(ids):
+        src = _scenario_source(sid, manifest, scenario_dir)
         recs = {k: r for k, recs in run.items() for r in recs if r.get("scenario_id") == sid and r.get("executed")}
         pts = np.concatenate([np.asarray(r["executed"], float)[:, 1:3] for r in recs.values()])
-        lo, hi = pts.min(0) - 25, pts.max(0) + 25
+        lo, hi = pts.min(0) - 20, pts.max(0) + 20
+        scene = None
         if src is not None:
             try:
-                from warp_sp.scenario import load_scenario
-                scenario, _ = load_scenario(src)
-                for l in scenario.lanelet_network.lanelets:
-                    poly = np.vstack([l.left_vertices, l.right_vertices[::-1]])
-                    if np.any((poly >= lo).all(1) & (poly <= hi).all(1)):
-                        ax.add_patch(MplPolygon(poly, closed=True, fc="0.9", ec="0.7", lw=0.5))
-                from warp_sp.bev import box_corners
-                from warp_sp.scenario import build_scene, obstacle_boxes
+                from warp_sp.scenario import build_scene
                 scene = build_scene(src)
-                boxes, valid = obstacle_boxes(scene)
-                n_exec = max(len(r["executed"]) for r in recs.values())
-                for frac, alpha in ((0.0, 0.25), (0.5, 0.5), (1.0, 0.9)):
-                    st = min(int(scene.t_start + frac * (n_exec - 1)), boxes.shape[0] - 1)
-                    for j in np.nonzero(valid[st])[0]:
-                        c = box_corners(boxes[st, j][None])[0]
-                        ax.add_patch(MplPolygon(c, closed=True, fc="tab:red", alpha=alpha * 0.6, ec="none"))
             except Exception as e:  # noqa: BLE001  the paths are still drawn
-                ax.text(0.02, 0.02, f"map not drawn: {e}", transform=ax.transAxes, fontsize=7)
-        for (kind, n), r in sorted(recs.items()):
-            ex = np.asarray(r["executed"], float)
-            label = {"fop": "FOP", "fiss": "FISS+", "sp": "SP"}[kind]
-            ax.plot(ex[:, 1], ex[:, 2], "-", color=COLORS[label], lw=1.5, alpha=0.8,
-                    label=f"{label}-{n} ({r.get('reason')})")
-            for frac in (0.0, 0.5, 1.0):
-                i = int(frac * (len(ex) - 1))
-                ax.plot(ex[i, 1], ex[i, 2], "o", color=COLORS[label], ms=3)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_title(f"{sid} (obstacles at start, middle, end)")
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
+                print(f"qualitative: {sid}: map not drawn ({type(e).__name__}: {e})", file=sys.stderr)
+        n_exec = max(len(r["executed"]) for r in recs.values())
+        for col, kind in enumerate(kinds):
+            ax = axs[row][col]
+            label = labels[kind]
+            if scene is not None:
+                draw_road(ax, scene, lo, hi)
+                _draw_goal(ax, scene)
+                draw_obstacles(ax, scene, scene.t_start, scene.t_start + n_exec - 1)
+            mine = sorted((k, r) for k, r in recs.items() if k[0] == kind)
+            for (k, r), shade in zip(mine, _shades(label, len(mine))):
+                ex = np.asarray(r["executed"], float)
+                name = f"{label}-{k[1]}"
+                ok = "" if r.get("success") else f" ({r.get('reason')})"
+                (h,) = ax.plot(ex[:, 1], ex[:, 2], "-", color=shade, lw=1.8, label=name + ok)
+                ax.plot(ex[-1, 1], ex[-1, 2], "o", color=shade, ms=4)
+                handles.setdefault(name, Line2D([], [], color=shade, lw=1.8, label=name))
+            if mine:
+                ex0 = np.asarray(mine[0][1]["executed"], float)
+                ax.plot(ex0[0, 1], ex0[0, 2], "s", color="black", ms=6, zorder=9)
+            failed = [f"{labels[kind]}-{k[1]}: {r.get('reason')}" for k, r in mine if not r.get("success")]
+            ax.set_xlim(lo[0], hi[0])
+            ax.set_ylim(lo[1], hi[1])
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}: {sid}" + (f"\n{'; '.join(failed)}" if failed else ""), fontsize=9)
+            ax.tick_params(labelsize=7)
+            if row == len(ids) - 1:
+                ax.set_xlabel("x [m]")
+            if col == 0:
+                ax.set_ylabel("y [m]")
+    common = [Line2D([], [], marker="s", color="black", ls="none", label="start"),
+              Line2D([], [], marker="o", color="0.3", ls="none", ms=4, label="end of run"),
+              Patch(fc="gold", ec="darkgoldenrod", alpha=0.5, label="goal"),
+              Patch(fc=OBSTACLE_COLOR, ec="black", label="obstacle at start"),
+              Line2D([], [], color=OBSTACLE_COLOR, alpha=0.6, label="obstacle motion (boxes every 1 s)")]
+    fig.legend(handles=common + list(handles.values()), loc="lower center", ncol=min(6, len(common) + len(handles)),
+               fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07 + 0.02 * (len(handles) // 6), 1, 1))
     return _save(fig, out, "qualitative", prefix)
 
 
@@ -216,8 +321,9 @@ def make_figures(run_dir, out=None, prefix=None, summary=None) -> list:
     summary = summary if summary is not None else load_table(run_dir)
     manifest = load_manifest(run_dir)
     paths = []
-    for fn in (lambda: cost_vs_runtime(summary, out, prefix), lambda: runtime_variability(run, out, prefix),
-               lambda: fallback_failure(summary, out, prefix), lambda: qualitative(run, manifest, out, prefix)):
+    for fn in (lambda: cost_vs_runtime(summary, out, prefix), lambda: runtime_variability(run, summary, out, prefix),
+               lambda: fallback_failure(summary, out, prefix),
+               lambda: qualitative(run, manifest, summary, out, prefix)):
         try:
             paths += fn()
         except Exception as e:  # noqa: BLE001  one broken figure does not lose the others
@@ -226,15 +332,32 @@ def make_figures(run_dir, out=None, prefix=None, summary=None) -> list:
     return paths
 
 
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="eval.figures", description="Draw the figures of a sweep run folder "
+                                 "(from its records and table.json; no planner is run).")
+    ap.add_argument("run_dir", help="the sweep's run folder (holds manifest.json, table.json, records/)")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="output folder (default: <run_dir>/figures; e.g. figures/ for the committed ones)")
+    ap.add_argument("--prefix", default=None,
+                    help="file name prefix (default: none inside the run folder, else '<run name>_')")
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="figures of a sweep run folder")
-    ap.add_argument("run_dir")
-    ap.add_argument("--out", default=None, help="output folder (default figures/)")
-    ap.add_argument("--prefix", default=None, help="file name prefix (default <run name>_)")
-    args = ap.parse_args(argv)
-    if not Path(args.run_dir).is_dir():
-        ap.error(f"run_dir: {args.run_dir} is not a folder")
-    make_figures(args.run_dir, args.out, args.prefix)
+    from warp_sp.cli import run_main
+    return run_main(_main, argv, prog="eval.figures")
+
+
+def _main(argv=None) -> int:
+    from warp_sp.cli import CliError
+    args = build_parser().parse_args(argv)
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise CliError(f"run_dir: no such folder: {run_dir}")
+    if not (run_dir / "table.json").exists():
+        raise CliError(f"run_dir: {run_dir} has no table.json (not a finished sweep run; "
+                       f"`python -m eval.sweep --out {run_dir} --resume` writes it)")
+    make_figures(run_dir, args.out, args.prefix)
     return 0
 
 

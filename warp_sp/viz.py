@@ -166,7 +166,7 @@ def _rect(x, y, th, length, width) -> np.ndarray:
     return box_corners(np.array([[x, y, th, length, width]]))[0]
 
 
-def _draw_road(ax, scene, lo, hi) -> None:
+def draw_road(ax, scene, lo, hi) -> None:
     from matplotlib.patches import Polygon
 
     for l in scene.scenario.lanelet_network.lanelets:
@@ -176,7 +176,7 @@ def _draw_road(ax, scene, lo, hi) -> None:
     ax.plot(scene.path.xy[:, 0], scene.path.xy[:, 1], "--", color="0.55", lw=0.7, zorder=1)
 
 
-def _draw_obstacles(ax, scene, step: int, until: int, boxes=None, valid=None) -> None:
+def draw_obstacles(ax, scene, step: int, until: int, boxes=None, valid=None) -> None:
     """Obstacles at ``step`` (filled) and their motion up to ``until`` (centre lines, faded
     footprints every second)."""
     from matplotlib.patches import Polygon
@@ -261,11 +261,11 @@ def plot_run(trace: RunTrace, scene, record: dict, path, evaluator=None, vehicle
     ex = np.asarray(record.get("executed") or [[scene.t_start, *scene.initial_pose[:3], 0, 0, 0]], float)
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(13, 5.6))
     lo, hi = ex[:, 1:3].min(0) - 30, ex[:, 1:3].max(0) + 30
-    _draw_road(a0, scene, lo, hi)
+    draw_road(a0, scene, lo, hi)
     from .scenario import obstacle_boxes
 
     boxes, valid = obstacle_boxes(scene)
-    _draw_obstacles(a0, scene, int(ex[0, 0]), int(ex[-1, 0]), boxes, valid)
+    draw_obstacles(a0, scene, int(ex[0, 0]), int(ex[-1, 0]), boxes, valid)
     sc = a0.scatter(ex[:, 1], ex[:, 2], c=ex[:, 4], s=6, cmap="plasma", zorder=6)
     fig.colorbar(sc, ax=a0, fraction=0.04, pad=0.02, label="ego speed [m/s]")
     for i in (0, -1):
@@ -285,8 +285,8 @@ def plot_run(trace: RunTrace, scene, record: dict, path, evaluator=None, vehicle
                                                                      0, len(trace.cycles) - 1))
         cy = trace.cycles[k]
         lo1, hi1 = _window(cy.pose)
-        _draw_road(a1, scene, lo1, hi1)
-        _draw_obstacles(a1, scene, cy.step, cy.step + 50, boxes, valid)
+        draw_road(a1, scene, lo1, hi1)
+        draw_obstacles(a1, scene, cy.step, cy.step + 50, boxes, valid)
         sm = _draw_cycle(a1, evaluator, cy, vehicle)
         if sm is not None:
             fig.colorbar(sm, ax=a1, fraction=0.04, pad=0.02, label="candidate cost J")
@@ -339,8 +339,8 @@ def animate_run(trace: RunTrace, scene, path, evaluator=None, vehicle=None, fmt:
         for k, cy in enumerate(frames):
             ax.clear()
             lo, hi = _window(cy.pose)
-            _draw_road(ax, scene, lo, hi)
-            _draw_obstacles(ax, scene, cy.step, cy.step + 30, boxes, valid)
+            draw_road(ax, scene, lo, hi)
+            draw_obstacles(ax, scene, cy.step, cy.step + 30, boxes, valid)
             _draw_cycle(ax, evaluator, cy, vehicle, max_candidates=max_candidates)
             ax.set_xlim(lo[0], hi[0])
             ax.set_ylim(lo[1], hi[1])
