@@ -265,6 +265,26 @@ def test_sweep_failure_is_marked_in_the_manifest(tmp_path, monkeypatch):
     assert man["status"] == "failed" and "planner exploded" in man["error"]
 
 
+def test_resume_with_other_settings_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["--scenarios", str(QUICK), "--planners", "fop", "--n", "125", "--workers", "1", "--out", str(out),
+            "--no-figures"]
+    assert sweep_main(base) == 0
+    f = tmp_path / "c.toml"
+    f.write_text("[weights]\nw_j = 1.0\n")
+    assert sweep_main(base + ["--resume", "--config", str(f)]) == 2
+    assert _err_line(capsys) == (f"eval.sweep: error: --config: the run in {out} used other settings; resume it with "
+                                 f"the same --config or start another --out")
+
+
+def test_figures_cli_errors(tmp_path, capsys):
+    from eval.figures import main as figures_main
+    assert figures_main([str(tmp_path / "none")]) == 2
+    assert _err_line(capsys) == f"eval.figures: error: run_dir: no such folder: {tmp_path / 'none'}"
+    assert figures_main([str(tmp_path)]) == 2
+    assert "has no table.json" in _err_line(capsys)
+
+
 def test_manifest_versions_are_real():
     from importlib import metadata
 

@@ -15,8 +15,10 @@ Layout of the output folder (a build artefact, git-ignored)::
     record.jsonl           one closed-loop record per scenario (resume key)
     stats.json, stats.png  dataset statistics
 
-Parallel: ``--workers`` processes, one scenario each at a time; resumable (finished
-scenarios are skipped).  Cycles where the expert finds nothing feasible are recorded with
+Parallel: ``--workers`` processes, one scenario each at a time; ``--resume`` continues a
+recording (finished scenarios are skipped; without it an --out that holds one is refused).
+The expert is warmed up (one throw-away cycle) before its first timed cycle; warm-up, thread
+counts, settings (``--config``), device, versions and commit go into the manifest.  Cycles where the expert finds nothing feasible are recorded with
 ``feasible = 0`` and are not training samples (the episode ends there, as in the paper).
 """
 from __future__ import annotations
