@@ -73,7 +73,7 @@ def _main(argv=None) -> int:
     from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, PLANNER_LABELS, build_planner, check_checkpoint,
                              check_device, check_n, thread_plan, fresh_run_dir, init_warp_quietly,
                              merge_scenarios, now, scenario_files, apply_threads, skip_reason, warm_up,
-                             write_json)
+                             write_json, repo_relative, file_sha256)
     from warp_sp.closed_loop import run_scenario
     from warp_sp.config import config_to_dict, load_config
     from warp_sp.meta import run_metadata
@@ -109,7 +109,9 @@ def _main(argv=None) -> int:
     recording = bool(args.plot or args.animate)
     manifest = {"status": "started", "started": now(),
                 "command": ["eval.closed_loop"] + list(argv if argv is not None else sys.argv[1:]),
-                "planner": label, "planner_kind": args.planner, "N": args.n, "checkpoint": ckpt,
+                "planner": label, "planner_kind": args.planner, "N": args.n,
+                "checkpoint": repo_relative(ckpt) if ckpt else None,
+                "checkpoint_sha256": file_sha256(ckpt) if ckpt else None,
                 "scenarios": [Path(f).name for f in files], "scenario_source": args.scenarios or "bundled",
                 "config": config_to_dict(cfg), "max_cycles": args.max_cycles,
                 "recording_candidates": recording, **run_metadata(device, counts)}

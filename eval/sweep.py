@@ -242,7 +242,8 @@ def _main(argv=None) -> int:
     from tqdm import tqdm
 
     from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, thread_plan,
-                             fresh_run_dir, merge_scenarios, now, parse_n_spec, write_json)
+                             file_sha256, fresh_run_dir, merge_scenarios, now, parse_n_spec,
+                             repo_relative, write_json)
     from warp_sp.config import config_to_dict, load_config
     from warp_sp.meta import run_metadata
     from warp_sp.results import holds_records
@@ -279,7 +280,9 @@ def _main(argv=None) -> int:
     manifest = {"status": "started", "started": now(), "command": ["eval.sweep"] + list(argv if argv is not None
                                                                                        else sys.argv[1:]),
                 "planners": {k: list(nmap[k]) for k in kinds}, "fallback": "FOP-125 (5x5x5)",
-                "checkpoint": ckpt if "sp" in kinds else None, "scenarios": [Path(f).name for f in files],
+                "checkpoint": repo_relative(ckpt) if "sp" in kinds else None,
+                "checkpoint_sha256": file_sha256(ckpt) if "sp" in kinds else None,
+                "scenarios": [Path(f).name for f in files],
                 "scenario_source": args.scenarios or "bundled", "workers": workers,
                 "threads": {**threads, "processes": workers},
                 "config": config_to_dict(cfg), **run_metadata(device)}
@@ -296,6 +299,7 @@ def _main(argv=None) -> int:
         manifest["planners"] = merged
         manifest["scenarios"] = merge_scenarios(old.get("scenarios", []), manifest["scenarios"])
         manifest["checkpoint"] = manifest["checkpoint"] or old.get("checkpoint")
+        manifest["checkpoint_sha256"] = manifest["checkpoint_sha256"] or old.get("checkpoint_sha256")
         manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (
             "started", "finished", "status", "commit", "wall_s", "warmup", "threads", "device", "command")}]
         manifest["skipped"] = old.get("skipped", [])

@@ -327,6 +327,9 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
                                                                      for recs in run.values() for rec in recs)
     assert man["threads"] == {"torch": 1, "warp_cpu": 2 if len(os.sched_getaffinity(0)) >= 2 else 1, "processes": 1}
     assert all(w["threads"]["torch"] == 1 for w in man["warmup"])
+    import hashlib
+    assert man["checkpoint"] == "warp_sp/assets/sp_default.pt"  # no machine path for the checkout's files
+    assert man["checkpoint_sha256"] == hashlib.sha256((REPO / man["checkpoint"]).read_bytes()).hexdigest()
     # the Warp banner and CUDA driver warning are silenced by default
     assert "Warp CUDA warning" not in r.stderr and "initialized:" not in r.stdout + r.stderr
     assert "Module kernels.frenet" not in r.stdout + r.stderr

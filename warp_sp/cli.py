@@ -423,6 +423,26 @@ def fresh_run_dir(out: Optional[str], default: Path, resume: bool, holds_results
     return d
 
 
+def repo_relative(path) -> str:
+    """A path inside the checkout as a path relative to it (manifests carry no machine paths
+    for the checkout's own files); any other path as given."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
+def file_sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def merge_scenarios(old: Sequence[str], new: Sequence[str]) -> list:
     """A resumed or extended run's scenario list: the earlier ones, then the new ones, once each."""
     return list(dict.fromkeys(list(old or []) + list(new or [])))
@@ -471,7 +491,7 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
 __all__ = ["CliError", "PLANNER_LABELS", "positive_int", "n_value", "is_grid_n", "check_n", "planner_list",
            "parse_n_spec", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
            "check_checkpoint", "default_threads", "thread_plan", "set_threads", "apply_threads", "build_planner", "warm_up", "write_json",
-           "fresh_run_dir", "merge_scenarios", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]
+           "fresh_run_dir", "merge_scenarios", "repo_relative", "file_sha256", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]
 
 
 # ------------------------------------------------------------------------------------------------
