@@ -289,7 +289,7 @@ def _main(argv=None) -> int:
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
         old = json.loads(man_path.read_text())
         old_cfg = {k: v for k, v in (old.get("config") or {}).items() if k != "source"}
-        new_cfg = {k: v for k, v in manifest["config"].items() if k != "source"}
+        new_cfg = json.loads(json.dumps({k: v for k, v in manifest["config"].items() if k != "source"}))
         if old_cfg and old_cfg != new_cfg:
             raise CliError(f"--config: the run in {run_dir} used other settings; resume it with the same --config "
                            f"or start another --out")
