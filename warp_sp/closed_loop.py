@@ -41,8 +41,7 @@ from .safety import LAYER_CODE, LAYERS
 from .scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides, is_goal_reached,
                        min_center_distance, min_obstacle_distance, off_road, reached_path_end, scenario_id_of)
 
-SUCCESS_REASONS = ("goal_reached", "path_end", "window_end")
-FAILURE_REASONS = ("collision", "off_road", "timeout", "no_feasible_trajectory", "planner_error")
+from .results import FAILURE_REASONS, SUCCESS_REASONS  # noqa: E402  (declared once, with OUTCOMES)
 
 
 

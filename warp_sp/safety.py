@@ -113,6 +113,13 @@ class SafePlanner:
                 rows.append([d, 0.0, float(T)])
         return np.asarray(rows, dtype=np.float32), has_prev
 
+    def warm_up(self, ctx: PlanContext) -> None:
+        """Evaluate the stopping candidates of ``ctx`` once (kernels loaded, buffers allocated), so
+        that the first cycle that needs the safety layer is not timed with a first allocation."""
+        self.evaluator.set_problem(ctx.problem)
+        cand, _ = self._candidates(ctx)
+        self.evaluator.rollout(np.vstack([cand, cand[:1]]))  # one row more: room for the previous plan
+
     def plan(self, ctx: PlanContext) -> PlanResult:
         # 1. the wrapped planner
         res = self.inner.plan(ctx)
