@@ -146,10 +146,11 @@ def scenario_root() -> Path:
 
 
 def split_names() -> list:
-    """Every name ``--scenarios`` accepts as a split: train, val, test and <split>-inbox."""
-    from .splits import SPLITS
+    """Every name ``--scenarios`` accepts as a split: train, val, test and <split>-<population>
+    (``warp_sp.splits.POPULATIONS``: usable, reachable, inbox)."""
+    from .splits import POPULATIONS, SPLITS
 
-    return list(SPLITS) + [f"{s}-inbox" for s in SPLITS]
+    return list(SPLITS) + [f"{s}-{p}" for p in POPULATIONS for s in SPLITS]
 
 
 def scenario_files(arg: Optional[str], limit: Optional[int] = None) -> list:
