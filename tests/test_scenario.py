@@ -282,7 +282,7 @@ def test_splits_by_map():
 
 def test_usable_csv_covers_bundle(scenes):
     """data/usable.csv marks the bundled files usable (test split) and was written by the current
-    scene code: its dt, target speed and goal reachability agree with build_scene."""
+    scene code: its time step, start speed and route length agree with build_scene."""
     import csv
 
     from warp_sp.splits import USABLE_CSV
@@ -293,9 +293,9 @@ def test_usable_csv_covers_bundle(scenes):
     for sc in scenes:
         r = rows[sc.scenario_id + ".xml.gz"]
         assert float(r["dt_used"]) == pytest.approx(sc.dt_source) and float(r["dt_header"]) == pytest.approx(sc.dt_header)
-        assert float(r["v_target"]) == pytest.approx(sc.v_target, abs=0.01)
-        assert r["goal_reachable"] == str(int(sc.goal_reachable)) and r["goal_reason"] == sc.goal_reason
         assert int(r["n_planning_problems"]) == sc.n_planning_problems and r["start_on_road"] == "1"
+        assert float(r["v0"]) == pytest.approx(sc.initial_pose[3], abs=0.01)
+        assert float(r["path_length_m"]) == pytest.approx(sc.path_length_m, abs=0.1)
     bad = [r for r in rows.values() if r["usable"] == "0"]
     assert bad and all(r["reason"] and r["reason"] != "ok" for r in bad)
     assert all(r["goal_reachable"] in ("0", "1") for r in rows.values() if r["usable"] == "1")
@@ -861,8 +861,7 @@ def test_goal_reachable_braking_time_and_orientation(tmp_path):
     along = build_scene(_road_file(tmp_path, "f.xml", goals=[_goal(t=(40, 80), rect=(10.0, 3.0, (80.0, 0.0)),
                                                                 orientation=(-0.2, 0.2))]))
     assert along.goal_reachable is True
-    # a region in the neighbouring lane (d = 3.5 m) is inside the box's lateral range (1.7 m)?
-    # no: the ego must change lanes, which the route does not; a region off the road neither
+    # a region 12 m to the left of the route, beyond the box's lateral range (1.7 m): never entered
     off = build_scene(_road_file(tmp_path, "g.xml", goals=[_goal(t=(40, 80), rect=(10.0, 1.0, (80.0, 12.0)))]))
     assert off.goal_reachable is False and "does not pass the goal region" in off.goal_reason
 

@@ -16,6 +16,7 @@ default 1; a per-file timeout via SIGALRM so one huge file cannot stall the run)
   the evaluator's disc covers already overlap);
 * start_on_road (1/0, ``off_road`` of the initial pose), start_off_road_m
   (``off_road_distance``), start_heading_error_deg (ego heading vs path heading), route_note;
+* spawn_conflict (why the start is not clear, where the scene code reports it; "" otherwise);
 * goal_reachable (1/0, ``warp_sp.scenario.goal_reachable``), goal_reason;
 * load_s (seconds for load + route + tables).
 
@@ -47,7 +48,7 @@ from warp_sp.splits import DEFAULT_MANIFEST, SPLITS_CSV, population_counts, spli
 FIELDS = ["file", "split", "usable", "reason", "n_planning_problems", "planning_problem_id", "n_steps", "capped",
           "dt_header", "dt_used", "dt_note", "path_length_m", "n_obstacles", "v0", "v_target", "v_target_goal",
           "start_clearance_m", "start_on_road", "start_off_road_m", "start_heading_error_deg", "route_note",
-          "goal_reachable", "goal_reason", "load_s"]
+          "spawn_conflict", "goal_reachable", "goal_reason", "load_s"]
 
 
 class _Timeout(Exception):
@@ -77,6 +78,7 @@ def check_one(args) -> dict:
                    start_on_road=int(not off_road(sc, x, y, th)),
                    start_off_road_m=round(off_road_distance(sc, x, y, th), 2),
                    start_heading_error_deg=round(math.degrees(sc.start_heading_error), 1), route_note=sc.route_note,
+                   spawn_conflict=getattr(sc, "spawn_conflict", ""),
                    goal_reachable=int(bool(sc.goal_reachable)), goal_reason=sc.goal_reason)
         row["start_clearance_m"] = round(min(min_obstacle_distance(sc, x, y, th, sc.t_start), 999.0), 2)
     except _Timeout:
@@ -95,7 +97,7 @@ def check_one(args) -> dict:
         except ScenarioError:
             pass
     row["load_s"] = round(time.perf_counter() - t, 3)
-    for k in ("reason", "dt_note", "route_note", "goal_reason"):
+    for k in ("reason", "dt_note", "route_note", "spawn_conflict", "goal_reason"):
         row[k] = str(row[k]).replace("\n", " ")
     return row
 

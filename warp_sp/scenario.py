@@ -939,7 +939,7 @@ def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: float = V_BOX_MA
                            f"<= {v_cap:g} m/s, {a_max:g} m/s^2)")
         else:
             reasons.append(f"{tag}: goal region passed before its time window opens (braking at {a_max:g} m/s^2)")
-    return False, "; ".join(reasons) if reasons else "no goal state"
+    return False, "; ".join(reasons) if reasons else "the goal has no goal state (CommonRoad's goal test never succeeds)"
 
 
 def reached_path_end(scene: Scene, s: float, tol: float = PATH_END_TOL) -> bool:

@@ -190,8 +190,9 @@ def reason_category(reason: str) -> str:
 
 def population_counts(usable_csv: Union[str, Path] = USABLE_CSV, splits_csv: Union[str, Path] = SPLITS_CSV) -> dict:
     """Per split: files, loaded (parsed as CommonRoad), usable, skipped with reason counts,
-    in_box, goal_reachable (of the usable), start_off_road (usable files whose initial pose is
-    off the lanelet network), multi_problem (files with several planning problems)."""
+    in_box, goal_reachable (of the usable), start_not_clear (usable files with a spawn_conflict),
+    start_off_road (usable files whose initial pose is off the lanelet network), multi_problem
+    (files with several planning problems)."""
     rows = _usable_rows(usable_csv)
     split = split_of_files(splits_csv)
     out = {}
@@ -209,6 +210,7 @@ def population_counts(usable_csv: Union[str, Path] = USABLE_CSV, splits_csv: Uni
                   "skipped": len(mine) - len(usable), "skip_reasons": dict(sorted(skipped.items(), key=lambda kv: -kv[1])),
                   "in_box": len(in_box_files(s, usable_csv, splits_csv)),
                   "goal_reachable": sum(_true(r.get("goal_reachable")) for r in usable),
+                  "start_not_clear": sum(bool(r.get("spawn_conflict")) for r in usable),
                   "start_off_road": sum(r.get("start_on_road") == "0" for r in usable),
                   "multi_problem": sum(int(r.get("n_planning_problems") or 1) > 1 for r in mine)}
     return out
