@@ -382,3 +382,43 @@ def test_from_commonroad_with_prediction():
     img = BevRenderer(scene).render(6, np.repeat(pose[None], 3, 0))
     row, col = centroid(img[2], CFG.v_obstacle)
     assert abs(row - (C - 20.0 / RES)) < 0.75 and abs(col - C) < 0.75
+
+
+# --------------------------------------------------------------------------------------------
+def test_bev_config_dict_roundtrip_versions_and_contract_fields():
+    from warp_sp.bev import BEV_CONFIG_VERSION
+    c = BevConfig(size_px=64, extent_m=80.0, v_route=90)
+    d = c.to_dict()
+    assert d["version"] == BEV_CONFIG_VERSION and d["size_px"] == 64 and d["v_route"] == 90
+    assert BevConfig.from_dict(d) == c
+    import json
+    assert BevConfig.from_dict(json.loads(json.dumps(d))) == c  # JSON-able (dataset manifests)
+    # an older dict without the later fields (and without a version) reads with defaults
+    assert BevConfig.from_dict({"size_px": 128}) == BevConfig(size_px=128)
+    with pytest.raises(ValueError, match="unknown fields"):
+        BevConfig.from_dict({**d, "colour": 3})
+    with pytest.raises(ValueError, match="version"):
+        BevConfig.from_dict({**d, "version": BEV_CONFIG_VERSION + 1})
+    with pytest.raises(ValueError):
+        BevConfig.from_dict({"size_px": 4})  # still validated
+    # the memory cap does not change the image: not part of the contract
+    assert "max_map_px" not in c.image_fields()
+    assert BevConfig(max_map_px=600 * 600).image_fields() == CFG.image_fields()
+    assert BevConfig(v_route=90).image_fields() != CFG.image_fields()
+    assert c.describe() == "64 px, 80 m, 3 frames, v_route=90"
+
+
+def test_renderer_leaves_opencv_threads_alone():
+    """Building or using a renderer must not change OpenCV's process-wide thread count: that call,
+    made in forked DataLoader workers, deadlocked them (OpenCV's pool inherited mid-state)."""
+    import cv2
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        r = BevRenderer(straight_scene([[10.0, 0.0, 0.0, 4.0, 2.0]]), CFG)
+        r.render(0, np.zeros((3, 3)))
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
+    import inspect
+    assert "single_thread" not in inspect.signature(BevRenderer).parameters

@@ -321,3 +321,53 @@ def test_ego_state_token_changes_prior_and_round_trips(tmp_path):
     g = torch.Generator().manual_seed(1)
     b = m2.sample(bev, 4, generator=g, ego=e1)
     assert torch.allclose(a, b)
+
+
+# ----------------------------------------------------------------------------------------------
+def test_config_carries_bev_settings_and_reads_legacy_dicts():
+    bev = {"version": 1, "size_px": 64, "extent_m": 100.0, "n_frames": 3, "v_route": 102}
+    c = small_cfg(bev=bev)
+    assert c.bev_dict == bev and isinstance(c.bev, tuple) and hash(c) == hash(small_cfg(bev=dict(bev)))
+    assert CVAEConfig.from_dict(c.to_dict()) == c and c.to_dict()["bev"] == bev
+    with pytest.raises(ValueError, match="size_px"):
+        small_cfg(bev={**bev, "size_px": 256})  # a 256 px BEV contract on a 64 px model
+    with pytest.raises(ValueError, match="n_frames"):
+        small_cfg(bev={**bev, "n_frames": 4})
+    with pytest.raises(ValueError, match="bev"):
+        small_cfg(bev={"size_px": [64]})
+    legacy = small_cfg().to_dict()
+    del legacy["bev"], legacy["ego_state"]  # a checkpoint config from before both fields
+    assert CVAEConfig.from_dict(legacy) == small_cfg() and small_cfg().bev == ()
+
+
+def test_decode_prior_is_the_sampling_core():
+    """sample() == sample_from_noise() with the same noise (what the CUDA-graph sampler runs)."""
+    m = CVAE(small_cfg()).eval()
+    bev = rand_bev(1, seed=2)
+    s = m.sample(bev, 12, include_mean=True, generator=torch.Generator().manual_seed(5))
+    eps = torch.randn((12, 64), generator=torch.Generator().manual_seed(5))
+    eps[0] = 0.0
+    with torch.no_grad():
+        t = m.sample_from_noise(bev, eps)
+    assert torch.equal(s, t)
+    with torch.no_grad():  # by hand: z = mu + sigma * eps, decoded against the shared context
+        ctx = m.encode_context(bev)
+        mu, lv = m.prior(ctx)
+        x = m.denormalize_x(m.decode(mu + torch.exp(0.5 * lv) * eps, ctx), clip=True)
+    assert torch.allclose(t, x, atol=1e-6)
+
+
+def test_checkpoint_keeps_a_non_default_sampling_box(tmp_path):
+    """A model trained with another T range carries it, and samples inside it."""
+    cfg = small_cfg(box_lo=(-1.7, 0.0, 3.0), box_hi=(1.7, 14.0, 6.0))
+    m = CVAE(cfg)
+    save_checkpoint(tmp_path / "t6.pt", m, cfg, fp16=True)
+    m2, cfg2, _ = load_checkpoint(tmp_path / "t6.pt")
+    assert cfg2.box_hi == (1.7, 14.0, 6.0)
+    with torch.no_grad():
+        ctx = m2.encode_context(rand_bev(1))
+        x = m2.decode_prior(ctx, torch.full((4, 64), 40.0), clip=False)  # far outside: the box's edge
+        xc = m2.decode_prior(ctx, torch.full((4, 64), 40.0), clip=True)
+    assert bool((xc[:, 2] <= 6.0).all() and (xc[:, 2] >= 3.0).all())
+    assert torch.allclose(xc, torch.maximum(torch.minimum(x, m2.box_hi), m2.box_lo))
+    assert torch.allclose(m2.normalize_x(torch.tensor([[0.0, 7.0, 4.5]])), torch.zeros(1, 3), atol=1e-6)

@@ -91,3 +91,108 @@ def test_no_fallback_and_nothing_feasible_fails_cleanly():
     planner = SamplingPlanner(_Fixed(np.array([[0.0, 5.0, 3.0]], np.float32)), ev, fallback=None)
     res = planner.plan(PlanContext(prob, 0, ego_poses=np.array([[10.0, 0.0, 0.0]]), scene=bev))
     assert not res.success and res.trajectory is None
+
+
+# ----------------------------------------------------------------------------------------------
+# CVAESampler: graph-path code, seeds, BEV contract, sampling box, scene cache
+# ----------------------------------------------------------------------------------------------
+import pytest  # noqa: E402
+
+from warp_sp.bev import BevConfig, BevRenderer  # noqa: E402
+from warp_sp.cvae import CheckpointError, load_checkpoint  # noqa: E402
+from warp_sp.sparse import DEFAULT_CHECKPOINT, bev_config_of, bev_scene_of, check_bev_contract  # noqa: E402
+
+
+def _ctx(prob, bev, step):
+    poses = np.array([[10.0 + 0.8 * k, 0.1 * k, 0.0] for k in range(step + 1)])
+    return PlanContext(PlanningProblem(prob.path, prob.obstacles, prob.ego, 13.5, step), step, ego_poses=poses,
+                       scene=bev)
+
+
+def test_static_buffer_path_equals_eager_and_is_seeded():
+    """On the CPU the graph path runs its static-buffer code without capture: same noise stream,
+    same math as CVAE.sample, so the samples are identical; reset() replays the sequence."""
+    torch.set_num_threads(1)
+    prob, bev = _scene(parked_at=50.0)
+    m = _model(2)
+    eager = CVAESampler(m, 24, include_mean=True, seed=7, graph=False)
+    static = CVAESampler(m, 24, include_mean=True, seed=7, graph=True)
+    assert static.graph and static.amp is None and not eager.graph  # fp32 on the CPU
+    first = []
+    for step in range(3):
+        a, b = eager.propose(_ctx(prob, bev, step)), static.propose(_ctx(prob, bev, step)).clone()
+        assert a.shape == b.shape == (24, 3) and b.dtype == torch.float32
+        assert torch.equal(a, b), step
+        first.append(b)
+    assert not torch.equal(first[0][1:], first[1][1:])  # fresh noise every cycle
+    static.reset()
+    assert torch.equal(static.propose(_ctx(prob, bev, 0)), first[0])  # seeded, reproducible
+    other = CVAESampler(m, 24, include_mean=True, seed=8, graph=True)
+    x = other.propose(_ctx(prob, bev, 0))
+    assert torch.equal(x[0], first[0][0]) and not torch.equal(x[1:], first[0][1:])  # row 0 = prior mean
+    # the output is the prior decode of that very noise
+    g = torch.Generator().manual_seed(7)
+    ref = m.sample(torch.from_numpy(static.render(_ctx(prob, bev, 0))).unsqueeze(0), 24, include_mean=True,
+                   generator=g)
+    assert torch.equal(ref, first[0])
+
+
+def test_bev_contract_is_checked_when_the_sampler_is_built(tmp_path):
+    prob, bev = _scene()
+    small = CVAE(CVAEConfig(width_mult=0.125, image_size=64, n_bev_tokens=4,
+                            bev=BevConfig(size_px=64).to_dict())).eval()
+    assert bev_config_of(small.config) == BevConfig(size_px=64)
+    s = CVAESampler(small, 8)  # renders what the model was trained on
+    assert s.bev_config == BevConfig(size_px=64) and s.propose(_ctx(prob, bev, 0)).shape == (8, 3)
+    with pytest.raises(CheckpointError, match="trained on BEVs of 64 px, 100 m, 3 frames.*256 px"):
+        CVAESampler(small, 8, bev_config=BevConfig())
+    ck = tmp_path / "smoke64.pt"
+    save_checkpoint(ck, small)
+    ev = BatchEvaluator(EvalConfig())
+    with pytest.raises(CheckpointError) as e:
+        make_sparse_planner(8, ev, checkpoint=ck, bev_config=BevConfig())
+    assert str(ck) in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(CheckpointError, match="v_route=90"):
+        check_bev_contract(small.config, BevConfig(size_px=64, v_route=90))
+    # a checkpoint from before the contract: the default BEV at its image size
+    legacy, cfg, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    assert cfg.bev == () and bev_config_of(cfg) == BevConfig(size_px=cfg.image_size, n_frames=cfg.in_channels)
+    assert make_sparse_planner(4, ev, model=legacy).sampler.bev_config == BevConfig(size_px=cfg.image_size)
+
+
+def test_the_sampling_box_comes_from_the_checkpoint():
+    prob, bev = _scene(parked_at=80.0)
+    box = dict(box_lo=(-1.0, 2.0, 3.0), box_hi=(1.0, 12.0, 6.0))  # another T range
+    m = CVAE(CVAEConfig(width_mult=0.125, **box)).eval()
+    with pytest.raises(CheckpointError, match="max_horizon = 5"):
+        make_sparse_planner(16, BatchEvaluator(EvalConfig()), model=m)
+    planner = make_sparse_planner(16, BatchEvaluator(EvalConfig(max_horizon=6.0)), model=m)
+    x = planner.sampler.propose(_ctx(prob, bev, 0))
+    lo, hi = torch.tensor(box["box_lo"]), torch.tensor(box["box_hi"])
+    assert bool(((x >= lo - 1e-6) & (x <= hi + 1e-6)).all())
+    assert planner.plan(_ctx(prob, bev, 0)).success
+
+
+def test_sampler_keeps_one_bev_scene_per_scene_and_writes_nothing_on_it():
+    from pathlib import Path
+
+    from warp_sp.scenario import build_scene
+    f = sorted((Path(__file__).resolve().parents[1] / "data" / "scenarios").glob("*.xml.gz"))[0]
+    scene = build_scene(f)
+    before = set(vars(scene))
+    s = CVAESampler(_model(), 4)
+    pose = np.array([list(scene.initial_pose[:3])])
+    ctx = PlanContext(scene.problem(scene.initial_state, scene.t_start), scene.t_start, ego_poses=pose, scene=scene)
+    img = s.render(ctx).copy()
+    r1 = s._renderer
+    s.render(ctx)
+    assert s._renderer is r1  # built once for this scene
+    assert set(vars(scene)) == before  # no private cache on the scene
+    # the image is the scene's own BEV: its lanelets and its obstacle prediction, rendered directly
+    bs = bev_scene_of(scene)
+    assert bs.n_steps == scene.obstacles.n_steps and bs.n_obstacles == scene.obstacles.n_obstacles
+    ref = BevRenderer(bs, BevConfig()).render(scene.t_start, np.repeat(pose, 3, 0))
+    assert np.array_equal(img, ref)
+    other = build_scene(f)  # another scene object: a new renderer
+    s.render(PlanContext(ctx.problem, ctx.step, ego_poses=pose, scene=other))
+    assert s._renderer is not r1

@@ -175,3 +175,370 @@ def test_ablation_flags(tmp_path):
     main(_args(data, out, "--epochs", 1, "--ablation", "std_prior", "--gen-weight", 0.5, "--max-train-batches", 1))
     cfg = CVAEConfig.from_dict(json.load(open(out / "config.json"))["model"])
     assert cfg.gen_weight == 0.5 and cfg.prior == "standard"
+
+
+# ----------------------------------------------------------------------------------------------
+# DataLoader workers: spawned, single-threaded, and a --workers run that must finish
+# ----------------------------------------------------------------------------------------------
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _ThreadProbe:
+    """A picklable render_fn that writes the worker's OpenCV / torch thread counts into the image."""
+
+    def __call__(self, req):
+        import cv2
+        img = np.zeros((3, 32, 32), np.uint8)
+        img[0, 0, 0], img[1, 0, 0] = cv2.getNumThreads(), torch.get_num_threads()
+        img[2, 0, 0] = 1 if torch.utils.data.get_worker_info() is not None else 0
+        return img
+
+
+def test_loader_workers_are_spawned_and_single_threaded(tmp_path):
+    from torch.utils.data import DataLoader
+
+    from training.dataset import loader_kwargs, worker_init
+    assert loader_kwargs(0) == {"num_workers": 0}
+    kw = loader_kwargs(2)
+    assert kw["multiprocessing_context"].get_start_method() == "spawn"  # never fork (OpenCV's pool)
+    assert kw["worker_init_fn"] is worker_init and kw["persistent_workers"]
+    with pytest.raises(ValueError):
+        loader_kwargs(-1)
+    root = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=8, image_size=64, use_bev=False)
+    ds = ExpertDataset(root, "all", render_fn=_ThreadProbe())
+    bev = next(iter(DataLoader(ds, batch_size=8, **kw)))[0]
+    assert bev[:, 2, 0, 0].tolist() == [1] * 8  # rendered in workers
+    assert bev[:, 0, 0, 0].tolist() == [1] * 8 and bev[:, 1, 0, 0].tolist() == [1] * 8
+
+
+_NO_WARP_RUN = """
+import sys
+from training.train import main
+s = main(sys.argv[1:])
+assert s["finished"], s
+bad = sorted(m for m in sys.modules if m == "warp" or m.startswith("warp."))
+assert not bad, bad
+print("NO_WARP_OK")
+"""
+
+
+def test_training_with_two_workers_finishes_and_needs_no_warp(tmp_path):
+    """One step with --workers 2 on real (OpenCV) BEV scenes, in a subprocess with a timeout: a
+    worker deadlock (as with forked workers) fails here instead of hanging CI.  Training without
+    --offline-val must not import Warp."""
+    root = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=18, seed=4, image_size=64, use_bev=True)
+    cmd = [sys.executable, "-c", _NO_WARP_RUN, "--data", str(root), "--out", str(tmp_path / "run"), "--smoke",
+           "--epochs", "1", "--max-train-batches", "1", "--max-val-batches", "1", "--workers", "2", "--device", "cpu",
+           "--threads", "1", "--no-progress"]
+    try:
+        p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired as e:
+        pytest.fail(f"training with --workers 2 hung (DataLoader workers deadlocked?): {e.stdout}")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "epoch 1/1 " in p.stdout and "NO_WARP_OK" in p.stdout and "workers 2" in p.stdout
+    code = ("import sys, training.train, training.dataset, training.offline_val, training.device_io, warp_sp.runtime;"
+            "print(sorted(m for m in sys.modules if m == 'warp' or m.startswith('warp.')))")
+    q = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0 and q.stdout.strip() == "[]", q.stdout + q.stderr
+
+
+# ----------------------------------------------------------------------------------------------
+# Logs, mid-epoch last.pt, deadline, the dataset's box and BEV settings in the checkpoint
+# ----------------------------------------------------------------------------------------------
+def test_progress_lines_eta_and_regular_last_pt(tmp_path, capsys, monkeypatch):
+    import training.train as tt
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=4, n_samples=48, image_size=64, use_bev=False)
+    saved = []
+    real = tt._save_last
+    monkeypatch.setattr(tt, "_save_last", lambda out, raw, opt, sc, state, a: (saved.append(
+        (state["epoch"], state["step_in_epoch"])), real(out, raw, opt, sc, state, a)))
+    n_train = len(ExpertDataset(data, "train"))
+    assert 25 < n_train < 50
+    s = tt.main(_args(data, tmp_path / "r", "--epochs", 2, "--batch-size", 1, "--log-every-s", 1e-9,
+                      "--save-every-min", 1e-9))
+    assert s["finished"]
+    out = capsys.readouterr().out
+    # mid-epoch last.pt at the 25-step flush, then one per finished epoch
+    assert saved == [(0, 25), (1, 0), (1, 25), (2, 0)]
+    assert f"  epoch 1/2 step 25/{n_train} | " in out and "samples/s" in out
+    ep = [ln for ln in out.splitlines() if ln.startswith("epoch ")]
+    assert len(ep) == 2 and all("samples/s | ETA " in ln for ln in ep) and ep[-1].endswith("ETA 0.0 min")
+    hist = [json.loads(line) for line in open(tmp_path / "r" / "history.jsonl")]
+    assert hist[0]["eta_s"] > 0 and hist[1]["eta_s"] == 0 and hist[0]["train_samples_per_s"] > 0
+
+
+def test_deadline_writes_last_pt_and_resume_continues(tmp_path, capsys):
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=12, image_size=64, use_bev=False)
+    out = tmp_path / "r"
+    s = main(_args(data, out, "--epochs", 1, "--max-minutes", 1e-6, "--reserve-s", 0))
+    assert s["stopped_on_budget"] and not s["finished"] and (out / "last.pt").is_file()
+    assert "time budget reached" in capsys.readouterr().out
+    s = main(_args(data, out, "--epochs", 1, "--resume"))
+    assert s["finished"] and s["epoch"] == 1
+
+
+def test_checkpoint_carries_the_datasets_box_and_bev_settings(tmp_path):
+    from training.train import main
+    from warp_sp.bev import BevConfig
+    data = Path(make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=12, seed=1, image_size=64, use_bev=True))
+    man = json.load(open(data / "manifest.json"))
+    man["sampling_box"]["t_range"] = [3.0, 6.0]  # a dataset recorded with another T range
+    json.dump(man, open(data / "manifest.json", "w"))
+    out = tmp_path / "r"
+    main(_args(data, out, "--epochs", 1, "--max-train-batches", 1))
+    for f in ("best.pt", "best_fp16.pt", "last.pt"):
+        _, cfg, _ = load_checkpoint(out / f)
+        assert cfg.box_lo == (-1.7, 0.0, 3.0) and cfg.box_hi == (1.7, 14.0, 6.0), f
+        assert BevConfig.from_dict(cfg.bev_dict) == BevConfig(size_px=64), f
+    ds = ExpertDataset(data, "train")
+    assert np.allclose(ds.x_norm[:, 2], 2 * (ds.labels[:, 2] - 3.0) / 3.0 - 1, atol=1e-6)
+    man["sampling_box"]["t_range"] = [3.0, 5.0]  # resuming on a dataset with another box is refused
+    json.dump(man, open(data / "manifest.json", "w"))
+    with pytest.raises(Exception, match="sampling box"):
+        main(_args(data, out, "--epochs", 2, "--resume"))
+    # the BEV settings follow the manifest: real scenes render at its size ...
+    man["bev_config"]["size_px"] = 128
+    json.dump(man, open(data / "manifest.json", "w"))
+    assert ExpertDataset(data, "train").image_shape == (3, 128, 128)
+    # ... a fixed-size (synthetic-format) scene that disagrees with it is refused: one line, exit
+    syn = Path(make_synthetic_dataset(tmp_path / "syn", n_scenes=2, n_samples=8, image_size=64, use_bev=False))
+    man = json.load(open(syn / "manifest.json"))
+    man["bev_config"]["size_px"] = 128
+    json.dump(man, open(syn / "manifest.json", "w"))
+    p = subprocess.run([sys.executable, "-m", "training.train", *_args(syn, tmp_path / "x", "--epochs", 1)],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert "bev_config" in p.stderr
+
+
+def test_cli_bad_input_is_one_line(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "training.train", "--data", str(tmp_path / "none"), "--out",
+                        str(tmp_path / "o"), "--device", "cpu"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "samples.npz" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+
+
+def test_set_threads_reports_what_it_set():
+    import cv2
+
+    from warp_sp.runtime import set_threads
+    t0, c0 = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        r = set_threads(1)
+        assert r["torch_threads"] == 1 == torch.get_num_threads() and r["opencv_threads"] == 1 == cv2.getNumThreads()
+        assert r["torch_interop_threads"] == torch.get_num_interop_threads()
+        r = set_threads(2, opencv=1)
+        assert r["torch_threads"] == 2 and r["opencv_threads"] == 1
+        json.dumps(r)
+        for bad in (0, -1, 1.5, True):
+            with pytest.raises(ValueError):
+                set_threads(bad)
+    finally:
+        torch.set_num_threads(t0)
+        cv2.setNumThreads(c0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Offline validation
+# ----------------------------------------------------------------------------------------------
+def test_score_samples_by_hand():
+    from training.offline_val import score_samples, selection_key
+    inf = np.inf
+    feas = np.array([[True, False, True], [False, False, False], [False, True, False], [True, True, True]])
+    cost = np.array([[12.0, inf, 9.0], [inf, inf, inf], [inf, 30.0, inf], [5.0, 6.0, 7.0]])
+    expert = np.array([10.0, 8.0, 20.0, inf])  # frame 3: the label is infeasible -> left out
+    r = score_samples(feas, cost, expert)
+    assert r["oval_n_frames"] == 3 and r["oval_n_expert_infeasible"] == 1
+    assert r["oval_feasible_share"] == pytest.approx(2 / 3) and r["oval_pB"] == pytest.approx(1 / 3)
+    assert r["oval_cost_ratio_median"] == pytest.approx((0.9 + 1.5) / 2)  # 9/10 and 30/20
+    assert r["oval_cost_ratio_mean"] == pytest.approx((0.9 + 1.5) / 2)
+    assert selection_key(r) == (pytest.approx(1 / 3), pytest.approx(1.2))
+    assert selection_key({"val_prior_mse": 1.0}) is None
+    none = score_samples(np.zeros((2, 4), bool), np.full((2, 4), inf), np.array([3.0, 4.0]))
+    assert none["oval_pB"] == 1.0 and selection_key(none) == (1.0, inf)  # ranks behind any feasible model
+    with pytest.raises(ValueError):
+        score_samples(feas[:2], cost, expert)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A real recorded dataset: training.record (dense FOP expert) on one bundled scenario, 12 cycles,
+    marked as the val split."""
+    out = tmp_path_factory.mktemp("rec")
+    f = REPO / "data" / "scenarios" / "DEU_Flensburg-15_1_T-1.xml.gz"
+    env = {**os.environ, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(REPO / ".warp_cache"))}
+    p = subprocess.run([sys.executable, "-m", "training.record", "--files", str(f), "--max-cycles", "12", "--out",
+                        str(out), "--workers", "1"], cwd=REPO, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    arr = load_samples(out)
+    arr["split"][:] = 1
+    np.savez(out / "samples.npz", **arr)
+    return out
+
+
+def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
+    """The stored arrays are enough: on the rebuilt problem of every recorded cycle, the dense
+    expert grid's argmin is the recorded label."""
+    from training.dataset import planning_problem
+    from warp_sp.bev import BevConfig
+    from warp_sp.containers import EgoState, PlanningProblem
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.params import EvalConfig, SamplingGrid
+    man = json.load(open(recorded / "manifest.json"))
+    assert BevConfig.from_dict(man["bev_config"]) == BevConfig()
+    assert man["sampling_box"] == {"d_range": [-1.7, 1.7], "v_range": [0.0, 14.0], "t_range": [3.0, 5.0]}
+    arr = load_samples(recorded)
+    sid = str(arr["scenario_ids"][0])
+    path, obs, vt = planning_problem(str(recorded / "problems" / f"{sid}.npz"), str(recorded / "scenes" / f"{sid}.npz"))
+    from warp_sp.scenario import build_scene
+    scene = build_scene(REPO / "data" / "scenarios" / f"{sid}.xml.gz")
+    assert vt == scene.v_target and np.allclose(path.x, scene.path.x, atol=1e-3) and path.ds == scene.path.ds
+    assert np.allclose(path.theta, scene.path.theta, atol=1e-6) and np.allclose(path.kappa, scene.path.kappa, atol=1e-6)
+    v = scene.obstacles.valid
+    assert np.array_equal(obs.valid, v) and np.allclose(obs.center[v], scene.obstacles.center[v], atol=1e-3)
+    assert np.allclose(obs.length, scene.obstacles.length, atol=1e-5)
+    grid = SamplingGrid.dense_expert().candidates()
+    ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    for i in range(len(arr["step"])):
+        ev.set_problem(PlanningProblem(path, obs, EgoState.from_array(arr["frenet"][i]), vt, int(arr["step"][i])))
+        assert np.allclose(grid[ev.evaluate(grid).best], arr["label"][i], atol=1e-5), i
+
+
+def test_offline_validator_equals_per_frame_evaluation(recorded):
+    """The batched validator against an independent loop: one frame at a time, its own evaluator,
+    CVAE.decode_prior with the validator's noise."""
+    from training.offline_val import OfflineValidator, score_samples
+    from warp_sp.cvae import CVAE
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.params import EvalConfig
+    v = OfflineValidator(str(recorded), 5, n_samples=16, seed=3, batch=2)
+    assert v.n_frames == 5 and np.all(np.isfinite(v.expert_cost))
+    torch.manual_seed(0)
+    m = CVAE(CVAEConfig(width_mult=0.125)).eval()
+    rec = v(m)
+    ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    feas, cost, expert = [], [], []
+    for k in range(v.n_frames):
+        with torch.no_grad():
+            x = m.decode_prior(m.encode_context(v.bevs[k:k + 1]), v._eps[k]).numpy()
+        ev.set_problem(v.problems[k])
+        r = ev.evaluate(x)
+        feas.append(np.asarray(r.feasible).copy())
+        cost.append(np.where(r.feasible, r.cost, np.inf))
+        ev.set_problem(v.problems[k])
+        expert.append(float(ev.evaluate(v.labels[k:k + 1]).cost[0]))
+    assert np.allclose(v.expert_cost, expert, rtol=1e-6)
+    ref = score_samples(np.array(feas), np.array(cost), np.array(expert))
+    for k in ("oval_feasible_share", "oval_pB", "oval_n_frames"):
+        assert rec[k] == ref[k], k
+    for k in ("oval_cost_ratio_median", "oval_cost_ratio_mean"):
+        assert rec[k] == pytest.approx(ref[k], rel=1e-5, nan_ok=True), k
+    assert np.array_equal(v.sample(m), v.sample(m))  # fixed noise: the metric moves only with the model
+
+
+def test_training_selects_by_the_offline_metric(tmp_path):
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=18, seed=2, image_size=64, use_bev=True)
+    out = tmp_path / "r"
+    s = main(_args(data, out, "--epochs", 2, "--max-train-batches", 1, "--offline-val", 4))
+    assert s["select"] == "offline" and len(s["best_key"]) == 2
+    hist = [json.loads(line) for line in open(out / "history.jsonl")]
+    keys = [(h["oval_pB"], h["oval_cost_ratio_median"]) for h in hist]
+    assert all(h["oval_n_frames"] >= 1 for h in hist)
+    _, _, extra = load_checkpoint(out / "best.pt")
+    assert tuple(extra["key"]) == min(keys) and extra["epoch"] == 1 + keys.index(min(keys))
+    with pytest.raises(SystemExit):
+        main(_args(data, tmp_path / "q", "--select", "offline"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The device round trip: $OUT limits, restore, and the device script on the CPU
+# ----------------------------------------------------------------------------------------------
+def _fake_runs(root, sizes_mib, random=True):
+    """Run folders with weight files of the given sizes: random bytes, or sparse zeros (sizes only)."""
+    for name, (best, last) in sizes_mib.items():
+        d = root / name
+        d.mkdir(parents=True)
+        (d / "history.jsonl").write_text(json.dumps({"epoch": 1, "name": name}) + "\n")
+        (d / "train.log").write_text(f"log of {name}\n")
+        for f, mib in (("best_fp16.pt", best), ("last.pt", last)):
+            if mib:
+                with open(d / f, "wb") as fh:
+                    if random:
+                        fh.write(os.urandom(int(mib * 2 ** 20)))
+                    else:
+                        fh.truncate(int(mib * 2 ** 20))
+
+
+def test_pack_respects_the_out_limits_and_restores_byte_for_byte(tmp_path):
+    import hashlib
+
+    from training.device_io import pack, plan, restore
+    runs = tmp_path / "runs"
+    # four full-width models: fp16 weights 22 MiB, resume state 132 MiB each
+    _fake_runs(runs, {"full": (22, 132), "no_gen": (22, 132), "std_prior": (22, 132), "ego": (22, 132)}, random=False)
+    p = plan(str(runs), ["full", "no_gen", "std_prior", "ego"])
+    assert [(i["name"], i["n_parts"]) for i in p["items"]] == [("summary.tgz", 1), ("full.best.tar", 2),
+                                                                ("no_gen.best.tar", 2)]
+    assert {x["name"] for x in p["left_out"]} == {"std_prior.best.tar", "ego.best.tar", "full.last.tar",
+                                                   "no_gen.last.tar", "std_prior.last.tar", "ego.last.tar"}
+    out = tmp_path / "out"
+    info = pack(str(runs), str(out), ["full", "no_gen", "std_prior", "ego"])
+    files = sorted(os.listdir(out))
+    assert files == ["full.best.tar.00", "full.best.tar.01", "no_gen.best.tar.00", "no_gen.best.tar.01",
+                     "summary.tgz"]
+    sizes = [os.path.getsize(out / f) for f in files]
+    assert len(files) <= 8 and max(sizes) <= 16 * 2 ** 20 and sum(sizes) <= 64 * 2 ** 20
+    assert len(info["left_out"]) == 6
+    # small runs: everything fits; an unchanged item is not rewritten; a dropped one is removed
+    runs2 = tmp_path / "runs2"
+    _fake_runs(runs2, {"a": (2, 17), "b": (1, 2)})
+    out2 = tmp_path / "out2"
+    pack(str(runs2), str(out2), ["a", "b"])
+    assert sorted(os.listdir(out2)) == ["a.best.tar", "a.last.tar.00", "a.last.tar.01", "b.best.tar", "b.last.tar",
+                                        "summary.tgz"]
+    t = os.stat(out2 / "a.best.tar").st_mtime_ns
+    (runs2 / "b" / "last.pt").unlink()
+    pack(str(runs2), str(out2), ["a", "b"])
+    assert os.stat(out2 / "a.best.tar").st_mtime_ns == t and not (out2 / "b.last.tar").exists()
+    back = tmp_path / "back"
+    assert restore(str(out2), str(back)) == ["a", "b"]
+    digest = lambda f: hashlib.sha256(open(f, "rb").read()).hexdigest()  # noqa: E731
+    for rel in ("a/best_fp16.pt", "a/last.pt", "b/best_fp16.pt", "a/history.jsonl", "b/train.log"):
+        assert digest(back / rel) == digest(runs2 / rel), rel
+    (out2 / "a.last.tar.01").unlink()
+    with pytest.raises(ValueError, match="incomplete"):
+        restore(str(out2), str(tmp_path / "back2"))
+
+
+def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
+    """tools/train_gpu.sh with a CPU device override and a tiny model: smoke run, training, $OUT
+    within its limits; a second call restores the first call's $OUT and continues the run."""
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=24, seed=5, image_size=64, use_bev=True)
+    env = {**os.environ, "RESERVE_S": "5", "PYTHON": sys.executable}
+    base = ["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(data), "--device", "cpu",
+            "--models", "tiny:std_prior:0.125", "--batch", "8", "--workers", "0", "--minutes", "4"]
+    out1 = tmp_path / "out1"
+    p = subprocess.run(base + ["--epochs", "1", "--runs", str(tmp_path / "runs1"), "--out", str(out1)], cwd=REPO,
+                       env=env, capture_output=True, text=True, timeout=400)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-2000:]
+    assert "== smoke run finished an epoch" in p.stdout and "[tiny] epoch 1/1 " in p.stdout
+    files = sorted(os.listdir(out1))
+    assert files == ["summary.tgz", "tiny.best.tar", "tiny.last.tar"]
+    assert sum(os.path.getsize(out1 / f) for f in files) <= 64 * 2 ** 20
+    out2 = tmp_path / "out2"
+    p = subprocess.run(base + ["--epochs", "2", "--no-smoke", "--resume-from", str(out1), "--runs",
+                               str(tmp_path / "runs2"), "--out", str(out2)], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=400)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-2000:]
+    assert "[tiny] resuming from" in p.stdout and "[tiny] epoch 2/2 " in p.stdout and "== smoke run" not in p.stdout
+    hist = [json.loads(line) for line in open(tmp_path / "runs2" / "tiny" / "history.jsonl")]
+    assert [h["epoch"] for h in hist] == [1, 2]
+    bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(tmp_path / "nothing"),
+                          "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "samples.npz" in bad.stderr

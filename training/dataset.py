@@ -18,12 +18,25 @@ On-disk format (written by the lead's recorder, and by ``make_synthetic_dataset`
         ``synthetic_format`` == "warp_sp.synthetic_scene/1" plus ``seed`` (int64 scalar) and
         ``image_size`` (int64 scalar); it is rendered by ``synthetic_render`` (see there).
 
+    DIR/problems/<scenario_id>.npz   (optional; written by training/record.py, read by the offline
+        validation) the planning problem of every cycle except the ego state and step, which are per
+        sample: see ``problem_arrays`` / ``planning_problem``.  Not needed for training.
+
+The BEV settings (``warp_sp.bev.BevConfig.to_dict()``) are ``manifest["bev_config"]``; the sampling
+box the labels are normalised to is ``manifest["sampling_box"]`` (or the expert ``grid``'s ranges):
+see ``dataset_box``.  Both are copied into every checkpoint's config by training/train.py.
+
 BEVs are rendered on the fly in the DataLoader workers.  Each worker holds its own LRU cache of
 renderers keyed by scenario id (the cache is dropped when the dataset is pickled to a worker).
+Workers are started with the "spawn" method (``loader_kwargs``): a worker forked from a parent
+that has used OpenCV inherits OpenCV's thread pool in an undefined state, and reconfiguring or
+using that pool in the child can deadlock (it did: every worker hung in ``cv2.setNumThreads``).
+A spawned worker is a fresh interpreter, so ``worker_init`` can set its thread counts safely.
 """
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 from collections import OrderedDict
 from typing import Any, Callable, NamedTuple
@@ -34,10 +47,12 @@ from torch.utils.data import Dataset
 
 from warp_sp.params import SAMPLING_BOX
 
-__all__ = ["BevRequest", "ExpertDataset", "SYNTHETIC_SCENE_FORMAT", "load_samples", "make_synthetic_dataset",
-           "synthetic_render", "synthetic_render_fn"]
+__all__ = ["BevRequest", "ExpertDataset", "PROBLEM_FORMAT", "SYNTHETIC_SCENE_FORMAT", "dataset_box", "load_samples",
+           "loader_kwargs", "make_synthetic_dataset", "planning_problem", "problem_arrays", "synthetic_render",
+           "synthetic_render_fn", "worker_init"]
 
 SYNTHETIC_SCENE_FORMAT = "warp_sp.synthetic_scene/1"
+PROBLEM_FORMAT = "warp_sp.planning_problem/1"
 SPLITS = {"train": 0, "val": 1}
 _BOX_LO = np.array([SAMPLING_BOX.d_range[0], SAMPLING_BOX.v_range[0], SAMPLING_BOX.t_range[0]], np.float64)
 _BOX_HI = np.array([SAMPLING_BOX.d_range[1], SAMPLING_BOX.v_range[1], SAMPLING_BOX.t_range[1]], np.float64)
@@ -119,24 +134,52 @@ def synthetic_render(seed: int, step: int, label: np.ndarray, image_size: int = 
     return img
 
 
+class _SyntheticRenderFn:
+    """Picklable (spawned workers) render_fn of ``synthetic_render_fn``."""
+
+    def __init__(self, image_size: int, seed: int) -> None:
+        self.image_size, self.seed = int(image_size), int(seed)
+
+    def __call__(self, req: BevRequest) -> np.ndarray:
+        key = (self.seed * 1_000_003 + sum(ord(ch) * 31 ** i for i, ch in enumerate(req.scenario_id))) & 0x7FFFFFFF
+        return synthetic_render(key, req.step, req.label, self.image_size)
+
+
 def synthetic_render_fn(image_size: int = 256, seed: int = 0) -> RenderFn:
     """A render_fn for ExpertDataset that ignores the scene files (tests): synthetic_render keyed by
     (seed, scenario index of the row's scenario id, step)."""
+    return _SyntheticRenderFn(image_size, seed)
 
-    def fn(req: BevRequest) -> np.ndarray:
-        key = (seed * 1_000_003 + sum(ord(ch) * 31 ** i for i, ch in enumerate(req.scenario_id))) & 0x7FFFFFFF
-        return synthetic_render(key, req.step, req.label, image_size)
 
-    return fn
+# ----------------------------------------------------------------------------------------------
+# DataLoader workers
+# ----------------------------------------------------------------------------------------------
+def worker_init(worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: one torch thread and one OpenCV thread per worker (the
+    workers already run in parallel).  Only for freshly started (spawned) workers, where no
+    OpenCV pool exists yet; never call it in a forked child."""
+    torch.set_num_threads(1)
+    try:
+        import cv2
+    except ImportError:
+        return
+    cv2.setNumThreads(1)
+
+
+def loader_kwargs(workers: int, prefetch_factor: int = 4) -> dict:
+    """DataLoader keyword arguments for ``workers`` BEV-rendering worker processes: spawned
+    (never forked: see the module docstring), single-threaded, persistent across epochs."""
+    if not (isinstance(workers, int) and workers >= 0):
+        raise ValueError(f"workers must be an int >= 0, got {workers!r}")
+    if workers == 0:
+        return {"num_workers": 0}
+    return {"num_workers": workers, "multiprocessing_context": mp.get_context("spawn"), "worker_init_fn": worker_init,
+            "persistent_workers": True, "prefetch_factor": int(prefetch_factor)}
 
 
 # ----------------------------------------------------------------------------------------------
 # Default renderer: one per scene file, cached per worker
 # ----------------------------------------------------------------------------------------------
-def _in_worker() -> bool:
-    return torch.utils.data.get_worker_info() is not None
-
-
 class _SceneRenderer:
     def __init__(self, scene_path: str, bev_config: dict | None = None) -> None:
         if not os.path.isfile(scene_path):
@@ -155,13 +198,95 @@ class _SceneRenderer:
                 from warp_sp.bev import BevConfig, BevRenderer, BevScene
             except ImportError as e:
                 raise ImportError(f"{scene_path} is a BEV scene but warp_sp.bev cannot be imported ({e})") from e
-            self.renderer = BevRenderer(BevScene.from_arrays(arrays), BevConfig(**(bev_config or {})),
-                                        single_thread=_in_worker())
+            self.renderer = BevRenderer(BevScene.from_arrays(arrays), BevConfig.from_dict(bev_config or {}))
 
     def __call__(self, req: BevRequest) -> np.ndarray:
         if self.synthetic:
             return synthetic_render(self.seed, req.step, req.label, self.image_size)
         return self.renderer.render(int(req.step), np.asarray(req.ego_pose, np.float64))
+
+
+# ----------------------------------------------------------------------------------------------
+# Manifest: sampling box and BEV settings
+# ----------------------------------------------------------------------------------------------
+def dataset_box(manifest: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) of the sampling box [d m, s_d m/s, T s] the labels live in: the manifest's
+    "sampling_box" {d_range, v_range, t_range}, else its expert "grid" ranges (training/record.py),
+    else "box_lo"/"box_hi", else the project default ``warp_sp.params.SAMPLING_BOX``."""
+    for key in ("sampling_box", "grid"):
+        b = manifest.get(key)
+        if isinstance(b, dict) and all(k in b for k in ("d_range", "v_range", "t_range")):
+            lo = np.array([b["d_range"][0], b["v_range"][0], b["t_range"][0]], np.float64)
+            hi = np.array([b["d_range"][1], b["v_range"][1], b["t_range"][1]], np.float64)
+            break
+    else:
+        if "box_lo" in manifest and "box_hi" in manifest:
+            lo, hi = np.asarray(manifest["box_lo"], np.float64), np.asarray(manifest["box_hi"], np.float64)
+        else:
+            lo, hi = _BOX_LO.copy(), _BOX_HI.copy()
+    if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo) & np.isfinite(hi)) or not np.all(lo < hi):
+        raise ValueError(f"manifest sampling box is invalid: lo {lo.tolist()}, hi {hi.tolist()}")
+    return lo, hi
+
+
+def dataset_bev_config(manifest: dict) -> dict:
+    """The BEV settings of a dataset as BevConfig fields: manifest "bev_config" (``BevConfig.to_dict()``),
+    else {"size_px": manifest "image_size"} (older synthetic sets), else {} (the defaults)."""
+    bc = manifest.get("bev_config")
+    if isinstance(bc, dict):
+        return dict(bc)
+    if "image_size" in manifest:
+        return {"size_px": int(manifest["image_size"])}
+    return {}
+
+
+# ----------------------------------------------------------------------------------------------
+# Planning problems (offline validation)
+# ----------------------------------------------------------------------------------------------
+def problem_arrays(path, v_target: float, origin, scenario_id: str = "", t_start: int = 0,
+                   n_steps: int = 0) -> dict:
+    """Arrays for DIR/problems/<id>.npz: what the planning problem of a recorded cycle needs besides
+    the obstacles (read from the scene's BevScene, the same prediction) and the ego state / step
+    (per sample).  ``path`` is the scene's ``ReferencePath`` (uniform arc length); it is stored as
+    float32 relative to ``origin`` (the BevScene origin), which is finer than the float32 world
+    table the evaluator uploads."""
+    o = np.asarray(origin, np.float64).reshape(2)
+    s = np.asarray(path.s, np.float64)
+    if len(s) > 1 and not np.allclose(np.diff(s), path.ds, rtol=0, atol=1e-6):
+        raise ValueError("problem_arrays: the reference path's arc length is not uniform")
+    table = np.stack([path.x - o[0], path.y - o[1], path.theta, path.kappa, path.dkappa], 1).astype(np.float32)
+    return {"format": np.array(PROBLEM_FORMAT), "origin": o, "path": table, "path_s0": np.float64(s[0]),
+            "path_ds": np.float64(path.ds), "v_target": np.float64(v_target), "scenario_id": np.array(str(scenario_id)),
+            "t_start": np.int64(t_start), "n_steps": np.int64(n_steps)}
+
+
+def planning_problem(problem_npz: str, scene_npz: str):
+    """(ReferencePath, ObstaclePrediction, v_target) of a recorded scene, rebuilt from
+    DIR/problems/<id>.npz and DIR/scenes/<id>.npz; ``PlanningProblem(path, obstacles,
+    EgoState.from_array(frenet), v_target, t0=step)`` is then the problem of a sample."""
+    from warp_sp.containers import ObstaclePrediction, ReferencePath
+
+    for f in (problem_npz, scene_npz):
+        if not os.path.isfile(f):
+            raise FileNotFoundError(f"{f}: missing (record the dataset with training/record.py)")
+    with np.load(problem_npz, allow_pickle=False) as z:
+        fmt = str(z["format"]) if "format" in z.files else "?"
+        if fmt != PROBLEM_FORMAT:
+            raise ValueError(f"{problem_npz}: format {fmt!r}, expected {PROBLEM_FORMAT!r}")
+        o = np.asarray(z["origin"], np.float64)
+        t = np.asarray(z["path"], np.float64)
+        s0, ds, vt = float(z["path_s0"]), float(z["path_ds"]), float(z["v_target"])
+    path = ReferencePath(s0 + ds * np.arange(len(t)), t[:, 0] + o[0], t[:, 1] + o[1], t[:, 2], t[:, 3], t[:, 4], ds)
+    with np.load(scene_npz, allow_pickle=False) as z:
+        boxes = np.asarray(z["obstacle_boxes"], np.float64)
+        valid = np.asarray(z["obstacle_valid"], bool)
+        so = np.asarray(z["origin"], np.float64) if "origin" in z.files else np.zeros(2)
+    center = boxes[..., :2] + so
+    length = np.where(valid, boxes[..., 3], 0.0).max(0) if len(boxes) else np.zeros(boxes.shape[1])
+    width = np.where(valid, boxes[..., 4], 0.0).max(0) if len(boxes) else np.zeros(boxes.shape[1])
+    obs = ObstaclePrediction(np.where(valid[..., None], center, 0.0), np.where(valid, boxes[..., 2], 0.0), valid,
+                             length, width)
+    return path, obs, vt
 
 
 # ----------------------------------------------------------------------------------------------
@@ -199,20 +324,13 @@ class ExpertDataset(Dataset):
         self.labels = arrs["label"][idx].astype(np.float32)
         self.frenet = arrs["frenet"][idx].astype(np.float32)
         self.ego_pose = arrs["ego_pose"][idx].astype(np.float32)
-        lo = _BOX_LO if box_lo is None else np.asarray(box_lo, np.float64)
-        hi = _BOX_HI if box_hi is None else np.asarray(box_hi, np.float64)
+        mlo, mhi = dataset_box(self.manifest)
+        lo = mlo if box_lo is None else np.asarray(box_lo, np.float64)
+        hi = mhi if box_hi is None else np.asarray(box_hi, np.float64)
         self.box_lo, self.box_hi = lo, hi
         self.x_norm = (2.0 * (self.labels - lo) / (hi - lo) - 1.0).astype(np.float32)
         self.render_fn = render_fn
-        # BevConfig overrides for the default renderer: manifest["bev_config"] (dict of BevConfig
-        # fields) if present, else {"size_px": manifest["image_size"]} if present, else defaults.
-        bc = self.manifest.get("bev_config")
-        if isinstance(bc, dict):
-            self.bev_config: dict = dict(bc)
-        elif "image_size" in self.manifest:
-            self.bev_config = {"size_px": int(self.manifest["image_size"])}
-        else:
-            self.bev_config = {}
+        self.bev_config: dict = dataset_bev_config(self.manifest)
         self.max_cached_scenes = int(max_cached_scenes)
         self._cache: OrderedDict[str, _SceneRenderer] = OrderedDict()
         self._cache_pid = os.getpid()
@@ -282,7 +400,7 @@ def _try_bev_scene(rng: np.random.Generator, n_steps: int):
         from warp_sp.bev import BevScene
     except ImportError:
         return None
-    x0, x1, w = -60.0, 260.0, 3.5
+    x0, x1, w = _SYN_X0, _SYN_X0 + _SYN_LEN, 3.5
     lanes = [np.array([[x0, y - w / 2], [x1, y - w / 2], [x1, y + w / 2], [x0, y + w / 2]], np.float32)
              for y in (-w, 0.0, w)]
     ref = np.array([[x0, 0.0], [x1, 0.0]], np.float32)
@@ -300,6 +418,9 @@ def _try_bev_scene(rng: np.random.Generator, n_steps: int):
     return BevScene(lanes, [lanes[1]], ref, boxes, valid)
 
 
+_SYN_X0, _SYN_LEN = -60.0, 320.0  # the synthetic road: x in [-60, 260] along +x, reference path y = 0
+
+
 def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples: int = 64, seed: int = 0,
                            image_size: int = 256, val_fraction: float = 0.25, use_bev: bool | None = None) -> str:
     """Write a small dataset folder in the on-disk format above (smoke tests / CI).
@@ -309,7 +430,9 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
     use_bev: True = real warp_sp.bev scenes (a straight 3-lane road with a few moving boxes; error if
     warp_sp.bev is unavailable), None (default) = those if warp_sp.bev imports, else the synthetic
     scene format; False = always the synthetic format (label-dependent images, so a model can fit
-    them).  image_size is recorded in manifest.json and used for both kinds.
+    them).  image_size is recorded in manifest.json (``bev_config``) and used for both kinds.  Real
+    BEV scenes also get DIR/problems/<id>.npz (the straight reference path, v_target 10 m/s), so the
+    offline validation runs on them; ego Frenet states are along that path (x = -60 m + s).
     Returns the folder path."""
     root = os.fspath(root)
     if n_scenes < 1 or n_samples < 1:
@@ -326,6 +449,11 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
         path = os.path.join(root, "scenes", sid + ".npz")
         if scene is not None:
             np.savez_compressed(path, **scene.to_arrays())
+            from warp_sp.refpath import straight_path
+            os.makedirs(os.path.join(root, "problems"), exist_ok=True)
+            np.savez_compressed(os.path.join(root, "problems", sid + ".npz"),
+                                **problem_arrays(straight_path(_SYN_LEN, origin=(_SYN_X0, 0.0)), 10.0, scene.origin,
+                                                 sid, 0, n_samples + 3))
             kinds.append("bev")
         else:
             np.savez(path, synthetic_format=np.array(SYNTHETIC_SCENE_FORMAT), seed=np.int64(rng.integers(0, 2**31 - 1)),
@@ -348,7 +476,7 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
     frenet[:, 3] = rng.uniform(-1, 1, n_samples)  # d
     ego = np.zeros((n_samples, 3, 3), np.float32)
     for k in range(3):
-        ego[:, k, 0] = frenet[:, 0] - (2 - k) * 0.1 * label[:, 1]
+        ego[:, k, 0] = _SYN_X0 + frenet[:, 0] - (2 - k) * 0.1 * label[:, 1]
         ego[:, k, 1] = frenet[:, 3]
     split = (scen >= n_scenes - n_val_scenes).astype(np.uint8)
     np.savez(os.path.join(root, "samples.npz"), scenario_index=scen, step=step, label=label, frenet=frenet,
@@ -356,7 +484,14 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
     manifest = {"format": "warp_sp.expert_dataset", "version": 1, "synthetic": True, "seed": seed,
                 "n_samples": int(n_samples), "n_scenes": int(n_scenes), "scene_kind": sorted(set(kinds)),
                 "image_size": int(image_size), "n_train": int((split == 0).sum()), "n_val": int((split == 1).sum()),
-                "box_lo": _BOX_LO.tolist(), "box_hi": _BOX_HI.tolist()}
+                "box_lo": _BOX_LO.tolist(), "box_hi": _BOX_HI.tolist(),
+                "sampling_box": {k: [float(_BOX_LO[i]), float(_BOX_HI[i])]
+                                 for i, k in enumerate(("d_range", "v_range", "t_range"))}}
+    try:
+        from warp_sp.bev import BevConfig
+        manifest["bev_config"] = BevConfig(size_px=int(image_size)).to_dict()
+    except ImportError:
+        manifest["bev_config"] = {"size_px": int(image_size)}
     with open(os.path.join(root, "manifest.json"), "w") as f:
         json.dump(manifest, f, indent=2)
     return root

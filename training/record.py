@@ -11,6 +11,7 @@ Layout of the output folder (a build artefact, git-ignored)::
     manifest.json          grid, cost weights, splits, code commit, counts, per-scenario status
     samples.npz            merged samples (written by the final merge step)
     scenes/<id>.npz        BevScene arrays per scenario
+    problems/<id>.npz      reference path and v_target per scenario (offline validation, not training)
     parts/<id>.npz         per-scenario samples (resumable; merged at the end)
     record.jsonl           one closed-loop record per scenario (resume key)
     stats.json, stats.png  dataset statistics
@@ -92,6 +93,9 @@ def _record_one(args):
                                   n_steps=scene.obstacles.n_steps, prediction=scene.obstacles)
     out = Path(out_dir)
     bs.save(out / "scenes" / f"{sid}.npz")
+    from training.dataset import problem_arrays
+    np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(scene.path, scene.v_target, bs.origin, sid,
+                                                                           scene.t_start, scene.n_steps))
     n = len(rows)
     part = {
         "step": np.array([r[0] for r in rows], np.int32).reshape(n),
@@ -196,6 +200,7 @@ def statistics(out_dir: Path, grid) -> dict:
 def main(argv=None) -> int:
     from tqdm import tqdm
 
+    from warp_sp.bev import BevConfig
     from warp_sp.params import CostWeights, SamplingGrid
     from warp_sp.scenario import scenario_id_of
     from warp_sp.splits import load_split, split_of_files
@@ -216,6 +221,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     (out / "parts").mkdir(parents=True, exist_ok=True)
+    (out / "problems").mkdir(parents=True, exist_ok=True)
     sf = split_of_files()
     split_of = {Path(f).name[: -len(".xml.gz")]: sp for f, sp in sf.items()}  # every known file
     if args.files:
@@ -246,7 +252,10 @@ def main(argv=None) -> int:
     manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size,
                 "cost_weights": asdict(CostWeights()), "splits": args.splits, "n_files": len(files),
                 "code_commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)"}
+                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "bev_config": BevConfig().to_dict(),
+                "sampling_box": {"d_range": list(grid.d_range), "v_range": list(grid.v_range),
+                                 "t_range": list(grid.t_range)}}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     t0 = time.perf_counter()
     n_cycles = 0

@@ -8,14 +8,30 @@ Ablations (paper Sec. "CVAE Architecture": the gen term and the conditional prio
     no_gen     --ablation no_gen      (prior conditional, gen_weight 0)
     std_prior  --ablation std_prior   (prior standard N(0, I), gen_weight 1)
 
-(--prior / --gen-weight given explicitly override the preset.)  The ablation metric is the
-validation MSE of prior samples (``val_prior_mse``: one z ~ p(z|y) per validation example,
-squared error summed over the 3 normalised dims, mean over examples; also per dimension in SI
-units, ``val_prior_mse_si`` = [m^2, (m/s)^2, s^2]).  best.pt is selected on ``--select``
-(default val_prior_mse).
+(--prior / --gen-weight given explicitly override the preset.)  Validation metrics per epoch: the
+MSE of prior samples (``val_prior_mse``: one z ~ p(z|y) per validation example, squared error
+summed over the 3 normalised dims, mean over examples; also per dimension in SI units,
+``val_prior_mse_si`` = [m^2, (m/s)^2, s^2]) and, with ``--offline-val N``, the offline SP metrics
+of training/offline_val.py on N val frames (``oval_pB``: share of frames where none of 64 prior
+samples is feasible; ``oval_cost_ratio_median``: best-of-64 cost / the expert's).  best.pt is
+selected on ``--select``: "auto" = the offline metrics (pB, then the cost ratio) when
+--offline-val is given, else val_prior_mse.  --offline-val imports Warp; nothing else here does.
 
-Outputs in --out: last.pt (resume state: model, optimizer, step/epoch, RNG, best), best.pt (fp32),
-best_fp16.pt (deployment copy), history.jsonl (one JSON line per finished epoch), config.json.
+The dataset's sampling box and BEV settings (manifest.json) go into the model config, hence into
+every checkpoint (the BEV contract: warp_sp.sparse refuses a renderer with other settings).
+
+Data loading: --workers N spawned worker processes render the BEVs (training.dataset.loader_kwargs;
+forked workers can deadlock in OpenCV).
+
+Smoke run (seconds, CPU or GPU; what tools/train_gpu.sh runs first): --smoke (width 0.125,
+batch 8, 2 epochs unless given), e.g. ``--smoke --data DIR --epochs 1 --max-train-batches 4
+--max-val-batches 2 --device cuda --amp --workers 4``; it must print an "epoch 1/1" line.
+
+Outputs in --out: last.pt (resume state: model, optimizer, step/epoch, RNG, best; written after every
+epoch, every --save-every-min minutes mid-epoch and at the --max-minutes deadline), best.pt (fp32),
+best_fp16.pt (deployment copy), history.jsonl (one JSON line per finished epoch), config.json,
+summary.json.  Log: one flushed line per epoch with samples/s and the ETA, and (with --no-progress)
+a progress line every --log-every-s seconds.
 
 Wall-time budget (10-minute GPU calls): --max-minutes M stops before M minutes, keeping a reserve
 for validation and checkpointing, saves last.pt (possibly mid-epoch: the data order of an epoch is a
@@ -38,9 +54,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from training.dataset import ExpertDataset, make_synthetic_dataset
+from training.dataset import ExpertDataset, loader_kwargs, make_synthetic_dataset
 from warp_sp.cvae import (CVAE, CVAEConfig, CheckpointError, count_parameters, denormalize_x,
                           load_checkpoint, load_resnet18_weights, save_checkpoint)
+from warp_sp.runtime import set_threads
 
 ABLATIONS = {"full": dict(prior="conditional", gen_weight=1.0),
              "no_gen": dict(prior="conditional", gen_weight=0.0),
@@ -66,7 +83,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (render BEVs)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads of the main process (0 = default)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch / OpenCV threads of the main process, set before workers start (0 = default)")
     p.add_argument("--width-mult", type=float, default=0.5, help="ResNet18 channel multiplier (0.5: fp16 ckpt ~6 MB)")
     p.add_argument("--n-blocks", type=int, default=1, help="attention blocks per stage")
     p.add_argument("--dropout", type=float, default=0.1)
@@ -78,8 +96,14 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--gen-weight", type=float, default=None, help="override the preset's generative MSE weight")
     p.add_argument("--beta", type=float, default=1.0, help="KL weight")
     p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
-    p.add_argument("--select", default="val_prior_mse", choices=["val_prior_mse", "val_loss", "val_prior_mean_mse"],
-                   help="validation metric (lower is better) that picks best.pt")
+    p.add_argument("--select", default="auto",
+                   choices=["auto", "offline", "val_prior_mse", "val_loss", "val_prior_mean_mse"],
+                   help="validation metric (lower is better) that picks best.pt; auto = offline if --offline-val "
+                        "else val_prior_mse; offline = (oval_pB, oval_cost_ratio_median)")
+    p.add_argument("--offline-val", type=int, default=0, metavar="N_FRAMES",
+                   help="offline SP metrics on N val frames per validation (needs Warp and DIR/problems/)")
+    p.add_argument("--offline-val-samples", type=int, default=64, help="prior samples per offline-val frame")
+    p.add_argument("--offline-val-device", default="cpu", help="Warp evaluator device of the offline validation")
     p.add_argument("--max-minutes", type=float, default=0.0, help="wall-time budget (0 = none); stop and checkpoint")
     p.add_argument("--reserve-s", type=float, default=None, help="seconds kept for val + checkpoint under "
                                                                  "--max-minutes (default: estimated)")
@@ -91,6 +115,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--channels-last", action="store_true", help="channels_last memory format for the backbone")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
     p.add_argument("--max-train-batches", type=int, default=0, help="cap batches per epoch (debug; 0 = all)")
+    p.add_argument("--max-val-batches", type=int, default=0, help="cap validation batches (smoke runs; 0 = all)")
+    p.add_argument("--save-every-min", type=float, default=5.0, help="also write last.pt mid-epoch this often (0 = off)")
+    p.add_argument("--log-every-s", type=float, default=30.0, help="progress line interval with --no-progress (0 = off)")
     p.add_argument("--val-every", type=int, default=1, help="validate every k epochs (and at the last)")
     p.add_argument("--stop-after-steps", type=int, default=0,
                    help="debug/tests: behave as if the time budget ran out after N steps of this call")
@@ -159,8 +186,9 @@ def _log(msg: str) -> None:
 # ----------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw: dict, seed: int,
-             progress: bool = False) -> dict[str, Any]:
-    """Validation: loss terms (beta_scale 1) and the MSE of prior samples / of the prior mean."""
+             progress: bool = False, max_batches: int = 0) -> dict[str, Any]:
+    """Validation: loss terms (beta_scale 1) and the MSE of prior samples / of the prior mean
+    (over the first ``max_batches`` batches if > 0)."""
     was = model.training
     model.eval()
     cfg = model.config
@@ -173,7 +201,9 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
     if progress:
         from tqdm import tqdm
         it = tqdm(loader, desc="val", leave=False, mininterval=2.0, dynamic_ncols=True)
-    for bev, x, *ego in it:
+    for k, (bev, x, *ego) in enumerate(it):
+        if max_batches > 0 and k >= max_batches:
+            break
         bev, x = bev.to(device, non_blocking=True), x.to(device, non_blocking=True)
         ego = ego[0].to(device, non_blocking=True) if ego else None
         b = x.shape[0]
@@ -207,6 +237,27 @@ def _save_last(out: str, raw: CVAE, opt, scaler, state: dict, args_d: dict) -> N
     save_checkpoint(os.path.join(out, "last.pt"), raw, raw.config, extra)
 
 
+def _bev_contract(ds: ExpertDataset, c: int, s: int) -> dict:
+    """The dataset's BEV settings as a full ``BevConfig.to_dict()`` (what the checkpoint carries),
+    checked against the rendered image shape (C, S, S)."""
+    bev = dict(ds.bev_config)
+    try:
+        from warp_sp.bev import BevConfig  # OpenCV; no Warp
+        bev = BevConfig.from_dict(bev).to_dict()
+    except ImportError:  # pragma: no cover - a synthetic-format dataset without OpenCV
+        pass
+    except ValueError as e:
+        raise SystemExit(f"{ds.root}/manifest.json: bev_config is invalid: {e}") from None
+    if bev.get("size_px", s) != s or bev.get("n_frames", c) != c:
+        raise SystemExit(f"{ds.root}/manifest.json: bev_config says {bev.get('n_frames')} x {bev.get('size_px')} px, "
+                         f"the scenes render {c} x {s} px")
+    return bev
+
+
+def _fmt_min(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if math.isfinite(seconds) else "?"
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_arg_parser().parse_args(argv)
     t_start = time.time()
@@ -219,6 +270,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             args.epochs = 2
         if "--batch-size" not in explicit:
             args.batch_size = 8
+    for name in ("epochs", "batch_size", "workers", "offline_val", "max_train_batches", "max_val_batches"):
+        v = getattr(args, name)
+        if v < (1 if name in ("epochs", "batch_size") else 0):
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= {1 if name in ('epochs', 'batch_size') else 0}, got {v}")
+    select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
+    if select == "offline" and args.offline_val <= 0:
+        raise SystemExit("--select offline needs --offline-val N_FRAMES")
     os.makedirs(args.out, exist_ok=True)
     if args.data is None:
         if not args.smoke:
@@ -234,8 +292,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda but CUDA is not available")
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
+    threads = set_threads(args.threads) if args.threads > 0 else {"torch_threads": torch.get_num_threads()}
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -253,18 +310,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not resume_state or resume_state.get("version") != TRAIN_STATE_VERSION:
             raise CheckpointError(f"{last_path}: no compatible train_state for --resume")
         _log(f"resuming from {last_path}: epoch {resume_state['epoch']} step {resume_state['step_in_epoch']}")
-    box = CVAEConfig().box_lo, CVAEConfig().box_hi
-    train_ds = ExpertDataset(args.data, "train", box_lo=box[0], box_hi=box[1])
-    val_ds = ExpertDataset(args.data, "val", box_lo=box[0], box_hi=box[1])
+    elif args.resume:
+        _log(f"--resume: no {last_path} yet, starting fresh")
+    train_ds = ExpertDataset(args.data, "train")
     if len(train_ds) == 0:
         raise SystemExit(f"{args.data}: the train split is empty")
     c, s, s2 = train_ds.image_shape
     if s != s2:
         raise SystemExit(f"{args.data}: BEVs must be square, got {(c, s, s2)}")
+    bev = _bev_contract(train_ds, c, s)
+    box_lo, box_hi = tuple(map(float, train_ds.box_lo)), tuple(map(float, train_ds.box_hi))
     if resume_state is None:
         config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
                             n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
-                            gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state)
+                            gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state,
+                            box_lo=box_lo, box_hi=box_hi, bev=bev)
         model = CVAE(config)
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
@@ -273,13 +333,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if (config.in_channels, config.image_size) != (c, s):
             raise CheckpointError(f"{last_path}: model expects {config.in_channels}x{config.image_size}^2 BEVs, "
                                   f"the dataset gives {c}x{s}^2")
+        if config.bev and config.bev_dict != bev:
+            raise CheckpointError(f"{last_path}: trained on other BEV settings than {args.data}/manifest.json gives")
+        if (config.box_lo, config.box_hi) != (box_lo, box_hi):
+            raise CheckpointError(f"{last_path}: sampling box {config.box_lo}..{config.box_hi} differs from the "
+                                  f"dataset's {box_lo}..{box_hi}")
         model.train()
-    if (train_ds.box_lo.tolist(), train_ds.box_hi.tolist()) != (list(config.box_lo), list(config.box_hi)) \
-            or config.ego_state:
-        train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi,
-                                 with_ego=config.ego_state)
-        val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi,
-                               with_ego=config.ego_state)
+    train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi, with_ego=config.ego_state)
+    val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi, with_ego=config.ego_state)
     raw = model.to(device)
     if args.channels_last:
         raw = raw.to(memory_format=torch.channels_last)
@@ -287,17 +348,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fwd = torch.compile(raw) if args.compile else raw
     n_params = count_parameters(raw)
     args_d = {k: v for k, v in vars(args).items()}
+    oval = None
+    if args.offline_val > 0:
+        from training.offline_val import OfflineValidator, selection_key  # imports Warp
+        t = time.time()
+        oval = OfflineValidator(args.data, args.offline_val, args.offline_val_samples, seed=args.seed,
+                                with_ego=config.ego_state, eval_device=args.offline_val_device,
+                                cpu_threads=max(1, args.threads))
+        _log(f"offline validation: {oval.n_frames} val frames x {args.offline_val_samples} prior samples on "
+             f"{oval.eval_device} (set up in {time.time() - t:.1f} s)")
     with open(os.path.join(args.out, "config.json"), "w") as f:
-        json.dump({"model": config.to_dict(), "args": args_d, "n_params": n_params,
-                   "n_train": len(train_ds), "n_val": len(val_ds)}, f, indent=2)
+        json.dump({"model": config.to_dict(), "args": args_d, "n_params": n_params, "select": select,
+                   "threads": threads, "n_train": len(train_ds), "n_val": len(val_ds)}, f, indent=2)
     _log(f"CVAE {n_params / 1e6:.2f} M params | prior={config.prior} gen_weight={config.gen_weight} "
-         f"beta={config.beta} width={config.width_mult} | train {len(train_ds)} val {len(val_ds)} | {device}")
+         f"beta={config.beta} width={config.width_mult}{' ego' if config.ego_state else ''} | "
+         f"train {len(train_ds)} val {len(val_ds)} | {device} | workers {args.workers} | select {select}")
 
     # -- data ----------------------------------------------------------------------------------
     sampler = EpochSampler(len(train_ds), args.seed)
-    lk = dict(num_workers=args.workers, pin_memory=device.type == "cuda", persistent_workers=args.workers > 0)
-    if args.workers > 0:
-        lk["prefetch_factor"] = 4
+    lk = dict(loader_kwargs(args.workers), pin_memory=device.type == "cuda")
     # own generator: creating a loader iterator must not consume the global RNG (exact --resume)
     train_loader = DataLoader(train_ds, batch_size=args.batch_size, sampler=sampler, drop_last=False,
                               generator=torch.Generator().manual_seed(args.seed), **lk)
@@ -316,13 +385,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best": math.inf, "best_epoch": -1,
-             "sums": {}, "count": 0}
+             "best_key": None, "sums": {}, "count": 0}
     if resume_state is not None:
         opt.load_state_dict(resume_state["optimizer"])
         if scaler is not None and resume_state.get("scaler"):
             scaler.load_state_dict(resume_state["scaler"])
         for k in state:
-            state[k] = resume_state[k]
+            state[k] = resume_state.get(k, state[k])
+        if state["best_key"] is None and math.isfinite(state["best"]):  # last.pt of an older version
+            state["best_key"] = [state["best"]]
         _set_rng_state(resume_state["rng"])
     history_path = os.path.join(args.out, "history.jsonl")
     if resume_state is None and os.path.exists(history_path):
@@ -331,18 +402,32 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     progress = not args.no_progress
     if progress:
         from tqdm import tqdm
-    timing = {"mean_step": 0.0}  # wall seconds per train step, measured at host syncs
+    timing = {"mean_step": 0.0, "epoch_s": []}  # wall seconds per train step (at host syncs) / per epoch
     last_val_s: float | None = None
     stopped = False
     steps_this_call = 0
+    last_save = last_log = time.time()
 
     def reserve() -> float:
         if args.reserve_s is not None:
             return args.reserve_s
         mean_step = timing["mean_step"]
         n_val_batches = len(val_loader) if val_loader is not None else 0
+        if args.max_val_batches > 0:
+            n_val_batches = min(n_val_batches, args.max_val_batches)
         est_val = last_val_s if last_val_s is not None else 0.6 * n_val_batches * mean_step
         return 1.3 * est_val + 3.0 * mean_step + 10.0
+
+    def eta_s(epoch: int, bi: int) -> float:
+        """Seconds left for the run: this epoch's remaining steps, then whole epochs."""
+        if timing["epoch_s"]:
+            per_epoch = float(np.mean(timing["epoch_s"]))
+        elif timing["mean_step"] > 0:
+            per_epoch = timing["mean_step"] * batches_per_epoch * 1.15
+        else:
+            return math.inf
+        rest = timing["mean_step"] * max(0, batches_per_epoch - bi) if timing["mean_step"] > 0 else 0.0
+        return rest + per_epoch * max(0, args.epochs - epoch - 1)
 
     def flush(acc: torch.Tensor, last: torch.Tensor, epoch: int, bi: int, bar, lr: float) -> None:
         """Move the accumulated loss sums to the host (one sync per 25 steps); fail on NaN/inf."""
@@ -359,12 +444,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     while state["epoch"] < args.epochs and not stopped:
         epoch = state["epoch"]
         start = state["step_in_epoch"]
+        t_ep = time.time()
         if start < batches_per_epoch:
             sampler.set_epoch(epoch, start * args.batch_size)
             it = iter(train_loader)
             bar = tqdm(total=batches_per_epoch, initial=start, desc=f"epoch {epoch + 1}/{args.epochs}",
                        mininterval=2.0, dynamic_ncols=True) if progress else None
-            t_ep = time.time()
             acc = None
             for bi in range(start, batches_per_epoch):
                 if time.time() - t_start + reserve() > budget or \
@@ -372,7 +457,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     stopped = True
                     break
                 try:
-                    bev, x, *ego = next(it)
+                    bev_b, x, *ego = next(it)
                 except StopIteration:
                     break
                 gs = state["global_step"]
@@ -381,11 +466,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     pg["lr"] = lr
                 frac = epoch + bi / batches_per_epoch
                 beta_scale = min(1.0, frac / args.beta_warmup_epochs) if args.beta_warmup_epochs > 0 else 1.0
-                bev = bev.to(device, non_blocking=True)
+                bev_b = bev_b.to(device, non_blocking=True)
                 x = x.to(device, non_blocking=True)
                 ego = ego[0].to(device, non_blocking=True) if ego else None
                 with torch.autocast(**autocast_kw):
-                    out = fwd(bev, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale,
+                    out = fwd(bev_b, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale,
                               ego=ego)
                 loss = out["loss"]
                 opt.zero_grad(set_to_none=True)
@@ -411,7 +496,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 if (bi + 1) % 25 == 0 or bi + 1 == batches_per_epoch:
                     flush(acc, terms, epoch, bi, bar, lr)
                     acc = None
-                    timing["mean_step"] = (time.time() - t_ep) / (bi + 1 - start)
+                    now = time.time()
+                    timing["mean_step"] = (now - t_ep) / (bi + 1 - start)
+                    if not progress and args.log_every_s > 0 and now - last_log >= args.log_every_s \
+                            and bi + 1 < batches_per_epoch:
+                        last_log = now
+                        _log(f"  epoch {epoch + 1}/{args.epochs} step {bi + 1}/{batches_per_epoch} | "
+                             f"{args.batch_size / timing['mean_step']:.0f} samples/s | loss "
+                             f"{state['sums']['loss'] / max(1, state['count']):.4f} | ETA {_fmt_min(eta_s(epoch, bi + 1))}")
+                    if args.save_every_min > 0 and now - last_save >= 60.0 * args.save_every_min \
+                            and bi + 1 < batches_per_epoch:
+                        _save_last(args.out, raw, opt, scaler, state, args_d)
+                        last_save = time.time()
                 if bar is not None:
                     bar.update(1)
             if acc is not None:
@@ -419,10 +515,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 acc = None
             if bar is not None:
                 bar.close()
+            n_steps_ep = state["step_in_epoch"] - start
             train_time = time.time() - t_ep
             del it
         else:
-            train_time = 0.0
+            n_steps_ep, train_time = 0, 0.0
         if stopped:
             _save_last(args.out, raw, opt, scaler, state, args_d)
             rate = args.batch_size / timing["mean_step"] if timing["mean_step"] > 0 else float("nan")
@@ -432,32 +529,46 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             break
         # -- end of epoch: validation, checkpoints, history ---------------------------------------
         cnt = max(1, state["count"])
+        n_samples_ep = min(len(train_ds), n_steps_ep * args.batch_size)
         rec = {"epoch": epoch + 1, "global_step": state["global_step"],
                **{f"train_{k}": v / cnt for k, v in state["sums"].items()},
                "lr": opt.param_groups[0]["lr"], "train_time_s": train_time,
-               "train_samples_per_s": (batches_per_epoch - start) * args.batch_size / train_time if train_time > 0 else None}
+               "train_samples_per_s": n_samples_ep / train_time if train_time > 0 and n_samples_ep else None}
         do_val = val_loader is not None and ((epoch + 1) % max(1, args.val_every) == 0 or epoch + 1 == args.epochs)
         if do_val:
             tv = time.time()
-            rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress))
+            rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress, args.max_val_batches))
+            if oval is not None:
+                rec.update(oval(raw, device))
             last_val_s = time.time() - tv
             rec["val_time_s"] = last_val_s
-        metric = rec.get(args.select, rec.get("val_prior_mse") if do_val else None)
-        if metric is None and val_loader is None:
-            metric = rec["train_loss"]  # no val split: fall back to the train loss
-        improved = metric is not None and metric < state["best"]
+        if select == "offline":
+            key = selection_key(rec) if do_val else None
+        else:
+            metric = rec.get(select, rec.get("val_prior_mse")) if do_val else None
+            if metric is None and val_loader is None:
+                metric = rec["train_loss"]  # no val split: fall back to the train loss
+            key = None if metric is None else (float(metric),)
+        improved = key is not None and (state["best_key"] is None or list(key) < list(state["best_key"]))
         if improved:
-            state["best"], state["best_epoch"] = float(metric), epoch + 1
-            meta = {"epoch": epoch + 1, "metric": args.select, "value": float(metric), "record": rec, "args": args_d}
+            state["best"], state["best_key"], state["best_epoch"] = float(key[0]), list(key), epoch + 1
+            meta = {"epoch": epoch + 1, "metric": select, "value": float(key[0]), "key": list(key), "record": rec,
+                    "args": args_d}
             save_checkpoint(os.path.join(args.out, "best.pt"), raw, raw.config, meta)
             save_checkpoint(os.path.join(args.out, "best_fp16.pt"), raw, raw.config, meta, fp16=True)
         rec["best"] = state["best"]
         rec["best_epoch"] = state["best_epoch"]
         rec["elapsed_s"] = time.time() - t_start
+        epoch_wall = time.time() - t_ep
+        if n_steps_ep == batches_per_epoch:  # a whole epoch in this call: its wall time predicts the others
+            timing["epoch_s"].append(epoch_wall)
+        rec["epoch_wall_s"] = epoch_wall
+        rec["eta_s"] = eta_s(epoch, batches_per_epoch) if epoch + 1 < args.epochs else 0.0
         with open(history_path, "a") as f:
             f.write(json.dumps(rec) + "\n")
         state.update(epoch=epoch + 1, step_in_epoch=0, sums={}, count=0)
         _save_last(args.out, raw, opt, scaler, state, args_d)
+        last_save = time.time()
         msg = (f"epoch {epoch + 1}/{args.epochs} train loss {rec.get('train_loss', float('nan')):.4f} "
                f"(rec {rec.get('train_rec', float('nan')):.4f} kl {rec.get('train_kl', float('nan')):.3f} "
                f"gen {rec.get('train_gen', float('nan')):.4f})")
@@ -465,21 +576,37 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             si = rec["val_prior_rmse_si"]
             msg += (f" | val loss {rec['val_loss']:.4f} prior-sample MSE {rec['val_prior_mse']:.4f} "
                     f"(RMSE d {si[0]:.3f} m, v {si[1]:.3f} m/s, T {si[2]:.3f} s) mean-MSE {rec['val_prior_mean_mse']:.4f}")
-        msg += f" | best {state['best']:.4f}@{state['best_epoch']}{' *' if improved else ''} | {train_time:.0f}s"
+            if oval is not None:
+                msg += (f" | offline pB {rec['oval_pB']:.3f} cost/expert {rec['oval_cost_ratio_median']:.3f} "
+                        f"({rec['oval_n_frames']} frames)")
+        msg += f" | best {state['best']:.4f}@{state['best_epoch']}{' *' if improved else ''}"
+        msg += f" | {epoch_wall:.0f}s"
         if rec["train_samples_per_s"]:
-            msg += f" {rec['train_samples_per_s']:.0f}/s"
+            msg += f", {rec['train_samples_per_s']:.0f} samples/s"
+        msg += f" | ETA {_fmt_min(rec['eta_s'])}"
         _log(msg)
 
     finished = state["epoch"] >= args.epochs
     summary = {"finished": finished, "stopped_on_budget": stopped, "epoch": state["epoch"],
                "step_in_epoch": state["step_in_epoch"], "global_step": state["global_step"],
-               "best": state["best"], "best_epoch": state["best_epoch"], "select": args.select,
-               "out": args.out, "elapsed_s": time.time() - t_start, "n_params": n_params}
+               "best": state["best"], "best_key": state["best_key"], "best_epoch": state["best_epoch"],
+               "select": select, "out": args.out, "elapsed_s": time.time() - t_start, "n_params": n_params,
+               "threads": threads}
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     _log(("FINISHED " if finished else "NOT FINISHED ") + json.dumps(summary))
     return summary
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """``python -m training.train``: bad input ends with one line on stderr and status 2."""
+    try:
+        summary = main(argv)
+    except (CheckpointError, FileNotFoundError, ValueError) as e:
+        print(f"training.train: {e}", file=sys.stderr, flush=True)
+        return 2
+    return 0 if summary is not None else 1
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

@@ -29,14 +29,19 @@ from __future__ import annotations
 
 import gzip
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Iterable, Mapping, Optional, Sequence
 
 import cv2
 import numpy as np
 
-__all__ = ["BevConfig", "BevScene", "BevRenderer", "ego_pose_stack", "box_corners", "load_commonroad"]
+__all__ = ["BEV_CONFIG_VERSION", "BevConfig", "BevScene", "BevRenderer", "ego_pose_stack", "box_corners",
+           "load_commonroad"]
+
+#: Version of the serialised BevConfig (``BevConfig.to_dict``).  Fields added later get their
+#: defaults when an older dict is read, so old datasets and checkpoints keep loading.
+BEV_CONFIG_VERSION = 1
 
 _SHIFT = 4  # fractional bits of the polygon vertices given to OpenCV (1/16 px)
 _SCALE = float(1 << _SHIFT)
@@ -84,6 +89,37 @@ class BevConfig:
             _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"BevConfig.{k} must be a finite number > 0")
         _check(isinstance(self.max_map_px, int) and self.max_map_px >= (2 * self.size_px) ** 2,
                "BevConfig.max_map_px must be an int >= (2 * size_px)^2")
+
+    # ---- serialisation (dataset manifest -> checkpoint -> sampler) ----------------------------
+    def to_dict(self) -> dict:
+        """Plain, JSON-able fields plus ``"version"`` (written into manifests and checkpoints)."""
+        return {"version": BEV_CONFIG_VERSION, **{f.name: getattr(self, f.name) for f in fields(self)}}
+
+    @classmethod
+    def from_dict(cls, d) -> "BevConfig":
+        """Inverse of :meth:`to_dict`.  Missing fields take their defaults (older versions);
+        unknown fields or a newer version are refused with a ValueError."""
+        _check(isinstance(d, Mapping), f"BevConfig.from_dict expects a mapping, got {type(d).__name__}")
+        d = dict(d)
+        version = d.pop("version", 1)
+        _check(isinstance(version, int) and 1 <= version <= BEV_CONFIG_VERSION,
+               f"BevConfig.from_dict: version {version!r} is not supported (this code reads 1..{BEV_CONFIG_VERSION})")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        _check(not unknown, f"BevConfig.from_dict: unknown fields {unknown}")
+        return cls(**d)
+
+    def image_fields(self) -> dict:
+        """The fields that change the rendered image (all but the memory cap ``max_map_px``):
+        what a trained model and its sampler must agree on."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "max_map_px"}
+
+    def describe(self) -> str:
+        """One short line with the settings (for error messages): size, extent, frames, and any
+        other field that differs from its default."""
+        other = [f"{f.name}={getattr(self, f.name)!r}" for f in fields(self)
+                 if f.name not in ("size_px", "extent_m", "n_frames") and getattr(self, f.name) != f.default]
+        return ", ".join([f"{self.size_px} px", f"{self.extent_m:g} m", f"{self.n_frames} frames"] + other)
 
     @property
     def res(self) -> float:
@@ -452,13 +488,14 @@ class BevRenderer:
     1.56 km x 1.56 km map for the default 16 Mpx), a square chunk of that size centred on the
     ego is rasterised instead and re-rasterised (tens of ms) whenever the window leaves it.
 
-    ``single_thread=True`` calls ``cv2.setNumThreads(1)`` (a process-wide OpenCV setting) when
-    the renderer is built; useful in multi-process dataset workers.  Nothing is set at import.
+    Building a renderer changes no process-wide setting (OpenCV's thread count is the caller's:
+    ``warp_sp.runtime.set_threads`` in a parent process, ``training.dataset.worker_init`` in a
+    freshly spawned DataLoader worker).
     """
 
-    def __init__(self, scene: BevScene, config: BevConfig = BevConfig(), single_thread: bool = False):
-        if single_thread:
-            cv2.setNumThreads(1)
+    def __init__(self, scene: BevScene, config: BevConfig = BevConfig()):
+        if not isinstance(config, BevConfig):
+            raise TypeError(f"BevRenderer: config must be a BevConfig, got {type(config).__name__}")
         self.scene, self.config = scene, config
         self._origin = scene.origin.copy()
         res = config.res

@@ -87,6 +87,11 @@ class CVAEConfig:
     ego_state: add the ego's Frenet start state (s_d, s_dd, d, d_d; scaled by EGO_SCALE) as one more
         context token (65 tokens).  Not in the paper: below ~4 m/s the ego moves less than a pixel
         per BEV frame, so the image barely shows the ego's speed, which the expert's label depends on.
+    bev: the BEV settings the model was trained on (``warp_sp.bev.BevConfig.to_dict()``, copied
+        from the dataset manifest), stored as sorted (field, value) pairs; a dict is accepted.
+        Empty for checkpoints written before the BEV contract: they were trained on the default
+        BevConfig at ``image_size`` px with ``in_channels`` frames (``warp_sp.sparse.bev_config_of``).
+        If given, its size_px / n_frames must equal image_size / in_channels.
     """
 
     in_channels: int = 3
@@ -106,11 +111,31 @@ class CVAEConfig:
     box_lo: tuple[float, float, float] = _DEFAULT_LO
     box_hi: tuple[float, float, float] = _DEFAULT_HI
     ego_state: bool = False  # beyond the paper: the ego's Frenet state as one extra context token
+    bev: tuple = ()  # BevConfig.to_dict() as sorted (field, value) pairs; () = legacy default
 
     def __post_init__(self) -> None:
         def check(cond: bool, msg: str) -> None:
             if not cond:
                 raise ValueError(f"CVAEConfig: {msg}")
+
+        bev = self.bev
+        if isinstance(bev, Mapping):
+            bev = tuple(sorted(bev.items()))
+        elif isinstance(bev, (list, tuple)):
+            try:
+                bev = tuple(sorted((str(k), v) for k, v in bev))
+            except (TypeError, ValueError):
+                check(False, f"bev must be a mapping or (field, value) pairs, got {self.bev!r}")
+        else:
+            check(False, f"bev must be a mapping or (field, value) pairs, got {type(bev).__name__}")
+        check(all(isinstance(v, (int, float, str, bool)) for _, v in bev),
+              f"bev values must be plain numbers / strings, got {dict(bev)!r}")
+        object.__setattr__(self, "bev", bev)
+        bd = dict(bev)
+        if "size_px" in bd:
+            check(bd["size_px"] == self.image_size, f"bev size_px {bd['size_px']} != image_size {self.image_size}")
+        if "n_frames" in bd:
+            check(bd["n_frames"] == self.in_channels, f"bev n_frames {bd['n_frames']} != in_channels {self.in_channels}")
 
         def is_int(v: Any) -> bool:
             return isinstance(v, int) and not isinstance(v, bool)
@@ -152,10 +177,16 @@ class CVAEConfig:
         """Side of the layer4 map (8 for 256 px)."""
         return self.image_size // 32
 
+    @property
+    def bev_dict(self) -> dict[str, Any]:
+        """The stored BEV settings as a dict ({} for a legacy checkpoint)."""
+        return dict(self.bev)
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["box_lo"] = list(self.box_lo)
         d["box_hi"] = list(self.box_hi)
+        d["bev"] = dict(self.bev)
         return d
 
     @classmethod
@@ -357,7 +388,7 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # CVAE
 # ----------------------------------------------------------------------------------------------
 #: Config fields added after CHECKPOINT_VERSION 1, and the value older checkpoints imply.
-_ADDED_FIELDS = {"ego_state": False}
+_ADDED_FIELDS = {"ego_state": False, "bev": ()}
 
 #: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
 EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
@@ -543,15 +574,30 @@ class CVAE(nn.Module):
                 raise ValueError(f"expected a BEV (1, C, S, S) or a context (1, T, E), got {tuple(t.shape)}")
             if ctx.shape[0] != 1:
                 raise ValueError(f"sample() takes one scene, got a batch of {ctx.shape[0]}")
-            mu, lv = self.prior(ctx)  # (1, latent)
-            eps = torch.randn((n, mu.shape[1]), generator=generator, device=mu.device, dtype=mu.dtype)
+            eps = torch.randn((n, self.config.latent_dim), generator=generator, device=ctx.device,
+                              dtype=torch.float32)
             if include_mean:
                 eps[0] = 0.0
-            z = mu + torch.exp(0.5 * lv) * eps
-            x = self.denormalize_x(self.decode(z, ctx).float(), clip=clip)
+            x = self.decode_prior(ctx, eps, clip=clip)
         finally:
             self.train(was_training)
         return x
+
+    def decode_prior(self, ctx: torch.Tensor, eps: torch.Tensor, clip: bool = True) -> torch.Tensor:
+        """The deterministic core of :meth:`sample`: z_i = mu_p + sigma_p * eps_i, x_i = f(z_i, y).
+
+        ctx (1, T, E), eps (n, latent_dim) standard-normal noise -> (n, 3) float32 SI units.  The
+        eager and the CUDA-graph sampler (``warp_sp.sparse.CVAESampler``) both run exactly this,
+        with the noise drawn from a seeded generator outside, so their samples agree."""
+        mu, lv = self.prior(ctx)  # (1, latent)
+        z = mu + torch.exp(0.5 * lv) * eps.to(mu.dtype)
+        return self.denormalize_x(self.decode(z, ctx).float(), clip=clip)
+
+    def sample_from_noise(self, bev: torch.Tensor, eps: torch.Tensor, ego: torch.Tensor | None = None,
+                          clip: bool = True) -> torch.Tensor:
+        """encode_context + :meth:`decode_prior` for one uint8 BEV (1, C, S, S): a pure function of
+        (bev, eps, ego) in eval mode, the unit that the CUDA-graph sampler captures."""
+        return self.decode_prior(self.encode_context(bev, ego), eps, clip=clip)
 
 
 def count_parameters(module: nn.Module) -> int:

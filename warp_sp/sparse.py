@@ -3,10 +3,18 @@
 Per cycle (``SamplingPlanner.plan`` with a ``CVAESampler``):
   1. render the 3-frame BEV stack of the current step (``warp_sp.bev``);
   2. encode it once and decode N latents drawn from the prior p(z | BEV) in one batch;
-  3. clip the samples to the sampling box (done by ``CVAE.sample``);
+  3. clip the samples to the sampling box of the checkpoint (done by ``CVAE.decode_prior``);
   4. hand the torch tensor, on the evaluator's device, zero-copy to the evaluator;
   5. take the cheapest feasible sample;
   6. if none is feasible, fall back to FOP on the 5 x 5 x 5 grid (counted as a fallback).
+
+The BEV contract: a checkpoint's config carries the BEV settings it was trained on
+(``CVAEConfig.bev``, copied from the dataset manifest) and its sampling box; the sampler renders
+with exactly those settings and refuses any other (:func:`check_bev_contract`).
+
+On CUDA the sampler replays one captured CUDA graph per cycle (encode + prior + decode, bf16
+autocast); the eager fp32 path is kept for the CPU.  Both draw their noise from the same seeded
+generator, so they propose the same samples up to bf16 rounding.
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ import numpy as np
 import torch
 
 from .bev import BevConfig, BevRenderer, BevScene, ego_pose_stack
-from .cvae import CVAE, load_checkpoint
+from .cvae import CVAE, CheckpointError, CVAEConfig, ego_features, load_checkpoint
 from .evaluator import BatchEvaluator
 from .params import SamplingGrid
 from .planners import GridSampler, SamplingPlanner
@@ -26,41 +34,95 @@ from .planning import PlanContext
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "sp_default.pt"
 
+__all__ = ["CVAESampler", "DEFAULT_CHECKPOINT", "bev_config_of", "bev_scene_of", "check_bev_contract",
+           "make_sparse_planner"]
+
 
 def bev_scene_of(scene) -> BevScene:
-    """The BEV scene data of a ``warp_sp.scenario.Scene`` (cached on the scene object)."""
-    cached = getattr(scene, "_bev_scene", None)
-    if cached is None:
-        cached = BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
-                                          n_steps=scene.obstacles.n_steps, prediction=scene.obstacles)
+    """The BEV input of a scene, built anew on every call (the sampler keeps it per scene).
+
+    A ``BevScene`` is returned as it is.  A ``warp_sp.scenario.Scene`` gives its lanelets and
+    route from its CommonRoad scenario, its reference path, and its own obstacle prediction
+    (``scene.obstacles``: the obstacles the evaluator checks, with the recorded ego removed)."""
+    if isinstance(scene, BevScene):
+        return scene
+    for attr in ("scenario", "route_lanelet_ids", "path", "obstacles"):
+        if not hasattr(scene, attr):
+            raise TypeError(f"bev_scene_of: expected a BevScene or a warp_sp.scenario.Scene, "
+                            f"got {type(scene).__name__} without .{attr}")
+    return BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
+                                    prediction=scene.obstacles)
+
+
+def bev_config_of(config: CVAEConfig) -> BevConfig:
+    """The BEV settings a model was trained on: ``config.bev`` if the checkpoint carries them,
+    else (checkpoints from before the contract) the defaults at ``image_size`` px with
+    ``in_channels`` frames, which is how those were trained."""
+    if config.bev:
         try:
-            scene._bev_scene = cached
-        except AttributeError:  # pragma: no cover
-            pass
-    return cached
+            return BevConfig.from_dict(config.bev_dict)
+        except ValueError as e:
+            raise CheckpointError(f"the checkpoint's BEV settings cannot be read by this code: {e}") from None
+    return BevConfig(size_px=config.image_size, n_frames=config.in_channels)
+
+
+def check_bev_contract(config: CVAEConfig, bev_config: BevConfig, source: str = "the checkpoint") -> None:
+    """Refuse (CheckpointError, one line) a renderer whose images differ from the training BEVs."""
+    trained = bev_config_of(config)
+    if trained.image_fields() != bev_config.image_fields():
+        raise CheckpointError(f"BEV mismatch: {source} was trained on BEVs of {trained.describe()}, "
+                              f"the sampler would render {bev_config.describe()}")
 
 
 class CVAESampler:
     """Samples N end states from the CVAE prior conditioned on the current BEV stack.
 
-    ctx.scene must be a ``Scene`` (or anything with a cached ``_bev_scene`` / a ``BevScene``),
-    ctx.ego_poses the executed (k, 3) pose history."""
+    ctx.scene is a ``warp_sp.scenario.Scene`` or a ``BevScene``; its BEV scene and renderer are
+    built once and kept while the same scene object comes back (the closed loop passes one scene
+    per run).  ctx.ego_poses is the executed (k, 3) pose history.
 
-    def __init__(self, model: CVAE, n: int, bev_config: BevConfig = BevConfig(), include_mean: bool = False,
-                 seed: int = 0):
+    bev_config: None = the checkpoint's (``bev_config_of``); anything else must match it.
+    graph: capture encode + prior + decode as one CUDA graph with static buffers (None = on
+        CUDA only).  On the CPU ``graph=True`` runs the same static-buffer code without capture.
+    amp: autocast dtype of the graph path: "auto" = bf16 on CUDA, fp32 on the CPU; None = fp32.
+    The noise is drawn by ``torch.randn`` from a generator seeded with ``seed`` (``reset()``
+    re-seeds it), outside the graph and in the same order as ``CVAE.sample``, so eager and graph
+    paths see the same noise.  With the graph path, ``propose`` returns the static output buffer,
+    overwritten by the next call."""
+
+    def __init__(self, model: CVAE, n: int, bev_config: Optional[BevConfig] = None, include_mean: bool = False,
+                 seed: int = 0, graph: Optional[bool] = None, amp="auto"):
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"CVAESampler: n must be an int >= 1, got {n!r}")
+        if bev_config is None:
+            bev_config = bev_config_of(model.config)
+        else:
+            check_bev_contract(model.config, bev_config)
         self.model = model.eval()
         self.n = n
         self.bev_config = bev_config
         self.include_mean = include_mean
         self.name = f"cvae{n}"
         self.seed = seed
-        self._renderer: Optional[BevRenderer] = None
-        self._renderer_key = None
-        self._bev = np.zeros(bev_config.shape, np.uint8)
         dev = model.device
-        self._bev_t = torch.zeros((1,) + bev_config.shape, dtype=torch.uint8, device=dev)
+        self.device = dev
+        self.graph = (dev.type == "cuda") if graph is None else bool(graph)
+        if amp == "auto":
+            amp = torch.bfloat16 if dev.type == "cuda" else None
+        if amp not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(f"CVAESampler: amp must be 'auto', None, torch.bfloat16 or torch.float16, got {amp!r}")
+        self.amp = amp if self.graph else None
+        self._scene_key = None  # the scene object whose renderer is cached (held, so its id stays unique)
+        self._renderer: Optional[BevRenderer] = None
+        shape = (1,) + bev_config.shape
+        # host image (pinned on CUDA) that the renderer writes into, and its device copy
+        self._bev_host = torch.zeros(shape, dtype=torch.uint8, pin_memory=dev.type == "cuda")
+        self._bev_np = self._bev_host.numpy()[0]
+        self._bev_t = self._bev_host if dev.type == "cpu" else torch.zeros(shape, dtype=torch.uint8, device=dev)
+        self._ego_t = torch.zeros((1, 4), dtype=torch.float32, device=dev)
+        self._eps = torch.zeros((n, model.config.latent_dim), dtype=torch.float32, device=dev)
+        self._out: Optional[torch.Tensor] = None
+        self._cuda_graph = None
         self._gen = torch.Generator(device=dev)
         self._gen.manual_seed(seed)
         self.last_timings: dict = {}
@@ -68,31 +130,73 @@ class CVAESampler:
     def reset(self) -> None:
         self._gen.manual_seed(self.seed)
 
+    # -- BEV ------------------------------------------------------------------------------------
     def _renderer_for(self, scene) -> BevRenderer:
-        key = id(scene)
-        if self._renderer is None or self._renderer_key != key:
-            bs = scene if isinstance(scene, BevScene) else bev_scene_of(scene)
-            self._renderer = BevRenderer(bs, self.bev_config)
-            self._renderer_key = key
+        if self._renderer is None or self._scene_key is not scene:
+            self._renderer = BevRenderer(bev_scene_of(scene), self.bev_config)
+            self._scene_key = scene
         return self._renderer
 
     def render(self, ctx: PlanContext) -> np.ndarray:
+        """Render the current BEV stack into the sampler's host buffer and return it."""
         if ctx.ego_poses is None:
             raise ValueError("CVAESampler needs ctx.ego_poses (the executed pose history)")
         poses = ego_pose_stack(ctx.ego_poses, n_frames=self.bev_config.n_frames)
-        return self._renderer_for(ctx.scene).render(ctx.step, poses, out=self._bev)
+        return self._renderer_for(ctx.scene).render(ctx.step, poses, out=self._bev_np)
 
+    # -- graph path -------------------------------------------------------------------------------
+    def _body(self) -> torch.Tensor:
+        """What the graph holds: a pure function of the static buffers (bev, eps, ego)."""
+        ego = self._ego_t if self.model.config.ego_state else None
+        dev_type = self.device.type
+        with torch.autocast(device_type=dev_type, dtype=self.amp or torch.float32, enabled=self.amp is not None,
+                            cache_enabled=False):
+            return self.model.sample_from_noise(self._bev_t, self._eps, ego)
+
+    def _capture(self) -> None:
+        """Warm up on a side stream, then capture ``_body`` once (CUDA only)."""
+        cur = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(cur)
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                self._body()
+        cur.wait_stream(side)
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            self._out = self._body()
+        self._cuda_graph = g
+
+    def _run_static(self) -> torch.Tensor:
+        torch.randn(self._eps.shape, generator=self._gen, device=self.device, dtype=torch.float32, out=self._eps)
+        if self.include_mean:
+            self._eps[0] = 0.0
+        if self.device.type != "cuda":
+            self._out = self._body()  # the graph path's code, without capture
+            return self._out
+        if self._cuda_graph is None:
+            # capture consumes no random numbers (the noise is an input), so the stream stays
+            # identical to the eager path's
+            self._capture()
+        self._cuda_graph.replay()
+        return self._out
+
+    # -- sampling ---------------------------------------------------------------------------------
     @torch.inference_mode()
     def propose(self, ctx: PlanContext):
         t = time.perf_counter()
-        bev = self.render(ctx)
+        self.render(ctx)
         t1 = time.perf_counter()
-        self._bev_t.copy_(torch.from_numpy(bev).unsqueeze(0))
-        ego = None
-        if self.model.config.ego_state:
-            from .cvae import ego_features
-            ego = ego_features(ctx.problem.ego.as_array()).to(self._bev_t.device)
-        x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego)
+        if self._bev_t is not self._bev_host:
+            self._bev_t.copy_(self._bev_host, non_blocking=True)
+        cfg = self.model.config
+        if cfg.ego_state:
+            self._ego_t.copy_(ego_features(ctx.problem.ego.as_array()), non_blocking=True)
+        if self.graph:
+            x = self._run_static()
+        else:
+            ego = self._ego_t if cfg.ego_state else None
+            x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego)
         if x.device.type == "cuda":
             torch.cuda.synchronize(x.device)
         t2 = time.perf_counter()
@@ -101,11 +205,25 @@ class CVAESampler:
 
 
 def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
-                        include_mean: bool = False, model: Optional[CVAE] = None) -> SamplingPlanner:
-    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5)."""
+                        include_mean: bool = False, model: Optional[CVAE] = None,
+                        bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None) -> SamplingPlanner:
+    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5).
+
+    The BEV is rendered with the checkpoint's settings (``bev_config`` must match them if given),
+    and the samples lie in the checkpoint's sampling box, whose horizon must fit the evaluator's
+    ``max_horizon``; either mismatch raises CheckpointError with one line."""
+    source = "the given model"
     if model is None:
-        model, _, _ = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT, device=_torch_device(evaluator))
-    sampler = CVAESampler(model, n, include_mean=include_mean)
+        source = str(checkpoint or DEFAULT_CHECKPOINT)
+        model, _, _ = load_checkpoint(source, device=_torch_device(evaluator))
+    cfg = model.config
+    t_lo, t_hi = cfg.box_lo[2], cfg.box_hi[2]
+    if not (0.0 < t_lo and t_hi <= evaluator.config.max_horizon + 1e-9):
+        raise CheckpointError(f"{source}: its sampling box has T in [{t_lo:g}, {t_hi:g}] s, but the evaluator "
+                              f"accepts 0 < T <= max_horizon = {evaluator.config.max_horizon:g} s")
+    if bev_config is not None:
+        check_bev_contract(cfg, bev_config, source)
+    sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph)
     fallback = GridSampler(SamplingGrid.for_n(fallback_n)) if fallback_n else None
     return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}")
 

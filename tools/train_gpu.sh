@@ -1,0 +1,164 @@
+#!/usr/bin/env bash
+# Train the Sparse Planner CVAEs in one device call: a smoke run first, then the models, resumable
+# across calls.  The one device script for training (see the README's "Training on a GPU").
+#
+#   bash tools/train_gpu.sh --data DIR [options]
+#
+#   --data DIR          dataset folder: manifest.json, samples.npz, scenes/ (problems/ only for
+#                       --offline-val)                                                  [required]
+#   --minutes M         wall budget of the whole call, smoke and packing included (default 9)
+#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego], trained in this order of priority
+#                       (default "full:full:1.0 no_gen:no_gen:1.0 std_prior:std_prior:1.0 ego:full:1.0:ego")
+#   --device D          cuda (default) or cpu (the CPU test of this script)
+#   --epochs E          epochs per model (default 30); --batch B batch size (default 256)
+#   --workers W         BEV workers per model (default: cores / models side by side - 1, at least 1)
+#   --parallel P        auto | yes | no: models side by side on one GPU (auto: yes with >= 40 GiB)
+#   --resume-from DIR   a previous call's $OUT files, carried in: those runs continue (--resume)
+#   --runs DIR          working folder (default /tmp/sp_runs)
+#   --out DIR           where the results go (default $OUT)
+#   --offline-val N     offline SP metrics on N val frames per epoch (needs Warp importable and
+#                       DIR/problems/); selection of best.pt then uses them
+#   --smoke-only        stop after the smoke run
+#   --no-smoke          skip the smoke run (only for a second call on a machine known to work)
+#   --extra "ARGS"      more training.train arguments for every model
+#
+# $OUT (re-packed every 45 s and at the end by training/device_io.py, within 8 files, 16 MiB each,
+# 64 MiB in all): summary.tgz (histories, summaries, configs, logs, pack.json) first, then each
+# model's best_fp16.pt as NAME.best.tar, then each model's last.pt as NAME.last.tar, split into
+# NAME.tar.00, .01, ... where larger than a file; pack.json names whatever did not fit.
+# The smoke run must print a finished epoch within 240 s or nothing else runs (exit 3).
+set -uo pipefail
+export PYTHONUNBUFFERED=1
+T0=$(date +%s)
+DATA=""; MINUTES=9; MODELS="full:full:1.0 no_gen:no_gen:1.0 std_prior:std_prior:1.0 ego:full:1.0:ego"
+DEVICE=cuda; EPOCHS=30; BATCH=256; WORKERS=""; PARALLEL=auto; RESUME_FROM=""; RUNS=/tmp/sp_runs
+OUTDIR="${OUT:-}"; OVAL=0; SMOKE_ONLY=0; NO_SMOKE=0; EXTRA=""
+die() { echo "train_gpu.sh: $*" >&2; exit 2; }
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --data) DATA="$2"; shift 2;;
+    --minutes) MINUTES="$2"; shift 2;;
+    --models) MODELS="$2"; shift 2;;
+    --device) DEVICE="$2"; shift 2;;
+    --epochs) EPOCHS="$2"; shift 2;;
+    --batch) BATCH="$2"; shift 2;;
+    --workers) WORKERS="$2"; shift 2;;
+    --parallel) PARALLEL="$2"; shift 2;;
+    --resume-from) RESUME_FROM="$2"; shift 2;;
+    --runs) RUNS="$2"; shift 2;;
+    --out) OUTDIR="$2"; shift 2;;
+    --offline-val) OVAL="$2"; shift 2;;
+    --smoke-only) SMOKE_ONLY=1; shift;;
+    --no-smoke) NO_SMOKE=1; shift;;
+    --extra) EXTRA="$2"; shift 2;;
+    -h|--help) sed -n '2,32p' "$0"; exit 0;;
+    *) die "unknown argument $1 (see --help)";;
+  esac
+done
+[ -n "$DATA" ] || die "--data DIR is required"
+[ -f "$DATA/samples.npz" ] || die "--data $DATA: no samples.npz there"
+[ -n "$OUTDIR" ] || die "no --out and \$OUT is unset"
+mkdir -p "$RUNS" "$OUTDIR" || die "cannot create $RUNS or $OUTDIR"
+DEADLINE=$(awk -v t="$T0" -v m="$MINUTES" 'BEGIN { if (m + 0 <= 0) exit 1; printf "%d", t + m * 60 }') \
+  || die "--minutes must be a number > 0, got '$MINUTES'"
+left_s() { echo $(( DEADLINE - $(date +%s) )); }
+PY=${PYTHON:-python}
+NAMES=""
+for spec in $MODELS; do
+  IFS=: read -r name ab width ego <<<"$spec"
+  [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego])"
+  NAMES="${NAMES:+$NAMES,}$name"
+done
+
+# -- the machine ---------------------------------------------------------------------------------
+echo "== machine: $(nproc) cores, device $DEVICE"
+$PY - "$DEVICE" <<'EOF' || die "python / torch / OpenCV check failed"
+import sys, torch, numpy, cv2
+dev = sys.argv[1]
+print(f"torch {torch.__version__}, numpy {numpy.__version__}, opencv {cv2.__version__}, python {sys.version.split()[0]}")
+if dev.startswith("cuda"):
+    if not torch.cuda.is_available():
+        sys.exit("CUDA is not available")
+    p = torch.cuda.get_device_properties(0)
+    print(f"GPU {p.name}, {p.total_memory / 2**30:.0f} GiB")
+EOF
+if [ "$OVAL" != "0" ]; then
+  $PY -c "import warp" 2>/dev/null || { echo "== --offline-val $OVAL: Warp is not importable here, offline metrics off"; OVAL=0; }
+fi
+N_MODELS=$(echo $MODELS | wc -w)
+if [ "$PARALLEL" = auto ]; then
+  PARALLEL=no
+  if [ "$DEVICE" != cpu ]; then
+    GIB=$($PY -c "import torch; print(int(torch.cuda.get_device_properties(0).total_memory / 2**30))")
+    [ "$GIB" -ge 40 ] && PARALLEL=yes
+  fi
+fi
+SIDE=1; [ "$PARALLEL" = yes ] && SIDE=$N_MODELS
+if [ -z "$WORKERS" ]; then WORKERS=$(( $(nproc) / SIDE - 1 )); [ "$WORKERS" -ge 1 ] || WORKERS=1; fi
+[ "$DEVICE" = cpu ] && AMP="" || AMP="--amp"
+echo "== $N_MODELS models ($NAMES), side by side: $PARALLEL, $WORKERS workers each, budget $MINUTES min"
+
+# -- restore a previous call ---------------------------------------------------------------------
+if [ -n "$RESUME_FROM" ]; then
+  $PY -m training.device_io restore --src "$RESUME_FROM" --runs "$RUNS" || die "restore from $RESUME_FROM failed"
+fi
+
+# -- smoke run: the real data path (workers, device, amp) on a tiny model; must finish an epoch ---
+if [ "$NO_SMOKE" = 0 ]; then
+  echo "== smoke run"
+  SMOKE_LOG="$RUNS/smoke.log"
+  SMOKE_OUT=$(mktemp -d)
+  timeout 240 $PY -m training.train --data "$DATA" --out "$SMOKE_OUT" --smoke --epochs 1 --batch-size 16 \
+    --max-train-batches 4 --max-val-batches 2 --device "$DEVICE" $AMP --workers "$(( WORKERS < 2 ? WORKERS : 2 ))" \
+    --no-progress --seed 0 > "$SMOKE_LOG" 2>&1
+  RC=$?
+  cat "$SMOKE_LOG"
+  mkdir -p "$RUNS/smoke" && mv "$SMOKE_LOG" "$RUNS/smoke/smoke.log" && rm -rf "$SMOKE_OUT"
+  if [ $RC -ne 0 ] || ! grep -q "^epoch 1/1 " "$RUNS/smoke/smoke.log"; then
+    echo "train_gpu.sh: the smoke run did not finish an epoch (status $RC): nothing else is run" >&2
+    $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"
+    exit 3
+  fi
+  echo "== smoke run finished an epoch after $(( $(date +%s) - T0 )) s"
+fi
+[ "$SMOKE_ONLY" = 1 ] && { $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"; exit 0; }
+
+# -- the models ----------------------------------------------------------------------------------
+( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" --quiet; done ) &
+PACKER=$!
+RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin before the call's limit
+train_one() {  # name ablation width ego minutes
+  local name=$1 ab=$2 width=$3 ego=$4 minutes=$5 egoflag="" ov=""
+  [ "$ego" = ego ] && egoflag="--ego-state"
+  [ "$OVAL" != "0" ] && ov="--offline-val $OVAL"
+  mkdir -p "$RUNS/$name"
+  echo "== $name: --ablation $ab --width-mult $width $egoflag for at most $minutes min"
+  $PY -m training.train --data "$DATA" --out "$RUNS/$name" --ablation "$ab" --width-mult "$width" $egoflag \
+    --epochs "$EPOCHS" --batch-size "$BATCH" --device "$DEVICE" $AMP --workers "$WORKERS" --max-minutes "$minutes" \
+    --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $EXTRA 2>&1 \
+    | tee -a "$RUNS/$name/train.log" | sed -u "s/^/[$name] /"
+}
+PIDS=""
+i=0
+for spec in $MODELS; do
+  IFS=: read -r name ab width ego <<<"$spec"
+  LEFT=$(( $(left_s) - RESERVE_S ))
+  if [ "$PARALLEL" = yes ]; then SHARE=$LEFT; else SHARE=$(( LEFT / (N_MODELS - i) )); fi
+  if [ "$SHARE" -lt 20 ]; then echo "== $name: no time left (${SHARE} s), skipped"; i=$((i + 1)); continue; fi
+  MIN=$($PY -c "print(round($SHARE / 60, 2))")
+  if [ "$PARALLEL" = yes ]; then
+    train_one "$name" "$ab" "$width" "$ego" "$MIN" & PIDS="$PIDS $!"
+    sleep 2
+  else
+    train_one "$name" "$ab" "$width" "$ego" "$MIN"
+  fi
+  i=$((i + 1))
+done
+for p in $PIDS; do wait "$p"; done
+kill "$PACKER" 2>/dev/null; wait "$PACKER" 2>/dev/null
+$PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"
+echo "== done after $(( $(date +%s) - T0 )) s"
+for name in ${NAMES//,/ }; do
+  f="$RUNS/$name/summary.json"
+  [ -f "$f" ] && echo "$name: $(tr -d '\n ' < "$f" | cut -c1-220)" || echo "$name: no summary"
+done

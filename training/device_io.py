@@ -1,0 +1,260 @@
+"""Move training runs through a lent device machine's $OUT folder and back (standard library only).
+
+What comes back from a device call is limited: at most ``max_files`` (8) files in $OUT, each at
+most ``max_file_mib`` (16 MiB), ``max_total_mib`` (64 MiB) together.  ``pack`` fits the runs of a
+runs folder (one sub-folder per model, written by training/train.py) into that, by priority:
+
+  1. ``summary.tgz``: every run's history.jsonl, summary.json, config.json and *.log, plus
+     ``pack.json`` (what is in $OUT, what was left out and why);
+  2. ``<run>.best.tar``: each run's best_fp16.pt (the deployment weights), in run order;
+  3. ``<run>.last.tar``: each run's last.pt (the resume state), in run order.
+
+A tar larger than one file is split into ``<name>.00``, ``<name>.01``, ... (join with cat).  An item
+that does not fit the remaining file count or size is left out whole (named in pack.json).
+Unchanged items are not rewritten, so ``pack`` can run every minute while training goes on; each
+file is replaced atomically, and files of an older pack that are no longer planned are removed.
+
+``restore`` is the inverse, for the next call: from a folder holding a previous call's $OUT files
+it re-creates runs/<run>/ (history, summaries, logs, best_fp16.pt, last.pt), so that
+``training.train --resume`` continues where the last call stopped.
+
+    python -m training.device_io pack --runs /tmp/sp_runs --out "$OUT" --order full,no_gen
+    python -m training.device_io restore --src .devruns --runs /tmp/sp_runs
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import re
+import shutil
+import sys
+import tarfile
+import time
+from typing import Iterable, Optional, Sequence
+
+MIB = 1 << 20
+SMALL_FILES = ("history.jsonl", "summary.json", "config.json")
+PACK_FORMAT = "warp_sp.device_pack/1"
+_NAME_OK = re.compile(r"^[A-Za-z0-9._-]+$")
+
+__all__ = ["pack", "plan", "restore"]
+
+
+def _runs(runs_dir: str, order: Optional[Sequence[str]]) -> list[str]:
+    names = sorted(d for d in os.listdir(runs_dir) if os.path.isdir(os.path.join(runs_dir, d))) \
+        if os.path.isdir(runs_dir) else []
+    for n in names:
+        if not _NAME_OK.match(n):
+            raise ValueError(f"{runs_dir}/{n}: run names may use letters, digits, '.', '_' and '-' only")
+    if order:
+        first = [n for n in order if n in names]
+        names = first + [n for n in names if n not in first]
+    return names
+
+
+def _signature(paths: Iterable[str]) -> list:
+    out = []
+    for p in paths:
+        st = os.stat(p)
+        out.append([p, st.st_size, st.st_mtime_ns])
+    return out
+
+
+def plan(runs_dir: str, order: Optional[Sequence[str]] = None, max_files: int = 8, max_file_mib: float = 16.0,
+         max_total_mib: float = 64.0, summary_reserve_mib: float = 1.0) -> dict:
+    """What ``pack`` would write: {"items": [...], "left_out": [...]}.  Each item: name, kind
+    (summary / best / last), run, sources, n_parts, est_bytes.  Tar sizes are estimated as the
+    sum of the member sizes plus 10 KiB (tar headers and padding); the part size is
+    ``max_file_mib`` minus 64 KiB, so that every part stays within the per-file limit."""
+    part = int(max_file_mib * MIB) - 64 * 1024
+    budget_files, budget_bytes = int(max_files), int(max_total_mib * MIB)
+    items, left = [], []
+    runs = _runs(runs_dir, order)
+    small = []
+    for r in runs:
+        d = os.path.join(runs_dir, r)
+        small += [os.path.join(d, f) for f in sorted(os.listdir(d))
+                  if f in SMALL_FILES or f.endswith(".log")]
+    summary_est = int(summary_reserve_mib * MIB)  # compressed text; reserved whatever it is
+    items.append({"name": "summary.tgz", "kind": "summary", "run": None, "sources": small, "n_parts": 1,
+                  "est_bytes": summary_est})
+    budget_files -= 1
+    budget_bytes -= summary_est
+    for kind, fname in (("best", "best_fp16.pt"), ("last", "last.pt")):
+        for r in runs:
+            src = os.path.join(runs_dir, r, fname)
+            if not os.path.isfile(src):
+                continue
+            est = os.path.getsize(src) + 10 * 1024
+            n_parts = max(1, -(-est // part))
+            name = f"{r}.{kind}.tar"
+            if n_parts > budget_files or est > budget_bytes:
+                why = (f"needs {n_parts} file(s), {budget_files} left" if n_parts > budget_files
+                       else f"needs {est / MIB:.1f} MiB, {budget_bytes / MIB:.1f} MiB left")
+                left.append({"name": name, "run": r, "source": src, "reason": why})
+                continue
+            items.append({"name": name, "kind": kind, "run": r, "sources": [src], "n_parts": n_parts,
+                          "est_bytes": est})
+            budget_files -= n_parts
+            budget_bytes -= est
+    return {"items": items, "left_out": left, "part_bytes": part}
+
+
+def _tar_bytes(sources: list[str], runs_dir: str, gz: bool) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz" if gz else "w") as tf:
+        for src in sources:
+            tf.add(src, arcname=os.path.relpath(src, runs_dir))
+    return buf.getvalue()
+
+
+def _write_atomic(path: str, data: bytes) -> None:
+    tmp = os.path.join(os.path.dirname(path), "." + os.path.basename(path) + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def pack(runs_dir: str, out_dir: str, order: Optional[Sequence[str]] = None, max_files: int = 8,
+         max_file_mib: float = 16.0, max_total_mib: float = 64.0, state_dir: Optional[str] = None) -> dict:
+    """Write the plan's files into ``out_dir`` (see the module docstring); returns pack.json's dict.
+    ``state_dir`` (default ``runs_dir``) keeps the signatures of what was written last time."""
+    os.makedirs(out_dir, exist_ok=True)
+    p = plan(runs_dir, order, max_files, max_file_mib, max_total_mib)
+    state_path = os.path.join(state_dir or runs_dir, ".pack_state.json")
+    try:
+        with open(state_path) as f:
+            prev = json.load(f)
+    except (OSError, ValueError):
+        prev = {}
+    written: dict[str, list[str]] = {}
+    new_state = {}
+    for it in p["items"]:
+        if it["kind"] == "summary":
+            continue
+        sig = _signature(it["sources"])
+        files = [it["name"]] if it["n_parts"] == 1 else [f"{it['name']}.{k:02d}" for k in range(it["n_parts"])]
+        old = prev.get(it["name"])
+        if old and old["sig"] == sig and all(os.path.isfile(os.path.join(out_dir, f)) for f in old["files"]):
+            written[it["name"]] = old["files"]
+            new_state[it["name"]] = old
+            continue
+        data = _tar_bytes(it["sources"], runs_dir, gz=False)
+        chunks = [data[a:a + p["part_bytes"]] for a in range(0, len(data), p["part_bytes"])]
+        files = [it["name"]] if len(chunks) == 1 else [f"{it['name']}.{k:02d}" for k in range(len(chunks))]
+        for f, chunk in zip(files, chunks):
+            _write_atomic(os.path.join(out_dir, f), chunk)
+        written[it["name"]] = files
+        new_state[it["name"]] = {"sig": sig, "files": files}
+    info = {"format": PACK_FORMAT, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "runs": _runs(runs_dir, order),
+            "files": {k: v for k, v in written.items()}, "left_out": p["left_out"],
+            "limits": {"max_files": max_files, "max_file_mib": max_file_mib, "max_total_mib": max_total_mib},
+            "join": "cat NAME.00 NAME.01 ... > NAME (then tar -xf NAME), or python -m training.device_io restore"}
+    sources = [s for it in p["items"] if it["kind"] == "summary" for s in it["sources"]]
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+        for src in sources:
+            tf.add(src, arcname=os.path.relpath(src, runs_dir))
+        blob = json.dumps(info, indent=2).encode()
+        ti = tarfile.TarInfo("pack.json")
+        ti.size, ti.mtime = len(blob), int(time.time())
+        tf.addfile(ti, io.BytesIO(blob))
+    _write_atomic(os.path.join(out_dir, "summary.tgz"), buf.getvalue())
+    keep = {"summary.tgz"} | {f for files in written.values() for f in files}
+    for f in os.listdir(out_dir):
+        if f not in keep and (f.endswith(".tar") or re.search(r"\.tar\.\d\d$", f)):
+            os.remove(os.path.join(out_dir, f))
+    with open(state_path, "w") as f:
+        json.dump(new_state, f)
+    return info
+
+
+def _safe_extract(tf: tarfile.TarFile, dest: str) -> None:
+    root = os.path.realpath(dest)
+    for m in tf.getmembers():
+        target = os.path.realpath(os.path.join(dest, m.name))
+        if not (target == root or target.startswith(root + os.sep)) or not (m.isfile() or m.isdir()):
+            raise ValueError(f"refusing tar member {m.name!r} (outside {dest} or not a plain file)")
+    tf.extractall(dest)
+
+
+def restore(src_dir: str, runs_dir: str) -> list[str]:
+    """Unpack a previous call's $OUT files (``src_dir``) into ``runs_dir``; returns the runs found.
+    Split tars are joined first.  A restored run continues with ``training.train --resume``."""
+    if not os.path.isdir(src_dir):
+        raise FileNotFoundError(f"{src_dir}: no such folder (the previous call's $OUT files)")
+    os.makedirs(runs_dir, exist_ok=True)
+    files = sorted(os.listdir(src_dir))
+    tars: dict[str, list[str]] = {}
+    for f in files:
+        m = re.match(r"^(.+\.tar)(?:\.(\d\d))?$", f)
+        if m:
+            tars.setdefault(m.group(1), []).append(f)
+    expected: dict = {}
+    if "summary.tgz" in files:
+        with tarfile.open(os.path.join(src_dir, "summary.tgz"), "r:gz") as tf:
+            _safe_extract(tf, runs_dir)
+        try:
+            with open(os.path.join(runs_dir, "pack.json")) as f:
+                expected = json.load(f).get("files", {})
+        except (OSError, ValueError):
+            expected = {}
+    for name, want in expected.items():  # every part that pack wrote must be here
+        missing = [p for p in want if p not in files]
+        if missing:
+            raise ValueError(f"{src_dir}: incomplete parts of {name}: missing {missing}")
+    for name, parts in sorted(tars.items()):
+        parts = sorted(parts)
+        if len(parts) > 1 and parts != [f"{name}.{k:02d}" for k in range(len(parts))]:
+            raise ValueError(f"{src_dir}: incomplete parts of {name}: {parts}")
+        data = b"".join(open(os.path.join(src_dir, p), "rb").read() for p in parts)
+        try:
+            with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tf:
+                _safe_extract(tf, runs_dir)
+        except tarfile.TarError as e:
+            raise ValueError(f"{src_dir}: {name} is incomplete or damaged ({e})") from None
+    stray = os.path.join(runs_dir, "pack.json")
+    if os.path.isfile(stray):
+        os.replace(stray, os.path.join(runs_dir, ".restored_pack.json"))
+    return _runs(runs_dir, None)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m training.device_io", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("pack", help="fit the runs into an $OUT folder")
+    a.add_argument("--runs", required=True)
+    a.add_argument("--out", required=True)
+    a.add_argument("--order", default="", help="comma-separated run names, highest priority first")
+    a.add_argument("--max-files", type=int, default=8)
+    a.add_argument("--max-file-mib", type=float, default=16.0)
+    a.add_argument("--max-total-mib", type=float, default=64.0)
+    a.add_argument("--quiet", action="store_true")
+    b = sub.add_parser("restore", help="unpack a previous call's $OUT files into a runs folder")
+    b.add_argument("--src", required=True)
+    b.add_argument("--runs", required=True)
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "pack":
+            info = pack(args.runs, args.out, [s for s in args.order.split(",") if s], args.max_files,
+                        args.max_file_mib, args.max_total_mib)
+            if not args.quiet:
+                n = sum(len(v) for v in info["files"].values()) + 1
+                size = sum(os.path.getsize(os.path.join(args.out, f)) for f in os.listdir(args.out)
+                           if os.path.isfile(os.path.join(args.out, f)))
+                print(f"pack: {n} files, {size / MIB:.1f} MiB in {args.out}: summary.tgz "
+                      + " ".join(f for v in info["files"].values() for f in v)
+                      + "".join(f" | left out {x['name']} ({x['reason']})" for x in info["left_out"]), flush=True)
+        else:
+            runs = restore(args.src, args.runs)
+            print(f"restore: {len(runs)} runs in {args.runs}: {' '.join(runs) or '-'}", flush=True)
+    except (OSError, ValueError, tarfile.TarError) as e:
+        print(f"device_io {args.cmd}: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
