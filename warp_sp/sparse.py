@@ -85,13 +85,16 @@ class CVAESampler:
     graph: capture encode + prior + decode as one CUDA graph with static buffers (None = on
         CUDA only).  On the CPU ``graph=True`` runs the same static-buffer code without capture.
     amp: autocast dtype of the graph path: "auto" = bf16 on CUDA, fp32 on the CPU; None = fp32.
+    channels_last: convert the model's convolutions to channels_last (in place; None = on the CPU,
+        where oneDNN runs the ResNet about 1.2-1.4x faster that way: width 0.5 encodes in 16 ms of CPU
+        time instead of 23; the samples change by ~1e-6).
     The noise is drawn by ``torch.randn`` from a generator seeded with ``seed`` (``reset()``
     re-seeds it), outside the graph and in the same order as ``CVAE.sample``, so eager and graph
     paths see the same noise.  With the graph path, ``propose`` returns the static output buffer,
     overwritten by the next call."""
 
     def __init__(self, model: CVAE, n: int, bev_config: Optional[BevConfig] = None, include_mean: bool = False,
-                 seed: int = 0, graph: Optional[bool] = None, amp="auto"):
+                 seed: int = 0, graph: Optional[bool] = None, amp="auto", channels_last: Optional[bool] = None):
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"CVAESampler: n must be an int >= 1, got {n!r}")
         if bev_config is None:
@@ -99,6 +102,8 @@ class CVAESampler:
         else:
             check_bev_contract(model.config, bev_config)
         self.model = model.eval()
+        if (model.device.type == "cpu") if channels_last is None else channels_last:
+            model.to(memory_format=torch.channels_last)
         self.n = n
         self.bev_config = bev_config
         self.include_mean = include_mean
