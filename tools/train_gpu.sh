@@ -8,7 +8,11 @@
 #                       --offline-val)                                                  [required]
 #   --minutes M         wall budget of the whole call, smoke and packing included (default 9)
 #   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego], trained in this order of priority
-#                       (default "full:full:1.0 no_gen:no_gen:1.0 std_prior:std_prior:1.0 ego:full:1.0:ego")
+#                       (default "full:full:1.0 no_gen:no_gen:1.0"; the second call of the paper's set:
+#                       "std_prior:std_prior:1.0 ego:full:1.0:ego").  At width 1.0 a model's fp16
+#                       weights are 22 MiB, so $OUT brings back two per call, and its resume state
+#                       (last.pt, 132 MiB) never fits: full-width runs must finish within one call.
+#                       Width 0.5: 6 MiB / 36 MiB, width 0.25: 2 MiB / 12 MiB (resumable).
 #   --device D          cuda (default) or cpu (the CPU test of this script)
 #   --epochs E          epochs per model (default 30); --batch B batch size (default 256)
 #   --workers W         BEV workers per model (default: cores / models side by side - 1, at least 1)
@@ -30,7 +34,7 @@
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 T0=$(date +%s)
-DATA=""; MINUTES=9; MODELS="full:full:1.0 no_gen:no_gen:1.0 std_prior:std_prior:1.0 ego:full:1.0:ego"
+DATA=""; MINUTES=9; MODELS="full:full:1.0 no_gen:no_gen:1.0"
 DEVICE=cuda; EPOCHS=30; BATCH=256; WORKERS=""; PARALLEL=auto; RESUME_FROM=""; RUNS=/tmp/sp_runs
 OUTDIR="${OUT:-}"; OVAL=0; SMOKE_ONLY=0; NO_SMOKE=0; EXTRA=""
 die() { echo "train_gpu.sh: $*" >&2; exit 2; }
@@ -51,7 +55,7 @@ while [ $# -gt 0 ]; do
     --smoke-only) SMOKE_ONLY=1; shift;;
     --no-smoke) NO_SMOKE=1; shift;;
     --extra) EXTRA="$2"; shift 2;;
-    -h|--help) sed -n '2,32p' "$0"; exit 0;;
+    -h|--help) sed -n '2,35p' "$0"; exit 0;;
     *) die "unknown argument $1 (see --help)";;
   esac
 done
@@ -97,6 +101,24 @@ SIDE=1; [ "$PARALLEL" = yes ] && SIDE=$N_MODELS
 if [ -z "$WORKERS" ]; then WORKERS=$(( $(nproc) / SIDE - 1 )); [ "$WORKERS" -ge 1 ] || WORKERS=1; fi
 [ "$DEVICE" = cpu ] && AMP="" || AMP="--amp"
 echo "== $N_MODELS models ($NAMES), side by side: $PARALLEL, $WORKERS workers each, budget $MINUTES min"
+
+# what can come back: fp16 weights (2 B/param) first, then the resume states (12 B/param: fp32
+# weights and two Adam moments), within the $OUT limits
+$PY - "$MODELS" <<'EOF' || die "--models: cannot build the models"
+import sys
+from training.device_io import fit
+from warp_sp.cvae import CVAE, CVAEConfig, count_parameters
+specs = [s.split(":") for s in sys.argv[1].split()]
+n = {name: count_parameters(CVAE(CVAEConfig(width_mult=float(w), ego_state=len(r) > 0 and r[0] == "ego")))
+     for name, ab, w, *r in specs}
+cands = [(f"{m}.{k}.tar", m, f, b * n[m]) for k, f, b in (("best", "best_fp16.pt", 2), ("last", "last.pt", 12))
+         for m in n]
+items, left, _ = fit(cands)
+for m in n:
+    print(f"   {m}: {n[m] / 1e6:.2f} M params, best_fp16.pt {2 * n[m] / 2**20:.1f} MiB, last.pt {12 * n[m] / 2**20:.0f} MiB")
+print("   $OUT will hold: summary.tgz", " ".join(i["name"] for i in items),
+      "| left out:", " ".join(x["name"] for x in left) or "-")
+EOF
 
 # -- restore a previous call ---------------------------------------------------------------------
 if [ -n "$RESUME_FROM" ]; then

@@ -39,7 +39,7 @@ SMALL_FILES = ("history.jsonl", "summary.json", "config.json")
 PACK_FORMAT = "warp_sp.device_pack/1"
 _NAME_OK = re.compile(r"^[A-Za-z0-9._-]+$")
 
-__all__ = ["pack", "plan", "restore"]
+__all__ = ["fit", "pack", "plan", "restore"]
 
 
 def _runs(runs_dir: str, order: Optional[Sequence[str]]) -> list[str]:
@@ -62,44 +62,49 @@ def _signature(paths: Iterable[str]) -> list:
     return out
 
 
-def plan(runs_dir: str, order: Optional[Sequence[str]] = None, max_files: int = 8, max_file_mib: float = 16.0,
-         max_total_mib: float = 64.0, summary_reserve_mib: float = 1.0) -> dict:
-    """What ``pack`` would write: {"items": [...], "left_out": [...]}.  Each item: name, kind
-    (summary / best / last), run, sources, n_parts, est_bytes.  Tar sizes are estimated as the
-    sum of the member sizes plus 10 KiB (tar headers and padding); the part size is
-    ``max_file_mib`` minus 64 KiB, so that every part stays within the per-file limit."""
+def fit(candidates: Sequence[tuple[str, str, str, int]], max_files: int = 8, max_file_mib: float = 16.0,
+        max_total_mib: float = 64.0, summary_reserve_mib: float = 1.0) -> tuple[list[dict], list[dict], int]:
+    """Greedy fit of (name, run, source, bytes) candidates, in priority order, after summary.tgz:
+    -> (items, left_out, part_bytes).  Tar sizes are the member size plus 10 KiB (headers and
+    padding); parts are ``max_file_mib`` minus 64 KiB, so that every part stays within the limit."""
     part = int(max_file_mib * MIB) - 64 * 1024
-    budget_files, budget_bytes = int(max_files), int(max_total_mib * MIB)
+    budget_files = int(max_files) - 1
+    budget_bytes = int(max_total_mib * MIB) - int(summary_reserve_mib * MIB)
     items, left = [], []
+    for name, run, src, size in candidates:
+        est = int(size) + 10 * 1024
+        n_parts = max(1, -(-est // part))
+        if n_parts > budget_files or est > budget_bytes:
+            why = (f"needs {n_parts} file(s), {budget_files} left" if n_parts > budget_files
+                   else f"needs {est / MIB:.1f} MiB, {budget_bytes / MIB:.1f} MiB left")
+            left.append({"name": name, "run": run, "source": src, "reason": why})
+            continue
+        items.append({"name": name, "kind": name.rsplit(".", 2)[-2], "run": run, "sources": [src],
+                      "n_parts": n_parts, "est_bytes": est})
+        budget_files -= n_parts
+        budget_bytes -= est
+    return items, left, part
+
+
+def plan(runs_dir: str, order: Optional[Sequence[str]] = None, max_files: int = 8, max_file_mib: float = 16.0,
+         max_total_mib: float = 64.0) -> dict:
+    """What ``pack`` would write: {"items": [...], "left_out": [...], "part_bytes": int}.  Each item:
+    name, kind (summary / best / last), run, sources, n_parts, est_bytes (see ``fit``)."""
     runs = _runs(runs_dir, order)
     small = []
     for r in runs:
         d = os.path.join(runs_dir, r)
-        small += [os.path.join(d, f) for f in sorted(os.listdir(d))
-                  if f in SMALL_FILES or f.endswith(".log")]
-    summary_est = int(summary_reserve_mib * MIB)  # compressed text; reserved whatever it is
-    items.append({"name": "summary.tgz", "kind": "summary", "run": None, "sources": small, "n_parts": 1,
-                  "est_bytes": summary_est})
-    budget_files -= 1
-    budget_bytes -= summary_est
+        small += [os.path.join(d, f) for f in sorted(os.listdir(d)) if f in SMALL_FILES or f.endswith(".log")]
+    cands = []
     for kind, fname in (("best", "best_fp16.pt"), ("last", "last.pt")):
         for r in runs:
             src = os.path.join(runs_dir, r, fname)
-            if not os.path.isfile(src):
-                continue
-            est = os.path.getsize(src) + 10 * 1024
-            n_parts = max(1, -(-est // part))
-            name = f"{r}.{kind}.tar"
-            if n_parts > budget_files or est > budget_bytes:
-                why = (f"needs {n_parts} file(s), {budget_files} left" if n_parts > budget_files
-                       else f"needs {est / MIB:.1f} MiB, {budget_bytes / MIB:.1f} MiB left")
-                left.append({"name": name, "run": r, "source": src, "reason": why})
-                continue
-            items.append({"name": name, "kind": kind, "run": r, "sources": [src], "n_parts": n_parts,
-                          "est_bytes": est})
-            budget_files -= n_parts
-            budget_bytes -= est
-    return {"items": items, "left_out": left, "part_bytes": part}
+            if os.path.isfile(src):
+                cands.append((f"{r}.{kind}.tar", r, src, os.path.getsize(src)))
+    items, left, part = fit(cands, max_files, max_file_mib, max_total_mib)
+    summary = {"name": "summary.tgz", "kind": "summary", "run": None, "sources": small, "n_parts": 1,
+               "est_bytes": MIB}
+    return {"items": [summary] + items, "left_out": left, "part_bytes": part}
 
 
 def _tar_bytes(sources: list[str], runs_dir: str, gz: bool) -> bytes:
