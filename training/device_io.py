@@ -28,7 +28,6 @@ import io
 import json
 import os
 import re
-import shutil
 import sys
 import tarfile
 import time
@@ -182,7 +181,10 @@ def _safe_extract(tf: tarfile.TarFile, dest: str) -> None:
         target = os.path.realpath(os.path.join(dest, m.name))
         if not (target == root or target.startswith(root + os.sep)) or not (m.isfile() or m.isdir()):
             raise ValueError(f"refusing tar member {m.name!r} (outside {dest} or not a plain file)")
-    tf.extractall(dest)
+    try:
+        tf.extractall(dest, filter="data")
+    except TypeError:  # Python without extraction filters (< 3.11.4): members were checked above
+        tf.extractall(dest)
 
 
 def restore(src_dir: str, runs_dir: str) -> list[str]:
