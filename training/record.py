@@ -11,6 +11,7 @@ Layout of the output folder (a build artefact, git-ignored)::
     manifest.json          grid, cost weights, splits, code commit, counts, per-scenario status
     samples.npz            merged samples (written by the final merge step)
     scenes/<id>.npz        BevScene arrays per scenario
+    problems/<id>.npz      reference path and v_target per scenario (offline validation, not training)
     parts/<id>.npz         per-scenario samples (resumable; merged at the end)
     record.jsonl           one closed-loop record per scenario (resume key)
     stats.json, stats.png  dataset statistics
@@ -56,8 +57,10 @@ class RecordingPlanner:
 
         res = self.inner.plan(ctx)
         poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
-        label = res.end_state if res.success else np.full(3, np.nan)
-        self.rows.append((ctx.step, ctx.problem.ego.as_array(), poses, label, bool(res.success),
+        # a label only where the expert itself found the plan (not the safety layer's stop)
+        ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
+        label = res.end_state if ok else np.full(3, np.nan)
+        self.rows.append((ctx.step, ctx.problem.ego.as_array(), poses, label, ok,
                           float(res.timings.get("evaluate", np.nan))))
         return res
 
@@ -107,6 +110,9 @@ def _record_one(args):
                                   n_steps=scene.obstacles.n_steps, prediction=scene.obstacles)
     out = Path(out_dir)
     bs.save(out / "scenes" / f"{sid}.npz")
+    from training.dataset import problem_arrays
+    np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(scene.path, scene.v_target, bs.origin, sid,
+                                                                           scene.t_start, scene.n_steps))
     n = len(rows)
     part = {
         "step": np.array([r[0] for r in rows], np.int32).reshape(n),
@@ -243,6 +249,8 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
+    from warp_sp.bev import BevConfig
+    from warp_sp.registry import PlannerOptions
     from warp_sp.cli import (CliError, check_device, check_n, thread_plan, now, scenario_root, split_names,
                              write_json)
     from warp_sp.config import config_to_dict, grid_for, load_config
@@ -289,6 +297,7 @@ def _main(argv=None) -> int:
         split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     (out / "parts").mkdir(parents=True, exist_ok=True)
+    (out / "problems").mkdir(parents=True, exist_ok=True)
     grid = grid_for(args.grid, cfg.box)
     if args.merge_only:
         counts = merge(out, split_of)
@@ -308,6 +317,12 @@ def _main(argv=None) -> int:
                 "cost_weights": asdict(cfg.weights), "config": config_to_dict(cfg), "splits": args.splits,
                 "n_files": len(files), "code_commit": git_commit(), "created": old.get("created", now()),
                 "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "bev_config": BevConfig().to_dict(),
+                # the CVAE's normalisation box: the union of the expert's boxes (the speed-adaptive box
+                # widens the speed range up to PlannerOptions.speed_cap for fast scenes)
+                "sampling_box": {"d_range": list(grid.d_range),
+                                 "v_range": [grid.v_range[0], max(grid.v_range[1], PlannerOptions(box=cfg.box).speed_cap)],
+                                 "t_range": list(grid.t_range)},
                 "workers": workers, "threads": {**threads, "processes": workers},
                 **run_metadata(device)}
     if old:
