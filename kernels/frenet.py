@@ -14,7 +14,7 @@ Data layout for a batch of P problems with N candidates each (candidate t = p * 
   (d, d_d, d_dd, d_ddd);
 * longitudinal profiles (P * N_lon rows): quartic s(t) per (s_d_f, T) with the reference-path
   lookup at s(t_k): ``lon_a`` = (s, s_d, s_dd, s_ddd), ``lon_b`` = (x_r, y_r, cos th_r, sin th_r),
-  ``lon_c`` = (th_r, kappa_r, dkappa_r, 0);
+  ``lon_c`` = (th_r, kappa_r, dkappa_r, 0), ``lon_d`` = (d_left, d_right) (the drivable corridor);
 * a candidate combines lateral row p * N_lat + lat_idx[i] with longitudinal row
   p * N_lon + lon_idx[i]; with ``Layout.identity`` set both indices are i (arbitrary samples).
 
@@ -44,6 +44,7 @@ CURV = wp.constant(4)
 OFFPATH = wp.constant(8)
 COLLISION = wp.constant(16)
 INVALID = wp.constant(32)
+OFFROAD = wp.constant(64)
 
 N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
 N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
@@ -58,7 +59,7 @@ NO_OBSTACLE = wp.constant(1.0e30)
 class Road:
     """Reference-path tables of P problems, concatenated."""
 
-    table: wp.array2d(dtype=float)  # (sum M_p, 6) [x, y, theta, kappa, dkappa, 0]
+    table: wp.array2d(dtype=float)  # (sum M_p, 8) [x, y, theta, kappa, dkappa, d_left, d_right, 0]
     first: wp.array(dtype=int)  # (P,) first row of problem p
     rows: wp.array(dtype=int)  # (P,) rows of problem p (>= 2)
     s0: wp.array(dtype=float)  # (P,) [m] arc length of the first row
@@ -90,6 +91,9 @@ class EgoDiscs:
     spacing: float  # [m]
     count: int
     bound: float  # [m] bounding radius of the cover
+    half_length: float  # [m] footprint rectangle (road check)
+    half_width: float  # [m]
+    half_diag: float  # [m] hypot(half_length, half_width)
 
 
 @wp.struct
@@ -102,6 +106,8 @@ class Limits:
     check_kappa: int
     min_sd: float  # [m/s] below, d' = d_d / s_d is taken as 0
     v_reverse: float  # [m/s] s_d below -v_reverse is rejected (SPEED)
+    check_road: int  # keep the footprint inside the corridor (OFFROAD)
+    road_tol: float  # [m] allowed overhang of the corridor
 
 
 @wp.struct
@@ -142,6 +148,7 @@ class Tables:
     lon_a: wp.array2d(dtype=wp.vec4)  # (P * n_lon, K) (s, s_d, s_dd, s_ddd)
     lon_b: wp.array2d(dtype=wp.vec4)  # (x_r, y_r, cos th_r, sin th_r)
     lon_c: wp.array2d(dtype=wp.vec4)  # (th_r, kappa_r, dkappa_r, 0)
+    lon_d: wp.array2d(dtype=wp.vec2)  # (d_left, d_right) corridor at s(t_k)
     lon_sum: wp.array(dtype=wp.vec3)  # (P * n_lon,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2) [rows shape]
     lon_flag: wp.array(dtype=int)  # (P * n_lon,) rejection bits                        [rows shape]
     lon_kflag: wp.array2d(dtype=int)  # (P * n_lon, K) rejection bits per point          [steps shape]
@@ -311,6 +318,77 @@ def point_flags(sl: wp.vec4, mo: wp.vec4, lim: Limits) -> int:
 
 
 @wp.func
+def frenet_offset(kr: float, l: float, m: float) -> float:
+    """Lateral offset d of the point at (l along, m left of) the reference point, measured on the
+    osculating circle of curvature kr: d = 1/kr - sign(kr) |P - C|, C = (0, 1/kr), written
+    without the cancellation of 1/kr (and equal to m on a straight path)."""
+    q = 1.0 - kr * m
+    den = q + wp.sqrt(kr * kr * l * l + q * q)
+    return m - kr * l * l / wp.max(den, 1.0e-12)
+
+
+@wp.func
+def footprint_extent(d: float, cdt: float, sdt: float, kr: float, ego: EgoDiscs) -> wp.vec2:
+    """(highest, lowest) lateral offset over the ego rectangle (half sizes ego.half_length x
+    half_width) centred at lateral offset d, heading dth = (cos, sin) off the path heading, on the
+    osculating circle of the path (curvature kr).  The offset grows with the distance from the
+    circle's centre C, so the extremes are a corner (farthest point) and the rectangle's point
+    nearest to C (the clamp of C in the ego frame; C is g (sin dth, cos dth) there)."""
+    hl = ego.half_length
+    hw = ego.half_width
+    hi = float(-1.0e30)
+    lo = float(1.0e30)
+    for i in range(4):
+        ax = hl
+        ay = hw
+        if i == 1 or i == 2:
+            ax = -hl
+        if i >= 2:
+            ay = -hw
+        f = frenet_offset(kr, ax * cdt - ay * sdt, d + ax * sdt + ay * cdt)
+        hi = wp.max(hi, f)
+        lo = wp.min(lo, f)
+    k = wp.max(wp.abs(kr), 1.0e-12)
+    g = (1.0 - kr * d) / k
+    if kr < 0.0:
+        g = -g
+    px = wp.clamp(g * sdt, -hl, hl)
+    py = wp.clamp(g * cdt, -hw, hw)
+    f = frenet_offset(kr, px * cdt - py * sdt, d + px * sdt + py * cdt)
+    return wp.vec2(wp.max(hi, f), wp.min(lo, f))
+
+
+@wp.func
+def road_flags(d: float, mo: wp.vec4, kr: float, bnd: wp.vec2, ego: EgoDiscs, lim: Limits) -> int:
+    """OFFROAD if the ego footprint reaches beyond the corridor bnd = (d_left, d_right) by more
+    than lim.road_tol.  Cheap bounds decide most points: over the rectangle the projected offset
+    m = (P - R) . n spans d -/+ e, e = W/2 |cos dth| + L/2 |sin dth|, and the osculating-circle
+    offset differs from m by at most c = |kr| h^2 / (2 (1 - |kr| (|d| + h))), h the half
+    diagonal; ``footprint_extent`` runs only within c of a bound (or where that bound fails)."""
+    flag = int(0)
+    if lim.check_road != 0:
+        up = bnd[0] + lim.road_tol
+        dn = bnd[1] - lim.road_tol
+        h = ego.half_diag
+        e = ego.half_width * wp.abs(mo[2]) + ego.half_length * wp.abs(mo[3])
+        k = wp.abs(kr)
+        q = 1.0 - k * (wp.abs(d) + h)
+        exact = int(1)
+        if q > 0.0:
+            c = 0.5 * k * h * h / q
+            if d + e + c <= up and d - e - c >= dn:
+                exact = 0
+            elif d + e - c > up or d - e + c < dn:
+                exact = 0
+                flag = OFFROAD
+        if exact != 0:
+            ex = footprint_extent(d, mo[2], mo[3], kr, ego)
+            if ex[0] > up or ex[1] < dn:
+                flag = OFFROAD
+    return flag
+
+
+@wp.func
 def obstacle_discs(g: wp.vec4) -> int:
     """Disc count of an obstacle cover g = (r, first offset o0, spacing ds, bound): the discs sit
     at o0 + i ds, i < n, symmetric about the centre, so n = 1 - 2 o0 / ds (1 when ds = 0)."""
@@ -443,6 +521,12 @@ def ref_c(road: Road, p: int, u: float) -> wp.vec4:
 
 
 @wp.func
+def ref_d(road: Road, p: int, u: float) -> wp.vec2:
+    """Corridor (d_left, d_right) at fractional row u."""
+    return wp.vec2(path_row(road, p, u, 5), path_row(road, p, u, 6))
+
+
+@wp.func
 def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
                 s_acc: float, s_jerk: float, s_prox: float, s_lat: float):
     """Weighted Eq. 7 terms (CostTerm order), total cost (inf unless feasible), bits, points."""
@@ -532,6 +616,7 @@ def longitudinal_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: 
             tab.lon_a[r, k] = a
             tab.lon_b[r, k] = b
             tab.lon_c[r, k] = ref_c(road, p, u)
+            tab.lon_d[r, k] = ref_d(road, p, u)
             # Obstacle shortlist for this point.  Every ego position at this step is
             # P = R + d n with |d| <= D, so |P - O| lies in [|R - O| - D, |R - O| + D].
             # Keep the obstacles that can be the nearest (|R - O| - D <= min(|R - O'| + D))
@@ -588,7 +673,7 @@ def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Li
         sl = frenet_slope(la, a, c[1], lim.min_sd)
         mo = cartesian_motion(la, a, c, sl)
         pose = cartesian_pose(la, b, mo)
-        flag = flag | point_flags(sl, mo, lim)
+        flag = flag | point_flags(sl, mo, lim) | road_flags(la[0], mo, c[1], tab.lon_d[orow, k], ego, lim)
         step = tstart + k
         cnt = tab.near_n[orow, k]
         if step < obs.steps and cnt != 0:
@@ -660,7 +745,7 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
             sl = frenet_slope(la, a, c[1], lim.min_sd)
             mo = cartesian_motion(la, a, c, sl)
             pose = cartesian_pose(la, b, mo)
-            flag = flag | point_flags(sl, mo, lim)
+            flag = flag | point_flags(sl, mo, lim) | road_flags(la[0], mo, c[1], ref_d(road, p, u), ego, lim)
             test = int(1)
             if (flag & COLLISION) != 0:
                 test = 0
@@ -743,6 +828,7 @@ def longitudinal_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Ta
         tab.lon_a[r, k] = a
         tab.lon_b[r, k] = ref_b(road, p, u)
         tab.lon_c[r, k] = ref_c(road, p, u)
+        tab.lon_d[r, k] = ref_d(road, p, u)
 
 
 @wp.kernel
@@ -765,7 +851,8 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
         sl = frenet_slope(la, a, c[1], lim.min_sd)
         mo = cartesian_motion(la, a, c, sl)
         pose = cartesian_pose(la, b, mo)
-        flag = point_flags(sl, mo, lim) | tab.lon_kflag[orow, k]
+        flag = point_flags(sl, mo, lim) | tab.lon_kflag[orow, k] | road_flags(la[0], mo, c[1], tab.lon_d[orow, k],
+                                                                            ego, lim)
         oc = obstacles_at(obs, p, int(st.state[p, 7]) + k, pose, ego, 1)
         flag = flag | int(oc[1])
         prox = float(0.0)
@@ -945,7 +1032,7 @@ def launch_lateral_rows(n_rows, lay, st, lim, tab, *, device, cache=None):
 
 
 def launch_longitudinal_rows(n_rows, lay, st, road, obs, ego, lim, tab, *, device, cache=None):
-    """Writes tab.lon_a/b/c, lon_sum, lon_flag and the shortlists short / near_n (needs lat_dmax)."""
+    """Writes tab.lon_a/b/c/d, lon_sum, lon_flag and the shortlists near / near_n (needs lat_dmax)."""
     _launch(longitudinal_rows, n_rows, [lay, st, road, obs, ego, lim, tab], device, cache)
 
 
@@ -970,7 +1057,7 @@ def launch_lateral_steps(n_rows, n_problems, lay, st, lim, tab, out, *, device, 
 
 
 def launch_longitudinal_steps(n_rows, lay, st, road, lim, tab, *, device, cache=None):
-    """Writes tab.lon_a/b/c and tab.lon_kflag for n_rows longitudinal rows x K steps."""
+    """Writes tab.lon_a/b/c/d and tab.lon_kflag for n_rows longitudinal rows x K steps."""
     _launch(longitudinal_steps, n_rows * lim.k_max, [lay, st, road, lim, tab], device, cache)
 
 

@@ -45,3 +45,12 @@ def assert_matches(res, ref, rtol=1e-3, atol=1e-3):
     np.testing.assert_array_equal(np.isfinite(np.asarray(res.cost)), fin)
     np.testing.assert_allclose(np.asarray(res.cost)[fin], ref["cost"][fin], rtol=rtol, atol=atol)
     assert res.best == ref["best"] or math.isclose(ref["cost"][res.best], ref["cost"][ref["best"]], rel_tol=1e-4)
+
+
+def with_random_corridor(rng, prob, half_width=2.3, wobble=0.8):
+    """prob with a smooth random drivable corridor about its reference line:
+    d_left = half_width + wobble sin(...), d_right = -(half_width + wobble sin(...))."""
+    s = prob.path.s
+    dl = half_width + wobble * np.sin(s / rng.uniform(8, 20) + rng.uniform(0, 2 * np.pi))
+    dr = -half_width - wobble * np.sin(s / rng.uniform(8, 20) + rng.uniform(0, 2 * np.pi))
+    return PlanningProblem(prob.path.with_corridor(dl, dr), prob.obstacles, prob.ego, prob.v_target, prob.t0)

@@ -15,7 +15,7 @@ from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
 from warp_sp.params import EvalConfig, SamplingGrid
 from warp_sp.reference import evaluate_reference
 
-from .helpers import assert_matches, random_candidates, random_problem
+from .helpers import assert_matches, random_candidates, random_problem, with_random_corridor
 
 init_warp()
 HAS_CUDA = wp.get_cuda_device_count() > 0
@@ -47,6 +47,9 @@ def test_oracle_on_cuda_both_shapes():
             for i in range(0, 64, 9):
                 k = ref["n_steps"][i]
                 np.testing.assert_allclose(res.traj[i, :k], ref["traj"][i], rtol=1e-3, atol=2e-3)
+            cprob = with_random_corridor(rng, prob)  # the road check (REJECT_OFF_ROAD)
+            ev.set_problem(cprob)
+            assert_matches(ev.evaluate(cand, output="numpy"), evaluate_reference(cprob, cand))
         grid = SamplingGrid.uniform(5).candidates()
         ev = BatchEvaluator(EvalConfig(), device=DEV, shape=shape)
         prob = random_problem(np.random.default_rng(5))

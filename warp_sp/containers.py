@@ -12,6 +12,7 @@ Shapes and units are written where each field is declared.  Arrays are float32 u
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -24,13 +25,21 @@ REJECT_CURVATURE = 4  # |kappa| > kappa_max (only with EvalConfig.check_curvatur
 REJECT_OFF_PATH = 8  # s leaves the reference path's arc-length range, or 1 - kappa_r d <= 0
 REJECT_COLLISION = 16  # an ego disc overlaps an obstacle disc at the same step
 REJECT_INVALID = 32  # NaN/inf candidate or T outside (0, max_horizon] (only without validation)
+REJECT_OFF_ROAD = 64  # the ego footprint leaves the drivable corridor [d_right, d_left] (EvalConfig.check_road)
 REJECT_NAMES = {REJECT_SPEED: "speed", REJECT_ACCEL: "accel", REJECT_CURVATURE: "curvature",
-                REJECT_OFF_PATH: "off_path", REJECT_COLLISION: "collision", REJECT_INVALID: "invalid"}
+                REJECT_OFF_PATH: "off_path", REJECT_COLLISION: "collision", REJECT_INVALID: "invalid",
+                REJECT_OFF_ROAD: "off_road"}
 
 # Columns of a trajectory array (…, K, TRAJ_FIELDS).
 TRAJ_FIELDS = ("t", "x", "y", "theta", "kappa", "v", "a", "s", "s_d", "s_dd", "d", "d_d", "d_dd",
                "s_ddd", "d_ddd")
 TRAJ = {name: i for i, name in enumerate(TRAJ_FIELDS)}
+
+#: Columns of ReferencePath.table() (the evaluator's road table).
+ROAD_COLUMNS = 8
+#: [m] what an infinite corridor bound becomes in the table: finite, so that interpolating between
+#: two unconstrained samples stays finite (inf * 0 would be NaN), and far beyond any footprint.
+CORRIDOR_NONE = 1.0e6
 
 
 @dataclass
@@ -38,7 +47,9 @@ class ReferencePath:
     """The reference line as a uniform arc-length table (built by ``warp_sp.refpath``).
 
     Sample i is at arc length s[0] + i * ds.  theta is unwrapped (continuous), so it can be
-    interpolated linearly."""
+    interpolated linearly.  d_left / d_right are the drivable corridor (``warp_sp.corridor``):
+    the lateral offsets, along the normal of each sample, between which the road is free;
+    None means no constraint (+inf / -inf)."""
 
     s: np.ndarray  # (M,) [m] arc length, uniform spacing ds, M >= 2
     x: np.ndarray  # (M,) [m] world x
@@ -47,6 +58,8 @@ class ReferencePath:
     kappa: np.ndarray  # (M,) [1/m] curvature, positive turning left
     dkappa: np.ndarray  # (M,) [1/m^2] d kappa / d s
     ds: float  # [m] table spacing
+    d_left: Optional[np.ndarray] = None  # (M,) [m] left corridor bound (+inf: none), d_left >= d_right
+    d_right: Optional[np.ndarray] = None  # (M,) [m] right corridor bound (-inf: none)
 
     def __post_init__(self) -> None:
         arrays = [np.asarray(getattr(self, k), dtype=np.float64) for k in ("s", "x", "y", "theta", "kappa", "dkappa")]
@@ -61,6 +74,16 @@ class ReferencePath:
             setattr(self, k, a)
         if not (self.ds > 0):
             raise ValueError(f"ReferencePath.ds must be > 0, got {self.ds}")
+        for k, default in (("d_left", np.inf), ("d_right", -np.inf)):
+            v = getattr(self, k)
+            a = np.full(m, default) if v is None else np.asarray(v, dtype=np.float64)
+            if a.shape != m:
+                raise ValueError(f"ReferencePath.{k} has shape {a.shape}, expected {m}")
+            if np.isnan(a).any():
+                raise ValueError(f"ReferencePath.{k} contains NaN")
+            setattr(self, k, a)
+        if np.any(self.d_left < self.d_right):
+            raise ValueError("ReferencePath: d_left < d_right at some samples (empty corridor)")
 
     @property
     def length(self) -> float:
@@ -71,10 +94,33 @@ class ReferencePath:
     def xy(self) -> np.ndarray:
         return np.stack([self.x, self.y], axis=-1)
 
-    def table(self) -> np.ndarray:
-        """(M, 6) float32 [x, y, theta, kappa, dkappa, 0] for upload to the evaluator."""
-        t = np.zeros((len(self.s), 6), dtype=np.float32)
+    @property
+    def has_corridor(self) -> bool:
+        """True if some sample has a finite corridor bound."""
+        return bool(np.isfinite(self.d_left).any() or np.isfinite(self.d_right).any())
+
+    def with_corridor(self, d_left, d_right) -> "ReferencePath":
+        """The same path with the corridor bounds d_left, d_right ((M,) [m])."""
+        return ReferencePath(self.s, self.x, self.y, self.theta, self.kappa, self.dkappa, self.ds, d_left, d_right)
+
+    def table(self, window: float = 0.0) -> np.ndarray:
+        """(M, ROAD_COLUMNS) float32 [x, y, theta, kappa, dkappa, d_left, d_right, 0] for upload to
+        the evaluator.  window [m]: the corridor columns hold the tightest bound within
+        ceil(window / ds) samples on either side (the stretch of road a footprint centred at the
+        sample covers); infinite bounds are written as ±CORRIDOR_NONE."""
+        from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+        if not (window >= 0 and math.isfinite(window)):
+            raise ValueError(f"ReferencePath.table: window must be a finite number >= 0, got {window!r}")
+        dl, dr = self.d_left, self.d_right
+        n = int(math.ceil(window / self.ds - 1e-9))
+        if n > 0:
+            dl = minimum_filter1d(dl, 2 * n + 1, mode="nearest")
+            dr = maximum_filter1d(dr, 2 * n + 1, mode="nearest")
+        t = np.zeros((len(self.s), ROAD_COLUMNS), dtype=np.float32)
         t[:, 0], t[:, 1], t[:, 2], t[:, 3], t[:, 4] = self.x, self.y, self.theta, self.kappa, self.dkappa
+        t[:, 5] = np.clip(dl, -CORRIDOR_NONE, CORRIDOR_NONE)
+        t[:, 6] = np.clip(dr, -CORRIDOR_NONE, CORRIDOR_NONE)
         return t
 
 

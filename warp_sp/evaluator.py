@@ -180,6 +180,7 @@ class BatchEvaluator:
         self.graph = bool(graph) and self.device.is_cuda
         self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
         self._ego = self._ego_discs(config)
+        self._road_window = config.road_window
         self._lim = self._limits(config, self.v_reverse)
         self._w = self._weights(config)
         self._main = _Buffers(self.device)
@@ -210,6 +211,9 @@ class BatchEvaluator:
         e.spacing = float(off[1] - off[0]) if len(off) > 1 else 0.0
         e.count = int(len(off))
         e.bound = float(r + np.abs(off).max())
+        e.half_length = 0.5 * float(cfg.vehicle.length)
+        e.half_width = 0.5 * float(cfg.vehicle.width)
+        e.half_diag = math.hypot(e.half_length, e.half_width)
         return e
 
     @staticmethod
@@ -223,6 +227,8 @@ class BatchEvaluator:
         lim.check_kappa = int(cfg.check_curvature)
         lim.min_sd = float(cfg.min_speed_for_dprime)
         lim.v_reverse = float(v_reverse)
+        lim.check_road = int(cfg.check_road)
+        lim.road_tol = float(cfg.road_tolerance)
         return lim
 
     @staticmethod
@@ -241,6 +247,7 @@ class BatchEvaluator:
         v2 = S.get("dummy_v2", (1, 1), wp.vec4)
         for name, a in (("cand", f2), ("lat_idx", i1), ("lon_idx", i1), ("lat_src", f2), ("lon_src", f2)):
             setattr(B.lay, name, a)
+        B.tab.lon_d = S.get("dummy_w2", (1, 1), wp.vec2)
         for name, a in (("lat", v2), ("lat_sum", S.get("dummy_v3", (1,), wp.vec3)),
                         ("lat_dmax", S.get("dummy_f1", (1,), float)), ("lon_a", v2), ("lon_b", v2), ("lon_c", v2),
                         ("lon_sum", S.get("dummy_v3", (1,), wp.vec3)), ("lon_flag", i1), ("lon_kflag", i2),
@@ -311,7 +318,7 @@ class BatchEvaluator:
                 raise TypeError(f"problem {i}: obstacles must be an ObstaclePrediction")
         self._wait_host()
         d = self.device
-        tables = [pth.table() for pth in paths]
+        tables = [pth.table(window=self._road_window) for pth in paths]
         road = K.Road()
         road.table = wp.array(np.concatenate(tables), dtype=float, device=d)
         road.first = wp.array(np.cumsum([0] + [len(t) for t in tables[:-1]]).astype(np.int32), dtype=int, device=d)
@@ -514,6 +521,7 @@ class BatchEvaluator:
                 _set(tab, "lon_a", B.get("lon_a", (P * n_lon, Kmax), wp.vec4))
                 _set(tab, "lon_b", B.get("lon_b", (P * n_lon, Kmax), wp.vec4))
                 _set(tab, "lon_c", B.get("lon_c", (P * n_lon, Kmax), wp.vec4))
+                _set(tab, "lon_d", B.get("lon_d", (P * n_lon, Kmax), wp.vec2))
             if self.shape == "rows" and factorised:
                 _set(tab, "lat_sum", B.get("lat_sum", (P * n_lat,), wp.vec3))
                 _set(tab, "lat_dmax", B.get("lat_dmax", (P,), float))

@@ -287,16 +287,28 @@ class EvalConfig:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     weights: CostWeights = field(default_factory=CostWeights)
     min_speed_for_dprime: float = 0.1  # [m/s] below this, d' = d_d / s_d is taken as 0
+    check_road: bool = True  # keep the ego footprint inside the path's corridor (ReferencePath.d_left / d_right)
+    #: [m] allowed overhang of the corridor: 0.1 m inside the closed loop's off_road tolerance (0.3 m),
+    #: so that a plan at the limit is not failed by the exact check on rounding and model error
+    road_tolerance: float = 0.2
 
     def __post_init__(self) -> None:
-        _finite("EvalConfig", self.dt, self.max_horizon, self.min_speed_for_dprime)
+        _finite("EvalConfig", self.dt, self.max_horizon, self.min_speed_for_dprime, self.road_tolerance)
         _check(self.dt > 0, "EvalConfig.dt must be > 0")
         _check(self.max_horizon > 0, "EvalConfig.max_horizon must be > 0")
+        _check(self.road_tolerance >= 0, "EvalConfig.road_tolerance must be >= 0")
 
     @property
     def max_steps(self) -> int:
         """Step capacity K_max: the number of points of the longest allowed horizon."""
         return n_steps(self.max_horizon, self.dt)
+
+    @property
+    def road_window(self) -> float:
+        """[m] half window along s over which the road check takes the tightest corridor bound
+        (``ReferencePath.table(window)``): the footprint's half diagonal, as far as its corners
+        reach along the path; 0 without the check."""
+        return math.hypot(0.5 * self.vehicle.length, 0.5 * self.vehicle.width) if self.check_road else 0.0
 
 
 def n_steps(T: float, dt: float) -> int:

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .containers import (REJECT_ACCEL, REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_OFF_PATH,
-                         REJECT_SPEED, TRAJ, TRAJ_FIELDS, PlanningProblem)
+from .containers import (CORRIDOR_NONE, REJECT_ACCEL, REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID,
+                         REJECT_OFF_PATH, REJECT_OFF_ROAD, REJECT_SPEED, TRAJ, TRAJ_FIELDS, PlanningProblem)
 from .cost import cost_terms
 from .params import CostTerm, EvalConfig, disc_cover, n_steps
 from .refpath import interpolate
@@ -56,6 +56,61 @@ def covers_overlap(c1, h1: float, cover1, c2, h2: float, cover2) -> bool:
     return bool(np.any(gap < r1 + r2))
 
 
+def _point_rectangle_distance(px, py, cx, cy):
+    """(K,) distance from points (px, py) to the convex quadrilaterals with corners (cx, cy)
+    (K, 4), 0 inside: the smallest point-segment distance over the 4 edges."""
+    best = np.full(len(px), np.inf)
+    inside = np.ones(len(px), bool)
+    for i in range(4):
+        ax, ay = cx[:, i], cy[:, i]
+        ex, ey = cx[:, (i + 1) % 4] - ax, cy[:, (i + 1) % 4] - ay
+        wx, wy = px - ax, py - ay
+        f = np.clip((wx * ex + wy * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+        best = np.minimum(best, np.hypot(wx - f * ex, wy - f * ey))
+        inside &= ex * wy - ey * wx >= 0  # corners are counter-clockwise
+    return np.where(inside, 0.0, best)
+
+
+def footprint_lateral_extent(x, y, theta, xr, yr, thr, kr, length: float, width: float):
+    """(highest, lowest) (K,) lateral offset over the ego rectangles (centre (x, y), heading
+    theta, length x width) about reference points (xr, yr, heading thr, curvature kr), measured
+    on each point's osculating circle: d(P) = 1/kr - sign(kr) |P - C| with C = R + n / kr (the
+    projection (P - R) . n where |kr| < 1e-9).  The extremes over a rectangle are a corner (the
+    farthest point from C) and the rectangle's point nearest to C."""
+    x, y, theta, xr, yr, thr, kr = (np.asarray(a, np.float64).reshape(-1) for a in (x, y, theta, xr, yr, thr, kr))
+    ct, st = np.cos(theta), np.sin(theta)
+    sx = np.array([1, -1, -1, 1]) * 0.5 * length  # counter-clockwise from the front left
+    sy = np.array([1, 1, -1, -1]) * 0.5 * width
+    cx = x[:, None] + sx * ct[:, None] - sy * st[:, None]  # (K, 4) corners
+    cy = y[:, None] + sx * st[:, None] + sy * ct[:, None]
+    nx, ny = -np.sin(thr), np.cos(thr)
+    proj = (cx - xr[:, None]) * nx[:, None] + (cy - yr[:, None]) * ny[:, None]
+    hi, lo = proj.max(1), proj.min(1)
+    curved = np.abs(kr) >= 1e-9
+    if curved.any():
+        k = kr[curved]
+        Cx, Cy = xr[curved] + nx[curved] / k, yr[curved] + ny[curved] / k
+        far = np.hypot(cx[curved] - Cx[:, None], cy[curved] - Cy[:, None]).max(1)
+        near = _point_rectangle_distance(Cx, Cy, cx[curved], cy[curved])
+        left = k > 0  # C to the left: d = 1/k - |P - C|, else d = 1/k + |P - C|
+        hi[curved] = np.where(left, 1 / k - near, 1 / k + far)
+        lo[curved] = np.where(left, 1 / k - far, 1 / k + near)
+    return hi, lo
+
+
+def eroded_corridor(path, window: float):
+    """(d_left, d_right) (M,) of the path with each sample's bound replaced by the tightest one
+    within ceil(window / ds) samples (plain loop; infinite bounds clipped to ±CORRIDOR_NONE)."""
+    n = int(np.ceil(window / path.ds - 1e-9))
+    M = len(path.s)
+    left, right = np.empty(M), np.empty(M)
+    for i in range(M):
+        lo, hi = max(i - n, 0), min(i + n + 1, M)
+        left[i] = path.d_left[lo:hi].min()
+        right[i] = path.d_right[lo:hi].max()
+    return np.clip(left, -CORRIDOR_NONE, CORRIDOR_NONE), np.clip(right, -CORRIDOR_NONE, CORRIDOR_NONE)
+
+
 def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig = EvalConfig(),
                        v_reverse: float = 0.1) -> dict:
     """Evaluate (N, 3) candidates for one problem in float64.
@@ -78,6 +133,8 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
     npts = np.zeros(N, np.int64)
     trajs = []
     s_lo, s_hi = path.s[0], path.s[-1]
+    if config.check_road and path.has_corridor:
+        corridor_l, corridor_r = eroded_corridor(path, config.road_window)
     for i, (d1, v1, T) in enumerate(cand):
         if not (np.isfinite(cand[i]).all() and 0 < T <= config.max_horizon + 1e-6):
             reasons[i] = REJECT_INVALID
@@ -117,6 +174,13 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
             flag |= REJECT_SPEED
         if config.check_curvature and np.any(np.abs(kappa) > veh.kappa_max):
             flag |= REJECT_CURVATURE
+        if config.check_road and path.has_corridor:
+            hi, lo = footprint_lateral_extent(x, y, theta, r["x"], r["y"], thr, kr, veh.length, veh.width)
+            left = np.interp(s, path.s, corridor_l)
+            right = np.interp(s, path.s, corridor_r)
+            tol = config.road_tolerance
+            if np.any(hi > left + tol) or np.any(lo < right - tol):
+                flag |= REJECT_OFF_ROAD
         min_dist = np.full(K, np.inf)
         for k in range(K):
             step = problem.t0 + k

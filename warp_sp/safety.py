@@ -15,8 +15,8 @@ wrapped planner finds nothing feasible, tries in this order:
    ``stop_t_step`` steps (down to about 1 s), lateral end offset = the current offset d (and the
    lane centre, ``stop_to_centre``).
 3. ``emergency``: the hardest kinematically admissible stop among the same candidates, i.e.
-   the shortest horizon whose only violation is a collision (the vehicle brakes at its limit;
-   the closed loop's exact rectangle test then decides whether it really collides).
+   the shortest horizon whose only violations are a collision or leaving the road corridor (the
+   vehicle brakes at its limit; the closed loop's exact tests then decide).
 
 Layers 1-3 are evaluated together in one evaluator call (``BatchEvaluator.rollout``: small N,
 trajectories included).  Each cycle's ``PlanResult.layer`` says which layer produced the plan
@@ -32,7 +32,7 @@ from typing import Optional
 
 import numpy as np
 
-from .containers import REJECT_COLLISION
+from .containers import REJECT_COLLISION, REJECT_OFF_ROAD
 from .planning import PlanContext, PlanResult
 
 LAYERS = ("planner", "previous", "stop", "emergency")
@@ -137,8 +137,9 @@ class SafePlanner:
             if len(ok):
                 pick, layer = int(ok[np.argmin(cost[ok])]), "stop"
             else:
-                # brake as hard as the limits allow: shortest horizon whose only violation is collision
-                adm = stops[(reasons[stops] & ~REJECT_COLLISION) == 0]
+                # brake as hard as the limits allow: shortest horizon whose only violations are collision
+                # or leaving the road (the closed loop's exact checks decide those)
+                adm = stops[(reasons[stops] & ~(REJECT_COLLISION | REJECT_OFF_ROAD)) == 0]
                 if len(adm):
                     T = cand[adm, 2]
                     shortest = adm[T == T.min()]

@@ -801,6 +801,9 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
         if collides(sc, x0, y0, th0, t_start):
             raise ScenarioError(f"{name}: the ego overlaps an obstacle at the initial state "
                                 f"(min distance {min_obstacle_distance(sc, x0, y0, th0, t_start):.2f} m)")
+    from .corridor import corridor_bounds, map_open_ends  # the evaluator's road check (REJECT_OFF_ROAD)
+    bounds = corridor_bounds(path, drivable_area(sc), open_ends=map_open_ends(scenario.lanelet_network))
+    sc.path = path.with_corridor(*bounds)
     sc.goal_reachable, sc.goal_reason = goal_reachable(sc)
     sc.spawn_conflict = spawn_conflicts(sc)
     if sc.spawn_conflict and sc.goal_reachable:
