@@ -211,7 +211,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-cycles", type=int, default=None)
     ap.add_argument("--no-resume", action="store_true")
     ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
+    from warp_sp.lockstep import add_lockstep_args
+    add_lockstep_args(ap)
     args = ap.parse_args(argv)
+    if (args.lockstep or args.scene_cache) and not args.merge_only:
+        return record_lockstep(args)
 
     out = Path(args.out)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
@@ -281,6 +285,141 @@ def main(argv=None) -> int:
     size = sum(p.stat().st_size for p in out.rglob("*.npz") if "parts" not in p.parts)
     print(json.dumps({"counts": counts, "cycles_per_s": manifest["cycles_per_s_this_run"],
                       "dataset_MiB": size / 2 ** 20, "infeasible_cycle_rate": stats["infeasible_cycle_rate"]}))
+    return 0
+
+
+def _selected_ids(args, cache) -> tuple:
+    """(scenario ids, files, split_of) of the --splits / --files selection; with a scene cache only the
+    ids it holds (a chunk of the collection), without touching the scenario files."""
+    from warp_sp.scenario import scenario_id_of
+    from warp_sp.splits import SHARED_SCENARIOS, load_split, split_of_files
+
+    sf = split_of_files()
+    split_of = {Path(f).name[: -len(".xml.gz")]: sp for f, sp in sf.items()}
+    if args.files:
+        files = list(args.files)
+    else:
+        root = Path(args.scenarios) if getattr(args, "scenarios", None) else SHARED_SCENARIOS
+        files = []
+        for sp in args.splits.split(","):
+            names = load_split(sp.strip(), usable_only=True)
+            if args.limit:
+                names = names[: args.limit]
+            files += [str(root / n) for n in names]
+    for f in files:
+        split_of[scenario_id_of(f)] = sf.get(Path(f).name, "train")
+    if cache is not None:
+        files = [f for f in files if scenario_id_of(f) in cache]
+    elif missing := [f for f in files if not Path(f).is_file()]:
+        raise SystemExit(f"error: --files/--scenarios: no such file: {missing[0]} ({len(missing)} missing)")
+    return [scenario_id_of(f) for f in files], files, split_of
+
+
+def record_lockstep(args) -> int:
+    """``--lockstep P`` / ``--scene-cache DIR``: the expert recording with ``warp_sp.lockstep`` (P
+    scenarios per evaluator call, on --device), from built or cached scenes.  Writes the same
+    folder as the per-scenario recorder (parts/, scenes/, record.jsonl, samples.npz, manifest.json);
+    per-sample ``eval_s`` is NaN (a batched cycle has no per-problem time), the manifest's
+    ``lockstep`` entry holds the batch times per cycle and the throughput.  On the cached path
+    neither CommonRoad nor shapely is imported."""
+    from tqdm import tqdm  # noqa: F401  (the lockstep's progress bar)
+
+    from warp_sp.bev import ego_pose_stack
+    from warp_sp.closed_loop import _repair_tail, done_ids
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.lockstep import Lockstep, open_scene_cache, scene_items
+    from warp_sp.params import CostWeights, EvalConfig, SamplingGrid
+    from warp_sp.planners import make_fop
+    from warp_sp.scene_cache import CacheError
+    from warp_sp.sparse import bev_scene_of
+
+    try:
+        cache = open_scene_cache(args.scene_cache)
+    except CacheError as e:
+        print(f"error: --scene-cache: {e}", file=sys.stderr)
+        return 2
+    P = max(int(args.lockstep or 1), 1)
+    device = getattr(args, "device", "cpu") or "cpu"
+    out = Path(args.out)
+    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+    ids, files, split_of = _selected_ids(args, cache)
+    jsonl = out / "record.jsonl"
+    if getattr(args, "no_resume", False) and jsonl.exists():
+        jsonl.unlink()
+    _repair_tail(jsonl)
+    done = done_ids(jsonl)
+    todo = [f for f, sid in zip(files, ids) if sid not in done]
+    items = scene_items(todo, cache)
+    grid = SamplingGrid.for_n(args.grid)
+    threads = getattr(args, "threads", None) or min(2, os.cpu_count() or 1)
+    ev = BatchEvaluator(EvalConfig(), device=device, cpu_threads=threads)
+    planner = make_fop(args.grid, ev)
+    manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size,
+                "cost_weights": asdict(CostWeights()), "splits": args.splits, "n_files": len(files),
+                "code_commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "mode": "lockstep", "device": device, "threads": threads,
+                "scene_cache": None if cache is None else {"folder": str(cache.folder), "entries": len(cache),
+                                                           "code_key": cache.index.get("code_key"),
+                                                           "precision": cache.index.get("precision")}}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    if items:  # warm-up: kernels compiled and buffers allocated before the timed run
+        Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)
+    rows: dict = {}
+
+    def on_cycle(sid, ctx, res):
+        poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
+        label = res.end_state if res.success else np.full(3, np.nan)
+        rows.setdefault(sid, []).append((ctx.step, ctx.problem.ego.as_array(), poses, label, bool(res.success),
+                                         np.nan))  # eval_s: no per-problem time in lockstep mode
+
+    n_cycles = [0]
+    fh = open(jsonl, "a")
+
+    def on_record(rec, scene):
+        sid = rec["scenario_id"]
+        if rec.get("skipped"):
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            return
+        r = rows.pop(sid, [])
+        bev_scene_of(scene).save(out / "scenes" / f"{sid}.npz")
+        n = len(r)
+        part = {
+            "step": np.array([x[0] for x in r], np.int32).reshape(n),
+            "frenet": np.array([x[1] for x in r], np.float32).reshape(n, 6),
+            "ego_pose": np.array([x[2] for x in r], np.float32).reshape(n, 3, 3),
+            "label": np.array([x[3] for x in r], np.float32).reshape(n, 3),
+            "feasible": np.array([x[4] for x in r], np.uint8).reshape(n),
+            "eval_s": np.array([x[5] for x in r], np.float32).reshape(n),
+        }
+        tmp = out / "parts" / f"{sid}.tmp.npz"
+        np.savez_compressed(tmp, **part)
+        os.replace(tmp, out / "parts" / f"{sid}.npz")
+        keep = {k: rec[k] for k in ("scenario_id", "success", "reason", "n_cycles", "mean_cycle_ms", "J_total")
+                if k in rec}
+        keep.update(n_samples=int(part["feasible"].sum()), n_infeasible=int(n - part["feasible"].sum()),
+                    wall_s=None, timing=rec.get("timing"))
+        n_cycles[0] += n
+        fh.write(json.dumps(keep) + "\n")
+        fh.flush()
+
+    t0 = time.perf_counter()
+    try:
+        stats = Lockstep(planner, P, max_cycles=args.max_cycles, desc="record").run(items, on_record, on_cycle)
+    finally:
+        fh.close()
+    elapsed = time.perf_counter() - t0
+    counts = merge(out, split_of)
+    st = statistics(out, grid)
+    manifest.update(counts=counts, wall_s_this_run=elapsed, cycles_this_run=n_cycles[0],
+                    cycles_per_s_this_run=n_cycles[0] / max(elapsed, 1e-9), workers=1, lockstep=stats)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    size = sum(p.stat().st_size for p in out.rglob("*.npz") if "parts" not in p.parts)
+    print(json.dumps({"counts": counts, "cycles_per_s": manifest["cycles_per_s_this_run"],
+                      "batch_ms": stats["batch_ms"], "dataset_MiB": size / 2 ** 20,
+                      "infeasible_cycle_rate": st["infeasible_cycle_rate"]}))
     return 0
 
 

@@ -50,6 +50,13 @@ def off_road(scene, x, y, heading, ego_length, ego_width) -> bool:
     return bool(fn(scene, x, y, heading, ego_length, ego_width)) if fn is not None else False
 
 
+def _check(scene, name: str, fn: Callable) -> Callable:
+    """The scene's own check ``name`` (a ``warp_sp.scene_cache.CachedScene`` has numpy versions),
+    else the module function ``fn(scene, ...)``."""
+    own = getattr(scene, name, None)
+    return own if callable(own) else (lambda *a: fn(scene, *a))
+
+
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
                   weights: CostWeights = CostWeights(), dt: float = 0.1) -> dict:
     """Eq. 7 of the executed trajectory (n executed 0.1 s states).
@@ -197,14 +204,15 @@ class Episode:
         self.poses.append([x, y, th])
         self.executed.append([self.step, x, y, th, v, self.ego.s, self.ego.d])
         el, ew = self.ego_length, self.ego_width
-        self.min_rect = min(self.min_rect, min_obstacle_distance(sc, x, y, th, self.step, el, ew))
-        if collides(sc, x, y, th, self.step, el, ew):
+        self.min_rect = min(self.min_rect, _check(sc, "min_obstacle_distance", min_obstacle_distance)(
+            x, y, th, self.step, el, ew))
+        if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
             self.reason = "collision"
-        elif self.check_off_road and off_road(sc, x, y, th, el, ew):
+        elif self.check_off_road and _check(sc, "off_road", off_road)(x, y, th, el, ew):
             self.reason = "off_road"
-        elif is_goal_reached(sc, x, y, th, v, self.step):
+        elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
-        elif reached_path_end(sc, self.ego.s):
+        elif _check(sc, "reached_path_end", reached_path_end)(self.ego.s):
             self.reason, self.success, self.path_end_hit = "path_end", True, True
         if self.reason is not None:
             self.done = True
