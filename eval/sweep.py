@@ -124,6 +124,36 @@ def _job(args):
     return kind, n, rec
 
 
+def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, threads: int, options: dict,
+                      batch: int, scene_cache: str | None) -> tuple:
+    """``--lockstep P``: the jobs of every batchable planner (FOP, SP) run with ``warp_sp.lockstep``,
+    P scenarios per evaluator call, records streamed to the same ``records/<kind>-<N>.jsonl``
+    (lockstep records carry ``"timing": "lockstep"`` and no per-problem cycle times).  Returns the
+    jobs left for the per-scenario loop (FISS+: its sequential search has no batched form) and the
+    lockstep statistics (batch time per cycle, problem-cycles per second) per planner and N."""
+    from warp_sp.lockstep import Lockstep, open_scene_cache, run_lockstep, scene_items
+
+    cache = open_scene_cache(scene_cache)
+    _init(device, checkpoint, threads, options)
+    by: dict = {}
+    for kind, n, path in jobs:
+        by.setdefault((kind, n), []).append(path)
+    rest, stats = [], {}
+    for (kind, n), paths in by.items():
+        planner = _planner(kind, n)
+        try:
+            Lockstep(planner, 1, progress=False)
+        except TypeError:  # FISS+
+            rest += [(kind, n, p) for p in paths]
+            continue
+        items = scene_items(paths, cache)
+        Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)  # warm-up
+        label = _specs()[kind].label
+        stats[f"{kind}-{n}"] = run_lockstep(planner, items, run_dir / "records" / f"{kind}-{n}.jsonl", batch=batch,
+                                            resume=True, extra={"planner_kind": kind, "N": n}, desc=f"{label}-{n}")
+    return rest, stats
+
+
 # --- table --------------------------------------------------------------------------------------
 def load_run(run_dir: Path) -> dict:
     """{(kind, N): [records]} of a run folder (skipped scenarios excluded)."""
@@ -370,6 +400,8 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-box", choices=("adaptive", "paper"), default="adaptive",
                     help="sampling box speed range: adaptive (default; the paper's 0-14 m/s, widened for scenes that "
                          "start faster than 11.2 m/s) or paper (always 0-14 m/s)")
+    from warp_sp.lockstep import add_lockstep_args
+    add_lockstep_args(ap)
     args = ap.parse_args(argv)
 
     specs = _specs()
@@ -433,6 +465,11 @@ def main(argv=None) -> int:
     threads = 1 if args.workers > 1 else min(2, os.cpu_count() or 1)
     handles = {}
     t0 = time.perf_counter()
+    if args.lockstep or args.scene_cache:
+        jobs, manifest["lockstep"] = run_lockstep_jobs(jobs, run_dir, args.device, ckpt, min(2, os.cpu_count() or 1),
+                                                       options, max(args.lockstep, 1), args.scene_cache)
+        (run_dir / "lockstep.json").write_text(json.dumps({"device": args.device, "device_name": device_name(
+            args.device), "versions": versions(), "commit": git_commit(), "runs": manifest["lockstep"]}, indent=2))
     with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:
         if args.workers <= 1 or args.device != "cpu":
             _init(args.device, ckpt, threads, options)

@@ -65,14 +65,14 @@ class SceneItem:
 
 
 def scene_items(files: Sequence[str], cache=None) -> list:
-    """SceneItems for scenario files: built with ``warp_sp.scenario.build_scene`` or, where ``cache``
-    (a ``warp_sp.scene_cache.SceneCache``) is given, loaded from it (no CommonRoad needed)."""
+    """SceneItems for scenario files: loaded from ``cache`` (a ``warp_sp.scene_cache.SceneCache``:
+    no CommonRoad needed) where it holds the scenario, else built with ``warp_sp.scenario.build_scene``."""
     from .scenario import scenario_id_of
 
     out = []
     for f in files:
         sid = scenario_id_of(f)
-        if cache is not None:
+        if cache is not None and sid in cache:
             out.append(SceneItem(sid, lambda sid=sid: cache.load(sid)))
         else:
             def _build(f=f):
@@ -142,10 +142,12 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
     (the per-scenario seed stream), all P x N latents decoded as one batch.  Returns (P, N, 3)
     float32 on the model's device.
 
-    exact_encode: encode (and evaluate the prior of) each stack alone, as ``CVAESampler.propose``
-    does.  A batched convolution rounds differently from a single one (about 1e-6 in the context
-    on the CPU) and the closed loop can amplify that; per-stack encoding keeps the per-scenario
-    results bit for bit (the batched decode is batch-invariant on the CPU: tested)."""
+    exact_encode: run each slot's ``CVAESampler.propose`` instead (encode and decode each scenario
+    alone).  A batched convolution or attention rounds differently from a single one (about 1e-6 in
+    the samples on the CPU) and the closed loop can amplify that; per-scenario proposals keep the
+    per-scenario results bit for bit, and only the evaluation is batched."""
+    if exact_encode:
+        return _torch().stack([s.propose(c) for s, c in zip(samplers, ctxs)])
     torch = _torch()
     from .cvae import ego_features
 
@@ -161,15 +163,8 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
         was_training = model.training
         model.eval()
         try:
-            if exact_encode:
-                parts = [model.encode_context(bev_t[i:i + 1], None if ego is None else ego[i:i + 1])
-                         for i in range(len(samplers))]
-                priors = [model.prior(c) for c in parts]
-                ctx = torch.cat(parts)
-                mu, lv = torch.cat([p[0] for p in priors]), torch.cat([p[1] for p in priors])
-            else:
-                ctx = model.encode_context(bev_t, ego)  # (P, T, E)
-                mu, lv = model.prior(ctx)  # (P, latent)
+            ctx = model.encode_context(bev_t, ego)  # (P, T, E)
+            mu, lv = model.prior(ctx)  # (P, latent)
             eps = torch.stack([torch.randn((n, mu.shape[1]), generator=s._gen, device=mu.device, dtype=mu.dtype)
                                for s in samplers])
             if s0.include_mean:
@@ -320,8 +315,8 @@ class _Spec:
             self.safety = p.config
             p = p.inner
         self.per_box = p if isinstance(p, PerSceneBox) else None
-        if self.per_box is None:
-            self._check(p)
+        for q in ([p] if self.per_box is None else list(self.per_box._by_top.values())):
+            self._check(q)
         self.fixed = p
         self.evaluator: BatchEvaluator = planner.evaluator
 
@@ -405,7 +400,7 @@ class Lockstep:
         self._ev_kw = dict(config=ev.config, device=str(ev.device), cpu_threads=ev.cpu_threads,
                            v_reverse=ev.v_reverse, list_cap=ev.list_cap)
         self.safety_evaluator = BatchEvaluator(**self._ev_kw)
-        # SP: encode the BEV stacks one by one (bit-identical to run_scenario) or as one batch
+        # SP: propose per scenario (bit-identical to run_scenario) or encode / decode as one batch
         self.exact_encode = bool(ev.device.is_cpu) if exact_encode is None else bool(exact_encode)
 
     @property

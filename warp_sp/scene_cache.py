@@ -307,17 +307,23 @@ def _segment_params(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray
     return t[hit]
 
 
+#: [m] a footprint point within this distance of a lanelet counts as on the road: closes the
+#: millimetre gaps between neighbouring lanelets of converted maps and tolerates a centimetre at the edge
+OFFROAD_TOL_M = 0.01
+
+
 def footprint_off_road(corners: np.ndarray, rings: Sequence[np.ndarray], bboxes: np.ndarray,
-                       min_piece_m: float = 1e-3) -> bool:
-    """Whether the closed rectangle ``corners`` (4, 2) is not covered by the union of ``rings``.
+                       tol: float = OFFROAD_TOL_M, min_piece_m: float = 1e-3, spacing_m: float = 0.25) -> bool:
+    """Whether the closed rectangle ``corners`` (4, 2) leaves the union of the polygons ``rings`` by
+    more than ``tol``: some point of it lies farther than ``tol`` from every polygon.
 
     Every edge of the footprint is cut where it crosses a polygon edge; the corners, the centre and
-    the midpoint of every piece longer than ``min_piece_m`` must each lie in some polygon.  A
-    piece of the footprint that leaves the road therefore shows on one of its edges (a hole of
-    the road wholly inside the footprint is not looked for).  bboxes: (n, 4) [xmin, ymin, xmax,
-    ymax] of the rings."""
+    points of every piece longer than ``min_piece_m`` (its midpoint, and every ``spacing_m`` along
+    longer pieces) are tested.  A part of the footprint that leaves the road therefore shows on one
+    of its edges (a hole of the road wholly inside the footprint is not looked for).  bboxes: (n, 4)
+    [xmin, ymin, xmax, ymax] of the rings."""
     c = np.asarray(corners, dtype=np.float64)
-    lo, hi = c.min(0), c.max(0)
+    lo, hi = c.min(0) - tol, c.max(0) + tol
     if len(rings) == 0:
         return True
     near = np.nonzero((bboxes[:, 0] <= hi[0]) & (bboxes[:, 2] >= lo[0]) & (bboxes[:, 1] <= hi[1])
@@ -331,17 +337,25 @@ def footprint_off_road(corners: np.ndarray, rings: Sequence[np.ndarray], bboxes:
         p0, p1 = c[k], c[(k + 1) % 4]
         t = np.unique(np.r_[0.0, _segment_params(p0, p1, edges_a, edges_b), 1.0])
         L = float(np.hypot(*(p1 - p0)))
-        keep = np.diff(t) * L > min_piece_m
-        mid = 0.5 * (t[:-1] + t[1:])[keep]
-        pts.append(p0 + mid[:, None] * (p1 - p0))
+        for a, b in zip(t[:-1], t[1:]):
+            piece = (b - a) * L
+            if piece <= min_piece_m:
+                continue
+            m = max(int(piece // spacing_m), 1)
+            f = a + (b - a) * (np.arange(m) + 0.5) / m
+            pts.append(p0 + f[:, None] * (p1 - p0))
     pts = np.concatenate(pts)
     covered = np.zeros(len(pts), bool)
     for i in near:
         todo = ~covered
         if not todo.any():
-            break
+            return False
         covered[todo] = points_in_polygon(pts[todo], rings[i])
-    return not bool(covered.all())
+    out = pts[~covered]
+    if len(out) == 0:
+        return False
+    d = _point_segment_dist(out[:, None, :], edges_a[None], edges_b[None]).min(axis=1)
+    return bool((d > tol).any())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1094,7 +1108,7 @@ def main(argv=None) -> int:
 
 __all__ = ["CacheConfig", "CacheError", "CachedScene", "GoalArrays", "SceneCache", "cache_scene", "save_scene",
            "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "rects_overlap",
-           "rect_distance", "points_in_polygon", "footprint_off_road", "FORMAT_VERSION", "CODE_FILES"]
+           "rect_distance", "points_in_polygon", "footprint_off_road", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES"]
 
 if __name__ == "__main__":
     sys.exit(main())

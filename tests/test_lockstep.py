@@ -1,0 +1,200 @@
+"""Lockstep closed loop against the per-scenario loop: records, executed states and layers identical
+for FOP (with the safety layer and per-box grids) and SP (per-slot seeds), isolation of a failing
+problem, streaming / resume, and the expert recorder's outputs."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from warp_sp.closed_loop import load_records, run_scenario
+from warp_sp.evaluator import BatchEvaluator
+from warp_sp.lockstep import TIMING_KEYS, Lockstep, SceneItem, run_lockstep, scene_items
+from warp_sp.params import EvalConfig, SamplingGrid
+from warp_sp.planners import GridSampler, SamplingPlanner
+from warp_sp.registry import PlannerOptions, make_planner
+from warp_sp.scenario import build_scene
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED = sorted((REPO / "data" / "scenarios").glob("*.xml.gz"))
+SKIP = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [build_scene(p) for p in BUNDLED]
+
+
+@pytest.fixture(scope="module")
+def ev():
+    return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=2)
+
+
+def _items(scenes):
+    return [SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes]
+
+
+def _lockstep(planner, scenes, batch, **kw):
+    got = {}
+    stats = Lockstep(planner, batch, progress=False, **kw).run(_items(scenes), lambda r, s: got.__setitem__(
+        r["scenario_id"], r))
+    return got, stats
+
+
+def _assert_same(ref: dict, got: dict) -> None:
+    assert ref.keys() == got.keys()
+    for sid, r in ref.items():
+        g = got[sid]
+        assert g["timing"] == "lockstep" and g["cycle_times_ms"] == [] and g["mean_cycle_ms"] is None
+        for k in r:
+            if k in SKIP:
+                continue
+            if k == "J_total":
+                assert abs(r[k] - g[k]) <= 1e-6 * abs(r[k]), (sid, k)
+            else:
+                assert r[k] == g[k], (sid, k, r[k], g[k])
+
+
+def _plan_calls(rec: dict) -> int:
+    return rec["n_cycles"] + int(rec["reason"] in ("no_feasible_trajectory", "planner_error"))
+
+
+def test_fop_lockstep_equals_per_scenario(scenes, ev):
+    """All bundled scenarios, adaptive boxes (several candidate sets per cycle), safety layer on."""
+    pl = make_planner("fop", 125, ev, PlannerOptions())
+    ref = {s.scenario_id: run_scenario(s, pl) for s in scenes}
+    assert any(set(r["layers"]) - {"P"} for r in ref.values())  # the safety layer is exercised
+    for batch, refill in ((4, 0.0), (13, 0.125), (5, 0.5)):
+        got, st = _lockstep(pl, scenes, batch, refill_fraction=refill)
+        _assert_same(ref, got)
+        assert st["problem_cycles"] == sum(_plan_calls(r) for r in ref.values())
+        assert st["n_scenarios"] == len(scenes) and st["max_groups"] >= 2
+        assert st["problem_cycles_per_s"] > 0 and st["batch_ms"]["median"] > 0
+        if refill > 0:
+            assert st["ghost_cycles"] > 0  # finished episodes were kept until the refill
+
+
+def test_paper_box_and_no_safety(scenes, ev):
+    """One candidate set for all scenarios; without the safety layer a cycle without a plan ends the run."""
+    grid = SamplingGrid.for_n(125)
+    pl = SamplingPlanner(GridSampler(SamplingGrid.uniform(5, d_range=(-0.2, 0.2), v_range=(0.0, 2.0),
+                                                          t_range=grid.t_range)), ev, name="slow")
+    sub = scenes[:6]
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=60) for s in sub}
+    assert sum(r["reason"] == "no_feasible_trajectory" for r in ref.values()) >= 2
+    got, st = _lockstep(pl, sub, 6, max_cycles=60)
+    _assert_same(ref, got)
+    assert st["max_groups"] == 1
+
+
+def test_sp_lockstep_equals_per_scenario(scenes, ev):
+    """SP: each slot draws from its own seed stream and renders its own BEV; the stacks encoded one
+    by one (exact_encode) the results are bit-identical, the SP fallback included."""
+    pl = make_planner("sp", 8, ev, PlannerOptions())
+    sub = scenes[:3]
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
+    got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
+    _assert_same(ref, got)
+
+
+class _Raising:
+    """A (non-grid) sampler that fails for one scenario."""
+
+    name = "raising"
+
+    def __init__(self, candidates, bad_id):
+        self.candidates, self.bad_id = candidates, bad_id
+
+    def propose(self, ctx):
+        if ctx.scene.scenario_id == self.bad_id:
+            raise RuntimeError("sampler broke")
+        return self.candidates
+
+
+def test_failing_problem_is_isolated(scenes, ev):
+    sub = scenes[:4]
+    bad = sub[1].scenario_id
+    pl = SamplingPlanner(_Raising(SamplingGrid.for_n(125).candidates(), bad), ev, name="raising")
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=30) for s in sub}
+    assert ref[bad]["reason"] == "planner_error"
+    got, _ = _lockstep(pl, sub, 4, max_cycles=30)
+    _assert_same(ref, got)
+    assert "sampler broke" in got[bad]["error"]
+
+
+def test_fiss_is_rejected(ev):
+    with pytest.raises(TypeError, match="per scenario"):
+        Lockstep(make_planner("fiss", 125, ev, PlannerOptions()), 4)
+
+
+def test_stream_resume_and_skipped(scenes, ev, tmp_path):
+    pl = make_planner("fop", 125, ev, PlannerOptions())
+    items = _items(scenes[:3])
+
+    def broken():
+        raise ValueError("cannot load")
+
+    items.insert(1, SceneItem("Broken-1", broken))
+    out = tmp_path / "r.jsonl"
+    st = run_lockstep(pl, items[:2], out, batch=2, progress=False, max_cycles=10, extra={"N": 125})
+    assert st["n_skipped"] == 1
+    run_lockstep(pl, items, out, batch=2, progress=False, max_cycles=10, extra={"N": 125})
+    recs = load_records(out)
+    assert sorted(r["scenario_id"] for r in recs) == sorted(it.scenario_id for it in items)  # each once
+    assert [r for r in recs if r["scenario_id"] == "Broken-1"][0]["skipped"]
+    assert all(r.get("N") == 125 for r in recs if not r.get("skipped"))
+
+
+def test_scene_items_prefer_the_cache(tmp_path, scenes):
+    from warp_sp.scene_cache import CacheConfig, SceneCache, build_cache
+
+    files = [str(p) for p in BUNDLED[:2]]
+    build_cache(files[:1], tmp_path / "c", CacheConfig(precision="exact"), progress=False)
+    its = scene_items(files, SceneCache(tmp_path / "c"))
+    assert type(its[0].load()).__name__ == "CachedScene" and type(its[1].load()).__name__ == "Scene"
+
+
+def _read_dataset(d: Path) -> dict:
+    recs = {r["scenario_id"]: r for r in load_records(d / "record.jsonl")}
+    arrays = {}
+    for sub in ("parts", "scenes"):
+        for p in sorted((d / sub).glob("*.npz")):
+            with np.load(p) as z:
+                arrays[(sub, p.name)] = {k: z[k] for k in z.files if k != "eval_s"}
+    with np.load(d / "samples.npz") as z:
+        arrays[("samples", "")] = {k: z[k] for k in z.files}
+    return {"records": recs, "arrays": arrays}
+
+
+def test_recorder_lockstep_and_cache_equal_per_scenario_recorder(tmp_path):
+    from training.record import main as record
+    from warp_sp.scene_cache import CacheConfig, build_cache
+
+    files = [str(REPO / "data" / "scenarios" / n) for n in ("DEU_Flensburg-2_1_T-1.xml.gz",
+                                                            "CHN_SIND-861_2406_T-2417.xml.gz")]
+    common = ["--files", *files, "--grid", "125", "--max-cycles", "30"]
+    assert record(common + ["--out", str(tmp_path / "a"), "--workers", "1"]) == 0
+    assert record(common + ["--out", str(tmp_path / "b"), "--lockstep", "2"]) == 0
+    build_cache(files, tmp_path / "cache", CacheConfig(precision="exact"), progress=False)
+    assert record(common + ["--out", str(tmp_path / "c"), "--lockstep", "2", "--scene-cache",
+                            str(tmp_path / "cache")]) == 0
+    a = _read_dataset(tmp_path / "a")
+    for other in ("b", "c"):
+        o = _read_dataset(tmp_path / other)
+        assert a["records"].keys() == o["records"].keys()
+        for sid, r in a["records"].items():
+            for k in r:
+                if k not in ("wall_s", "mean_cycle_ms"):
+                    assert r[k] == o["records"][sid][k], (other, sid, k)
+        assert a["arrays"].keys() == o["arrays"].keys()
+        for key, arrs in a["arrays"].items():
+            assert arrs.keys() == o["arrays"][key].keys()
+            for k in arrs:
+                x, y = arrs[k], o["arrays"][key][k]
+                assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), (other, key, k)
+        with np.load(tmp_path / other / "parts" / f"{Path(files[0]).name[:-7]}.npz") as z:
+            assert np.isnan(z["eval_s"]).all()  # no per-problem time in lockstep mode
+        man = json.loads((tmp_path / other / "manifest.json").read_text())
+        assert man["mode"] == "lockstep" and man["lockstep"]["problem_cycles"] == man["cycles_this_run"]
