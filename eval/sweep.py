@@ -128,6 +128,36 @@ def _job(args):
     return kind, n, rec, warm
 
 
+def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, threads: dict, config, verbose: bool,
+                      options: dict, batch: int, scene_cache: str | None) -> tuple:
+    """``--lockstep P``: the jobs of every batchable planner (FOP, SP) run with ``warp_sp.lockstep``,
+    P scenarios per evaluator call, records streamed to the same ``records/<kind>-<N>.jsonl``
+    (lockstep records carry ``"timing": "lockstep"`` and no per-problem cycle times).  Returns the
+    jobs left for the per-scenario loop (FISS+: its sequential search has no batched form) and the
+    lockstep statistics (batch time per cycle, problem-cycles per second) per planner and N."""
+    from warp_sp.lockstep import Lockstep, open_scene_cache, run_lockstep, scene_items
+
+    cache = open_scene_cache(scene_cache)
+    _init(device, checkpoint, threads, config, verbose, options)
+    by: dict = {}
+    for kind, n, path in jobs:
+        by.setdefault((kind, n), []).append(path)
+    rest, stats = [], {}
+    for (kind, n), paths in by.items():
+        items = scene_items(paths, cache)
+        planner, _ = _planner(kind, n, items[0].load())  # built and warmed up on the first scene
+        try:
+            Lockstep(planner, 1, progress=False)
+        except TypeError:  # FISS+
+            rest += [(kind, n, p) for p in paths]
+            continue
+        Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)  # warm-up
+        label = _specs()[kind].label
+        stats[f"{kind}-{n}"] = run_lockstep(planner, items, run_dir / "records" / f"{kind}-{n}.jsonl", batch=batch,
+                                            resume=True, extra={"planner_kind": kind, "N": n}, desc=f"{label}-{n}")
+    return rest, stats
+
+
 # --- table --------------------------------------------------------------------------------------
 from warp_sp.results import OUTCOMES  # noqa: E402  how a run can end, successes first
 
@@ -348,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speed-box", choices=("adaptive", "paper"), default="adaptive",
                     help="speed range of the sampling box: adaptive (default: the paper's 0-14 m/s, widened to "
                          "ceil(1.25 v0) up to 40 m/s for scenes that start faster than 11.2 m/s) or paper (0-14 m/s)")
+    from warp_sp.lockstep import add_lockstep_args
+    add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
     return ap
 
@@ -447,6 +479,10 @@ def _main(argv=None) -> int:
     warmups = []
     skipped = {s["file"]: s for s in manifest.get("skipped", [])}
     t0 = time.perf_counter()
+    if args.lockstep or args.scene_cache:
+        jobs, manifest["lockstep"] = run_lockstep_jobs(jobs, run_dir, device, ckpt, threads, cfg, args.verbose,
+                                                       options, max(args.lockstep, 1), args.scene_cache)
+        write_json(run_dir / "lockstep.json", {"runs": manifest["lockstep"], **run_metadata(device)})
     pool = None
     try:
         with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:

@@ -46,6 +46,9 @@ def bev_scene_of(scene) -> BevScene:
     (``scene.obstacles``: the obstacles the evaluator checks, with the recorded ego removed)."""
     if isinstance(scene, BevScene):
         return scene
+    cached = getattr(scene, "bev_scene", None)  # a cached scene (warp_sp.scene_cache) carries its own
+    if isinstance(cached, BevScene):
+        return cached
     for attr in ("scenario", "route_lanelet_ids", "path", "obstacles"):
         if not hasattr(scene, attr):
             raise TypeError(f"bev_scene_of: expected a BevScene or a warp_sp.scenario.Scene, "
