@@ -430,7 +430,19 @@ def _main(argv=None) -> int:
     ckpt = str(args.checkpoint or DEFAULT_CHECKPOINT)
     if "sp" in kinds:
         check_checkpoint(ckpt)
-    files = scenario_files(args.scenarios, args.limit)
+    try:
+        files = scenario_files(args.scenarios, args.limit)
+    except CliError:
+        if not args.scene_cache:
+            raise
+        # the collection is not on this machine (a GPU call carries only the scene cache): the
+        # split's file names (data/usable.csv) that the cache holds
+        from warp_sp.lockstep import open_scene_cache
+        from warp_sp.scenario import scenario_id_of
+        from warp_sp.splits import population_files
+        cache = open_scene_cache(args.scene_cache)
+        files = [str(Path("scenarios") / n) for n in population_files(args.scenarios) if scenario_id_of(n) in cache]
+        files = files[: args.limit] if args.limit else files
     workers = args.workers if device == "cpu" else 1
     threads = thread_plan(args.threads, workers)
     run_dir = fresh_run_dir(args.out, REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}",

@@ -310,7 +310,7 @@ def _segment_params(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray
 
 #: [m] a footprint point within this distance of a lanelet counts as on the road: closes the
 #: millimetre gaps between neighbouring lanelets of converted maps and tolerates a centimetre at the edge
-OFFROAD_TOL_M = 0.01
+OFFROAD_TOL_M = 0.3  # [m] the same tolerance as warp_sp.scenario.off_road (a kerb overhang; coarse lanelet outlines)
 
 
 def footprint_off_road(corners: np.ndarray, rings: Sequence[np.ndarray], bboxes: np.ndarray,
