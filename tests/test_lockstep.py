@@ -71,6 +71,7 @@ def test_fop_lockstep_equals_per_scenario(scenes, ev):
         _assert_same(ref, got)
         assert st["problem_cycles"] == sum(_plan_calls(r) for r in ref.values())
         assert st["n_scenarios"] == len(scenes) and st["max_groups"] >= 2
+        assert st["isolated_batches"] == 0  # every group planned in one batch
         assert st["problem_cycles_per_s"] > 0 and st["batch_ms"]["median"] > 0
         if refill > 0:
             assert st["ghost_cycles"] > 0  # finished episodes were kept until the refill
@@ -86,7 +87,8 @@ def test_paper_box_and_no_safety(scenes, ev):
     assert sum(r["reason"] == "no_feasible_trajectory" for r in ref.values()) >= 2
     got, st = _lockstep(pl, sub, 6, max_cycles=60)
     _assert_same(ref, got)
-    assert st["max_groups"] == 1
+    assert st["max_groups"] == 1 and st["isolated_batches"] == 0
+    assert st["mean_active"] > 2  # several problems per evaluator call
 
 
 def test_sp_lockstep_equals_per_scenario(scenes, ev):
@@ -95,8 +97,9 @@ def test_sp_lockstep_equals_per_scenario(scenes, ev):
     pl = make_planner("sp", 8, ev, PlannerOptions())
     sub = scenes[:3]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
-    got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
+    got, st = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
     _assert_same(ref, got)
+    assert st["isolated_batches"] == 0
 
 
 class _Raising:
@@ -119,9 +122,9 @@ def test_failing_problem_is_isolated(scenes, ev):
     pl = SamplingPlanner(_Raising(SamplingGrid.for_n(125).candidates(), bad), ev, name="raising")
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=30) for s in sub}
     assert ref[bad]["reason"] == "planner_error"
-    got, _ = _lockstep(pl, sub, 4, max_cycles=30)
+    got, st = _lockstep(pl, sub, 4, max_cycles=30)
     _assert_same(ref, got)
-    assert "sampler broke" in got[bad]["error"]
+    assert "sampler broke" in got[bad]["error"] and st["isolated_batches"] >= 1
 
 
 def test_fiss_is_rejected(ev):

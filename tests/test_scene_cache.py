@@ -282,6 +282,15 @@ def test_cache_folder_freshness_and_errors(tmp_path):
             if e["status"] == "ok":
                 assert sub.load(s).scenario_id == s
     assert sorted(seen) == sorted(s for s, e in c.entries.items() if e["status"] == "ok")
+    # chunks without the BEV map arrays: smaller, the closed loop's data intact, the BEV refused
+    slim = pack_chunks(cache, tmp_path / "slim", chunk_mib=100, drop_bev=True)
+    assert len(slim) == 1 and slim[0][2] < sum(sizes)
+    sub = SceneCache(slim[0][0])
+    full = c.load(sid)
+    cs = sub.load(sid)
+    assert np.array_equal(cs.obstacles.center, full.obstacles.center) and np.array_equal(cs.path.x, full.path.x)
+    with pytest.raises(CacheError, match="without its BEV"):
+        cs.bev_scene
 
 
 def test_closed_loop_from_cache_imports_neither_commonroad_nor_shapely(tmp_path, scenes):

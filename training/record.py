@@ -384,7 +384,8 @@ def record_lockstep(args) -> int:
             fh.flush()
             return
         r = rows.pop(sid, [])
-        bev_scene_of(scene).save(out / "scenes" / f"{sid}.npz")
+        if getattr(scene, "bev_arrays", True) is not None:  # chunks packed with --drop-bev: scenes/ from export-bev
+            bev_scene_of(scene).save(out / "scenes" / f"{sid}.npz")
         n = len(r)
         part = {
             "step": np.array([x[0] for x in r], np.int32).reshape(n),

@@ -113,22 +113,50 @@ def _torch():
     return torch
 
 
-def _proposals(sampler, samplers: Optional[list], ctxs: list, exact_encode: bool = True):
-    """(candidates, factors) for a group: a grid's shared (N, 3) set with its factorisation, or
-    per-problem (P, N, 3) candidates from each slot's own sampler."""
+_TILES: dict = {}  # (id(evaluator), id(grid), P) -> (evaluator, grid, (P, N, 3) copy on its device)
+
+
+def _tiled(ev: BatchEvaluator, cand: np.ndarray, P: int):
+    """A grid's (N, 3) candidates repeated for P problems, on the evaluator's device, built once
+    per (evaluator, grid, P) and checked once (the evaluator then skips its per-call check)."""
+    key = (id(ev), id(cand), P)
+    hit = _TILES.get(key)
+    if hit is not None and hit[0] is ev and hit[1] is cand:
+        return hit[2]
+    c = np.asarray(cand, dtype=np.float32)
+    if not (np.isfinite(c).all() and c[:, 2].min() > 0 and c[:, 2].max() <= ev.config.max_horizon + 1e-6):
+        raise ValueError("grid candidates: NaN/inf or T outside (0, max_horizon]")
+    tiled = np.ascontiguousarray(np.broadcast_to(c, (P,) + c.shape))
+    if not ev.device.is_cpu:
+        import warp as wp
+        tiled = _torch().from_numpy(tiled).to(wp.device_to_torch(ev.device))
+    if len(_TILES) > 32:
+        _TILES.clear()
+    _TILES[key] = (ev, cand, tiled)
+    return tiled
+
+
+def _proposals(sampler, samplers: Optional[list], ctxs: list, ev: BatchEvaluator, exact_encode: bool = True):
+    """(candidates (P, N, 3) to evaluate, factors, the rows to pick the chosen end states from,
+    whether to validate) for a group: a grid's candidates repeated for every problem, with the
+    grid's factorisation, or per-problem candidates from each slot's own sampler."""
     if isinstance(sampler, GridSampler):
-        return sampler.candidates, sampler.factors
+        return _tiled(ev, sampler.candidates, len(ctxs)), sampler.factors, sampler.candidates, False
     if samplers is None:
         samplers = [sampler] * len(ctxs)
     batch = getattr(samplers[0], "propose_batch", None)
     if batch is None and _is_cvae(samplers[0]):
-        return cvae_propose_batch(samplers, ctxs, exact_encode), None
+        c = cvae_propose_batch(samplers, ctxs, exact_encode)
+        return c, None, c, True
     if batch is not None:
-        return batch(samplers, ctxs), None
+        c = batch(samplers, ctxs)
+        return c, None, c, True
     props = [s.propose(c) for s, c in zip(samplers, ctxs)]
     if hasattr(props[0], "detach"):
-        return _torch().stack([p.reshape(-1, 3) for p in props]), None
-    return np.stack([np.asarray(p, np.float32).reshape(-1, 3) for p in props]), None
+        c = _torch().stack([p.reshape(-1, 3) for p in props])
+    else:
+        c = np.stack([np.asarray(p, np.float32).reshape(-1, 3) for p in props])
+    return c, None, c, True
 
 
 def _is_cvae(sampler) -> bool:
@@ -246,24 +274,25 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
     ev.set_problems([c.problem for c in ctxs])
     tick("setup", t)
     t = time.perf_counter()
-    cand, factors = _proposals(planner.sampler, samplers, ctxs, exact_encode)
+    cand, factors, rows, check = _proposals(planner.sampler, samplers, ctxs, ev, exact_encode)
     tick("sample", t)
     t = time.perf_counter()
     out = "torch" if hasattr(cand, "detach") or not ev.device.is_cpu else "numpy"
-    res = ev.evaluate(cand, factors=factors, output=out)
+    res = ev.evaluate(cand, factors=factors, output=out, validate=check)
     ch = _select(res, P)
     tick("evaluate", t)
-    ends = _rows(cand, ch.best, P)
+    ends = _rows(rows, ch.best, P)
     n_eval = np.full(P, ch.n_eval, np.int64)
     n_feas = ch.n_feas.copy()
     fallback = np.zeros(P, bool)
     fail = ch.best < 0
     if fail.any() and planner.fallback is not None:
         t = time.perf_counter()
-        fcand, ffactors = _proposals(planner.fallback, None, ctxs)
-        fres = ev.evaluate(fcand, factors=ffactors, output=out)
+        fcand, ffactors, frows, fcheck = _proposals(planner.fallback, None, ctxs, ev)
+        fres = ev.evaluate(fcand, factors=ffactors, output="torch" if hasattr(fcand, "detach") else "numpy",
+                           validate=fcheck)
         fch = _select(fres, P)
-        fends = _rows(fcand, fch.best, P)
+        fends = _rows(frows, fch.best, P)
         ch.best[fail] = fch.best[fail]
         ch.cost[fail] = fch.cost[fail]
         ch.terms[fail] = fch.terms[fail]
@@ -447,7 +476,7 @@ class Lockstep:
         slots: list = []
         bar = tqdm(total=len(queue), desc=self.desc, unit="scn", disable=not self.progress)
         st = {"iterations": 0, "problem_cycles": 0, "ghost_cycles": 0, "n_scenarios": 0, "n_skipped": 0,
-              "refills": 0, "max_groups": 0}
+              "refills": 0, "max_groups": 0, "isolated_batches": 0}
         batch_ms, iter_ms, active_n, stage = [], [], [], {}
         t_run = time.perf_counter()
 
@@ -513,7 +542,9 @@ class Lockstep:
                     samplers = [m.sampler for m in members] if members[0].sampler is not None else None
                     try:
                         out = plan_group(inner, ev, ctxs, samplers, stage, self.exact_encode)
-                    except Exception:  # noqa: BLE001 - isolate the failing problem(s), as run_scenario would
+                    except Exception as e:  # noqa: BLE001 - isolate the failing problem(s), as run_scenario would
+                        st["isolated_batches"] += 1
+                        st.setdefault("first_isolation", f"{type(e).__name__}: {e}"[:300])
                         out = []
                         for m in members:
                             try:

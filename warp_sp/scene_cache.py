@@ -229,30 +229,31 @@ def _corners(x, y, heading, length, width) -> np.ndarray:
 def rects_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Whether closed oriented rectangles intersect (touching counts), by the separating-axis test.
 
-    a, b: (..., 5) [x, y, heading, length, width], broadcast against each other -> (...,) bool."""
+    a, b: (..., 5) [x, y, heading, length, width], broadcast against each other -> (...,) bool.
+    The four candidate axes are the rectangles' own; on an axis of a the projection radius of b is
+    hb |cos(tb - ta)| + wb |sin(tb - ta)| (hb, wb: half length and width), and the same for b."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    d = b[..., :2] - a[..., :2]
-    ua = np.stack([np.cos(a[..., 2]), np.sin(a[..., 2])], -1)
-    ub = np.stack([np.cos(b[..., 2]), np.sin(b[..., 2])], -1)
-    va = np.stack([-ua[..., 1], ua[..., 0]], -1)
-    vb = np.stack([-ub[..., 1], ub[..., 0]], -1)
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    ca, sa, cb, sb = np.cos(a[..., 2]), np.sin(a[..., 2]), np.cos(b[..., 2]), np.sin(b[..., 2])
     ha, wa, hb, wb = 0.5 * a[..., 3], 0.5 * a[..., 4], 0.5 * b[..., 3], 0.5 * b[..., 4]
-    sep = np.zeros(np.broadcast_shapes(a.shape[:-1], b.shape[:-1]), bool)
-    for n in (ua, va, ub, vb):
-        ra = ha * np.abs(np.sum(ua * n, -1)) + wa * np.abs(np.sum(va * n, -1))
-        rb = hb * np.abs(np.sum(ub * n, -1)) + wb * np.abs(np.sum(vb * n, -1))
-        sep |= np.abs(np.sum(d * n, -1)) > ra + rb
+    c = np.abs(ca * cb + sa * sb)  # |cos(tb - ta)|
+    s = np.abs(ca * sb - sa * cb)  # |sin(tb - ta)|
+    sep = np.abs(dx * ca + dy * sa) > ha + hb * c + wb * s
+    sep |= np.abs(dy * ca - dx * sa) > wa + hb * s + wb * c
+    sep |= np.abs(dx * cb + dy * sb) > hb + ha * c + wa * s
+    sep |= np.abs(dy * cb - dx * sb) > wb + ha * s + wa * c
     return ~sep
 
 
 def _point_segment_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance of points p (..., 2) to segments a-b (..., 2) (broadcast)."""
-    ab = b - a
-    den = np.sum(ab * ab, -1)
-    t = np.clip(np.sum((p - a) * ab, -1) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    q = a + t[..., None] * ab
-    return np.sqrt(np.sum((p - q) ** 2, -1))
+    ax, ay = a[..., 0], a[..., 1]
+    abx, aby = b[..., 0] - ax, b[..., 1] - ay
+    px, py = p[..., 0] - ax, p[..., 1] - ay
+    den = abx * abx + aby * aby
+    t = np.clip((px * abx + py * aby) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+    return np.hypot(px - t * abx, py - t * aby)
 
 
 def rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -312,50 +313,79 @@ def _segment_params(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray
 OFFROAD_TOL_M = 0.01
 
 
-def footprint_off_road(corners: np.ndarray, rings: Sequence[np.ndarray], bboxes: np.ndarray,
-                       tol: float = OFFROAD_TOL_M, min_piece_m: float = 1e-3, spacing_m: float = 0.25) -> bool:
-    """Whether the closed rectangle ``corners`` (4, 2) leaves the union of the polygons ``rings`` by
-    more than ``tol``: some point of it lies farther than ``tol`` from every polygon.
+class LaneletArea:
+    """The lanelet polygons of a scene, prepared for footprint tests (``off_road``)."""
 
-    Every edge of the footprint is cut where it crosses a polygon edge; the corners, the centre and
-    points of every piece longer than ``min_piece_m`` (its midpoint, and every ``spacing_m`` along
-    longer pieces) are tested.  A part of the footprint that leaves the road therefore shows on one
-    of its edges (a hole of the road wholly inside the footprint is not looked for).  bboxes: (n, 4)
-    [xmin, ymin, xmax, ymax] of the rings."""
-    c = np.asarray(corners, dtype=np.float64)
-    lo, hi = c.min(0) - tol, c.max(0) + tol
-    if len(rings) == 0:
-        return True
-    near = np.nonzero((bboxes[:, 0] <= hi[0]) & (bboxes[:, 2] >= lo[0]) & (bboxes[:, 1] <= hi[1])
-                      & (bboxes[:, 3] >= lo[1]))[0]
-    if len(near) == 0:
-        return True
-    edges_a = np.concatenate([rings[i] for i in near])
-    edges_b = np.concatenate([np.roll(rings[i], -1, axis=0) for i in near])
-    pts = [c, c.mean(0, keepdims=True)]
-    for k in range(4):
-        p0, p1 = c[k], c[(k + 1) % 4]
-        t = np.unique(np.r_[0.0, _segment_params(p0, p1, edges_a, edges_b), 1.0])
-        L = float(np.hypot(*(p1 - p0)))
-        for a, b in zip(t[:-1], t[1:]):
-            piece = (b - a) * L
-            if piece <= min_piece_m:
-                continue
-            m = max(int(piece // spacing_m), 1)
-            f = a + (b - a) * (np.arange(m) + 0.5) / m
-            pts.append(p0 + f[:, None] * (p1 - p0))
-    pts = np.concatenate(pts)
-    covered = np.zeros(len(pts), bool)
-    for i in near:
-        todo = ~covered
-        if not todo.any():
+    def __init__(self, rings: Sequence[np.ndarray]):
+        self.rings = [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rings]
+        rs = [r[:-1] if len(r) > 1 and np.array_equal(r[0], r[-1]) else r for r in self.rings]
+        lens = np.array([len(r) for r in rs], np.int64)
+        self.n = len(rs)
+        self.ea = np.concatenate(rs) if rs else np.zeros((0, 2))
+        self.eb = np.concatenate([np.roll(r, -1, axis=0) for r in rs]) if rs else np.zeros((0, 2))
+        self.poly = np.repeat(np.arange(self.n), lens)
+        self.ebox = np.concatenate([np.minimum(self.ea, self.eb), np.maximum(self.ea, self.eb)], 1)
+        self.pbox = np.array([[*r.min(0), *r.max(0)] for r in rs]).reshape(-1, 4)
+
+    def _inside(self, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+        """(m,) whether each point lies inside (even-odd) at least one of the polygons whose edges
+        are ``edges`` (indices into ea/eb, grouped by polygon)."""
+        a, b = self.ea[edges], self.eb[edges]
+        py, px = pts[:, 1:2], pts[:, 0:1]
+        straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xint = a[None, :, 0] + (py - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
+        cross = (straddle & (px < xint)).astype(np.int64)
+        poly = self.poly[edges]
+        starts = np.r_[0, np.nonzero(np.diff(poly))[0] + 1]
+        return ((np.add.reduceat(cross, starts, axis=1) % 2) == 1).any(axis=1)
+
+    def off_road(self, corners: np.ndarray, tol: float = OFFROAD_TOL_M, min_piece_m: float = 1e-3,
+                 spacing_m: float = 0.05) -> bool:
+        """Whether the closed rectangle ``corners`` (4, 2) leaves the union of the polygons by more than
+        ``tol``: some point of it lies farther than ``tol`` from every polygon.
+
+        Each footprint edge is cut where it crosses a polygon edge; inside one piece the containment
+        in every polygon is constant, so the corners and one point per piece longer than
+        ``min_piece_m`` decide what is covered.  Uncovered pieces are sampled every ``spacing_m``
+        and compared with ``tol``.  A part of the footprint that leaves the road therefore shows on
+        its edges (a hole of the road wholly inside the footprint is not looked for)."""
+        c = np.asarray(corners, dtype=np.float64)
+        lo, hi = c.min(0) - tol, c.max(0) + tol
+        pb = self.pbox
+        near = (pb[:, 0] <= hi[0]) & (pb[:, 2] >= lo[0]) & (pb[:, 1] <= hi[1]) & (pb[:, 3] >= lo[1])
+        if not near.any():
+            return True
+        edges = np.nonzero(near[self.poly])[0]
+        eb = self.ebox[edges]
+        hit = edges[(eb[:, 0] <= hi[0]) & (eb[:, 2] >= lo[0]) & (eb[:, 1] <= hi[1]) & (eb[:, 3] >= lo[1])]
+        pts, pieces = [c, c.mean(0, keepdims=True)], []
+        for k in range(4):
+            p0, p1 = c[k], c[(k + 1) % 4]
+            t = np.unique(np.r_[0.0, _segment_params(p0, p1, self.ea[hit], self.eb[hit]), 1.0])
+            L = float(np.hypot(*(p1 - p0)))
+            keep = np.diff(t) * L > min_piece_m
+            mid = 0.5 * (t[:-1] + t[1:])
+            pts.append(p0 + mid[keep, None] * (p1 - p0))
+            pieces += [(p0, p1, t0, t1, L) for t0, t1 in zip(t[:-1][keep], t[1:][keep])]
+        pts = np.concatenate(pts)
+        covered = self._inside(pts, edges)
+        if covered.all():
             return False
-        covered[todo] = points_in_polygon(pts[todo], rings[i])
-    out = pts[~covered]
-    if len(out) == 0:
-        return False
-    d = _point_segment_dist(out[:, None, :], edges_a[None], edges_b[None]).min(axis=1)
-    return bool((d > tol).any())
+        probe = [pts[:5][~covered[:5]]]  # uncovered corners / centre
+        for (p0, p1, t0, t1, L), cov in zip(pieces, covered[5:]):
+            if not cov:
+                m = max(int(math.ceil((t1 - t0) * L / spacing_m)), 1)
+                f = t0 + (t1 - t0) * (np.arange(m) + 0.5) / m
+                probe.append(p0 + f[:, None] * (p1 - p0))
+        probe = np.concatenate(probe)
+        d = _point_segment_dist(probe[:, None, :], self.ea[edges][None], self.eb[edges][None]).min(axis=1)
+        return bool((d > tol).any())
+
+
+def footprint_off_road(corners: np.ndarray, area: LaneletArea, tol: float = OFFROAD_TOL_M) -> bool:
+    """``LaneletArea.off_road`` (the function form)."""
+    return area.off_road(corners, tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -446,6 +476,11 @@ class GoalArrays:
                 return True
         return False
 
+    def time_ok(self, time_step) -> bool:
+        """Whether some goal state's time-step interval holds ``time_step``."""
+        t = self.intervals[:, :2]
+        return bool(np.any(np.isnan(t[:, 0]) | ((t[:, 0] <= time_step) & (time_step <= t[:, 1]))))
+
     def is_reached(self, x: float, y: float, orientation: float, velocity: float, time_step) -> bool:
         for g in range(self.n_states):
             t_lo, t_hi, v_lo, v_hi, o_lo, o_hi = self.intervals[g]
@@ -503,7 +538,8 @@ class CachedScene:
         self.offroad_bounds = [(np.asarray(lb, dtype=np.float64).reshape(-1, 2),
                                 np.asarray(rb, dtype=np.float64).reshape(-1, 2)) for lb, rb in offroad_bounds]
         self.offroad_rings = [ring_of_bounds(lb, rb) for lb, rb in self.offroad_bounds]
-        self._offroad_bbox = np.array([[*r.min(0), *r.max(0)] for r in self.offroad_rings]).reshape(-1, 4)
+        self.lanelet_area = LaneletArea(self.offroad_rings)
+        self._step_boxes: tuple = (None, None, None)  # (step, boxes (k, 5), half diagonals (k,))
         self.bev_arrays = bev_arrays  # BevScene.to_arrays() without the obstacle boxes (None: dropped)
         self.origin = np.asarray(origin, dtype=np.float64).reshape(2)  # [m] world position of the stored (0, 0)
         self.source = source
@@ -542,34 +578,46 @@ class CachedScene:
         return self.bev_scene
 
     # -- checks ----------------------------------------------------------------------------------
-    def _boxes_at(self, step: int) -> np.ndarray:
+    def _boxes_at(self, step: int) -> tuple:
+        """(boxes (k, 5) [x, y, heading, length, width], half diagonals (k,)) of the obstacles present
+        at ``step`` (the last step's are kept: the closed loop checks one step several times)."""
+        if self._step_boxes[0] == step:
+            return self._step_boxes[1:]
         ob = self.obstacles
         if step < 0 or step >= ob.n_steps:
-            return np.zeros((0, 5))
-        idx = np.nonzero(ob.valid[step])[0]
-        b = np.empty((len(idx), 5))
-        b[:, :2] = ob.center[step, idx]
-        b[:, 2] = ob.heading[step, idx]
-        b[:, 3] = ob.length[idx]
-        b[:, 4] = ob.width[idx]
-        return b
+            b = np.zeros((0, 5))
+        else:
+            idx = np.nonzero(ob.valid[step])[0]
+            b = np.empty((len(idx), 5))
+            b[:, :2] = ob.center[step, idx]
+            b[:, 2] = ob.heading[step, idx]
+            b[:, 3] = ob.length[idx]
+            b[:, 4] = ob.width[idx]
+        r = 0.5 * np.hypot(b[:, 3], b[:, 4])
+        self._step_boxes = (step, b, r)
+        return b, r
 
     def collides(self, x: float, y: float, heading: float, step: int, ego_length: float, ego_width: float) -> bool:
-        b = self._boxes_at(step)
+        b, r = self._boxes_at(step)
         if len(b) == 0:
             return False
-        return bool(rects_overlap(np.array([x, y, heading, ego_length, ego_width]), b).any())
+        reach = r + 0.5 * math.hypot(ego_length, ego_width)  # bounding circles first
+        near = (b[:, 0] - x) ** 2 + (b[:, 1] - y) ** 2 <= reach * reach * (1 + 1e-9) + 1e-9
+        if not near.any():
+            return False
+        return bool(rects_overlap(np.array([x, y, heading, ego_length, ego_width]), b[near]).any())
 
     def min_obstacle_distance(self, x: float, y: float, heading: float, step: int, ego_length: float,
                               ego_width: float) -> float:
-        b = self._boxes_at(step)
+        b, r = self._boxes_at(step)
         if len(b) == 0:
             return float("inf")
-        return float(rect_distance(np.array([x, y, heading, ego_length, ego_width]), b).min())
+        cd = np.hypot(b[:, 0] - x, b[:, 1] - y)  # the rectangle distance lies in [cd - r_ego - r, cd]
+        near = cd - r - 0.5 * math.hypot(ego_length, ego_width) <= cd.min() + 1e-9
+        return float(rect_distance(np.array([x, y, heading, ego_length, ego_width]), b[near]).min())
 
     def off_road(self, x: float, y: float, heading: float, ego_length: float, ego_width: float) -> bool:
-        return footprint_off_road(_corners(x, y, heading, ego_length, ego_width), self.offroad_rings,
-                                  self._offroad_bbox)
+        return self.lanelet_area.off_road(_corners(x, y, heading, ego_length, ego_width))
 
     def is_goal_reached(self, x: float, y: float, heading: float, speed: float, step: int) -> bool:
         """As ``warp_sp.scenario.is_goal_reached``: the step in the file's time base, the heading
@@ -577,6 +625,8 @@ class CachedScene:
         ts = step * self.dt / self.dt_source
         if abs(ts - round(ts)) < 1e-6:
             ts = int(round(ts))
+        if not self.goal.time_ok(ts):  # CommonRoad tests the time step first
+            return False
         h = (heading + math.pi) % (2 * math.pi) - math.pi
         for hh in (h, h + 2 * math.pi, h - 2 * math.pi):
             if self.goal.is_reached(float(x), float(y), float(hh), float(speed), ts):
@@ -726,10 +776,13 @@ def _write(f, scene, config: CacheConfig, source_sha1: str = "", drop_bev: bool 
              payload=np.frombuffer(payload, np.uint8))
 
 
-def save_scene(scene, path: PathLike, config: CacheConfig = CacheConfig(), source_sha1: Optional[str] = None) -> int:
+def save_scene(scene, path: PathLike, config: CacheConfig = CacheConfig(), source_sha1: Optional[str] = None,
+               drop_bev: bool = False) -> int:
     """Write a built ``Scene`` (or a ``CachedScene``) to ``path`` (.npz); returns the file size [B].
 
-    source_sha1: SHA-1 of the scenario file (default: computed from ``scene.source``)."""
+    source_sha1: SHA-1 of the scenario file (default: computed from ``scene.source``).
+    drop_bev: leave out the BEV map arrays (the expert recorder on the GPU does not render BEVs;
+      ``export_bev`` writes the dataset's scenes/ from the full cache)."""
     path = Path(path)
     if source_sha1 is None:
         src = getattr(scene, "source", "")
@@ -737,7 +790,7 @@ def save_scene(scene, path: PathLike, config: CacheConfig = CacheConfig(), sourc
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        _write(f, scene, config, source_sha1)
+        _write(f, scene, config, source_sha1, drop_bev)
     os.replace(tmp, path)
     return path.stat().st_size
 
@@ -966,16 +1019,30 @@ def build_cache(files: Sequence[PathLike], folder: PathLike, config: CacheConfig
             "build_s": time.perf_counter() - t0, "precision": config.precision}
 
 
-def pack_chunks(folder: PathLike, out: PathLike, chunk_mib: float, ids: Optional[Iterable[str]] = None) -> list:
+def pack_chunks(folder: PathLike, out: PathLike, chunk_mib: float, ids: Optional[Iterable[str]] = None,
+                drop_bev: bool = False) -> list:
     """Split a cache folder into chunk folders ``out/chunk-NN`` of at most ``chunk_mib`` MiB each
-    (hard links where possible, else copies), each with its own ``index.json``; skipped entries go
-    into the first chunk.  Returns [(chunk folder, n entries, bytes)]."""
+    (hard links where possible, else copies; with ``drop_bev`` re-written without the BEV map
+    arrays), each with its own ``index.json``; skipped entries go into the first chunk.  Returns
+    [(chunk folder, n entries, bytes)]."""
     import shutil
 
     cache = SceneCache(folder)
     out = Path(out)
     sel = cache.ids if ids is None else [i for i in ids if i in cache]
     limit = int(chunk_mib * 2 ** 20)
+    if drop_bev:  # sizes without the BEV arrays decide the chunks
+        slim = out / "_slim"
+        slim.mkdir(parents=True, exist_ok=True)
+        entries = {}
+        for sid in sel:
+            e = dict(cache.entries[sid])
+            if e.get("status") == "ok":
+                cs = load_scene(cache.folder / e["file"])
+                e["bytes"] = save_scene(cs, slim / e["file"], CacheConfig(precision=cs.precision), drop_bev=True)
+            entries[sid] = e
+        _write_index(slim, entries, cache.index.get("precision", "compact"))
+        cache = SceneCache(slim)
     chunks, cur, size = [], {}, 0
     skipped = {sid: cache.entries[sid] for sid in sel if cache.entries[sid].get("status") != "ok"}
     for sid in sel:
@@ -1063,10 +1130,13 @@ def main(argv=None) -> int:
     b.add_argument("--workers", type=int, default=1, metavar="K")
     b.add_argument("--chunk-mib", type=float, default=None, metavar="MiB",
                    help="afterwards split the cache into chunk folders of at most this size (DIR/chunks/chunk-NN)")
+    b.add_argument("--drop-bev", action="store_true", help="chunks without the BEV map arrays (see pack)")
     p = sub.add_parser("pack", help="split a cache folder into chunk folders")
     p.add_argument("cache", metavar="DIR")
     p.add_argument("--out", default=None, metavar="DIR", help="default: DIR/chunks")
     p.add_argument("--chunk-mib", type=float, required=True, metavar="MiB")
+    p.add_argument("--drop-bev", action="store_true",
+                   help="leave out the BEV map arrays (enough for the expert recorder; export-bev needs the full cache)")
     e = sub.add_parser("export-bev", help="write <id>.npz BevScene arrays of the cached scenes (recorder layout)")
     e.add_argument("cache", metavar="DIR")
     e.add_argument("--out", required=True, metavar="DIR")
@@ -1086,11 +1156,12 @@ def main(argv=None) -> int:
             if args.chunk_mib:
                 from .scenario import scenario_id_of
                 res["chunks"] = pack_chunks(args.out, Path(args.out) / "chunks", args.chunk_mib,
-                                            ids=[scenario_id_of(f) for f in files])
+                                            ids=[scenario_id_of(f) for f in files], drop_bev=args.drop_bev)
             res["wall_s"] = time.perf_counter() - t
             print(json.dumps(res, indent=1))
         elif args.cmd == "pack":
-            res = pack_chunks(args.cache, args.out or Path(args.cache) / "chunks", args.chunk_mib)
+            res = pack_chunks(args.cache, args.out or Path(args.cache) / "chunks", args.chunk_mib,
+                              drop_bev=args.drop_bev)
             print(json.dumps([{"folder": f, "entries": n, "MiB": b / 2 ** 20} for f, n, b in res], indent=1))
         elif args.cmd == "export-bev":
             print(json.dumps({"written": export_bev(args.cache, args.out)}))
@@ -1108,7 +1179,7 @@ def main(argv=None) -> int:
 
 __all__ = ["CacheConfig", "CacheError", "CachedScene", "GoalArrays", "SceneCache", "cache_scene", "save_scene",
            "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "rects_overlap",
-           "rect_distance", "points_in_polygon", "footprint_off_road", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES"]
+           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES"]
 
 if __name__ == "__main__":
     sys.exit(main())
