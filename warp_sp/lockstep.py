@@ -407,7 +407,15 @@ class Lockstep:
     planner: a planner of ``warp_sp.registry.make_planner`` (SafePlanner / PerSceneBox /
       SamplingPlanner) or ``warp_sp.planners.make_fop``; its evaluator's config, device and threads
       are used for the lockstep's evaluators (one per candidate set, one for the safety layer).
-    The episode options are ``run_scenario``'s."""
+    batch: P, the most episodes held at a time.
+    refill_fraction: finished episodes stay in their group as ghosts until more than this share of
+      the slots are ghosts; then the queue refills them at once (fewer re-uploads of the groups'
+      roads and predictions; 0 refills every freed slot at once).
+    exact_encode: SP only; True runs each slot's ``CVAESampler.propose`` (bit-identical to the
+      per-scenario loop), False encodes and decodes all slots as one batch (faster on a GPU, equal
+      to rounding); None: True on the CPU, False on CUDA.
+    The episode options (max_cycles, weights, ego size, window_end_is_success, check_off_road) are
+    ``run_scenario``'s."""
 
     def __init__(self, planner, batch: int = 64, *, max_cycles: Optional[int] = None,
                  weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
@@ -508,6 +516,10 @@ class Lockstep:
                         on_record(skip_record(it.scenario_id, e), None)
                         st["n_skipped"] += 1
                         bar.update(1)
+                        slot = None
+                        continue
+                    if slot.ep.done:  # no cycle to run (time budget already spent)
+                        finish(slot)
                         slot = None
                 if slot is None:
                     break
