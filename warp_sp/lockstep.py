@@ -394,6 +394,18 @@ class _Slot:
     batch_p: list = field(default_factory=list)
 
 
+def _evaluator_kwargs(ev: BatchEvaluator) -> dict:
+    """Constructor arguments that give another evaluator like ``ev`` (config, device, threads and
+    whatever else its constructor takes and it keeps as an attribute of the same name)."""
+    import inspect
+
+    kw = {"config": ev.config, "device": str(ev.device)}
+    for name in inspect.signature(type(ev).__init__).parameters:
+        if name not in ("self", "config", "device") and hasattr(ev, name):
+            kw[name] = getattr(ev, name)
+    return kw
+
+
 def _stats(a) -> dict:
     a = np.asarray(a, dtype=np.float64)
     if a.size == 0:
@@ -434,8 +446,7 @@ class Lockstep:
         self.desc = desc
         self._evs: dict = {}
         ev = self.spec.evaluator
-        self._ev_kw = dict(config=ev.config, device=str(ev.device), cpu_threads=ev.cpu_threads,
-                           v_reverse=ev.v_reverse, list_cap=ev.list_cap)
+        self._ev_kw = _evaluator_kwargs(ev)
         self.safety_evaluator = BatchEvaluator(**self._ev_kw)
         # SP: propose per scenario (bit-identical to run_scenario) or encode / decode as one batch
         self.exact_encode = bool(ev.device.is_cpu) if exact_encode is None else bool(exact_encode)
