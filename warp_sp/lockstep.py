@@ -665,7 +665,8 @@ def add_lockstep_args(ap, device: bool = True) -> None:
                          "measured in this mode; batch times and throughput are reported instead")
     ap.add_argument("--scene-cache", default=None, metavar="DIR",
                     help="load the scenes from this scene cache folder (warp_sp.scene_cache; needs neither "
-                         "CommonRoad nor the scenario files) instead of building them")
+                         "CommonRoad nor the scenario files) instead of building them; runs through the lockstep "
+                         "driver (P = 1 unless --lockstep is given)")
     if device and "--device" not in ap._option_string_actions:  # noqa: SLF001 - other entry points add it too
         ap.add_argument("--device", default="cpu", help="cpu or cuda[:k] (default cpu)")
 
