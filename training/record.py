@@ -491,11 +491,15 @@ def record_lockstep(args) -> int:
             fh.flush()
             return
         r = rows.pop(sid, [])
-        bs = bev_scene_of(scene)
-        bs.save(out / "scenes" / f"{sid}.npz")
         from training.dataset import problem_arrays
+        if getattr(scene, "bev_arrays", True) is not None:  # chunks packed with --drop-bev: scenes/ from export-bev
+            bs = bev_scene_of(scene)
+            bs.save(out / "scenes" / f"{sid}.npz")
+            origin = bs.origin
+        else:
+            origin = scene.origin
         np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(
-            scene.path, scene.v_target, bs.origin, sid, scene.t_start, scene.n_steps))
+            scene.path, scene.v_target, origin, sid, scene.t_start, scene.n_steps))
         n = len(r)
         part = {
             "step": np.array([x[0] for x in r], np.int32).reshape(n),
