@@ -25,7 +25,6 @@ import argparse
 import csv
 import datetime as _dt
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -101,23 +100,25 @@ def _planner(kind: str, n: int, scene):
                "pid": os.getpid(), "threads": _W["thread_counts"]}
 
 
-def _scene(path: str):
-    from warp_sp.scenario import build_scene
+def _scene(path: str, data: bytes | None = None):
+    from warp_sp.runner import task_scene
     sc = _W["scenes"]
     if path not in sc:
         if len(sc) > 4:
             sc.pop(next(iter(sc)))
-        sc[path] = build_scene(path)
+        sc[path] = task_scene(path, data)
     return sc[path]
 
 
-def _job(args):
+def _job(args, data: bytes | None = None):
+    """One (planner, N, scenario) closed-loop run; ``data``: the scenario file's bytes when the
+    Ray backend ships them (``warp_sp.runner``)."""
     kind, n, path = args
     from warp_sp.closed_loop import run_scenario
     from warp_sp.scenario import scenario_id_of
     sid = scenario_id_of(path)
     try:
-        scene = _scene(path)
+        scene = _scene(path, data)
     except Exception as e:  # noqa: BLE001  a scenario that fails to load is skipped, never fatal
         from warp_sp.cli import skip_reason
         return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}, None
@@ -381,6 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
+    from warp_sp.runner import add_runner_arguments
+    add_runner_arguments(ap)
     return ap
 
 
@@ -401,6 +404,11 @@ def _main(argv=None) -> int:
 
     ap = build_parser()
     args = ap.parse_args(argv)
+    from warp_sp.runner import RunnerError, TaskRunner, WorkerSpec, config_from_args
+    try:  # the runner flags, before anything is written
+        config_from_args(args, device=args.device)
+    except RunnerError as e:
+        ap.error(str(e))
     kinds = args.planners
     specs = _specs()
     try:
@@ -443,7 +451,7 @@ def _main(argv=None) -> int:
         cache = open_scene_cache(args.scene_cache)
         files = [str(Path("scenarios") / n) for n in population_files(args.scenarios) if scenario_id_of(n) in cache]
         files = files[: args.limit] if args.limit else files
-    workers = args.workers if device == "cpu" else 1
+    workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
     threads = thread_plan(args.threads, workers)
     run_dir = fresh_run_dir(args.out, REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}",
                             args.resume, holds_records)
@@ -495,17 +503,12 @@ def _main(argv=None) -> int:
         jobs, manifest["lockstep"] = run_lockstep_jobs(jobs, run_dir, device, ckpt, threads, cfg, args.verbose,
                                                        options, max(args.lockstep, 1), args.scene_cache)
         write_json(run_dir / "lockstep.json", {"runs": manifest["lockstep"], **run_metadata(device)})
-    pool = None
+    spec = WorkerSpec(init=_init, initargs=(device, ckpt, threads, cfg, args.verbose, options), job=_job,
+                      scenario_index=2)
+    runner = TaskRunner(spec, config_from_args(args, device=device, workers=workers))
     try:
-        with tqdm(total=len(jobs), desc="sweep", unit="run") as bar:
-            if workers <= 1:
-                _init(device, ckpt, threads, cfg, args.verbose, options)
-                it = map(_job, jobs)
-            else:
-                pool = mp.get_context("spawn").Pool(workers, initializer=_init,
-                                                    initargs=(device, ckpt, threads, cfg, args.verbose, options))
-                it = pool.imap_unordered(_job, jobs, chunksize=1)
-            for kind, n, rec, warm in it:
+        with tqdm(total=len(jobs), desc="sweep", unit="run") as bar, runner:
+            for kind, n, rec, warm in runner.imap(jobs):
                 key = (kind, n)
                 if warm is not None:
                     warmups.append(warm)
@@ -527,10 +530,12 @@ def _main(argv=None) -> int:
     finally:
         for h in handles.values():
             h.close()
-        if pool is not None:
-            pool.terminate()
+    for task, why in runner.lost:
+        print(f"eval.sweep: not done (its worker died {runner.config.max_task_retries + 1} times; --resume retries "
+              f"it): {task[0]}-{task[1]} {Path(task[2]).name}: {why}", file=sys.stderr)
     manifest.update(finished=now(), wall_s=time.perf_counter() - t0, warmup=warmups,
-                    warmup_s_total=round(sum(w["warmup_s"] for w in warmups), 4), skipped=list(skipped.values()))
+                    warmup_s_total=round(sum(w["warmup_s"] for w in warmups), 4), skipped=list(skipped.values()),
+                    runner=runner.stats.as_dict(), lost=[{"task": list(t), "reason": why} for t, why in runner.lost])
     summary = write_outputs(run_dir)
     run = load_run(run_dir)
     recs = [r for v in run.values() for r in v]
@@ -549,7 +554,7 @@ def _main(argv=None) -> int:
     if counts["succeeded"] == 0:
         print("eval.sweep: error: no scenario run succeeded (every one was skipped or failed)", file=sys.stderr)
         return EXIT_NOTHING_RAN
-    return 0
+    return 1 if runner.lost else 0
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -82,16 +81,30 @@ def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, v
     _WORKER["warm"] = False
 
 
-def _record_one(args):
+def _store(out: Path, sid: str, bev, problem: dict, part: dict) -> None:
+    """scenes/<id>.npz, problems/<id>.npz and parts/<id>.npz (the part last and atomically: it
+    marks the scenario done)."""
+    bev.save(out / "scenes" / f"{sid}.npz")
+    np.savez_compressed(out / "problems" / f"{sid}.npz", **problem)
+    tmp = out / "parts" / f"{sid}.tmp.npz"
+    np.savez_compressed(tmp, **part)
+    os.replace(tmp, out / "parts" / f"{sid}.npz")
+
+
+def _record_one(args, data: bytes | None = None):
+    """One scenario: (path, out_dir, max_cycles).  Writes its files into out_dir and returns its
+    record; with out_dir None (Ray backend: only the driver writes) returns (record, files) for
+    the driver to pass to ``_store``.  ``data``: the file's bytes when the Ray backend ships them."""
     path, out_dir, max_cycles = args
     from warp_sp.bev import BevScene
     from warp_sp.closed_loop import run_scenario
-    from warp_sp.scenario import ScenarioError, build_scene, scenario_id_of
+    from warp_sp.runner import task_scene
+    from warp_sp.scenario import ScenarioError, scenario_id_of
 
     sid = scenario_id_of(path)
     t = time.perf_counter()
     try:
-        scene = build_scene(path)
+        scene = task_scene(path, data)
     except (ScenarioError, Exception) as e:  # noqa: BLE001  a bad file is skipped, never fatal
         from warp_sp.cli import skip_reason
         return {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}
@@ -108,11 +121,8 @@ def _record_one(args):
     rows = planner.rows
     bs = BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
                                   n_steps=scene.obstacles.n_steps, prediction=scene.obstacles)
-    out = Path(out_dir)
-    bs.save(out / "scenes" / f"{sid}.npz")
     from training.dataset import problem_arrays
-    np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(scene.path, scene.v_target, bs.origin, sid,
-                                                                           scene.t_start, scene.n_steps))
+    problem = problem_arrays(scene.path, scene.v_target, bs.origin, sid, scene.t_start, scene.n_steps)
     n = len(rows)
     part = {
         "step": np.array([r[0] for r in rows], np.int32).reshape(n),
@@ -122,16 +132,15 @@ def _record_one(args):
         "feasible": np.array([r[4] for r in rows], np.uint8).reshape(n),
         "eval_s": np.array([r[5] for r in rows], np.float32).reshape(n),
     }
-    tmp = out / "parts" / f"{sid}.tmp.npz"
-    np.savez_compressed(tmp, **part)
-    os.replace(tmp, out / "parts" / f"{sid}.npz")
+    if out_dir is not None:
+        _store(Path(out_dir), sid, bs, problem, part)
     keep = {k: rec[k] for k in ("scenario_id", "success", "reason", "n_cycles", "mean_cycle_ms", "J_total")
             if k in rec}
     keep.update(n_samples=int(part["feasible"].sum()), n_infeasible=int(n - part["feasible"].sum()),
                 wall_s=time.perf_counter() - t)
     if warm is not None:
         keep["warmup"] = warm  # moved into the manifest by main()
-    return keep
+    return keep if out_dir is not None else (keep, (bs, problem, part))
 
 
 def merge(out_dir: Path, split_of: dict) -> dict:
@@ -240,6 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
+    from warp_sp.runner import add_runner_arguments
+    add_runner_arguments(ap)
     return ap
 
 
@@ -262,6 +273,11 @@ def _main(argv=None) -> int:
 
     ap = build_parser()
     args = ap.parse_args(argv)
+    from warp_sp.runner import RunnerError, TaskRunner, WorkerSpec, config_from_args
+    try:  # the runner flags, before anything is written
+        config_from_args(args, device=args.device)
+    except RunnerError as e:
+        ap.error(str(e))
     try:
         check_n("fop", args.grid)
     except ValueError as e:
@@ -311,7 +327,7 @@ def _main(argv=None) -> int:
     from warp_sp.closed_loop import done_ids
     done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
-    workers = args.workers if device == "cpu" else 1
+    workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
     threads = thread_plan(args.threads, workers)
     man_path = out / "manifest.json"
     old = json.loads(man_path.read_text()) if (args.resume and man_path.exists()) else {}
@@ -336,19 +352,18 @@ def _main(argv=None) -> int:
     t0 = time.perf_counter()
     n_cycles = 0
     warmups, skipped = [], []
-    jobs = [(f, str(out), args.max_cycles) for f in todo]
-    pool = None
+    runner_cfg = config_from_args(args, device=device, workers=workers, maxtasksperchild=50)
+    driver_writes = runner_cfg.backend == "ray"  # Ray workers hand their files to the driver
+    jobs = [(f, None if driver_writes else str(out), args.max_cycles) for f in todo]
+    spec = WorkerSpec(init=_init_worker, initargs=(args.grid, threads, device, cfg, args.verbose), job=_record_one,
+                      scenario_index=0)
+    runner = TaskRunner(spec, runner_cfg)
     try:
-        with open(jsonl, "a") as fh, tqdm(total=len(jobs), desc="record", unit="scn") as bar:
-            init = (args.grid, threads, device, cfg, args.verbose)
-            if workers == 1:
-                _init_worker(*init)
-                it = map(_record_one, jobs)
-            else:
-                pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init,
-                                                   maxtasksperchild=50)
-                it = pool.imap_unordered(_record_one, jobs)
-            for rec in it:
+        with open(jsonl, "a") as fh, tqdm(total=len(jobs), desc="record", unit="scn") as bar, runner:
+            for rec in runner.imap(jobs):
+                if isinstance(rec, tuple):  # Ray: the driver writes the scenario's files
+                    rec, files = rec
+                    _store(out, rec["scenario_id"], *files)
                 if "warmup" in rec:
                     warmups.append(rec.pop("warmup"))
                 if rec.get("skipped"):
@@ -360,29 +375,26 @@ def _main(argv=None) -> int:
                 el = time.perf_counter() - t0
                 bar.set_postfix(cycles_per_s=f"{n_cycles / max(el, 1e-9):.1f}")
                 bar.update(1)
-            if pool is not None:
-                pool.close()
-                pool.join()
-                pool = None
     except BaseException as e:
         manifest.update(status="failed", failed=now(), error=f"{type(e).__name__}: {e}"[:500], warmup=warmups,
                         skipped=skipped)
         write_json(man_path, manifest)
         raise
-    finally:
-        if pool is not None:
-            pool.terminate()
+    for task, why in runner.lost:
+        print(f"training.record: not done (its worker died {runner.config.max_task_retries + 1} times; --resume "
+              f"retries it): {Path(task[0]).name}: {why}", file=sys.stderr)
     elapsed = time.perf_counter() - t0
     counts = merge(out, split_of)
     stats = statistics(out, grid)
     manifest.update(status="finished", finished=now(), counts=counts, wall_s_this_run=elapsed,
                     cycles_this_run=n_cycles, cycles_per_s_this_run=n_cycles / max(elapsed, 1e-9),
-                    warmup=warmups, skipped=skipped)
+                    warmup=warmups, skipped=skipped, runner=runner.stats.as_dict(),
+                    lost=[{"file": t[0], "reason": why} for t, why in runner.lost])
     write_json(man_path, manifest)
     size = sum(p.stat().st_size for p in out.rglob("*.npz") if "parts" not in p.parts)
     print(json.dumps({"counts": counts, "cycles_per_s": manifest["cycles_per_s_this_run"],
                       "dataset_MiB": size / 2 ** 20, "infeasible_cycle_rate": stats["infeasible_cycle_rate"]}))
-    return 0
+    return 1 if runner.lost else 0
 
 
 def _selected_ids(args, cache) -> tuple:
