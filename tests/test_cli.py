@@ -104,11 +104,13 @@ def test_bad_scenarios_path(main, prog, capsys):
     assert rc == 2
     line = _err_line(capsys)
     assert line == (f"{prog}: error: --scenarios: no such file or folder: /no/such/path; a split name is one of "
-                    "train, val, test, train-inbox, val-inbox, test-inbox")
+                    "train, val, test, train-usable, val-usable, test-usable, train-reachable, val-reachable, "
+                    "test-reachable, train-inbox, val-inbox, test-inbox")
 
 
 def test_split_names_and_call_time_root(tmp_path, monkeypatch):
-    assert split_names() == ["train", "val", "test", "train-inbox", "val-inbox", "test-inbox"]
+    assert split_names() == ["train", "val", "test", "train-usable", "val-usable", "test-usable", "train-reachable",
+                             "val-reachable", "test-reachable", "train-inbox", "val-inbox", "test-inbox"]
     monkeypatch.setenv("WARP_SP_SCENARIOS", str(tmp_path / "elsewhere"))
     assert scenario_root() == tmp_path / "elsewhere"  # decided when called, not at import
     with pytest.raises(CliError, match=r"--scenarios test: the scenario collection is not at .*elsewhere; set "
@@ -197,8 +199,9 @@ def test_one_line_without_traceback_in_a_fresh_process():
     r = _cli(["eval.closed_loop", "--scenarios", "/no/such/path"])
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == ["eval.closed_loop: error: --scenarios: no such file or folder: /no/such/"
-                                             "path; a split name is one of train, val, test, train-inbox, val-inbox, "
-                                             "test-inbox"]
+                                             "path; a split name is one of train, val, test, train-usable, val-usable, "
+                                             "test-usable, train-reachable, val-reachable, test-reachable, "
+                                             "train-inbox, val-inbox, test-inbox"]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -10,6 +10,8 @@
 * The runner alone, one Ray worker whose tasks kill it: a task whose worker dies runs again on
   the restarted worker; a task that always kills its worker is given up after max_task_retries
   and listed as lost while the others complete; scenario bytes arrive intact.
+* A scenario built from shipped bytes equals the one read from its file, and a bad file gives the
+  same skip reason either way (the sweeps above include one: its skipped records must match too).
 * Bad runner flags: one line, exit code 2.
 """
 import json
@@ -27,7 +29,8 @@ import numpy as np
 import pytest
 
 from eval.sweep import load_run, main as sweep_main
-from warp_sp.runner import RunnerConfig, TaskRunner, WorkerSpec
+from warp_sp.runner import RunnerConfig, TaskRunner, WorkerSpec, task_scene
+from warp_sp.scenario import ScenarioError
 
 if os.environ.get("CI"):
     import ray  # noqa: F401  CI installs the ray extra: a missing Ray fails there, never skips
@@ -38,6 +41,8 @@ REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
 # two short bundled scenarios (27 to 79 closed-loop cycles for these planners)
 SCENARIOS = ("CHN_SIND-861_2406_T-2417.xml.gz", "CHN_SIND-863_1579_T-1654.xml.gz")
+BROKEN = "ZZZ_broken-1_1_T-1.xml.gz"  # a corrupt gzip file, skipped by every planner
+N_JOBS = 3 * (len(SCENARIOS) + 1)
 PLANNERS = ["--planners", "fop,fiss,sp", "--n", "fop=125;fiss=125;sp=16"]
 CELLS = {("fop", 125), ("fiss", 125), ("sp", 16)}
 # timing fields of a record (cycle_times_ms, mean_cycle_ms, stage_ms, wall_s, ...): excluded from
@@ -58,10 +63,15 @@ def _by_id(recs: list) -> dict:
 
 def _assert_same_records(run: dict, ref: dict) -> None:
     assert set(run) == set(ref) == CELLS
+    broken = BROKEN[: -len(".xml.gz")]
     for cell in CELLS:
         got, want = _by_id(run[cell]), _by_id(ref[cell])
-        assert set(got) == set(want) == {s[: -len(".xml.gz")] for s in SCENARIOS}, cell
+        assert set(got) == set(want) == {s[: -len(".xml.gz")] for s in SCENARIOS} | {broken}, cell
+        assert want[broken]["skipped"] and "corrupt gzip" in want[broken]["reason"]
+        assert got[broken] == want[broken], cell  # the same skipped record (file, reason)
         for sid, w in want.items():
+            if sid == broken:
+                continue
             assert not w.get("skipped"), (cell, sid, w.get("reason"))
             assert MUST_COMPARE <= set(_untimed(w)), "the comparison must cover the outcome fields"
             assert _untimed(got[sid]) == _untimed(w), (cell, sid)
@@ -72,6 +82,7 @@ def scen_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("scen")
     for s in SCENARIOS:
         shutil.copy(BUNDLED / s, d / s)
+    (d / BROKEN).write_bytes(b"\x1f\x8b" + b"not gzip data" * 8)
     return d
 
 
@@ -98,7 +109,7 @@ def test_ray_sweep_equals_local(local_run, scen_dir, tmp_path):
     assert rc == 0
     _assert_same_records(load_run(out), local_run)
     man = json.loads((out / "manifest.json").read_text())
-    assert man["runner"]["backend"] == "ray" and man["runner"]["done"] == 6 and man["runner"]["lost"] == 0
+    assert man["runner"]["backend"] == "ray" and man["runner"]["done"] == N_JOBS and man["runner"]["lost"] == 0
     assert man["runner"]["ray"]["cluster_resources"]["CPU"] == 2.0  # a private local cluster, num_cpus = --workers
     assert (out / "table.json").exists()
 
@@ -152,10 +163,10 @@ def test_ray_worker_killed_mid_run(local_run, scen_dir, tmp_path):
             proc.terminate()
             proc.wait(timeout=60)
     assert proc.returncode == 0, log[-3000:]
-    assert 1 <= done_at_kill < 6, "the kill should land mid-run"
+    assert 1 <= done_at_kill < N_JOBS, "the kill should land mid-run"
     _assert_same_records(load_run(out), local_run)  # nothing lost, nothing duplicated, same results
     man = json.loads((out / "manifest.json").read_text())
-    assert man["runner"]["retried"] >= 1 and man["runner"]["lost"] == 0 and man["runner"]["done"] == 6
+    assert man["runner"]["retried"] >= 1 and man["runner"]["lost"] == 0 and man["runner"]["done"] == N_JOBS
     assert man["runner"]["ray"]["ship_scenarios"] == "paths"
     assert not _actor_pids(tag, running=False), "the run must stop its Ray workers"
 
@@ -203,6 +214,26 @@ def test_bad_runner_flags(flags, msg, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].endswith(msg) or msg in err[-1]
     assert not (tmp_path / "x").exists(), "bad flags must fail before anything is written"
+
+
+def test_task_scene_from_bytes_equals_from_file(tmp_path):
+    path = str(BUNDLED / SCENARIOS[0])
+    a, b = task_scene(path), task_scene(path, Path(path).read_bytes())
+    assert (a.scenario_id, a.t_start, a.n_steps, a.v_target, a.dt_source) == \
+           (b.scenario_id, b.t_start, b.n_steps, b.v_target, b.dt_source)
+    np.testing.assert_array_equal(a.path.xy, b.path.xy)
+    for k in ("center", "heading", "valid", "length", "width"):
+        np.testing.assert_array_equal(getattr(a.obstacles, k), getattr(b.obstacles, k), err_msg=k)
+    bad = {"corrupt.xml.gz": b"\x1f\x8b" + b"x" * 40, "junk.xml": b"<commonroad><oops",
+           "empty.xml": b"<?xml version='1.0'?><commonRoad></commonRoad>"}
+    for name, raw in bad.items():
+        f = tmp_path / name
+        f.write_bytes(raw)
+        with pytest.raises(ScenarioError) as from_file:
+            task_scene(str(f))
+        with pytest.raises(ScenarioError) as from_bytes:
+            task_scene(str(f), raw)
+        assert str(from_bytes.value) == str(from_file.value) and str(f) in str(from_file.value), name
 
 
 def test_runner_config_validates():
