@@ -236,6 +236,16 @@ def test_task_scene_from_bytes_equals_from_file(tmp_path):
         assert str(from_bytes.value) == str(from_file.value) and str(f) in str(from_file.value), name
 
 
+def test_recorder_rejects_ray_with_lockstep(tmp_path, capsys):
+    from training.record import main as record_main
+    with pytest.raises(SystemExit) as e:
+        record_main(["--files", str(BUNDLED / SCENARIOS[0]), "--out", str(tmp_path / "x"), "--backend", "ray",
+                     "--lockstep", "4"])
+    assert e.value.code == 2
+    assert "--backend ray: not with --lockstep" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not (tmp_path / "x").exists()
+
+
 def test_runner_config_validates():
     with pytest.raises(ValueError, match="--ship-scenarios"):
         RunnerConfig(backend="ray", ship_scenarios="nfs")

@@ -278,6 +278,8 @@ def _main(argv=None) -> int:
         config_from_args(args, device=args.device)
     except RunnerError as e:
         ap.error(str(e))
+    if args.backend == "ray" and (args.lockstep or args.scene_cache):
+        ap.error("--backend ray: not with --lockstep / --scene-cache (the lockstep recorder runs in this process)")
     try:
         check_n("fop", args.grid)
     except ValueError as e:
