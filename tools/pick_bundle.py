@@ -136,7 +136,7 @@ def main() -> None:
         shutil.copy2(SRC / c["file"], dst / c["file"])
     lines = ["# Bundled test-split scenarios", "",
              f"{len(chosen)} CommonRoad scenarios ({total / 1e6:.2f} MB gzip XML) copied unchanged from "
-             "`/work/shared/scenarios` (the project's scenario collection, see its `SOURCES.md`). All are in the "
+             "`../shared/scenarios` (the project's scenario collection, see its `SOURCES.md`). All are in the "
              "**test** split of `data/splits.csv` (split by map) and usable per `data/usable.csv`. Only files from "
              "repositories under a permissive license (MIT, BSD, Apache) were taken. The scenarios originate from "
              "the CommonRoad benchmark database and the data sets it converts (SUMO simulations, highD, inD, "

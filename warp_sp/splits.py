@@ -22,17 +22,24 @@ FRACTIONS = (0.7, 0.2, 0.1)
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SPLITS_CSV = REPO_ROOT / "data" / "splits.csv"
 USABLE_CSV = REPO_ROOT / "data" / "usable.csv"
-def _shared_scenarios() -> Path:
-    """The scenario collection: $WARP_SP_SCENARIOS, else ../shared/scenarios beside the checkout."""
+def scenario_root() -> Path:
+    """The scenario collection, resolved when called: $WARP_SP_SCENARIOS, else ../shared/scenarios
+    beside the checkout (which may not exist: callers say so in one line)."""
     env = os.environ.get("WARP_SP_SCENARIOS")
-    if env:
-        return Path(env)
-    beside = REPO_ROOT.parent / "shared" / "scenarios"
-    return beside if beside.is_dir() else Path("/work/shared/scenarios")
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "scenarios"
 
 
-SHARED_SCENARIOS = _shared_scenarios()
-DEFAULT_MANIFEST = SHARED_SCENARIOS / "manifest.csv"
+def default_manifest() -> Path:
+    return scenario_root() / "manifest.csv"
+
+
+def __getattr__(name: str):
+    # SHARED_SCENARIOS / DEFAULT_MANIFEST: resolved at access time (nothing decided at import time)
+    if name == "SHARED_SCENARIOS":
+        return scenario_root()
+    if name == "DEFAULT_MANIFEST":
+        return default_manifest()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def map_hash(map_name: str) -> str:
@@ -40,12 +47,14 @@ def map_hash(map_name: str) -> str:
     return hashlib.sha1(map_name.encode("utf-8")).hexdigest()
 
 
-def make_splits(manifest_csv: Union[str, Path] = DEFAULT_MANIFEST,
+def make_splits(manifest_csv: Union[str, Path, None] = None,
                 fractions: tuple = FRACTIONS) -> dict:
     """Split a manifest by map.
 
     Returns {"rows": [{file, benchmark_id, map, split}, ...] (manifest order),
-             "maps": {map: split}, "counts": {split: {"files": n, "maps": n}}}."""
+             "maps": {map: split}, "counts": {split: {"files": n, "maps": n}}}.
+    manifest_csv: default the collection's manifest.csv (``default_manifest``)."""
+    manifest_csv = manifest_csv or default_manifest()
     with open(manifest_csv, newline="") as f:
         rows = list(csv.DictReader(f))
     files_per_map: dict = {}
@@ -68,7 +77,7 @@ def make_splits(manifest_csv: Union[str, Path] = DEFAULT_MANIFEST,
     return {"rows": out_rows, "maps": assign, "counts": counts}
 
 
-def write_splits(manifest_csv: Union[str, Path] = DEFAULT_MANIFEST, out_csv: Union[str, Path] = SPLITS_CSV) -> dict:
+def write_splits(manifest_csv: Union[str, Path, None] = None, out_csv: Union[str, Path] = SPLITS_CSV) -> dict:
     """Compute the split and write it as CSV (file, benchmark_id, map, split)."""
     res = make_splits(manifest_csv)
     Path(out_csv).parent.mkdir(parents=True, exist_ok=True)
@@ -165,7 +174,7 @@ def population_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV,
     return load_split(split, splits_csv, usable_only=True, usable_csv=usable_csv)
 
 
-def scenario_paths(name: str, root: Union[str, Path] = DEFAULT_MANIFEST.parent, usable_only: bool = True,
+def scenario_paths(name: str, root: Union[str, Path, None] = None, usable_only: bool = True,
                    limit: Optional[int] = None) -> list:
     """Full paths of a population's files under ``root``.  ``name`` is a split ("test": its
     usable files, or every file with usable_only=False) or "<split>-usable" / "<split>-reachable"
@@ -174,6 +183,7 @@ def scenario_paths(name: str, root: Union[str, Path] = DEFAULT_MANIFEST.parent, 
         files = population_files(name)
     else:
         files = load_split(name, usable_only=usable_only)
+    root = Path(root) if root is not None else scenario_root()
     if limit is not None:
         files = files[:limit]
     return [str(Path(root) / f) for f in files]
@@ -222,12 +232,13 @@ if __name__ == "__main__":
     import sys
 
     ap = argparse.ArgumentParser(description="recompute data/splits.csv from a manifest, or print population counts")
-    ap.add_argument("manifest", nargs="?", default=str(DEFAULT_MANIFEST))
+    ap.add_argument("manifest", nargs="?", default=None)
     ap.add_argument("--counts", action="store_true", help="print per-split counts from data/usable.csv instead")
     a = ap.parse_args()
     if a.counts:
         print(json.dumps(population_counts(), indent=1))
         sys.exit(0)
+    a.manifest = a.manifest or str(default_manifest())
     if not Path(a.manifest).is_file():
         print(f"warp_sp.splits: manifest {a.manifest} not found", file=sys.stderr)
         sys.exit(2)
