@@ -154,8 +154,10 @@ def test_bev_contract_is_checked_when_the_sampler_is_built(tmp_path):
     assert str(ck) in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(CheckpointError, match="v_route=90"):
         check_bev_contract(small.config, BevConfig(size_px=64, v_route=90))
-    # a checkpoint from before the contract: the default BEV at its image size
-    legacy, cfg, _ = load_checkpoint(DEFAULT_CHECKPOINT)
+    # a checkpoint from before the contract (no BEV settings in its config): the default BEV at its image size
+    old = tmp_path / "legacy.pt"
+    save_checkpoint(old, CVAE(CVAEConfig(width_mult=0.125)).eval())
+    legacy, cfg, _ = load_checkpoint(old)
     assert cfg.bev == () and bev_config_of(cfg) == BevConfig(size_px=cfg.image_size, n_frames=cfg.in_channels)
     assert make_sparse_planner(4, ev, model=legacy).sampler.bev_config == BevConfig(size_px=cfg.image_size)
 
