@@ -231,3 +231,28 @@ def test_the_planners_weights_price_the_executed_run(monkeypatch):
         recs[w_t] = cl.run_scenario(_FakeScene(n_steps=10), make_fop(125, ev))
     assert recs[1.0]["J_terms"]["time"] == pytest.approx(1.0 * 10 * 0.1)
     assert recs[5.0]["J_terms"]["time"] == pytest.approx(5.0 * 10 * 0.1)
+
+
+def test_a_registered_planner_reaches_the_table_and_the_figures(tmp_path):
+    """A planner added through the registry appears in table.md (its label, its own p_B row when it
+    has a fallback) and gets a colour in the figures, with no change to eval/."""
+    import json
+
+    from eval.figures import color_of, planner_labels
+    from eval.sweep import markdown_table, write_outputs
+    register(PlannerSpec("dummy", "DUMMY", lambda n, e, o: make_fop(125, e), default_n=(7,), paper_n=(7,),
+                         has_fallback=True))
+    try:
+        (tmp_path / "records").mkdir()
+        rec = {"scenario_id": "s1", "success": True, "reason": "goal_reached", "J_total": 10.0, "mean_plan_cost": 2.0,
+               "cycle_times_ms": [1.0, 2.0], "n_fallback": 1, "n_cycles": 2, "n_layers": {"planner": 2},
+               "planner_failed": False, "goal_reachable": True}
+        for kind in ("fop", "dummy"):
+            (tmp_path / "records" / f"{kind}-7.jsonl").write_text(json.dumps(rec) + "\n")
+        summary = write_outputs(tmp_path)
+        md = (tmp_path / "table.md").read_text()
+        assert "| J̄ | DUMMY | 10.00 |" in md and "| p_B (%) | DUMMY | 50.0 |" in md
+        assert planner_labels(summary)["dummy"] == "DUMMY" and color_of("DUMMY") != color_of("FOP")
+        assert markdown_table(summary) == md
+    finally:
+        unregister("dummy")
