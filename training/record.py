@@ -67,6 +67,20 @@ class RecordingPlanner:
 _WORKER = {}
 
 
+def part_arrays(rows: list) -> dict:
+    """One scenario's samples (the rows a recording planner kept per cycle: step, ego Frenet
+    state, pose stack, label, feasible, evaluation time) as the arrays of ``parts/<id>.npz``."""
+    n = len(rows)
+    return {
+        "step": np.array([r[0] for r in rows], np.int32).reshape(n),
+        "frenet": np.array([r[1] for r in rows], np.float32).reshape(n, 6),
+        "ego_pose": np.array([r[2] for r in rows], np.float32).reshape(n, 3, 3),
+        "label": np.array([r[3] for r in rows], np.float32).reshape(n, 3),
+        "feasible": np.array([r[4] for r in rows], np.uint8).reshape(n),
+        "eval_s": np.array([r[5] for r in rows], np.float32).reshape(n),
+    }
+
+
 def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False) -> None:
     from warp_sp.cli import apply_threads, build_planner, init_warp_quietly
     from warp_sp.config import RunConfig
@@ -124,14 +138,7 @@ def _record_one(args, data: bytes | None = None):
     from training.dataset import problem_arrays
     problem = problem_arrays(scene.path, scene.v_target, bs.origin, sid, scene.t_start, scene.n_steps)
     n = len(rows)
-    part = {
-        "step": np.array([r[0] for r in rows], np.int32).reshape(n),
-        "frenet": np.array([r[1] for r in rows], np.float32).reshape(n, 6),
-        "ego_pose": np.array([r[2] for r in rows], np.float32).reshape(n, 3, 3),
-        "label": np.array([r[3] for r in rows], np.float32).reshape(n, 3),
-        "feasible": np.array([r[4] for r in rows], np.uint8).reshape(n),
-        "eval_s": np.array([r[5] for r in rows], np.float32).reshape(n),
-    }
+    part = part_arrays(rows)
     if out_dir is not None:
         _store(Path(out_dir), sid, bs, problem, part)
     keep = {k: rec[k] for k in ("scenario_id", "success", "reason", "n_cycles", "mean_cycle_ms", "J_total")
@@ -515,14 +522,7 @@ def record_lockstep(args) -> int:
         np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(
             scene.path, scene.v_target, origin, sid, scene.t_start, scene.n_steps))
         n = len(r)
-        part = {
-            "step": np.array([x[0] for x in r], np.int32).reshape(n),
-            "frenet": np.array([x[1] for x in r], np.float32).reshape(n, 6),
-            "ego_pose": np.array([x[2] for x in r], np.float32).reshape(n, 3, 3),
-            "label": np.array([x[3] for x in r], np.float32).reshape(n, 3),
-            "feasible": np.array([x[4] for x in r], np.uint8).reshape(n),
-            "eval_s": np.array([x[5] for x in r], np.float32).reshape(n),
-        }
+        part = part_arrays(r)
         tmp = out / "parts" / f"{sid}.tmp.npz"
         np.savez_compressed(tmp, **part)
         os.replace(tmp, out / "parts" / f"{sid}.npz")

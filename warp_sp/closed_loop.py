@@ -297,20 +297,8 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
 
 def done_ids(out_jsonl: Path) -> set:
     """Scenario ids already in a JSON-lines results file (a line cut by a kill is ignored)."""
-    out_jsonl = Path(out_jsonl)
-    done = set()
-    if not out_jsonl.exists():
-        return done
-    with open(out_jsonl) as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                done.add(json.loads(line)["scenario_id"])
-            except (json.JSONDecodeError, KeyError):
-                continue  # a line cut by a kill: redone
-    return done
+    from .results import read_records
+    return {r["scenario_id"] for r in read_records(out_jsonl) if "scenario_id" in r}
 
 
 def _repair_tail(out_jsonl: Path) -> None:
