@@ -404,11 +404,8 @@ def _main(argv=None) -> int:
 
     ap = build_parser()
     args = ap.parse_args(argv)
-    from warp_sp.runner import RunnerError, TaskRunner, WorkerSpec, config_from_args
-    try:  # the runner flags, before anything is written
-        config_from_args(args, device=args.device)
-    except RunnerError as e:
-        ap.error(str(e))
+    from warp_sp.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
+    check_runner_args(ap, args)
     kinds = args.planners
     specs = _specs()
     try:

@@ -280,11 +280,8 @@ def _main(argv=None) -> int:
 
     ap = build_parser()
     args = ap.parse_args(argv)
-    from warp_sp.runner import RunnerError, TaskRunner, WorkerSpec, config_from_args
-    try:  # the runner flags, before anything is written
-        config_from_args(args, device=args.device)
-    except RunnerError as e:
-        ap.error(str(e))
+    from warp_sp.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
+    check_runner_args(ap, args)
     if args.backend == "ray" and (args.lockstep or args.scene_cache):
         ap.error("--backend ray: not with --lockstep / --scene-cache (the lockstep recorder runs in this process)")
     try:

@@ -295,6 +295,19 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     return ep.record()
 
 
+def prepare_records(out_jsonl: Path, resume: bool) -> set:
+    """Get a JSON-lines results file ready for appending: with ``resume`` a last line cut by a
+    kill is dropped and the scenario ids already there are returned; without it the file is
+    emptied.  The folder is created."""
+    out = Path(out_jsonl)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if resume:
+        _repair_tail(out)
+        return done_ids(out)
+    out.write_text("")
+    return set()
+
+
 def done_ids(out_jsonl: Path) -> set:
     """Scenario ids already in a JSON-lines results file (a line cut by a kill is ignored)."""
     from .results import read_records
@@ -326,14 +339,8 @@ def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_pla
     from tqdm import tqdm
 
     out = Path(out_jsonl)
-    out.parent.mkdir(parents=True, exist_ok=True)
     items = list(scenes_or_paths)
-    if resume:
-        _repair_tail(out)
-        done = done_ids(out)
-    else:
-        done = set()
-        out.write_text("")
+    done = prepare_records(out, resume)
     planner = make_planner()
     written = []
 

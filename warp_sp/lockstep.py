@@ -635,16 +635,10 @@ def run_lockstep(planner, items: Iterable[SceneItem], out_jsonl, batch: int = 64
     import json
     from pathlib import Path
 
-    from .closed_loop import _repair_tail, done_ids
+    from .closed_loop import prepare_records
 
     out = Path(out_jsonl)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if resume:
-        _repair_tail(out)
-        done = done_ids(out)
-    else:
-        done = set()
-        out.write_text("")
+    done = prepare_records(out, resume)
     todo = [it for it in items if it.scenario_id not in done]
     ls = Lockstep(planner, batch, progress=progress, **kw)
     with open(out, "a") as f:

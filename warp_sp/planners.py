@@ -105,15 +105,6 @@ def _count(mask) -> int:
         return int(np.asarray(mask).sum())
 
 
-def _host(x) -> np.ndarray:
-    """A torch tensor (CPU or CUDA), warp array or numpy value as a numpy array."""
-    if hasattr(x, "detach"):
-        return x.detach().cpu().numpy()
-    if hasattr(x, "numpy") and not isinstance(x, np.ndarray):
-        return np.asarray(x.numpy())
-    return np.asarray(x)
-
-
 def make_fop(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None) -> SamplingPlanner:
     """FOP over the cubic grid with n samples (125, 216, 512, 1000) or the dense expert grid
     (19040 over the paper's box), over ``box`` (default: the paper's sampling box)."""

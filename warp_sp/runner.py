@@ -456,3 +456,12 @@ class TaskRunner:
                 self.stats.ray["worker"] = ray.get(self._actors[free[0]].describe.remote(), timeout=60)
         except Exception:  # noqa: BLE001  an actor lost at the very end: the run is still complete
             pass
+
+
+def check_runner_args(ap, args) -> None:
+    """Validate the runner flags right after parsing (before anything is written): one argparse
+    error line naming the flag."""
+    try:
+        config_from_args(args, device=args.device)
+    except RunnerError as e:
+        ap.error(str(e))

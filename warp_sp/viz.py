@@ -26,11 +26,12 @@ from .containers import REJECT_NAMES, TRAJ
 
 #: Colour per rejection reason (the lowest set bit of the mask decides).
 REASON_COLORS = {"speed": "tab:purple", "accel": "tab:orange", "curvature": "tab:olive", "off_path": "tab:brown",
-                 "collision": "tab:red", "invalid": "black"}
+                 "collision": "tab:red", "invalid": "black", "off_road": "tab:pink"}
 OBSTACLE_COLOR = "0.35"
 
 
 def _host(x) -> np.ndarray:
+    """A torch tensor (CPU or CUDA), warp array or numpy value as a numpy array."""
     if hasattr(x, "detach"):
         return x.detach().cpu().numpy()
     if hasattr(x, "numpy") and not isinstance(x, np.ndarray):
