@@ -86,7 +86,7 @@ def _main(argv=None) -> int:
         check_n(args.planner, args.n)
     except ValueError as e:
         ap.error(f"argument --n: {e}")
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose, need_torch=args.planner == "sp")
     ckpt = None
     if args.planner == "sp":

@@ -175,7 +175,8 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
     spec = _specs().get(kind)
     label = spec.label if spec else kind
     times = np.concatenate([np.asarray(r.get("cycle_times_ms", []), float) for r in recs]) if recs else np.zeros(0)
-    cycles = sum(len(r.get("cycle_times_ms", [])) for r in recs)
+    # planning cycles (lockstep records carry no per-problem times: their executed cycles count)
+    cycles = sum(len(r.get("cycle_times_ms") or []) or int(r.get("n_cycles", 0) or 0) for r in recs)
     fallbacks = sum(int(r.get("n_fallback", 0) or 0) for r in recs)
     common = [r for r in recs if r["scenario_id"] in ids and r.get("J_total") is not None]
     n = len(recs)
@@ -429,7 +430,7 @@ def _main(argv=None) -> int:
     missing = [k for k in kinds if not nmap[k]]
     if missing:
         ap.error(f"argument --n: no N given for {', '.join(missing)}")
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose, need_torch="sp" in kinds)
     from warp_sp.sparse import DEFAULT_CHECKPOINT
     ckpt = str(args.checkpoint or DEFAULT_CHECKPOINT)

@@ -121,6 +121,7 @@ class Weights:
     w_dist: float
     w_t: float
     w_lc: float
+    t_tail: float  # [s] speed cost-to-go (v_target - s_d(T))^2 held t_tail s; 0 = the paper's Eq. 7
 
 
 @wp.struct
@@ -528,9 +529,10 @@ def ref_d(road: Road, p: int, u: float) -> wp.vec2:
 
 @wp.func
 def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
-                s_acc: float, s_jerk: float, s_prox: float, s_lat: float):
-    """Weighted Eq. 7 terms (CostTerm order), total cost (inf unless feasible), bits, points."""
-    t_speed = w.w_v * s_speed * dt
+                s_acc: float, s_jerk: float, s_prox: float, s_lat: float, e_end: float):
+    """Weighted Eq. 7 terms (CostTerm order), total cost (inf unless feasible), bits, points.
+    e_end = v_target - s_d(T): the speed cost-to-go w_v t_tail e_end^2 joins the speed term."""
+    t_speed = w.w_v * (s_speed * dt + w.t_tail * e_end * e_end)
     t_acc = w.w_a * s_acc * dt
     t_jerk = w.w_j * s_jerk * dt
     t_obs = w.w_d * s_prox * dt
@@ -700,7 +702,8 @@ def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Li
             traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
     ls = tab.lat_sum[lr]
     os = tab.lon_sum[orow]
-    write_terms(out, tid, n, T, flag, w, lim.dt, os[0], os[1] + ls[0], os[2] + ls[1], prox, ls[2])
+    write_terms(out, tid, n, T, flag, w, lim.dt, os[0], os[1] + ls[0], os[2] + ls[1], prox, ls[2],
+                st.state[p, 6] - lay.cand[tid, 1])
 
 
 @wp.kernel
@@ -760,7 +763,7 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
             s_lat = s_lat + la[0] * la[0]
             if out.want_traj != 0:
                 traj_row(out.traj, tid, k, t, la, a, b, c, sl, mo, pose)
-    write_terms(out, tid, n, T, flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat)
+    write_terms(out, tid, n, T, flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat, vt - v1)
 
 
 @wp.kernel
@@ -891,7 +894,8 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
         s_acc = s_acc + a[2] * a[2] + la[2] * la[2]
         s_jerk = s_jerk + a[3] * a[3] + la[3] * la[3]
         s_lat = s_lat + la[0] * la[0]
-    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat)
+    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat,
+                vt - lay.cand[tid, 1])
     c = out.cost[tid]
     if c < wp.inf:
         wp.atomic_min(out.best_cost, p, c)

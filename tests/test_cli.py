@@ -533,3 +533,29 @@ def test_console_scripts_point_at_mains(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert r.returncode == 0 and r.stdout.startswith("usage: eval.sweep"), r.stderr[-500:]
+
+
+def test_cost_presets_and_overrides(tmp_path):
+    from warp_sp.config import ConfigError, RunConfig, load_config
+    from warp_sp.params import PAPER_WEIGHTS, PLANNING_WEIGHTS, CostWeights
+    assert RunConfig().weights == PLANNING_WEIGHTS == load_config(None).weights
+    assert load_config(None, cost="paper").weights == PAPER_WEIGHTS == CostWeights()
+    assert PLANNING_WEIGHTS.w_v == 1.0 and PLANNING_WEIGHTS.t_tail == 5.0 and PAPER_WEIGHTS.t_tail == 0.0
+    f = tmp_path / "c.toml"
+    f.write_text("[weights]\nw_d = 50.0\n")
+    ours, paper = load_config(f), load_config(f, cost="paper")
+    assert ours.weights.w_d == paper.weights.w_d == 50.0
+    assert (ours.weights.w_v, ours.weights.t_tail) == (1.0, 5.0) and (paper.weights.w_v, paper.weights.t_tail) == (0.1, 0.0)
+    with pytest.raises(ConfigError, match="--cost"):
+        load_config(None, cost="cheap")
+
+
+def test_sweep_refuses_a_stale_scene_cache_in_one_line(tmp_path, capsys):
+    """A cache written by other scene code: one line naming the folder, exit 2, no traceback."""
+    import json as _json
+    from eval.sweep import main
+    (tmp_path / "index.json").write_text(_json.dumps({"format": 2, "code_key": "0000000000000000", "entries": {}}))
+    rc = main(["--scenarios", "test", "--scene-cache", str(tmp_path), "--planners", "fop", "--n", "125",
+               "--out", str(tmp_path / "out"), "--no-figures"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and str(tmp_path) in err[0] and "Traceback" not in err[0]

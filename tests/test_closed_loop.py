@@ -180,3 +180,41 @@ def test_run_many_resume(tmp_path):
     # resume=False starts over
     assert len(run_many(items[:1], make, out, resume=False, progress=False)) == 1
     assert len(load_records(out)) == 1
+
+
+def test_timed_v_target_hand_computed():
+    from warp_sp.closed_loop import timed_v_target
+    timing = (100.0, 110.0, 50, 60)  # goal range 100-110 m along the path, open at steps 50-60
+    # 105 m to go by step 55 from step 5: 5 s -> 21 m/s, capped at the nominal 14
+    assert timed_v_target(14.0, 0.0, 5, timing, 0.1) == 14.0
+    # 45 m to go in 3.5 s: 12.857 m/s
+    assert timed_v_target(14.0, 60.0, 20, timing, 0.1) == pytest.approx(45.0 / 3.5)
+    # inside the range before the window opens: wait (0 beyond the middle)
+    assert timed_v_target(14.0, 106.0, 30, timing, 0.1) == 0.0
+    # once the window is open, past the range, or without a timed goal: nominal
+    assert timed_v_target(14.0, 60.0, 50, timing, 0.1) == 14.0
+    assert timed_v_target(14.0, 111.0, 30, timing, 0.1) == 14.0
+    assert timed_v_target(14.0, 60.0, 20, None, 0.1) == 14.0
+
+
+def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
+    """For every bundled scene whose goal opens later, the probed range meets the goal at the
+    window's first step and the ego's first target speed does not exceed the nominal one."""
+    from warp_sp.closed_loop import Episode, goal_timing, goal_windows
+    from warp_sp.scenario import is_goal_reached
+    seen = 0
+    for sc in [build_scene(f) for f in FILES]:
+        t = goal_timing(sc)
+        if t is None:
+            continue
+        assert any(w is not None and w[0] == t[2] for w in goal_windows(sc))
+        seen += 1
+        s_lo, s_hi, k_lo, k_hi = t
+        assert s_lo <= s_hi and k_lo <= k_hi and k_lo > sc.t_start
+        s = 0.5 * (s_lo + s_hi)
+        x, y, th = (float(np.interp(s, sc.path.s, getattr(sc.path, k))) for k in ("x", "y", "theta"))
+        assert is_goal_reached(sc, x, y, th, sc.v_target, k_lo) or is_goal_reached(sc, *(
+            float(np.interp(s_lo, sc.path.s, getattr(sc.path, k))) for k in ("x", "y", "theta")), sc.v_target, k_lo)
+        ep = Episode(sc, "probe")
+        assert ep.context().problem.v_target <= sc.v_target
+    assert seen >= 1, "no bundled scene with a late goal window: the test would check nothing"

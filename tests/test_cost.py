@@ -60,3 +60,14 @@ def test_executed_cost_of_the_closed_loop_agrees():
     got = terms_dict(cost_terms(*a, v_target=11.0, weights=w, dt=0.1))
     for k, v in ref.items():
         assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-12)
+
+
+def test_speed_cost_to_go_only_for_a_plan_with_an_end_speed():
+    w = CostWeights(w_v=0.5, t_tail=4.0)
+    a = ([8.0, 9.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [np.inf, np.inf])
+    run = cost_terms(*a, v_target=10.0, weights=w, dt=0.1)
+    plan = cost_terms(*a, v_target=10.0, weights=w, dt=0.1, horizon=0.2, end_speed=9.5)
+    assert run[CostTerm.SPEED] == pytest.approx(0.5 * (4 + 1) * 0.1)
+    assert plan[CostTerm.SPEED] - run[CostTerm.SPEED] == pytest.approx(0.5 * 4.0 * 0.25)
+    paper = cost_terms(*a, v_target=10.0, weights=CostWeights(w_v=0.5), dt=0.1, end_speed=9.5)
+    assert paper[CostTerm.SPEED] == pytest.approx(run[CostTerm.SPEED])

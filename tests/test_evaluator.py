@@ -13,7 +13,7 @@ import warp as wp
 from warp_sp.containers import (REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_SPEED, TRAJ, EgoState,
                                 ObstaclePrediction, PlanningProblem)
 from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
-from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams
+from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
@@ -116,6 +116,33 @@ def test_hand_computed_speed_term():
     ev.set_problem(prob)
     res = ev.evaluate(np.array([[0.0, 10.0, 3.0]], np.float32))
     assert res.terms[0, 0] == pytest.approx(0.1 * 4 * 30 * 0.1, rel=1e-5)
+
+
+def test_hand_computed_speed_cost_to_go():
+    # as above, plus the cost-to-go: w_v * t_tail * (12 - s_d(T))^2 = 0.1 * 5 * 4 once
+    prob = PlanningProblem(straight_path(300), ObstaclePrediction.empty(), EgoState(0, 10, 0, 0, 0, 0), 12.0)
+    cfg = EvalConfig(weights=CostWeights(t_tail=5.0))
+    ev = BatchEvaluator(cfg)
+    ev.set_problem(prob)
+    res = ev.evaluate(np.array([[0.0, 10.0, 3.0], [0.0, 12.0, 3.0]], np.float32))
+    assert res.terms[0, 0] == pytest.approx(0.1 * 4 * 30 * 0.1 + 0.1 * 5 * 4, rel=1e-5)
+    # ending at the target speed adds nothing beyond the integral
+    ref = evaluate_reference(prob, np.array([[0.0, 12.0, 3.0]]), cfg)
+    assert res.terms[0, 1] == pytest.approx(ref["terms"][0, 0], rel=1e-5)
+    assert ref["terms"][0, 0] == pytest.approx(evaluate_reference(prob, np.array([[0.0, 12.0, 3.0]]))["terms"][0, 0])
+
+
+@pytest.mark.parametrize("device,shape", CONFIGS)
+def test_cost_to_go_matches_oracle_in_every_launch_shape(device, shape):
+    rng = np.random.default_rng(11)
+    prob = random_problem(rng)
+    cfg = EvalConfig(weights=CostWeights(w_v=0.7, t_tail=7.0))
+    ev = BatchEvaluator(cfg, device=device, shape=shape)
+    ev.set_problem(prob)
+    cand = random_candidates(rng, 64)
+    assert_matches(ev.evaluate(cand, output="numpy"), evaluate_reference(prob, cand, cfg))
+    grid = SamplingGrid.uniform(5).candidates()
+    assert_matches(ev.evaluate(grid, factors=factorize(grid), output="numpy"), evaluate_reference(prob, grid, cfg))
 
 
 def test_candidate_through_parked_obstacle_is_infeasible():

@@ -82,3 +82,17 @@ def test_sweep_kill_and_resume(tmp_path):
         ids = [r["scenario_id"] for r in recs]
         assert len(ids) == 3 and len(set(ids)) == 3  # none lost, none duplicated
     assert summarize(run)["rows"]
+
+
+def test_p_b_of_lockstep_records_counts_executed_cycles():
+    """Lockstep records carry no per-problem cycle times; p_B then divides by the executed cycles,
+    and equals the per-scenario value for the same fallbacks and cycles."""
+    from eval.sweep import _row
+    base = {"scenario_id": "a", "success": True, "reason": "goal_reached", "J_total": 1.0, "goal_reachable": True,
+            "n_layers": {}, "mean_plan_cost": 1.0}
+    lock = [dict(base, scenario_id="a", n_cycles=30, n_fallback=3, cycle_times_ms=[]),
+            dict(base, scenario_id="b", n_cycles=10, n_fallback=1, cycle_times_ms=[])]
+    per = [dict(r, cycle_times_ms=[1.0] * r["n_cycles"]) for r in lock]
+    assert _row("sp", 64, lock, {"a", "b"})["p_B"] == pytest.approx(4 / 40)
+    assert _row("sp", 64, per, {"a", "b"})["p_B"] == pytest.approx(4 / 40)
+    assert _row("fop", 1000, lock, {"a", "b"})["p_B"] is None

@@ -1,6 +1,7 @@
 """Tests of training/dataset.py and training/train.py (CPU smoke runs on synthetic data)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -388,7 +389,7 @@ def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
     from warp_sp.bev import BevConfig
     from warp_sp.containers import EgoState, PlanningProblem
     from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig, SamplingGrid
+    from warp_sp.params import PLANNING_WEIGHTS, CostWeights, EvalConfig, SamplingGrid
     man = json.load(open(recorded / "manifest.json"))
     assert BevConfig.from_dict(man["bev_config"]) == BevConfig()
     # the union of the speed-adaptive boxes: 0 .. PlannerOptions.speed_cap (40 m/s)
@@ -404,9 +405,13 @@ def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
     assert np.array_equal(obs.valid, v) and np.allclose(obs.center[v], scene.obstacles.center[v], atol=1e-3)
     assert np.allclose(obs.length, scene.obstacles.length, atol=1e-5)
     grid = SamplingGrid.dense_expert().candidates()
-    ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    # the expert's cost weights (the recorder's default, "ours") and each cycle's target speed
+    assert man["cost_weights"] == dataclasses.asdict(PLANNING_WEIGHTS)
+    ev = BatchEvaluator(EvalConfig(weights=CostWeights(**man["cost_weights"])), cpu_threads=1)
+    assert np.all(arr["v_target"] <= vt + 1e-6)
     for i in range(len(arr["step"])):
-        ev.set_problem(PlanningProblem(path, obs, EgoState.from_array(arr["frenet"][i]), vt, int(arr["step"][i])))
+        ev.set_problem(PlanningProblem(path, obs, EgoState.from_array(arr["frenet"][i]), float(arr["v_target"][i]),
+                                       int(arr["step"][i])))
         assert np.allclose(grid[ev.evaluate(grid).best], arr["label"][i], atol=1e-5), i
 
 
@@ -416,13 +421,14 @@ def test_offline_validator_equals_per_frame_evaluation(recorded):
     from training.offline_val import OfflineValidator, score_samples
     from warp_sp.cvae import CVAE
     from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
+    from warp_sp.params import CostWeights, EvalConfig
     v = OfflineValidator(str(recorded), 5, n_samples=16, seed=3, batch=2)
     assert v.n_frames == 5 and np.all(np.isfinite(v.expert_cost))
     torch.manual_seed(0)
     m = CVAE(CVAEConfig(width_mult=0.125)).eval()
     rec = v(m)
-    ev = BatchEvaluator(EvalConfig(), cpu_threads=1)
+    man = json.load(open(recorded / "manifest.json"))
+    ev = BatchEvaluator(EvalConfig(weights=CostWeights(**man["cost_weights"])), cpu_threads=1)
     feas, cost, expert = [], [], []
     for k in range(v.n_frames):
         with torch.no_grad():

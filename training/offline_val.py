@@ -111,6 +111,8 @@ class OfflineValidator:
                 parts[sid] = planning_problem(os.path.join(self.root, "problems", sid + ".npz"),
                                               os.path.join(self.root, "scenes", sid + ".npz"))
             path, obs, vt = parts[sid]
+            if np.isfinite(ds.v_target[i]):  # the cycle's own target speed (goal timing)
+                vt = float(ds.v_target[i])
             self.problems.append(PlanningProblem(path, obs, EgoState.from_array(ds.frenet[i]), vt, int(ds.step[i])))
         self.labels = ds.labels[self.frames].astype(np.float32)
         self.frenet = ds.frenet[self.frames].astype(np.float32)

@@ -60,7 +60,7 @@ class RecordingPlanner:
         ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
         label = res.end_state if ok else np.full(3, np.nan)
         self.rows.append((ctx.step, ctx.problem.ego.as_array(), poses, label, ok,
-                          float(res.timings.get("evaluate", np.nan))))
+                          float(res.timings.get("evaluate", np.nan)), float(ctx.problem.v_target)))
         return res
 
 
@@ -69,7 +69,8 @@ _WORKER = {}
 
 def part_arrays(rows: list) -> dict:
     """One scenario's samples (the rows a recording planner kept per cycle: step, ego Frenet
-    state, pose stack, label, feasible, evaluation time) as the arrays of ``parts/<id>.npz``."""
+    state, pose stack, label, feasible, evaluation time, the cycle's target speed: the goal timing
+    of ``warp_sp.closed_loop`` can lower it below the scene's) as the arrays of ``parts/<id>.npz``."""
     n = len(rows)
     return {
         "step": np.array([r[0] for r in rows], np.int32).reshape(n),
@@ -78,6 +79,7 @@ def part_arrays(rows: list) -> dict:
         "label": np.array([r[3] for r in rows], np.float32).reshape(n, 3),
         "feasible": np.array([r[4] for r in rows], np.uint8).reshape(n),
         "eval_s": np.array([r[5] for r in rows], np.float32).reshape(n),
+        "v_target": np.array([r[6] for r in rows], np.float32).reshape(n),
     }
 
 
@@ -154,7 +156,7 @@ def merge(out_dir: Path, split_of: dict) -> dict:
     """Merge parts/*.npz into samples.npz (train = 0, val = 1); returns counts."""
     parts = sorted((out_dir / "parts").glob("*.npz"))
     parts = [p for p in parts if not p.name.endswith(".tmp.npz")]
-    ids, cols = [], {k: [] for k in ("scenario_index", "step", "label", "frenet", "ego_pose", "split")}
+    ids, cols = [], {k: [] for k in ("scenario_index", "step", "label", "frenet", "ego_pose", "split", "v_target")}
     n_infeasible = 0
     for p in parts:
         sid = p.name[: -len(".npz")]
@@ -171,12 +173,14 @@ def merge(out_dir: Path, split_of: dict) -> dict:
         cols["label"].append(d["label"][ok])
         cols["frenet"].append(d["frenet"][ok])
         cols["ego_pose"].append(d["ego_pose"][ok])
+        cols["v_target"].append(d["v_target"][ok] if "v_target" in d.files else np.full(m, np.nan, np.float32))
         sp = {"train": 0, "val": 1, "test": 2}.get(split_of.get(sid, "train"), 0)
         cols["split"].append(np.full(m, sp, np.uint8))
     if not ids:
         arrays = {"scenario_index": np.zeros(0, np.int32), "step": np.zeros(0, np.int32),
                   "label": np.zeros((0, 3), np.float32), "frenet": np.zeros((0, 6), np.float32),
-                  "ego_pose": np.zeros((0, 3, 3), np.float32), "split": np.zeros(0, np.uint8)}
+                  "ego_pose": np.zeros((0, 3, 3), np.float32), "split": np.zeros(0, np.uint8),
+                  "v_target": np.zeros(0, np.float32)}
     else:
         arrays = {k: np.concatenate(v) for k, v in cols.items()}
     np.savez_compressed(out_dir / "samples.npz", scenario_ids=np.array(ids), **arrays)
@@ -292,7 +296,7 @@ def _main(argv=None) -> int:
     for sp in splits:
         if sp not in SPLITS:
             ap.error(f"argument --splits: unknown split {sp!r}; choose from {', '.join(SPLITS)}")
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose)
     if (args.lockstep or args.scene_cache) and not args.merge_only:
         return record_lockstep(args)
@@ -469,7 +473,7 @@ def record_lockstep(args) -> int:
     done = done_ids(jsonl)
     todo = [f for f, sid in zip(files, ids) if sid not in done]
     items = scene_items(todo, cache)
-    cfg = load_config(getattr(args, "config", None))
+    cfg = load_config(getattr(args, "config", None), cost=getattr(args, "cost", "ours"))
     options = PlannerOptions(box=cfg.box)  # the expert: safety layer and speed-adaptive box, as the sweeps
     grid = SamplingGrid.for_n(args.grid, box=cfg.box)
     threads = getattr(args, "threads", None) or min(2, os.cpu_count() or 1)
@@ -497,7 +501,8 @@ def record_lockstep(args) -> int:
         ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))  # the expert's own plan
         label = res.end_state if ok else np.full(3, np.nan)
         rows.setdefault(sid, []).append((ctx.step, ctx.problem.ego.as_array(), poses, label, ok,
-                                         np.nan))  # eval_s: no per-problem time in lockstep mode
+                                         np.nan,  # eval_s: no per-problem time in lockstep mode
+                                         float(ctx.problem.v_target)))
 
     n_cycles = [0]
     fh = open(jsonl, "a")

@@ -289,6 +289,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         preset["prior"] = args.prior
     if args.gen_weight is not None:
         preset["gen_weight"] = args.gen_weight
+    if args.offline_val > 0 and str(args.offline_val_device).startswith("cuda"):
+        # Warp's CUDA start before torch's: with Warp 1.5.1 and torch 2.11 (CUDA 13) on the device
+        # machine, Warp's cuda_init failed (cuDeviceGetUuid entry point) once torch held the GPU.
+        from warp_sp.evaluator import init_warp  # imports Warp, only for the offline validation
+        init_warp()
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda but CUDA is not available")

@@ -477,19 +477,23 @@ def add_common_args(ap: argparse.ArgumentParser, timing: bool = True, device: bo
         ap.add_argument("--config", default=None, metavar="FILE.toml",
                         help="cost weights, vehicle limits, evaluator settings and sampling box "
                              "(see warp_sp/config.py); the values used are written into the manifest")
+        ap.add_argument("--cost", choices=("ours", "paper"), default="ours",
+                        help="cost weights that --config overrides: ours (default: Eq. 7 with w_v = 1 and a 5 s "
+                             "speed cost-to-go, t_tail) or paper (Eq. 7 with the paper's weights)")
     ap.add_argument("--verbose", action="store_true",
                     help="show Warp's start-up banner, module loads and CUDA driver warnings")
 
 
 def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, prog: Optional[str] = None) -> int:
-    """Call ``fn(argv)``; a ``CliError`` (or a bad ``--config``) is printed as one line and
+    """Call ``fn(argv)``; a ``CliError`` (or a bad ``--config`` or scene cache) is printed as one line and
     returns 2, Ctrl-C returns 130.  Any other exception is a bug and keeps its traceback."""
     from .config import ConfigError
+    from .scene_cache import CacheError
 
     prog = prog or Path(sys.argv[0]).name
     try:
         return int(fn(argv) or 0)
-    except (CliError, ConfigError) as e:
+    except (CliError, ConfigError, CacheError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

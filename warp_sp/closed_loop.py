@@ -23,6 +23,7 @@ no feasible candidate in some cycle, whatever the safety layer then did.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -50,6 +51,72 @@ def _check(scene, name: str, fn: Callable) -> Callable:
     else the module function ``fn(scene, ...)``."""
     own = getattr(scene, name, None)
     return own if callable(own) else (lambda *a: fn(scene, *a))
+
+
+def goal_windows(scene) -> list:
+    """The goal states' time-step intervals in 0.1 s steps, [(k_lo, k_hi)] (None where a goal
+    state has no time interval), for a ``warp_sp.scenario.Scene`` or a cached scene."""
+    goal = getattr(scene, "goal", None)
+    if goal is None:
+        return []
+    f = getattr(scene, "dt_source", scene.dt) / scene.dt
+    if hasattr(goal, "intervals"):  # scene_cache.GoalArrays: [t_lo, t_hi, ...] per state, NaN = none
+        ivs = [None if math.isnan(t_lo) else (t_lo, t_hi) for t_lo, t_hi in goal.intervals[:, :2]]
+    else:
+        ivs = []
+        for st in goal.state_list:
+            ts = getattr(st, "time_step", None)
+            ivs.append(None if ts is None else ((float(ts.start), float(ts.end)) if hasattr(ts, "start")
+                                                else (float(ts), float(ts))))
+    return [None if iv is None else (int(math.ceil(iv[0] * f - 1e-6)),
+                                     int(math.floor(iv[1] * f + 1e-6)) if math.isfinite(iv[1]) else 10 ** 9)
+            for iv in ivs]
+
+
+#: [m] spacing of the path points probed for the goal's arc-length range (``goal_timing``)
+GOAL_PROBE_DS = 0.5
+
+
+def goal_timing(scene) -> Optional[tuple]:
+    """(s_lo, s_hi, k_lo, k_hi) of a goal that opens later than the start: the arc-length range
+    [m] of reference-path points (d = 0, path heading) that meet the goal at step k_lo, and the
+    goal's step window [k_lo, k_hi] (0.1 s steps).  None when the goal is open from the start, has
+    no time window, or no path point ahead of the ego meets it.  The earliest such window counts.
+    Probed with the scene's own goal test at speed v_target (inside the goal's velocity interval,
+    which ``v_target`` is clipped to)."""
+    wins = [w for w in goal_windows(scene) if w is not None and w[0] > scene.t_start + 1]
+    if not wins:
+        return None
+    k_lo, k_hi = min(wins)
+    path = scene.path
+    s0 = float(scene.initial_state.s)
+    s = np.arange(s0, float(scene.s_route_end), GOAL_PROBE_DS)
+    if len(s) == 0:
+        return None
+    x, y, th = (np.interp(s, path.s, getattr(path, k)) for k in ("x", "y", "theta"))
+    test = _check(scene, "is_goal_reached", is_goal_reached)
+    hit = np.array([test(float(a), float(b), float(c), float(scene.v_target), k_lo) for a, b, c in zip(x, y, th)])
+    if not hit.any():
+        return None
+    return float(s[hit].min()), float(s[hit].max()), int(k_lo), int(k_hi)
+
+
+_goal_timing = goal_timing  # Episode's flag of the same name shadows it there
+
+
+def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float) -> float:
+    """[m/s] target speed that arrives in the goal's arc-length range when its window opens
+    (ours, beyond the paper): before step k_lo the speed that covers the distance to the middle of
+    [s_lo, s_hi] by the middle of the window (0 inside the range: wait there), capped at
+    v_nominal; v_nominal once the window is open, without a timed goal, or past the range."""
+    if timing is None:
+        return float(v_nominal)
+    s_lo, s_hi, k_lo, k_hi = timing
+    if step >= k_lo or s > s_hi:
+        return float(v_nominal)
+    k_mid = 0.5 * (k_lo + min(k_hi, k_lo + 100))
+    need = max(0.0, 0.5 * (s_lo + s_hi) - s) / max((k_mid - step) * dt, dt)
+    return float(min(v_nominal, need))
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
@@ -86,8 +153,10 @@ class Episode:
     def __init__(self, scene: Scene, planner_name: str, max_cycles: Optional[int] = None,
                  weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True, keep_plans: bool = False,
-                 check_off_road: bool = True):
+                 check_off_road: bool = True, goal_timing: bool = True):
         self.scene = scene
+        # ours: a goal whose time window opens later sets a target speed that arrives on time
+        self.timing = _goal_timing(scene) if goal_timing else None
         self.planner_name = planner_name
         self.weights = weights
         self.ego_length, self.ego_width = float(ego_length), float(ego_width)
@@ -134,7 +203,11 @@ class Episode:
             self.done = True
 
     def context(self) -> PlanContext:
-        return PlanContext(problem=self.scene.problem(self.ego, t0=self.step), step=self.step,
+        problem = self.scene.problem(self.ego, t0=self.step)
+        if self.timing is not None:
+            problem = dataclasses.replace(problem, v_target=timed_v_target(
+                problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt))
+        return PlanContext(problem=problem, step=self.step,
                            ego_poses=np.asarray(self.poses, dtype=np.float64), scene=self.scene)
 
     def fail(self, exc: BaseException, cycle_ms: float) -> None:
@@ -218,6 +291,7 @@ class Episode:
             "n_steps": sc.n_steps,
             "capped": bool(sc.capped),
             "v_target": float(sc.v_target),
+            "goal_timing": None if self.timing is None else [round(float(u), 3) for u in self.timing],
             "goal_reached": self.goal_hit,
             "path_end_reached": self.path_end_hit,
             "goal_reachable": getattr(sc, "goal_reachable", None),
@@ -249,7 +323,8 @@ class Episode:
 def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
                  weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True,
-                 keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None) -> dict:
+                 keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None,
+                 goal_timing: bool = True) -> dict:
     """Run ``planner`` closed loop on ``scene``; returns a JSON-serialisable record.
 
     planner: ``warp_sp.planning.Planner`` (``reset()`` is called first); wrap it in
@@ -262,6 +337,8 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
       instead of "timeout".
     keep_plans: also store every cycle's chosen trajectory (large) under "plans".
     check_off_road: end the run as "off_road" when the ego footprint leaves the drivable area.
+    goal_timing: a goal whose time window opens later lowers the target speed so that the ego
+      arrives when it opens (``goal_timing``, ``timed_v_target``; ours, on by default).
     on_cycle: optional callback(ctx, result) after each plan call (e.g. a plot recorder).
 
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
@@ -278,7 +355,7 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
         ev = getattr(planner, "evaluator", None)
         weights = ev.config.weights if ev is not None else CostWeights()
     ep = Episode(scene, getattr(planner, "name", type(planner).__name__), max_cycles, weights, ego_length,
-                 ego_width, window_end_is_success, keep_plans, check_off_road)
+                 ego_width, window_end_is_success, keep_plans, check_off_road, goal_timing)
     while not ep.done:
         ctx = ep.context()
         t = time.perf_counter()
@@ -379,4 +456,4 @@ def load_records(path: Union[str, os.PathLike]) -> list:
         return [json.loads(line) for line in f if line.strip()]
 
 
-__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "goal_windows", "goal_timing", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from .params import SAMPLING_BOX, CostWeights, EvalConfig, SamplingGrid, VehicleParams
+from .params import COST_PRESETS, SAMPLING_BOX, CostWeights, EvalConfig, SamplingGrid, VehicleParams
 
 
 class ConfigError(ValueError):
@@ -45,7 +45,7 @@ class RunConfig:
     """Everything a run takes from a config file.  ``box`` is a 1 x 1 x 1 ``SamplingGrid``
     whose ranges are the sampling box (as ``params.SAMPLING_BOX``)."""
 
-    evaluator: EvalConfig = field(default_factory=EvalConfig)
+    evaluator: EvalConfig = field(default_factory=lambda: EvalConfig(weights=COST_PRESETS["ours"]))
     box: SamplingGrid = SAMPLING_BOX
     source: Optional[str] = None  # the file it came from (None: the defaults)
 
@@ -95,8 +95,16 @@ def _number(where: str, sec: str, key: str, v, kind=float):
     return float(v)
 
 
-def config_from_dict(d: dict, source: Optional[str] = None) -> RunConfig:
-    """A ``RunConfig`` from the TOML-shaped dict (sections weights, vehicle, evaluator, sampling)."""
+def _preset(cost: str) -> CostWeights:
+    if cost not in COST_PRESETS:
+        raise ConfigError(f"--cost: unknown cost preset {cost!r} (known: {', '.join(COST_PRESETS)})")
+    return COST_PRESETS[cost]
+
+
+def config_from_dict(d: dict, source: Optional[str] = None, cost: str = "ours") -> RunConfig:
+    """A ``RunConfig`` from the TOML-shaped dict (sections weights, vehicle, evaluator, sampling);
+    [weights] keys override the cost preset ``cost`` (``params.COST_PRESETS``)."""
+    base = _preset(cost)
     where = source or "config"
     if not isinstance(d, dict):
         raise ConfigError(f"{where}: expected a table of sections, got {type(d).__name__}")
@@ -109,7 +117,7 @@ def config_from_dict(d: dict, source: Optional[str] = None) -> RunConfig:
     ev = _section(d, "evaluator", _EVAL_KEYS, where)
     box = _section(d, "sampling", _BOX_KEYS, where)
     try:
-        weights = CostWeights(**{k: _number(where, "weights", k, v) for k, v in w.items()})
+        weights = dataclasses.replace(base, **{k: _number(where, "weights", k, v) for k, v in w.items()})
         vehicle = VehicleParams(**{k: _number(where, "vehicle", k, v, int if k == "n_discs" else float)
                                    for k, v in veh.items()})
         ev_kw = {k: _number(where, "evaluator", k, v, bool if k == "check_curvature" else float) for k, v in ev.items()}
@@ -127,10 +135,12 @@ def config_from_dict(d: dict, source: Optional[str] = None) -> RunConfig:
     return RunConfig(evaluator=evaluator, box=grid, source=source)
 
 
-def load_config(path) -> RunConfig:
-    """Read a TOML file into a ``RunConfig``; ``None`` gives the defaults."""
+def load_config(path, cost: str = "ours") -> RunConfig:
+    """Read a TOML file into a ``RunConfig``; ``None`` gives the defaults.  cost: the preset of the
+    cost weights (``params.COST_PRESETS``: "ours", the default, or "paper") that the file's
+    [weights] keys override."""
     if path is None:
-        return RunConfig()
+        return RunConfig(evaluator=EvalConfig(weights=_preset(cost)))
     path = os.fspath(path)
     try:
         import tomllib
@@ -146,7 +156,7 @@ def load_config(path) -> RunConfig:
             d = tomllib.load(f)
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"--config {path}: not valid TOML ({e})") from None
-    return config_from_dict(d, source=str(path))
+    return config_from_dict(d, source=str(path), cost=cost)
 
 
 def config_to_dict(cfg: RunConfig) -> dict:

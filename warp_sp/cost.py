@@ -14,16 +14,19 @@ from .params import COST_TERMS, CostTerm, CostWeights
 
 
 def cost_terms(s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist, v_target: float,
-               weights: CostWeights = CostWeights(), dt: float = 0.1, horizon: Optional[float] = None) -> np.ndarray:
+               weights: CostWeights = CostWeights(), dt: float = 0.1, horizon: Optional[float] = None,
+               end_speed: Optional[float] = None) -> np.ndarray:
     """The weighted terms of Eq. 7 for one trajectory of n points t_k = k dt, as a (len(CostTerm),) float64 array.
 
     J = w_v sum (v_t - s_d)^2 dt + w_a sum (s_dd^2 + d_dd^2) dt + w_j sum (s_ddd^2 + d_ddd^2) dt
-      + w_d sum exp(-w_dist min_i dist_i) dt + w_lc sum d^2 dt + w_t T.
+      + w_d sum exp(-w_dist min_i dist_i) dt + w_lc sum d^2 dt + w_t T
+      [+ w_v t_tail (v_t - end_speed)^2, the speed cost-to-go of a plan, when end_speed is given].
 
     s_d [m/s], s_dd [m/s^2], s_ddd [m/s^3], d [m], d_dd [m/s^2], d_ddd [m/s^3]: (n,) per point.
     min_center_dist: (n,) [m] the smallest ego-obstacle centre distance at each point, inf where
     no obstacle is present (that point adds 0).  v_target [m/s].  horizon: T [s] of the time
-    term; None gives n dt (an executed run of n steps)."""
+    term; None gives n dt (an executed run of n steps).  end_speed: s_d(T) [m/s] of a candidate plan
+    for the speed cost-to-go ``weights.t_tail`` (ours; None: none, as for an executed run)."""
     if not isinstance(weights, CostWeights):
         raise TypeError(f"cost_terms: weights must be CostWeights, got {type(weights).__name__}")
     a = [np.asarray(x, dtype=np.float64).reshape(-1) for x in (s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist)]
@@ -36,6 +39,8 @@ def cost_terms(s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist, v_target: floa
     prox = np.where(near, np.exp(-w.w_dist * np.where(near, dist, 0.0)), 0.0)
     out = np.zeros(len(CostTerm))
     out[CostTerm.SPEED] = w.w_v * np.sum((v_target - s_d) ** 2) * dt
+    if end_speed is not None and w.t_tail > 0:
+        out[CostTerm.SPEED] += w.w_v * w.t_tail * (v_target - float(end_speed)) ** 2
     out[CostTerm.ACCEL] = w.w_a * np.sum(s_dd ** 2 + d_dd ** 2) * dt
     out[CostTerm.JERK] = w.w_j * np.sum(s_ddd ** 2 + d_ddd ** 2) * dt
     out[CostTerm.OBSTACLE] = w.w_d * np.sum(prox) * dt

@@ -234,7 +234,7 @@ class BatchEvaluator:
     @staticmethod
     def _weights(cfg: EvalConfig):
         w = K.Weights()
-        for name in ("w_v", "w_a", "w_j", "w_d", "w_dist", "w_t", "w_lc"):
+        for name in ("w_v", "w_a", "w_j", "w_d", "w_dist", "w_t", "w_lc", "t_tail"):
             setattr(w, name, float(getattr(cfg.weights, name)))
         return w
 

@@ -126,7 +126,7 @@ def _tiled(ev: BatchEvaluator, cand: np.ndarray, P: int):
     c = np.asarray(cand, dtype=np.float32)
     if not (np.isfinite(c).all() and c[:, 2].min() > 0 and c[:, 2].max() <= ev.config.max_horizon + 1e-6):
         raise ValueError("grid candidates: NaN/inf or T outside (0, max_horizon]")
-    tiled = np.ascontiguousarray(np.broadcast_to(c, (P,) + c.shape))
+    tiled = np.array(np.broadcast_to(c, (P,) + c.shape), dtype=np.float32, order="C")  # a writable copy
     if not ev.device.is_cpu:
         import warp as wp
         tiled = _torch().from_numpy(tiled).to(wp.device_to_torch(ev.device))
@@ -426,12 +426,14 @@ class Lockstep:
     exact_encode: SP only; True runs each slot's ``CVAESampler.propose`` (bit-identical to the
       per-scenario loop), False encodes and decodes all slots as one batch (faster on a GPU, equal
       to rounding); None: True on the CPU, False on CUDA.
-    The episode options (max_cycles, weights, ego size, window_end_is_success, check_off_road) are
+    The episode options (max_cycles, weights, ego size, window_end_is_success, check_off_road,
+    goal_timing) are
     ``run_scenario``'s."""
 
     def __init__(self, planner, batch: int = 64, *, max_cycles: Optional[int] = None,
-                 weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
-                 window_end_is_success: bool = True, check_off_road: bool = True, refill_fraction: float = 0.125,
+                 weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
+                 window_end_is_success: bool = True, check_off_road: bool = True, goal_timing: bool = True,
+                 refill_fraction: float = 0.125,
                  exact_encode: Optional[bool] = None, progress: bool = True, desc: str = "lockstep"):
         if not (isinstance(batch, int) and batch >= 1):
             raise ValueError(f"Lockstep: batch must be an int >= 1, got {batch!r}")
@@ -439,8 +441,11 @@ class Lockstep:
             raise ValueError("Lockstep: refill_fraction must be in [0, 1)")
         self.spec = _Spec(planner)
         self.batch = batch
+        if weights is None:  # as run_scenario: the planner's own weights price the executed run
+            weights = self.spec.evaluator.config.weights
         self.episode_kw = dict(max_cycles=max_cycles, weights=weights, ego_length=ego_length, ego_width=ego_width,
-                               window_end_is_success=window_end_is_success, check_off_road=check_off_road)
+                               window_end_is_success=window_end_is_success, check_off_road=check_off_road,
+                               goal_timing=goal_timing)
         self.refill_fraction = refill_fraction
         self.progress = progress
         self.desc = desc

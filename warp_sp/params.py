@@ -92,13 +92,25 @@ class CostWeights:
     w_dist: float = 0.1  # [1/m] decay of the proximity term (a shape parameter, not a term weight)
     w_t: float = 1.0  # [1/s] horizon T
     w_lc: float = 10.0  # lateral offset d^2
+    t_tail: float = 0.0  # [s] speed cost-to-go: the plan's end speed held t_tail s more (0: the paper's Eq. 7)
 
     def __post_init__(self) -> None:
         _finite("CostWeights", *self.as_tuple())
         _check(all(w >= 0 for w in self.as_tuple()), "CostWeights: weights must be >= 0")
 
     def as_tuple(self) -> tuple[float, ...]:
-        return (self.w_v, self.w_a, self.w_j, self.w_d, self.w_dist, self.w_t, self.w_lc)
+        return (self.w_v, self.w_a, self.w_j, self.w_d, self.w_dist, self.w_t, self.w_lc, self.t_tail)
+
+
+#: Eq. 7 with the paper's weights (the ``CostWeights`` defaults): ``--cost paper``, the reproduction.
+PAPER_WEIGHTS = CostWeights()
+#: Ours, the planners' default (``--cost ours``): the paper's terms with a 10x speed weight and a
+#: 5 s speed cost-to-go.  With the paper's weights a receding-horizon planner never pays for
+#: speeding up (a 3-5 s plan sees the acceleration cost, not the time it saves), so it stands still
+#: at intersections and stays below the target speed on highways; see the README (robustness).
+PLANNING_WEIGHTS = CostWeights(w_v=1.0, t_tail=5.0)
+#: the named cost presets of ``--cost`` (warp_sp.config.load_config)
+COST_PRESETS = {"ours": PLANNING_WEIGHTS, "paper": PAPER_WEIGHTS}
 
 
 class CostTerm(IntEnum):
@@ -129,7 +141,7 @@ class CostTerm(IntEnum):
 
 
 _TERM_INFO = {
-    CostTerm.SPEED: ("w_v", "(v_target - s_d)^2"),
+    CostTerm.SPEED: ("w_v", "(v_target - s_d)^2, plus t_tail (v_target - s_d(T))^2 once (the speed cost-to-go)"),
     CostTerm.ACCEL: ("w_a", "s_dd^2 + d_dd^2"),
     CostTerm.JERK: ("w_j", "s_ddd^2 + d_ddd^2"),
     CostTerm.OBSTACLE: ("w_d", "exp(-w_dist * min_i |p - o_i|), obstacle centres present at the step"),

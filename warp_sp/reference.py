@@ -194,7 +194,8 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
                 if covers_overlap((x[k], y[k]), theta[k], (er, eoff), obs.center[step, j], obs.heading[step, j],
                                   geoms[j]):
                     flag |= REJECT_COLLISION
-        terms[:, i] = cost_terms(sd, sdd, d, ddd, sddd, dddd, min_dist, problem.v_target, w, dt, horizon=T)
+        terms[:, i] = cost_terms(sd, sdd, d, ddd, sddd, dddd, min_dist, problem.v_target, w, dt, horizon=T,
+                                 end_speed=v1)
         reasons[i] = flag
         npts[i] = K
         if flag == 0:

@@ -64,7 +64,10 @@ FORMAT_VERSION = 2  # 2: the drivable corridor (ReferencePath.d_left / d_right)
 #: files whose content decides what a built scene contains (their hash is the cache's code key);
 #: a change of what this module stores or how it encodes it bumps FORMAT_VERSION instead
 CODE_FILES = ("warp_sp/scenario.py", "warp_sp/refpath.py", "warp_sp/containers.py", "warp_sp/bev.py",
-              "warp_sp/corridor.py", "warp_sp/params.py")
+              "warp_sp/corridor.py")
+#: what the scene code takes from warp_sp.params (hashed by source or value, so that a change
+#: elsewhere in params.py, such as a cost weight, does not invalidate the built scenes)
+CODE_PARAMS = ("adaptive_top_speed", "sampling_box", "SamplingGrid", "SAMPLING_BOX", "SPEED_MARGIN", "SPEED_CAP")
 #: libraries whose version changes a built scene (checked where they are installed: at build time)
 LIBRARIES = ("commonroad-io", "commonroad-route-planner", "scipy", "numpy")
 PRECISIONS = ("compact", "exact")
@@ -105,11 +108,19 @@ _QUANTA = {"path_x": (1e-5, 2), "path_y": (1e-5, 2), "path_theta": (1e-7, 2), "p
 
 def code_key() -> str:
     """SHA-1 (16 hex digits) of the scene-building code (``CODE_FILES``) of this checkout."""
+    import inspect
+
+    from . import params
+
     h = hashlib.sha1()
     for rel in CODE_FILES:
         p = _PKG_ROOT / rel
         h.update(rel.encode())
         h.update(p.read_bytes() if p.is_file() else b"<missing>")
+    for name in CODE_PARAMS:
+        obj = getattr(params, name)
+        h.update(f"params.{name}".encode())
+        h.update((inspect.getsource(obj) if callable(obj) else repr(obj)).encode())
     return h.hexdigest()[:16]
 
 
@@ -1179,7 +1190,7 @@ def main(argv=None) -> int:
 
 __all__ = ["CacheConfig", "CacheError", "CachedScene", "GoalArrays", "SceneCache", "cache_scene", "save_scene",
            "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "rects_overlap",
-           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES"]
+           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES", "CODE_PARAMS"]
 
 if __name__ == "__main__":
     sys.exit(main())
