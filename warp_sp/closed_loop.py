@@ -10,6 +10,10 @@ pose is checked independently of the planner: against the obstacles' true orient
 (shapely), against the drivable area (the lanelet polygons), then the CommonRoad goal, then the
 end of the reference path, then the time budget.
 
+Goal timing (ours, ``goal_timing``; on by default): a goal whose time window opens after the start
+lowers each cycle's target speed (``timed_v_target``) so that the ego reaches the goal's range
+along the reference path when the window opens, instead of passing it early.
+
 Outcomes (``record["reason"]``):
   success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
            route end), "window_end" (the end of a capped 15 s window reached without failure,
