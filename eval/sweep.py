@@ -64,7 +64,8 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
     t_range = tuple(opts.get("t_range") or b.t_range)
     return PlannerOptions(box=sampling_box(t_range=t_range, d_range=b.d_range, v_range=b.v_range),
                           safety=SafetyConfig(enabled=bool(opts.get("safety", True))), checkpoint=checkpoint,
-                          adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive")
+                          adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
+                          warm_start=opts.get("warm_start", "on") == "on")
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -380,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speed-box", choices=("adaptive", "paper"), default="adaptive",
                     help="speed range of the sampling box: adaptive (default: the paper's 0-14 m/s, widened to "
                          "ceil(1.25 v0) up to 40 m/s for scenes that start faster than 11.2 m/s) or paper (0-14 m/s)")
+    ap.add_argument("--warm-start", choices=("on", "off"), default="on",
+                    help="SP adds last cycle's chosen end state to its CVAE samples (on, default: ours; "
+                         "off: the paper's SP)")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -416,7 +420,7 @@ def _main(argv=None) -> int:
     except ValueError:
         ap.error(f"argument --t-range: expected T_min,T_max with 0 < T_min <= T_max <= 5, got {args.t_range!r}")
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
-               "speed_box": args.speed_box}
+               "speed_box": args.speed_box, "warm_start": args.warm_start}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:

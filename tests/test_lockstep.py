@@ -103,6 +103,37 @@ def test_sp_lockstep_equals_per_scenario(scenes, ev):
     assert st["isolated_batches"] == 0
 
 
+def test_sp_warm_start_lockstep_equals_per_scenario_and_uses_the_previous_end(scenes, ev):
+    """With warm_start every SP cycle evaluates N + 1 candidates (the last chosen end state added),
+    lockstep and per-scenario alike; the outcome records stay identical."""
+    pl = make_planner("sp", 8, ev, PlannerOptions(warm_start=True))
+    sub = scenes[:3]
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
+    got, st = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
+    _assert_same(ref, got)
+    for r in ref.values():  # 9 candidates per cycle, 9 + 125 where the fallback ran
+        assert r["mean_n_evaluated"] >= 9 and r["mean_n_evaluated"] < 9 + 125
+    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, ev, PlannerOptions(warm_start=False)), max_cycles=25)
+             for s in sub}
+    assert any(plain[k]["executed"] != ref[k]["executed"] or plain[k]["n_fallback"] != ref[k]["n_fallback"]
+               for k in ref)  # the extra candidate changes something
+
+
+def test_with_previous_end_shapes_and_missing_rows():
+    from warp_sp.planners import with_previous_end
+    from warp_sp.planning import PlanContext
+    c = np.arange(12, dtype=np.float32).reshape(4, 3)
+    a = PlanContext(problem=None, step=0, previous_end=np.array([0.5, 7.0, 4.0]))
+    b = PlanContext(problem=None, step=0)
+    one = with_previous_end(c, [a])
+    assert one.shape == (5, 3) and np.allclose(one[-1], [0.5, 7.0, 4.0]) and np.array_equal(one[:4], c)
+    two = with_previous_end(np.stack([c, c + 1]), [a, b])
+    assert two.shape == (2, 5, 3) and np.allclose(two[0, -1], [0.5, 7.0, 4.0]) and np.array_equal(two[1, -1], c[0] + 1)
+    import torch
+    t = with_previous_end(torch.as_tensor(np.stack([c, c])), [b, a])
+    assert tuple(t.shape) == (2, 5, 3) and torch.equal(t[0, -1], torch.as_tensor(c[0]))
+
+
 class _Raising:
     """A (non-grid) sampler that fails for one scenario."""
 

@@ -189,6 +189,7 @@ class Episode:
         self.error: Optional[str] = None
         self.goal_hit = self.path_end_hit = False
         self.first_fail_cycle: Optional[int] = None
+        self.previous_end: Optional[np.ndarray] = None  # the planner's own last end state
         limit = scene.n_steps - scene.t_start
         if max_cycles is not None:
             limit = min(limit, int(max_cycles))
@@ -211,7 +212,7 @@ class Episode:
         if self.timing is not None:
             problem = dataclasses.replace(problem, v_target=timed_v_target(
                 problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt))
-        return PlanContext(problem=problem, step=self.step,
+        return PlanContext(problem=problem, step=self.step, previous_end=self.previous_end,
                            ego_poses=np.asarray(self.poses, dtype=np.float64), scene=self.scene)
 
     def fail(self, exc: BaseException, cycle_ms: float) -> None:
@@ -241,7 +242,11 @@ class Episode:
             self.layers.append(None)
             self.reason, self.done = "no_feasible_trajectory", True
             return True
-        self.layers.append(getattr(res, "layer", None) or "planner")
+        layer = getattr(res, "layer", None) or "planner"
+        self.layers.append(layer)
+        end = getattr(res, "end_state", None)
+        self.previous_end = (np.asarray(end, dtype=np.float64).reshape(3).copy()
+                             if layer == "planner" and end is not None and np.all(np.isfinite(end)) else None)
         self.n_cycles += 1
         self.plan_costs.append(float(res.cost))
         if self.keep_plans:

@@ -275,6 +275,9 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
     tick("setup", t)
     t = time.perf_counter()
     cand, factors, rows, check = _proposals(planner.sampler, samplers, ctxs, ev, exact_encode)
+    if getattr(planner, "warm_start", False) and factors is None:
+        from .planners import with_previous_end
+        cand = rows = with_previous_end(cand, ctxs)
     tick("sample", t)
     t = time.perf_counter()
     out = "torch" if hasattr(cand, "detach") or not ev.device.is_cpu else "numpy"

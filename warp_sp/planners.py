@@ -43,14 +43,19 @@ class SamplingPlanner:
       4. select: the argmin and its trajectory, written on the device by the same pass and read
          back in one copy (``BatchEvaluator.best_plan``)    -> timings["select"]
       5. fallback sampler if nothing is feasible (2-4 again) -> timings["fallback"]
+
+    warm_start (ours, for learned samplers): stage 2 adds one candidate, the end state that the
+    planner chose last cycle (``PlanContext.previous_end``, same d_f, s_d_f and T: the same end
+    state 0.1 s later), so a plan that stays good is not lost when the samples miss it.
     """
 
     def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
-                 name: Optional[str] = None):
+                 name: Optional[str] = None, warm_start: bool = False):
         self.sampler = sampler
         self.evaluator = evaluator
         self.fallback = fallback
         self.name = name or sampler.name
+        self.warm_start = bool(warm_start)
 
     def reset(self) -> None:
         for s in (self.sampler, self.fallback):
@@ -60,6 +65,8 @@ class SamplingPlanner:
     def _propose_evaluate_select(self, sampler, ctx, timings, key):
         t = time.perf_counter()
         cand = sampler.propose(ctx)
+        if self.warm_start and sampler is self.sampler:
+            cand = with_previous_end(cand, [ctx])
         timings[f"{key}sample"] = time.perf_counter() - t
         for k, v in getattr(sampler, "last_timings", {}).items():
             timings[f"{key}{k}"] = v
@@ -96,6 +103,28 @@ class SamplingPlanner:
         return PlanResult(success=True, trajectory=best.trajectory(0), end_state=best.end_state[0].copy(),
                           cost=float(best.cost[0]), terms=best.terms[0].copy(), n_evaluated=n_eval,
                           n_validated=n_eval, n_feasible=n_feas, fallback=fallback, timings=timings)
+
+
+def with_previous_end(cand, ctxs: list):
+    """The candidates with each problem's ``previous_end`` appended: (N, 3) -> (N + 1, 3) for one
+    context, (P, N, 3) -> (P, N + 1, 3) for P.  A context without one repeats its first
+    candidate (the same cost, so the choice is unchanged).  torch tensors stay on their device."""
+    single = len(ctxs) == 1 and len(getattr(cand, "shape", ())) == 2
+    rows = []
+    for p, c in enumerate(ctxs):
+        prev = getattr(c, "previous_end", None)
+        first = cand[0] if single else cand[p, 0]
+        rows.append(None if prev is None else np.asarray(prev, np.float32).reshape(3))
+        if rows[-1] is None:
+            rows[-1] = first
+    if hasattr(cand, "detach"):
+        import torch
+        extra = torch.stack([r if hasattr(r, "detach") else torch.as_tensor(r, device=cand.device)
+                             for r in rows]).to(cand.dtype)
+        return torch.cat([cand, extra], 0) if single else torch.cat([cand, extra[:, None, :]], 1)
+    c = np.asarray(cand, np.float32)
+    extra = np.stack([np.asarray(r, np.float32) for r in rows])
+    return np.concatenate([c, extra], 0) if single else np.concatenate([c, extra[:, None, :]], 1)
 
 
 def _count(mask) -> int:

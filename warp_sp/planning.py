@@ -19,12 +19,15 @@ class PlanContext:
 
     ``scene`` is scenario-level data (e.g. the BEV renderer of the Sparse Planner) and
     ``ego_poses`` the executed ego poses so far, (k, 3) [x, y, heading] in world coordinates,
-    the last row being the current pose."""
+    the last row being the current pose.  ``previous_end`` is the end state (d_f, s_d_f, T) of
+    the plan the planner itself chose last cycle (None at the start and after a safety-layer
+    step); a planner with ``warm_start`` adds it to its candidates."""
 
     problem: PlanningProblem
     step: int  # absolute scenario step of this cycle
     ego_poses: Optional[np.ndarray] = None  # (k, 3) [m, m, rad]
     scene: Any = None
+    previous_end: Optional[np.ndarray] = None  # (3,) [m, m/s, s]
 
 
 @runtime_checkable

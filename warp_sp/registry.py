@@ -29,7 +29,9 @@ class PlannerOptions:
       clips to the box its checkpoint was trained with.
     safety: the safety layer (``enabled=False``: the paper's behaviour).
     checkpoint: the SP checkpoint (None: the bundled default).
-    fallback_n: SP's fallback grid size (the paper: 125 = 5 x 5 x 5; 0 = none)."""
+    fallback_n: SP's fallback grid size (the paper: 125 = 5 x 5 x 5; 0 = none).
+    warm_start: SP adds last cycle's chosen end state to its samples (ours, the default; False =
+      the paper's SP)."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -38,6 +40,7 @@ class PlannerOptions:
     adaptive_speed: bool = True  # widen the speed range for fast scenes (see box_for)
     speed_margin: float = SPEED_MARGIN  # top speed of the box = margin * the scene's initial speed ...
     speed_cap: float = SPEED_CAP  # [m/s] ... at most this (below the vehicle's v_max)
+    warm_start: bool = True
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
@@ -207,7 +210,7 @@ def _sp(n, evaluator, options):
     if key not in _MODELS:  # one model per checkpoint and device, shared by every SP planner
         _MODELS[key] = load_checkpoint(key[0], device=key[1])[0]
     return make_sparse_planner(n, evaluator, model=_MODELS[key], fallback_n=options.fallback_n,
-                               fallback_box=options.box)
+                               fallback_box=options.box, warm_start=options.warm_start)
 
 
 def _ensure_builtins() -> None:

@@ -215,7 +215,7 @@ class CVAESampler:
 def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
                         include_mean: bool = False, model: Optional[CVAE] = None,
                         bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
-                        fallback_box: Optional[SamplingGrid] = None) -> SamplingPlanner:
+                        fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False) -> SamplingPlanner:
     """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
     ``fallback_box`` (default: the paper's box).
 
@@ -235,7 +235,7 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
         check_bev_contract(cfg, bev_config, source)
     sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph)
     fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
-    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}")
+    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start)
 
 
 def _torch_device(evaluator: BatchEvaluator) -> str:
