@@ -200,11 +200,11 @@ def test_timed_v_target_hand_computed():
 def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
     """For every bundled scene whose goal opens later, the probed range meets the goal at the
     window's first step and the ego's first target speed does not exceed the nominal one."""
-    from warp_sp.closed_loop import Episode, goal_timing, goal_windows
+    from warp_sp.closed_loop import Episode, goal_windows, timed_goal
     from warp_sp.scenario import is_goal_reached
     seen = 0
     for sc in [build_scene(f) for f in FILES]:
-        t = goal_timing(sc)
+        t = timed_goal(sc)
         if t is None:
             continue
         assert any(w is not None and w[0] == t[2] for w in goal_windows(sc))

@@ -3,21 +3,27 @@ several closed-loop runs (one planner and N each), from their records.
 
 ``python tools/ablation_table.py NAME=RUN/records/<planner>.jsonl [NAME=...]``
 
-J̄ and J̄ plan are over the scenarios that every given run completes successfully, so the rows
-are comparable (each run's own table.md uses its own set).  p_B is reported for names that
-start with "SP".  Prints a Markdown table.
+Each row is ``eval.sweep``'s table row (``_row``) of one run, with J̄ and J̄ plan over the
+scenarios that every given run completes successfully, so the rows are comparable (each run's
+own table.md uses its own set).  The planner kind (and so whether p_B applies) comes from the
+records' "planner" label (e.g. "SP-64").  Prints a Markdown table.
 """
 from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def load(path: str) -> dict:
+def load(path: str) -> list:
     with open(path) as f:
-        return {r["scenario_id"]: r for r in (json.loads(line) for line in f if line.strip())}
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{100 * x:.1f} %"
 
 
 def main(argv: list) -> int:
@@ -32,23 +38,19 @@ def main(argv: list) -> int:
         except OSError as e:
             print(f"ablation_table: {path}: {e.strerror}", file=sys.stderr)
             return 2
-    common = set.intersection(*[{s for s, r in v.items() if r["success"] and r.get("J_total") is not None}
-                                for v in runs.values()])
+    from eval.sweep import _row, _specs
+    kind_of = {s.label: k for k, s in _specs().items()}
+    common = set.intersection(*[{r["scenario_id"] for r in recs if r["success"] and r.get("J_total") is not None}
+                                for recs in runs.values()])
     print(f"common-success set: {len(common)} scenarios\n")
     print("| run | goal | goal, reachable | collisions | N_fail | p_B | J̄ (common) | J̄ plan (common) |")
     print("|---|---|---|---|---|---|---|---|")
-    for name, v in runs.items():
-        r = list(v.values())
-        reach = [x for x in r if x.get("goal_reachable")]
-        cyc = sum(int(x.get("n_cycles", 0)) for x in r)
-        fb = sum(int(x.get("n_fallback", 0) or 0) for x in r)
-        pb = f"{100 * fb / cyc:.1f} %" if name.startswith("SP") and cyc else "–"
-        J = np.mean([v[s]["J_total"] for s in common]) if common else float("nan")
-        Jp = np.mean([v[s]["mean_plan_cost"] for s in common]) if common else float("nan")
-        print(f"| {name} | {100 * sum(x['goal_reached'] for x in r) / len(r):.1f} % | "
-              f"{100 * sum(x['goal_reached'] for x in reach) / max(1, len(reach)):.1f} % | "
-              f"{sum(x['reason'] == 'collision' for x in r)} | "
-              f"{100 * sum(bool(x.get('planner_failed')) for x in r) / len(r):.1f} % | {pb} | {J:.1f} | {Jp:.1f} |")
+    for name, recs in runs.items():
+        label, _, n = str(recs[0].get("planner", "")).rpartition("-")
+        row = _row(kind_of.get(label, label.lower()), int(n) if n.isdigit() else 0, recs, common)
+        print(f"| {name} | {_pct(row['goal_rate'])} | {_pct(row['goal_rate_reachable'])} | "
+              f"{row['outcomes'].get('collision', 0)} | {_pct(row['N_fail'])} | {_pct(row['p_B'])} | "
+              f"{row['J_bar']:.1f} | {row['J_plan_bar']:.1f} |")
     return 0
 
 

@@ -52,16 +52,21 @@ class RecordingPlanner:
         self.inner.reset()
 
     def plan(self, ctx):
-        from warp_sp.bev import ego_pose_stack
-
         res = self.inner.plan(ctx)
-        poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
-        # a label only where the expert itself found the plan (not the safety layer's stop)
-        ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
-        label = res.end_state if ok else np.full(3, np.nan)
-        self.rows.append((ctx.step, ctx.problem.ego.as_array(), poses, label, ok,
-                          float(res.timings.get("evaluate", np.nan)), float(ctx.problem.v_target)))
+        self.rows.append(sample_row(ctx, res, float(res.timings.get("evaluate", np.nan))))
         return res
+
+
+def sample_row(ctx, res, eval_s: float) -> tuple:
+    """One cycle's sample (the row layout of ``part_arrays``): step, ego Frenet state, pose stack,
+    label, feasible, evaluation time [s], the cycle's target speed.  A label only where the expert
+    itself found the plan (not the safety layer's stop)."""
+    from warp_sp.bev import ego_pose_stack
+
+    poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
+    ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
+    label = res.end_state if ok else np.full(3, np.nan)
+    return (ctx.step, ctx.problem.ego.as_array(), poses, label, ok, eval_s, float(ctx.problem.v_target))
 
 
 _WORKER = {}
@@ -443,7 +448,6 @@ def record_lockstep(args) -> int:
     neither CommonRoad nor shapely is imported."""
     from tqdm import tqdm  # noqa: F401  (the lockstep's progress bar)
 
-    from warp_sp.bev import ego_pose_stack
     from warp_sp.closed_loop import _repair_tail, done_ids
     from warp_sp.evaluator import BatchEvaluator
     from warp_sp.lockstep import Lockstep, open_scene_cache, scene_items
@@ -496,13 +500,8 @@ def record_lockstep(args) -> int:
         Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)
     rows: dict = {}
 
-    def on_cycle(sid, ctx, res):
-        poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
-        ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))  # the expert's own plan
-        label = res.end_state if ok else np.full(3, np.nan)
-        rows.setdefault(sid, []).append((ctx.step, ctx.problem.ego.as_array(), poses, label, ok,
-                                         np.nan,  # eval_s: no per-problem time in lockstep mode
-                                         float(ctx.problem.v_target)))
+    def on_cycle(sid, ctx, res):  # eval_s: no per-problem time in lockstep mode
+        rows.setdefault(sid, []).append(sample_row(ctx, res, np.nan))
 
     n_cycles = [0]
     fh = open(jsonl, "a")

@@ -66,22 +66,21 @@ def goal_windows(scene) -> list:
     f = getattr(scene, "dt_source", scene.dt) / scene.dt
     if hasattr(goal, "intervals"):  # scene_cache.GoalArrays: [t_lo, t_hi, ...] per state, NaN = none
         ivs = [None if math.isnan(t_lo) else (t_lo, t_hi) for t_lo, t_hi in goal.intervals[:, :2]]
-    else:
-        ivs = []
-        for st in goal.state_list:
-            ts = getattr(st, "time_step", None)
-            ivs.append(None if ts is None else ((float(ts.start), float(ts.end)) if hasattr(ts, "start")
-                                                else (float(ts), float(ts))))
+    else:  # CommonRoad GoalRegion
+        from .scenario import _interval
+        ivs = [_interval(getattr(st, "time_step", None)) for st in goal.state_list]
     return [None if iv is None else (int(math.ceil(iv[0] * f - 1e-6)),
                                      int(math.floor(iv[1] * f + 1e-6)) if math.isfinite(iv[1]) else 10 ** 9)
             for iv in ivs]
 
 
-#: [m] spacing of the path points probed for the goal's arc-length range (``goal_timing``)
+#: [m] spacing of the path points probed for the goal's arc-length range (``timed_goal``)
 GOAL_PROBE_DS = 0.5
+#: [steps] a window longer than this (or open-ended) is aimed at this far after its opening
+GOAL_AIM_MAX_STEPS = 100
 
 
-def goal_timing(scene) -> Optional[tuple]:
+def timed_goal(scene) -> Optional[tuple]:
     """(s_lo, s_hi, k_lo, k_hi) of a goal that opens later than the start: the arc-length range
     [m] of reference-path points (d = 0, path heading) that meet the goal at step k_lo, and the
     goal's step window [k_lo, k_hi] (0.1 s steps).  None when the goal is open from the start, has
@@ -105,9 +104,6 @@ def goal_timing(scene) -> Optional[tuple]:
     return float(s[hit].min()), float(s[hit].max()), int(k_lo), int(k_hi)
 
 
-_goal_timing = goal_timing  # Episode's flag of the same name shadows it there
-
-
 def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float) -> float:
     """[m/s] target speed that arrives in the goal's arc-length range when its window opens
     (ours, beyond the paper): before step k_lo the speed that covers the distance to the middle of
@@ -118,7 +114,7 @@ def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple
     s_lo, s_hi, k_lo, k_hi = timing
     if step >= k_lo or s > s_hi:
         return float(v_nominal)
-    k_mid = 0.5 * (k_lo + min(k_hi, k_lo + 100))
+    k_mid = 0.5 * (k_lo + min(k_hi, k_lo + GOAL_AIM_MAX_STEPS))
     need = max(0.0, 0.5 * (s_lo + s_hi) - s) / max((k_mid - step) * dt, dt)
     return float(min(v_nominal, need))
 
@@ -160,7 +156,7 @@ class Episode:
                  check_off_road: bool = True, goal_timing: bool = True):
         self.scene = scene
         # ours: a goal whose time window opens later sets a target speed that arrives on time
-        self.timing = _goal_timing(scene) if goal_timing else None
+        self.timing = timed_goal(scene) if goal_timing else None
         self.planner_name = planner_name
         self.weights = weights
         self.ego_length, self.ego_width = float(ego_length), float(ego_width)
@@ -347,7 +343,7 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     keep_plans: also store every cycle's chosen trajectory (large) under "plans".
     check_off_road: end the run as "off_road" when the ego footprint leaves the drivable area.
     goal_timing: a goal whose time window opens later lowers the target speed so that the ego
-      arrives when it opens (``goal_timing``, ``timed_v_target``; ours, on by default).
+      arrives when it opens (``timed_goal``, ``timed_v_target``; ours, on by default).
     on_cycle: optional callback(ctx, result) after each plan call (e.g. a plot recorder).
 
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
@@ -465,4 +461,4 @@ def load_records(path: Union[str, os.PathLike]) -> list:
         return [json.loads(line) for line in f if line.strip()]
 
 
-__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "goal_windows", "goal_timing", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "goal_windows", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

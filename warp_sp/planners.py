@@ -110,13 +110,8 @@ def with_previous_end(cand, ctxs: list):
     context, (P, N, 3) -> (P, N + 1, 3) for P.  A context without one repeats its first
     candidate (the same cost, so the choice is unchanged).  torch tensors stay on their device."""
     single = len(ctxs) == 1 and len(getattr(cand, "shape", ())) == 2
-    rows = []
-    for p, c in enumerate(ctxs):
-        prev = getattr(c, "previous_end", None)
-        first = cand[0] if single else cand[p, 0]
-        rows.append(None if prev is None else np.asarray(prev, np.float32).reshape(3))
-        if rows[-1] is None:
-            rows[-1] = first
+    rows = [(cand[0] if single else cand[p, 0]) if c.previous_end is None
+            else np.asarray(c.previous_end, np.float32).reshape(3) for p, c in enumerate(ctxs)]
     if hasattr(cand, "detach"):
         import torch
         extra = torch.stack([r if hasattr(r, "detach") else torch.as_tensor(r, device=cand.device)
