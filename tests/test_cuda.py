@@ -142,6 +142,70 @@ def test_rows_and_steps_agree_on_cuda():
     np.testing.assert_allclose(out["rows"][1][fin], out["steps"][1][fin], rtol=1e-5)
 
 
+def _bundled_scenes():
+    """The bundled scenarios: from the scene cache ``WARP_SP_BUNDLED_CACHE`` (default
+    build/scene_cache/bundled, built with ``python -m warp_sp.scene_cache build --files
+    data/scenarios/*.xml.gz --out build/scene_cache/bundled``) where it exists, else built from the
+    files (needs CommonRoad, which the GPU machine lacks).  Both loops below run on the same scene
+    objects, so the cache's precision does not enter the comparison."""
+    import os
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    folder = Path(os.environ.get("WARP_SP_BUNDLED_CACHE", repo / "build" / "scene_cache" / "bundled"))
+    files = sorted((repo / "data" / "scenarios").glob("*.xml.gz"))
+    if (folder / "index.json").is_file():
+        from warp_sp.scene_cache import SceneCache
+
+        cache = SceneCache(folder)
+        return [cache.load(sid) for sid in cache.ids if cache.entries[sid].get("status") == "ok"]
+    from warp_sp.scenario import build_scene
+
+    return [build_scene(f) for f in files]
+
+
+def _lockstep_vs_per_scenario(kind: str, n: int, sub: int, batch: int, max_cycles=None, **lock_kw):
+    """Lockstep on CUDA against the per-scenario loop on CUDA (same planner, N, scenes): the records
+    identical except timing fields, J within 1e-6 relative (issue 17's criterion)."""
+    from warp_sp.closed_loop import run_scenario
+    from warp_sp.lockstep import TIMING_KEYS, Lockstep, SceneItem
+    from warp_sp.registry import PlannerOptions, make_planner
+
+    scenes = _bundled_scenes()[:sub]
+    assert scenes, "no bundled scenes"
+    ev = BatchEvaluator(EvalConfig(), device=DEV)
+    pl = make_planner(kind, n, ev, PlannerOptions())
+    kw = {} if max_cycles is None else {"max_cycles": max_cycles}
+    ref = {s.scenario_id: run_scenario(s, pl, **kw) for s in scenes}
+    got = {}
+    items = [SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes]
+    Lockstep(pl, batch, progress=False, **kw, **lock_kw).run(items, lambda r, s: got.__setitem__(r["scenario_id"], r))
+    skip = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
+    assert ref.keys() == got.keys()
+    bad = []
+    for sid, r in ref.items():
+        g = got[sid]
+        for k in r:
+            if k in skip:
+                continue
+            if k == "J_total":
+                if not abs(r[k] - g[k]) <= 1e-6 * abs(r[k]):
+                    bad.append((sid, k, r[k], g[k]))
+            elif r[k] != g[k]:
+                bad.append((sid, k, str(r[k])[:80], str(g[k])[:80]))
+    print(f"  {kind}-{n} lockstep P={batch} vs per-scenario, {len(scenes)} scenes on {DEV}: "
+          f"{len(scenes) - len({b[0] for b in bad})} identical", flush=True)
+    assert not bad, bad[:5]
+
+
+def test_fop_lockstep_equals_per_scenario_on_cuda():
+    _lockstep_vs_per_scenario("fop", 1000, sub=99, batch=5)
+
+
+def test_sp_lockstep_equals_per_scenario_on_cuda():
+    _lockstep_vs_per_scenario("sp", 64, sub=4, batch=3, max_cycles=40, exact_encode=True)
+
+
 def main() -> int:
     if not HAS_CUDA:
         print("no CUDA device: skipped")

@@ -233,3 +233,23 @@ def test_recorder_lockstep_and_cache_equal_per_scenario_recorder(tmp_path):
             assert np.isnan(z["eval_s"]).all()  # no per-problem time in lockstep mode
         man = json.loads((tmp_path / other / "manifest.json").read_text())
         assert man["mode"] == "lockstep" and man["lockstep"]["problem_cycles"] == man["cycles_this_run"]
+
+
+def test_problems_rebuilt_from_the_cache_equal_the_recorders(tmp_path):
+    """A GPU call returns only the parts: problems/ (offline validation) is rebuilt at the merge from
+    the scene cache (``--merge-only --problems-from``), array for array what the recorder wrote."""
+    from training.record import export_problems, main as record
+    from warp_sp.scene_cache import build_cache
+
+    files = [str(REPO / "data" / "scenarios" / "DEU_Flensburg-2_1_T-1.xml.gz")]
+    build_cache(files, tmp_path / "cache", progress=False)
+    assert record(["--files", *files, "--grid", "125", "--max-cycles", "8", "--out", str(tmp_path / "r"),
+                   "--lockstep", "1", "--scene-cache", str(tmp_path / "cache")]) == 0
+    sid = Path(files[0]).name[:-7]
+    assert export_problems(tmp_path / "cache", tmp_path / "x", [sid]) == 1
+    with np.load(tmp_path / "r" / "problems" / f"{sid}.npz") as a, np.load(tmp_path / "x" / "problems" / f"{sid}.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            assert np.array_equal(a[k], b[k]), k
+    with pytest.raises(KeyError, match="does not hold"):
+        export_problems(tmp_path / "cache", tmp_path / "x", ["nope"])

@@ -507,12 +507,13 @@ def test_pack_respects_the_out_limits_and_restores_byte_for_byte(tmp_path):
     _fake_runs(runs2, {"a": (2, 17), "b": (1, 2)})
     out2 = tmp_path / "out2"
     pack(str(runs2), str(out2), ["a", "b"])
-    assert sorted(os.listdir(out2)) == ["a.best.tar", "a.last.tar.00", "a.last.tar.01", "b.best.tar", "b.last.tar",
+    # small weights (<= a quarter of a file) travel together, in one file
+    assert sorted(os.listdir(out2)) == ["a.last.tar.00", "a.last.tar.01", "b.last.tar", "small.best.tar",
                                         "summary.tgz"]
-    t = os.stat(out2 / "a.best.tar").st_mtime_ns
+    t = os.stat(out2 / "small.best.tar").st_mtime_ns
     (runs2 / "b" / "last.pt").unlink()
     pack(str(runs2), str(out2), ["a", "b"])
-    assert os.stat(out2 / "a.best.tar").st_mtime_ns == t and not (out2 / "b.last.tar").exists()
+    assert os.stat(out2 / "small.best.tar").st_mtime_ns == t and not (out2 / "b.last.tar").exists()
     back = tmp_path / "back"
     assert restore(str(out2), str(back)) == ["a", "b"]
     digest = lambda f: hashlib.sha256(open(f, "rb").read()).hexdigest()  # noqa: E731
@@ -549,3 +550,48 @@ def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
     bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(tmp_path / "nothing"),
                           "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "samples.npz" in bad.stderr
+
+
+def test_best_of_k_metric_kept_epochs_and_selection(tmp_path):
+    """val_bestof_mse: the smallest of K prior-sample errors, so below the one-sample error; every
+    validated epoch's fp16 weights kept under epochs/; best.pt selected on it."""
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=4, n_samples=40, seed=0, image_size=64)
+    out = tmp_path / "run"
+    s = main(_args(data, out, "--epochs", 2, "--val-best-of", 32, "--keep-epochs", "--select", "val_bestof_mse"))
+    assert s["finished"]
+    hist = [json.loads(line) for line in open(out / "history.jsonl")]
+    for h in hist:
+        assert h["val_bestof_k"] == 32 and 0 <= h["val_bestof_mse"] < h["val_prior_mse"]
+    for e in (1, 2):
+        m, cfg, extra = load_checkpoint(out / "epochs" / f"epoch_{e:03d}_fp16.pt")
+        assert extra["epoch"] == e and extra["record"]["val_bestof_mse"] == pytest.approx(hist[e - 1]["val_bestof_mse"])
+    _, _, extra = load_checkpoint(out / "best.pt")
+    assert extra["metric"] == "val_bestof_mse"
+    assert extra["value"] == pytest.approx(min(h["val_bestof_mse"] for h in hist))
+    with pytest.raises(SystemExit, match="val-best-of"):
+        main(_args(data, tmp_path / "r2", "--val-best-of", 0, "--select", "val_bestof_mse"))
+
+
+def test_pack_brings_kept_epochs_after_the_best_weights_and_restores_them(tmp_path):
+    import hashlib
+
+    from training.device_io import pack, plan, restore
+    runs = tmp_path / "runs"
+    _fake_runs(runs, {"a": (2, 12), "b": (2, 12)})
+    for r, n in (("a", 3), ("b", 2)):
+        (runs / r / "epochs").mkdir()
+        for e in range(1, n + 1):
+            (runs / r / "epochs" / f"epoch_{e:03d}_fp16.pt").write_bytes(os.urandom(2 * 2 ** 20))
+    p = plan(str(runs), ["a", "b"])
+    names = [i["name"] for i in p["items"]]
+    assert names[:4] == ["summary.tgz", "small.best.tar", "a.epochs.tar", "b.epochs.tar"]
+    assert next(i for i in p["items"] if i["name"] == "a.epochs.tar")["sources"] == \
+        [str(runs / "a" / "epochs" / f"epoch_{e:03d}_fp16.pt") for e in (1, 2, 3)]
+    out = tmp_path / "out"
+    pack(str(runs), str(out), ["a", "b"])
+    back = tmp_path / "back"
+    restore(str(out), str(back))
+    digest = lambda f: hashlib.sha256(open(f, "rb").read()).hexdigest()  # noqa: E731
+    for rel in ("a/epochs/epoch_003_fp16.pt", "b/epochs/epoch_001_fp16.pt"):
+        assert digest(back / rel) == digest(runs / rel), rel

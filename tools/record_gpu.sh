@@ -7,14 +7,19 @@
 #       DEVICE     cuda (default) or cpu (a CPU test of this script)
 #       RECORDER ARGS  passed on to python -m training.record (default selection: --splits train,val,
 #                  i.e. the usable train/val scenarios that the chunk holds)
-#     Writes $OUT/<chunk>.tar (parts/*.npz, record.jsonl, manifest.json, stats.json) and $OUT/<chunk>.log.
+#     Writes $OUT/<chunk>.tar (parts/*.npz, record.jsonl, manifest.json, stats.json; problems/ is
+#     rebuilt at the merge from the scene cache: it is 30-130 KiB per scene) and
+#     $OUT/<chunk>.log; with KEEP_DIR set, also a copy of the tar there (for a merge on the same machine).
 #     Warp comes from the payload .device/warp-1.5.1.tar.xz where the tree has it (the GPU machine),
 #     else from the installed package.  Needs numpy, scipy, torch, opencv, tqdm; no CommonRoad, no shapely.
 #
-#   bash tools/record_gpu.sh merge DATASET_DIR FULL_CACHE_DIR TAR...
-#     Here, after the device calls: unpacks every chunk's tar into DATASET_DIR (parts/, one record.jsonl,
-#     manifests/<chunk>.json), writes scenes/<id>.npz (the BevScene arrays) from the full cache, then
-#     merges samples.npz and the statistics (python -m training.record --merge-only).
+#   bash tools/record_gpu.sh merge DATASET_DIR SCENES TAR...
+#     After the device calls (here, or on the GPU machine itself): unpacks every chunk's tar into
+#     DATASET_DIR (parts/, one record.jsonl, manifests/<chunk>.json), writes scenes/<id>.npz (the
+#     BevScene arrays) and, from a cache, problems/<id>.npz from SCENES, then merges samples.npz and the statistics
+#     (python -m training.record --merge-only).  SCENES is the full scene cache (a folder with
+#     index.json: export-bev runs here) or a folder of BevScene .npz files written earlier with
+#     python -m warp_sp.scene_cache export-bev CACHE --out FOLDER (what a GPU call carries: ~4 MiB).
 set -euo pipefail
 
 mode="${1:-}"
@@ -29,7 +34,7 @@ record)
     : "${OUT:?OUT must name the folder whose files come back}"
     [ -f "$chunk/index.json" ] || { echo "error: $chunk: no index.json (not a scene-cache chunk)" >&2; exit 2; }
     name="$(basename "$chunk")"
-    if [ -f .device/warp-1.5.1.tar.xz ]; then
+    if [ "$device" != cpu ] && [ -f .device/warp-1.5.1.tar.xz ]; then
         mkdir -p /tmp/site && tar -xJf .device/warp-1.5.1.tar.xz -C /tmp/site
         export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
     fi
@@ -55,14 +60,15 @@ record)
     if [ ${#files[@]} -gt 0 ]; then
         tar -cf "$OUT/$name.tar" -C "$work/rec" "${files[@]}"
         echo "tar $(du -b "$OUT/$name.tar" | cut -f1) bytes" >>"$log"
+        if [ -n "${KEEP_DIR:-}" ]; then mkdir -p "$KEEP_DIR" && cp "$OUT/$name.tar" "$KEEP_DIR/"; fi
     fi
     rm -rf "$work"
     tail -n 3 "$log"
     exit "$rc"
     ;;
 merge)
-    dataset="${1:?usage: merge DATASET_DIR FULL_CACHE_DIR TAR...}"
-    cache="${2:?usage: merge DATASET_DIR FULL_CACHE_DIR TAR...}"
+    dataset="${1:?usage: merge DATASET_DIR SCENES TAR...}"
+    cache="${2:?usage: merge DATASET_DIR SCENES TAR...}"
     shift 2
     [ $# -ge 1 ] || { echo "error: merge: no tar files given" >&2; exit 2; }
     mkdir -p "$dataset/parts" "$dataset/scenes" "$dataset/manifests"
@@ -76,8 +82,18 @@ merge)
         cp "$tmp/manifest.json" "$dataset/manifests/$name.json"
         rm -rf "$tmp"
     done
-    python3 -m warp_sp.scene_cache export-bev "$cache" --out "$dataset/scenes"
-    python3 -m training.record --merge-only --out "$dataset"
+    if [ -f "$cache/index.json" ]; then
+        python3 -m warp_sp.scene_cache export-bev "$cache" --out "$dataset/scenes"
+    elif [ -d "$cache" ]; then
+        cp "$cache"/*.npz "$dataset/scenes/"
+    else
+        echo "error: $cache: neither a scene cache (index.json) nor a folder of exported BEV scenes" >&2; exit 2
+    fi
+    if [ -f "$cache/index.json" ]; then  # problems/ (offline validation) from the cache, as the recorder writes them
+        python3 -m training.record --merge-only --out "$dataset" --problems-from "$cache"
+    else
+        python3 -m training.record --merge-only --out "$dataset"
+    fi
     python3 - "$dataset" <<'EOF'
 import json, sys
 from pathlib import Path
@@ -95,7 +111,7 @@ print(json.dumps({"chunks": list(chunks), "samples": keep["counts"].get("n_sampl
 EOF
     ;;
 *)
-    echo "usage: bash tools/record_gpu.sh record CHUNK_DIR [P] [DEVICE] | merge DATASET_DIR FULL_CACHE_DIR TAR..." >&2
+    echo "usage: bash tools/record_gpu.sh record CHUNK_DIR [P] [DEVICE] | merge DATASET_DIR SCENES TAR..." >&2
     exit 2
     ;;
 esac

@@ -20,6 +20,9 @@
 #   --resume-from DIR   a previous call's $OUT files, carried in: those runs continue (--resume)
 #   --runs DIR          working folder (default /tmp/sp_runs)
 #   --out DIR           where the results go (default $OUT)
+#   --bev-store FILE    pre-render every sample's BEV once into FILE (python -m training.bev_store, all
+#                       cores; reused when FILE exists for this dataset) and train every model from it:
+#                       the models then share one render instead of each rendering in its workers
 #   --offline-val N     offline SP metrics on N val frames per epoch (needs Warp importable and
 #                       DIR/problems/); selection of best.pt then uses them
 #   --smoke-only        stop after the smoke run
@@ -27,7 +30,7 @@
 #   --extra "ARGS"      more training.train arguments for every model
 #
 # $OUT (re-packed every 45 s and at the end by training/device_io.py, within 8 files, 16 MiB each,
-# 64 MiB in all): summary.tgz (histories, summaries, configs, logs, pack.json) first, then each
+# 64 MiB in all, less OUT_RESERVE_FILES / OUT_RESERVE_MIB kept for other files of the call): summary.tgz (histories, summaries, configs, logs, pack.json) first, then each
 # model's best_fp16.pt as NAME.best.tar, then each model's last.pt as NAME.last.tar, split into
 # NAME.tar.00, .01, ... where larger than a file; pack.json names whatever did not fit.
 # The smoke run must print a finished epoch within 240 s or nothing else runs (exit 3).
@@ -36,7 +39,7 @@ export PYTHONUNBUFFERED=1
 T0=$(date +%s)
 DATA=""; MINUTES=9; MODELS="full:full:1.0 no_gen:no_gen:1.0"
 DEVICE=cuda; EPOCHS=30; BATCH=256; WORKERS=""; PARALLEL=auto; RESUME_FROM=""; RUNS=/tmp/sp_runs
-OUTDIR="${OUT:-}"; OVAL=0; SMOKE_ONLY=0; NO_SMOKE=0; EXTRA=""
+OUTDIR="${OUT:-}"; OVAL=0; SMOKE_ONLY=0; NO_SMOKE=0; EXTRA=""; BEV_STORE=""
 die() { echo "train_gpu.sh: $*" >&2; exit 2; }
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -52,6 +55,7 @@ while [ $# -gt 0 ]; do
     --runs) RUNS="$2"; shift 2;;
     --out) OUTDIR="$2"; shift 2;;
     --offline-val) OVAL="$2"; shift 2;;
+    --bev-store) BEV_STORE="$2"; shift 2;;
     --smoke-only) SMOKE_ONLY=1; shift;;
     --no-smoke) NO_SMOKE=1; shift;;
     --extra) EXTRA="$2"; shift 2;;
@@ -66,6 +70,9 @@ mkdir -p "$RUNS" "$OUTDIR" || die "cannot create $RUNS or $OUTDIR"
 DEADLINE=$(awk -v t="$T0" -v m="$MINUTES" 'BEGIN { if (m + 0 <= 0) exit 1; printf "%d", t + m * 60 }') \
   || die "--minutes must be a number > 0, got '$MINUTES'"
 left_s() { echo $(( DEADLINE - $(date +%s) )); }
+# files that another step of the same call keeps in $OUT (OUT_RESERVE_FILES, OUT_RESERVE_MIB) are
+# taken off the pack's share of the $OUT limits (8 files, 64 MiB)
+PACK_LIMITS="--max-files $(( 8 - ${OUT_RESERVE_FILES:-0} )) --max-total-mib $(( 64 - ${OUT_RESERVE_MIB:-0} ))"
 PY=${PYTHON:-python}
 NAMES=""
 for spec in $MODELS; do
@@ -98,6 +105,7 @@ if [ "$PARALLEL" = auto ]; then
   fi
 fi
 SIDE=1; [ "$PARALLEL" = yes ] && SIDE=$N_MODELS
+if [ -z "$WORKERS" ] && [ -n "$BEV_STORE" ]; then WORKERS=2; fi   # reading stored rows needs few workers
 if [ -z "$WORKERS" ]; then WORKERS=$(( $(nproc) / SIDE - 1 )); [ "$WORKERS" -ge 1 ] || WORKERS=1; fi
 [ "$DEVICE" = cpu ] && AMP="" || AMP="--amp"
 echo "== $N_MODELS models ($NAMES), side by side: $PARALLEL, $WORKERS workers each, budget $MINUTES min"
@@ -125,28 +133,42 @@ if [ -n "$RESUME_FROM" ]; then
   $PY -m training.device_io restore --src "$RESUME_FROM" --runs "$RUNS" || die "restore from $RESUME_FROM failed"
 fi
 
+# -- the BEV store: every sample rendered once, shared by all models ----------------------------
+STORE_ARG=""
+if [ -n "$BEV_STORE" ]; then
+  if $PY -c "import sys; from training.bev_store import BevStore; BevStore(sys.argv[1], sys.argv[2])" "$BEV_STORE" "$DATA" 2>/dev/null; then
+    echo "== BEV store $BEV_STORE: already rendered for this dataset"
+  else
+    echo "== BEV store $BEV_STORE: rendering with $(( $(nproc) > 1 ? $(nproc) - 1 : 1 )) workers"
+    $PY -m training.bev_store --data "$DATA" --out "$BEV_STORE" --workers "$(( $(nproc) > 1 ? $(nproc) - 1 : 1 ))" \
+      || die "rendering the BEV store failed"
+  fi
+  mkdir -p "$RUNS/bev_store" && cp "$BEV_STORE.json" "$RUNS/bev_store/config.json"
+  STORE_ARG="--bev-store $BEV_STORE"
+fi
+
 # -- smoke run: the real data path (workers, device, amp) on a tiny model; must finish an epoch ---
 if [ "$NO_SMOKE" = 0 ]; then
   echo "== smoke run"
   SMOKE_LOG="$RUNS/smoke.log"
   SMOKE_OUT=$(mktemp -d)
   timeout 240 $PY -m training.train --data "$DATA" --out "$SMOKE_OUT" --smoke --epochs 1 --batch-size 16 \
-    --max-train-batches 4 --max-val-batches 2 --device "$DEVICE" $AMP --workers "$(( WORKERS < 2 ? WORKERS : 2 ))" \
+    --max-train-batches 4 --max-val-batches 2 --device "$DEVICE" $AMP --workers "$(( WORKERS < 2 ? WORKERS : 2 ))" $STORE_ARG \
     --no-progress --seed 0 > "$SMOKE_LOG" 2>&1
   RC=$?
   cat "$SMOKE_LOG"
   mkdir -p "$RUNS/smoke" && mv "$SMOKE_LOG" "$RUNS/smoke/smoke.log" && rm -rf "$SMOKE_OUT"
   if [ $RC -ne 0 ] || ! grep -q "^epoch 1/1 " "$RUNS/smoke/smoke.log"; then
     echo "train_gpu.sh: the smoke run did not finish an epoch (status $RC): nothing else is run" >&2
-    $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"
+    $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
     exit 3
   fi
   echo "== smoke run finished an epoch after $(( $(date +%s) - T0 )) s"
 fi
-[ "$SMOKE_ONLY" = 1 ] && { $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"; exit 0; }
+[ "$SMOKE_ONLY" = 1 ] && { $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS; exit 0; }
 
 # -- the models ----------------------------------------------------------------------------------
-( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" --quiet; done ) &
+( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS --quiet; done ) &
 PACKER=$!
 RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin before the call's limit
 train_one() {  # name ablation width ego minutes
@@ -157,7 +179,7 @@ train_one() {  # name ablation width ego minutes
   echo "== $name: --ablation $ab --width-mult $width $egoflag for at most $minutes min"
   $PY -m training.train --data "$DATA" --out "$RUNS/$name" --ablation "$ab" --width-mult "$width" $egoflag \
     --epochs "$EPOCHS" --batch-size "$BATCH" --device "$DEVICE" $AMP --workers "$WORKERS" --max-minutes "$minutes" \
-    --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $EXTRA 2>&1 \
+    --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $STORE_ARG $EXTRA 2>&1 \
     | tee -a "$RUNS/$name/train.log" | sed -u "s/^/[$name] /"
 }
 PIDS=""
@@ -178,7 +200,7 @@ for spec in $MODELS; do
 done
 for p in $PIDS; do wait "$p"; done
 kill "$PACKER" 2>/dev/null; wait "$PACKER" 2>/dev/null
-$PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES"
+$PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
 echo "== done after $(( $(date +%s) - T0 )) s"
 for name in ${NAMES//,/ }; do
   f="$RUNS/$name/summary.json"

@@ -6,8 +6,11 @@ runs folder (one sub-folder per model, written by training/train.py) into that, 
 
   1. ``summary.tgz``: every run's history.jsonl, summary.json, config.json and *.log, plus
      ``pack.json`` (what is in $OUT, what was left out and why);
-  2. ``<run>.best.tar``: each run's best_fp16.pt (the deployment weights), in run order;
-  3. ``<run>.last.tar``: each run's last.pt (the resume state), in run order.
+  2. ``<run>.best.tar``: each run's best_fp16.pt (the deployment weights), in run order; the weights
+     of at most a quarter of a file each travel together as ``small.best.tar`` (fewer files);
+  3. ``<run>.epochs.tar``: each run's epochs/*.pt (``training.train --keep-epochs``: every validated
+     epoch's fp16 weights, for a later offline selection), in run order;
+  4. ``<run>.last.tar``: each run's last.pt (the resume state), in run order.
 
 A tar larger than one file is split into ``<name>.00``, ``<name>.01``, ... (join with cat).  An item
 that does not fit the remaining file count or size is left out whole (named in pack.json).
@@ -78,7 +81,8 @@ def fit(candidates: Sequence[tuple[str, str, str, int]], max_files: int = 8, max
                    else f"needs {est / MIB:.1f} MiB, {budget_bytes / MIB:.1f} MiB left")
             left.append({"name": name, "run": run, "source": src, "reason": why})
             continue
-        items.append({"name": name, "kind": name.rsplit(".", 2)[-2], "run": run, "sources": [src],
+        items.append({"name": name, "kind": name.rsplit(".", 2)[-2], "run": run,
+                      "sources": list(src) if isinstance(src, (list, tuple)) else [src],
                       "n_parts": n_parts, "est_bytes": est})
         budget_files -= n_parts
         budget_bytes -= est
@@ -95,10 +99,26 @@ def plan(runs_dir: str, order: Optional[Sequence[str]] = None, max_files: int = 
         d = os.path.join(runs_dir, r)
         small += [os.path.join(d, f) for f in sorted(os.listdir(d)) if f in SMALL_FILES or f.endswith(".log")]
     cands = []
-    for kind, fname in (("best", "best_fp16.pt"), ("last", "last.pt")):
+    part_est = int(max_file_mib * MIB) - 64 * 1024
+    for kind, fname in (("best", "best_fp16.pt"), ("epochs", "epochs"), ("last", "last.pt")):
+        if kind == "best":  # small weights travel together (one file), where the first of them ranks
+            small_w = [r for r in runs if os.path.isfile(os.path.join(runs_dir, r, fname))
+                       and os.path.getsize(os.path.join(runs_dir, r, fname)) <= part_est // 4]
+            if len(small_w) > 1:
+                srcs = [os.path.join(runs_dir, r, fname) for r in small_w]
+                group = ("small.best.tar", ",".join(small_w), srcs, sum(os.path.getsize(x) + 1024 for x in srcs))
         for r in runs:
             src = os.path.join(runs_dir, r, fname)
-            if os.path.isfile(src):
+            if kind == "best" and len(small_w) > 1 and r in small_w:
+                if r == small_w[0]:
+                    cands.append(group)
+                continue
+            if kind == "epochs":  # training.train --keep-epochs: every validated epoch's fp16 weights
+                eps = sorted(os.path.join(src, f) for f in os.listdir(src) if f.endswith(".pt")) \
+                    if os.path.isdir(src) else []
+                if eps:
+                    cands.append((f"{r}.epochs.tar", r, eps, sum(os.path.getsize(e) + 1024 for e in eps)))
+            elif os.path.isfile(src):
                 cands.append((f"{r}.{kind}.tar", r, src, os.path.getsize(src)))
     items, left, part = fit(cands, max_files, max_file_mib, max_total_mib)
     summary = {"name": "summary.tgz", "kind": "summary", "run": None, "sources": small, "n_parts": 1,

@@ -262,12 +262,40 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
                     help="stop each scenario after K cycles")
     ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
+    ap.add_argument("--problems-from", default=None, metavar="CACHE",
+                    help="with --merge-only: (re)write problems/<id>.npz of the recorded scenarios from this scene "
+                         "cache, as the recorder writes them (a GPU call returns only the parts)")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
     from warp_sp.runner import add_runner_arguments
     add_runner_arguments(ap)
     return ap
+
+
+def problem_of(scene, sid: str) -> dict:
+    """problems/<id>.npz arrays of a built or cached scene, exactly as the recorder writes them."""
+    from training.dataset import problem_arrays
+    if getattr(scene, "bev_arrays", True) is not None:
+        from warp_sp.sparse import bev_scene_of
+        origin = bev_scene_of(scene).origin
+    else:  # a cache chunk packed with --drop-bev: its origin is the BEV origin it was cached with
+        origin = scene.origin
+    return problem_arrays(scene.path, scene.v_target, origin, sid, scene.t_start, scene.n_steps)
+
+
+def export_problems(cache_dir, out, ids) -> int:
+    """Write out/problems/<id>.npz for ``ids`` from a scene cache; returns the number written."""
+    from warp_sp.scene_cache import SceneCache
+    cache = SceneCache(cache_dir)
+    (Path(out) / "problems").mkdir(parents=True, exist_ok=True)
+    n = 0
+    for sid in ids:
+        if sid not in cache:
+            raise KeyError(f"{cache_dir} does not hold {sid}")
+        np.savez_compressed(Path(out) / "problems" / f"{sid}.npz", **problem_of(cache.load(sid), sid))
+        n += 1
+    return n
 
 
 def main(argv=None) -> int:
@@ -316,6 +344,8 @@ def _main(argv=None) -> int:
         for f in files:
             if not Path(f).is_file():
                 raise CliError(f"--files: no such file: {f}")
+    elif args.merge_only:  # the splits come from data/splits.csv: no scenario files needed
+        files = []
     else:
         root = Path(args.scenarios) if args.scenarios else scenario_root()
         if not root.is_dir():
@@ -335,6 +365,13 @@ def _main(argv=None) -> int:
     (out / "problems").mkdir(parents=True, exist_ok=True)
     grid = grid_for(args.grid, cfg.box)
     if args.merge_only:
+        if args.problems_from:
+            from warp_sp.scene_cache import CacheError
+            try:
+                n = export_problems(args.problems_from, out, [p.stem for p in (out / "parts").glob("*.npz")])
+            except (CacheError, KeyError) as e:
+                raise CliError(f"--problems-from: {e}") from None
+            print(f"problems: {n} written from {args.problems_from}")
         counts = merge(out, split_of)
         stats = statistics(out, grid)
         print(json.dumps({"counts": counts, "stats": stats}))
@@ -513,15 +550,9 @@ def record_lockstep(args) -> int:
             fh.flush()
             return
         r = rows.pop(sid, [])
-        from training.dataset import problem_arrays
         if getattr(scene, "bev_arrays", True) is not None:  # chunks packed with --drop-bev: scenes/ from export-bev
-            bs = bev_scene_of(scene)
-            bs.save(out / "scenes" / f"{sid}.npz")
-            origin = bs.origin
-        else:
-            origin = scene.origin
-        np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_arrays(
-            scene.path, scene.v_target, origin, sid, scene.t_start, scene.n_steps))
+            bev_scene_of(scene).save(out / "scenes" / f"{sid}.npz")
+        np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_of(scene, sid))
         n = len(r)
         part = part_arrays(r)
         tmp = out / "parts" / f"{sid}.tmp.npz"

@@ -81,6 +81,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW decay (weights only, not norms/biases/pos)")
     p.add_argument("--grad-clip", type=float, default=1.0, help="max grad norm (0 = off)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (render BEVs)")
+    p.add_argument("--bev-store", default=None, metavar="FILE",
+                   help="pre-rendered BEV stacks of the dataset (python -m training.bev_store): read rows "
+                        "instead of rendering (the same images; checked against samples.npz)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0,
@@ -97,9 +100,15 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--beta", type=float, default=1.0, help="KL weight")
     p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
     p.add_argument("--select", default="auto",
-                   choices=["auto", "offline", "val_prior_mse", "val_loss", "val_prior_mean_mse"],
+                   choices=["auto", "offline", "val_prior_mse", "val_bestof_mse", "val_loss", "val_prior_mean_mse"],
                    help="validation metric (lower is better) that picks best.pt; auto = offline if --offline-val "
                         "else val_prior_mse; offline = (oval_pB, oval_cost_ratio_median)")
+    p.add_argument("--val-best-of", type=int, default=16, metavar="K",
+                   help="val_bestof_mse: per val example the smallest squared error of K prior samples (what SP "
+                        "needs: one good sample among N); 0 = off")
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep every validated epoch's fp16 weights as epochs/epoch_NNN_fp16.pt (for a later "
+                        "offline selection)")
     p.add_argument("--offline-val", type=int, default=0, metavar="N_FRAMES",
                    help="offline SP metrics on N val frames per validation (needs Warp and DIR/problems/)")
     p.add_argument("--offline-val-samples", type=int, default=64, help="prior samples per offline-val frame")
@@ -186,14 +195,17 @@ def _log(msg: str) -> None:
 # ----------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw: dict, seed: int,
-             progress: bool = False, max_batches: int = 0) -> dict[str, Any]:
+             progress: bool = False, max_batches: int = 0, best_of: int = 0) -> dict[str, Any]:
     """Validation: loss terms (beta_scale 1) and the MSE of prior samples / of the prior mean
-    (over the first ``max_batches`` batches if > 0)."""
+    (over the first ``max_batches`` batches if > 0); with ``best_of`` K > 0 also
+    ``val_bestof_mse``: the mean over examples of the smallest squared error (normalised, summed
+    over the 3 dims) among K prior samples, the label-space proxy of "one of N samples is good"."""
     was = model.training
     model.eval()
     cfg = model.config
     g = torch.Generator(device=device).manual_seed(seed + 12345)
     sums = {k: 0.0 for k in ("loss", "rec", "kl", "gen", "prior_mean_mse")}
+    bestof_sum = 0.0
     se_norm = torch.zeros(3, dtype=torch.float64)
     se_si = torch.zeros(3, dtype=torch.float64)
     n = 0
@@ -211,6 +223,12 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
             ctx = model.encode_context(bev, ego)
             out = model.losses(ctx, x, beta_scale=1.0, generator=g)
             xm = model.decode(out["mu_p"], ctx).float()
+            if best_of > 0:
+                mu_p, lv_p = model.prior(ctx)
+                eps = torch.randn((b, best_of, mu_p.shape[-1]), generator=g, device=mu_p.device, dtype=torch.float32)
+                z = (mu_p.float()[:, None] + torch.exp(0.5 * lv_p.float())[:, None] * eps).reshape(b * best_of, -1)
+                xk = model.decode(z, ctx.repeat_interleave(best_of, 0)).float().view(b, best_of, 3)
+                bestof_sum += float(((xk - x[:, None].float()) ** 2).sum(-1).min(1).values.sum())
         xp = out["x_hat_p"].float()
         for k in ("loss", "rec", "kl", "gen"):
             sums[k] += float(out[k]) * b
@@ -223,6 +241,9 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
         return {}
     res = {f"val_{k}": v / n for k, v in sums.items()}
     res["val_prior_mse"] = float(se_norm.sum() / n)
+    if best_of > 0:
+        res["val_bestof_mse"] = bestof_sum / n
+        res["val_bestof_k"] = int(best_of)
     res["val_prior_mse_dims"] = (se_norm / n).tolist()
     res["val_prior_mse_si"] = (se_si / n).tolist()
     res["val_prior_rmse_si"] = (se_si / n).sqrt().tolist()
@@ -275,6 +296,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if v < (1 if name in ("epochs", "batch_size") else 0):
             raise SystemExit(f"--{name.replace('_', '-')} must be >= {1 if name in ('epochs', 'batch_size') else 0}, got {v}")
     select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
+    if select == "val_bestof_mse" and args.val_best_of <= 0:
+        raise SystemExit("--select val_bestof_mse needs --val-best-of K > 0")
     if select == "offline" and args.offline_val <= 0:
         raise SystemExit("--select offline needs --offline-val N_FRAMES")
     os.makedirs(args.out, exist_ok=True)
@@ -317,7 +340,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         _log(f"resuming from {last_path}: epoch {resume_state['epoch']} step {resume_state['step_in_epoch']}")
     elif args.resume:
         _log(f"--resume: no {last_path} yet, starting fresh")
-    train_ds = ExpertDataset(args.data, "train")
+    render_fn = None
+    if args.bev_store:
+        from training.bev_store import BevStore, BevStoreError
+        try:
+            render_fn = BevStore(args.bev_store, args.data)
+        except BevStoreError as e:
+            raise SystemExit(f"error: --bev-store: {e}") from None
+        _log(f"BEV store {args.bev_store}: {render_fn.meta['n']} stacks {tuple(render_fn.meta['shape'])}")
+    train_ds = ExpertDataset(args.data, "train", render_fn=render_fn)
     if len(train_ds) == 0:
         raise SystemExit(f"{args.data}: the train split is empty")
     c, s, s2 = train_ds.image_shape
@@ -344,8 +375,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             raise CheckpointError(f"{last_path}: sampling box {config.box_lo}..{config.box_hi} differs from the "
                                   f"dataset's {box_lo}..{box_hi}")
         model.train()
-    train_ds = ExpertDataset(args.data, "train", box_lo=config.box_lo, box_hi=config.box_hi, with_ego=config.ego_state)
-    val_ds = ExpertDataset(args.data, "val", box_lo=config.box_lo, box_hi=config.box_hi, with_ego=config.ego_state)
+    train_ds = ExpertDataset(args.data, "train", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
+                             with_ego=config.ego_state)
+    val_ds = ExpertDataset(args.data, "val", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
+                           with_ego=config.ego_state)
     raw = model.to(device)
     if args.channels_last:
         raw = raw.to(memory_format=torch.channels_last)
@@ -542,7 +575,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         do_val = val_loader is not None and ((epoch + 1) % max(1, args.val_every) == 0 or epoch + 1 == args.epochs)
         if do_val:
             tv = time.time()
-            rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress, args.max_val_batches))
+            rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress, args.max_val_batches,
+                                best_of=args.val_best_of))
             if oval is not None:
                 rec.update(oval(raw, device))
             last_val_s = time.time() - tv
@@ -561,6 +595,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "args": args_d}
             save_checkpoint(os.path.join(args.out, "best.pt"), raw, raw.config, meta)
             save_checkpoint(os.path.join(args.out, "best_fp16.pt"), raw, raw.config, meta, fp16=True)
+        if args.keep_epochs and do_val:
+            os.makedirs(os.path.join(args.out, "epochs"), exist_ok=True)
+            save_checkpoint(os.path.join(args.out, "epochs", f"epoch_{epoch + 1:03d}_fp16.pt"), raw, raw.config,
+                            {"epoch": epoch + 1, "metric": select, "record": rec, "args": args_d}, fp16=True)
         rec["best"] = state["best"]
         rec["best_epoch"] = state["best_epoch"]
         rec["elapsed_s"] = time.time() - t_start
@@ -581,6 +619,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             si = rec["val_prior_rmse_si"]
             msg += (f" | val loss {rec['val_loss']:.4f} prior-sample MSE {rec['val_prior_mse']:.4f} "
                     f"(RMSE d {si[0]:.3f} m, v {si[1]:.3f} m/s, T {si[2]:.3f} s) mean-MSE {rec['val_prior_mean_mse']:.4f}")
+            if "val_bestof_mse" in rec:
+                msg += f" best-of-{rec['val_bestof_k']} MSE {rec['val_bestof_mse']:.4f}"
             if oval is not None:
                 msg += (f" | offline pB {rec['oval_pB']:.3f} cost/expert {rec['oval_cost_ratio_median']:.3f} "
                         f"({rec['oval_n_frames']} frames)")
