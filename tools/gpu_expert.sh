@@ -15,6 +15,11 @@
 #       && bash tools/gpu_expert.sh train 5.5 --smoke
 #   call 3, at once (carry nothing new):  bash tools/gpu_expert.sh train 9.3
 #
+#   Or, with a dataset recorded on the CPU (python -m training.record --lockstep 32 --scene-cache
+#   build/scene_cache/trainval: about 30 min for all 1 903 scenarios on 2 cores), one call without Warp:
+#   carry build/chunks and a folder with its samples.npz and manifest.json (DS):
+#       DS=build/train_ds bash tools/gpu_expert.sh train 9.5
+#
 #   checks            the CUDA checks (python -m tests.test_cuda, with the bundled scenes from the exact
 #                     cache build/scene_cache/bundled for the lockstep equality checks) -> $OUT/test_cuda.log
 #   record CHUNK [P]  the dense-FOP expert of one scene-cache chunk, lockstep P (default 256), on CUDA
@@ -46,8 +51,9 @@ checks)
     echo "== checks $(date -Is) commit ${WARP_SP_COMMIT:-?}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
     python3 -c 'import numpy, torch, cv2, warp; print("numpy", numpy.__version__, "torch", torch.__version__, "warp", warp.__version__)'
-  } 2>&1 | tee "$OUT/test_cuda.log"
-  WARP_SP_BUNDLED_CACHE=build/scene_cache/bundled timeout "${CHECK_S:-300}" python3 -m tests.test_cuda 2>&1 | tee -a "$OUT/test_cuda.log"
+  } 2>&1 | tee "$OUT/${CHECK_FILE:-test_cuda.log}"
+  WARP_SP_BUNDLED_CACHE=build/scene_cache/bundled timeout "${CHECK_S:-300}" python3 -m tests.test_cuda 2>&1 \
+    | tee -a "$OUT/${CHECK_FILE:-test_cuda.log}"
   exit "${PIPESTATUS[0]}"
   ;;
 record)
@@ -66,6 +72,17 @@ train)
   MODELS=${1:-"ego:full:0.25:ego full:full:1.0 w25:full:0.25 no_gen:no_gen:0.25 std_prior:std_prior:0.25"}
   T0=$(date +%s)
   RUNS="$DEV/runs"; mkdir -p "$RUNS/dataset"
+  if [ -n "${DS:-}" ]; then  # a dataset recorded elsewhere (samples.npz, manifest.json): BEV scenes from the chunks
+    [ -f "$DS/samples.npz" ] || { echo "gpu_expert.sh train: DS=$DS has no samples.npz" >&2; exit 2; }
+    mkdir -p "$DEV/ds"
+    cp "$DS"/samples.npz "$DS"/manifest.json "$DEV/ds/" && cp "$DS"/stats.json "$DEV/ds/" 2>/dev/null
+    pids=""
+    for c in ${CHUNKS:-build/chunks/chunk-*}; do
+      python3 -m warp_sp.scene_cache export-bev "$c" --out "$DEV/ds/scenes" >> "$RUNS/dataset/merge.log" 2>&1 & pids="$pids $!"
+    done
+    for p in $pids; do wait "$p" || { echo "gpu_expert.sh train: export-bev failed" >&2; exit 2; }; done
+    echo "== $(ls "$DEV/ds/scenes" | wc -l) BEV scenes exported in $(( $(date +%s) - T0 )) s"
+  fi
   if [ ! -f "$DEV/ds/samples.npz" ]; then
     ls "$DEV"/rec/*.tar >/dev/null 2>&1 || { echo "gpu_expert.sh train: no recorded chunks in $DEV/rec" >&2; exit 2; }
     # the BEV scenes from the chunks' BEV maps (compact: 30 MiB for 1 903 scenes in the cache, 36 MiB exported)
