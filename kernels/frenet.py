@@ -975,7 +975,13 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outpu
 # re-packed here.  A captured CUDA graph, however, keeps the values it was captured with.
 
 class LaunchCache:
-    """Recorded launches keyed by (kernel, slot); only changed arguments are re-packed."""
+    """Recorded launches keyed by (kernel, slot); only changed arguments are re-packed.
+
+    Launches of up to ``SMALL_DIM`` threads keep one recorded launch per dim: small searches
+    such as FISS+ alternate between a few sizes, and ``set_dim`` costs about as much as a
+    one-row CPU kernel (~2.5 us).  Larger ones share one per (kernel, slot) and are resized."""
+
+    SMALL_DIM = 64
 
     def __init__(self):
         self._cmds: dict = {}
@@ -985,7 +991,7 @@ class LaunchCache:
 
     def prepare(self, kernel, dim: int, args: list, device, slot=0):
         """The recorded launch for (kernel, slot) with these arguments, not yet run."""
-        key = (kernel.key, slot)
+        key = (kernel.key, slot, dim if dim <= self.SMALL_DIM else 0)
         hit = self._cmds.get(key)
         if hit is None:
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True)

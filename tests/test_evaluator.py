@@ -12,7 +12,7 @@ import warp as wp
 
 from warp_sp.containers import (REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_SPEED, TRAJ, EgoState,
                                 ObstaclePrediction, PlanningProblem)
-from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
+from warp_sp.evaluator import BatchEvaluator, GridFactors, factorize, init_warp
 from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
@@ -241,6 +241,57 @@ def test_buffers_are_reused_between_calls():
     for _ in range(3):
         ev.evaluate(cand)
     assert ids == {k: a.ptr for k, a in ev._main._arrays.items()}
+
+
+@pytest.mark.parametrize("device,shape", CONFIGS)
+def test_small_calls_on_one_evaluator_equal_fresh_evaluators(device, shape):
+    """A search's many small calls of changing size (FISS+: 1..26 rows), mixed with grid passes
+    and trajectory roll-outs, reuse the wired structs, recorded launches and buffer views of
+    earlier calls; each must give exactly what a fresh evaluator gives for that call alone,
+    also for ``best`` (on the CPU the argmin runs only when read) and ``best_plan``."""
+    rng = np.random.default_rng(11)
+    prob = random_problem(rng, n_obs=6, t0=3)
+    grid = SamplingGrid.uniform(5).candidates()
+    pool = random_candidates(rng, 200)
+    ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
+    ev.set_problem(prob)
+    calls = [(pool[:7], None), (pool[7:8], None), (grid, factorize(grid)), (pool[8:34], None), (pool[34:39], None),
+             (pool[39:40], "rollout"), (pool[40:46], None), (pool[46:49], "best_plan"), (pool[49:56], None)]
+    for cand, how in calls:
+        fresh = BatchEvaluator(EvalConfig(), device=device, shape=shape)
+        fresh.set_problem(prob)
+        factors = how if isinstance(how, GridFactors) else None
+        if how == "rollout":
+            a, b = ev.rollout(cand), fresh.rollout(cand)
+            np.testing.assert_array_equal(a.traj, b.traj)
+        else:
+            a = ev.evaluate(cand, factors=factors, validate=False, output="numpy")
+            b = fresh.evaluate(cand, factors=factors, output="numpy")
+        for name in ("cost", "reasons", "terms", "n_steps"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        if how == "best_plan":  # the chosen trajectory without reading ``best`` first
+            pa, pb = ev.best_plan(), fresh.best_plan()
+            np.testing.assert_array_equal(pa.index, pb.index)
+            np.testing.assert_array_equal(pa.traj, pb.traj)
+        elif how != "rollout":
+            cost = np.asarray(b.cost)
+            expect = int(np.argmin(cost)) if np.isfinite(cost).any() else -1
+            assert a.best == b.best == expect
+
+
+def test_stale_results_do_not_redo_a_newer_argmin():
+    """Reading ``best`` of an older result after a newer call must not overwrite the newer
+    call's argmin (the deferred argmin runs only for the evaluator's latest pass)."""
+    rng = np.random.default_rng(12)
+    ev = BatchEvaluator(EvalConfig(), device="cpu", shape="rows")
+    ev.set_problem(random_problem(rng, n_obs=4))
+    pool = random_candidates(rng, 40)
+    old = ev.evaluate(pool[:30], output="numpy")
+    new = ev.evaluate(pool[30:], output="numpy")
+    expect = int(np.argmin(np.asarray(new.cost))) if np.isfinite(np.asarray(new.cost)).any() else -1
+    assert new.best == expect
+    old.best  # noqa: B018 (stale: launches nothing)
+    assert int(ev.best_plan().index[0]) == (expect if expect >= 0 else -1)
 
 
 @pytest.mark.parametrize("device,shape", CONFIGS)

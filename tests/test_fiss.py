@@ -231,6 +231,92 @@ def test_refinement_bound_is_enforced(ev, road):
     assert end is not None and c == pytest.approx(r.cost, rel=1e-6)
 
 
+def _refine_numpy(p: FissPlusPlanner, x0: np.ndarray, coarse_cost: float):
+    """The refinement written with numpy 3-vectors (the straightforward form of
+    FissPlusPlanner._refine, which uses Python floats for speed)."""
+    ev, lo, hi = p.evaluator, p._lower, p._upper
+    x, r = x0.copy(), p._steps.copy()
+    refined, points = [], []
+    n_pts = n_calls = n_feas = 0
+    dims = np.arange(3)
+
+    def run(rows):
+        nonlocal n_pts, n_calls, n_feas
+        rows = rows.astype(np.float32)
+        res = ev.evaluate(rows)
+        n_calls += 1
+        n_pts += len(rows)
+        tot = res.terms.sum(0).tolist()
+        for j, rs in enumerate(res.reasons.tolist()):
+            cj = tot[j] if tot[j] == tot[j] else float("inf")
+            refined.append((cj, len(points)))
+            points.append((rows[j].astype(np.float64), rs))
+            n_feas += rs == 0
+        return tot
+
+    for it in range(p.refine_iters):
+        probes = np.repeat(x[None], 6, axis=0)
+        probes[2 * dims, dims] -= r
+        probes[2 * dims + 1, dims] += r
+        np.clip(probes, lo, hi, out=probes)
+        with_x = (not p.refine_final_point) or it > 0
+        tot = run(np.concatenate([probes, x[None]]) if with_x else probes)
+        jm, jp = np.asarray(tot[0:6:2]), np.asarray(tot[1:6:2])
+        dx = probes[2 * dims + 1, dims] - probes[2 * dims, dims]
+        g = np.zeros(3)
+        nz = dx != 0
+        g[nz] = (jp[nz] - jm[nz]) / dx[nz]
+        r *= 0.5
+        gn = float(np.linalg.norm(g))
+        if not np.isfinite(gn):
+            break
+        if gn > 0:
+            x = np.clip(x - r * g / gn, lo, hi)
+    else:
+        if p.refine_final_point and p.refine_iters > 0:
+            run(x[None])
+    n_valid = 0
+    for c, seq in sorted(refined):
+        if c > coarse_cost:
+            break
+        n_valid += 1
+        if points[seq][1] == 0:
+            return points[seq][0], c, n_pts, n_calls, n_valid, n_feas
+    return None, coarse_cost, n_pts, n_calls, n_valid, n_feas
+
+
+@pytest.mark.parametrize("final", [True, False])
+def test_refinement_equals_numpy_formulation(ev, road, final):
+    """Bit-identical to the numpy form: the same rows reach the evaluator, the same point wins."""
+    rng = np.random.default_rng(3)
+    obstacles = ObstaclePrediction.static([[35.0, 1.5, 0.0, 4.5, 1.8], [70.0, -1.5, 0.0, 4.5, 1.8]], STEPS)
+    p = make_fiss(1000, ev, refine_final_point=final)
+    for k in range(8):
+        e = ego(s_d=rng.uniform(1.0, 13.5), d=rng.uniform(-1.2, 1.2), d_d=rng.uniform(-0.5, 0.5))
+        ev.set_problem(ctx_for(road, obstacles, e).problem)
+        x0 = p.candidates[rng.integers(p.n)].astype(np.float64)
+        if k % 2:
+            x0 = p.candidates[np.argmax(p.candidates[:, 0])].astype(np.float64)  # d_f on the box edge
+        for bound in (float("inf"), 50.0):
+            with Spy(ev) as a:
+                got = p._refine(x0, bound)
+            with Spy(ev) as b:
+                want = _refine_numpy(p, x0, bound)
+            assert len(a.calls) == len(b.calls)
+            for ra, rb in zip(a.calls, b.calls):
+                assert ra.tobytes() == rb.tobytes()
+            assert (got[0] is None) == (want[0] is None)
+            if got[0] is not None:
+                assert got[0].tobytes() == want[0].tobytes()
+            assert got[1:] == want[1:]
+
+
+def test_grid_beyond_the_evaluator_horizon_fails_at_construction(ev):
+    """plan() skips the per-call validation, so make_fiss checks the grid box once."""
+    with pytest.raises(ValueError, match="max_horizon"):
+        FissPlusPlanner(SamplingGrid.for_n(125).with_t_range((3.0, 6.0)), ev)
+
+
 def test_refinement_literal_variant(ev, road):
     ctx = ctx_for(road, ObstaclePrediction.empty(STEPS), ego(s_d=8.0, d=0.3))
     p = make_fiss(125, ev, refine_final_point=False)

@@ -44,6 +44,31 @@ def test_recorded_launch_sees_struct_changes():
     cache.launch(scale_kernel, 3, [t, 1, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [-3, -4, -5])
     out.zero_()
-    cache.launch(scale_kernel, 2, [t, 1, out], "cpu")  # a new dimension
+    cache.launch(scale_kernel, 2, [t, 1, out], "cpu")  # a new (small) dimension: its own recorded launch
     np.testing.assert_array_equal(out.numpy(), [-3, -4, 0])
-    assert len(cache._cmds) == 1  # one recorded launch served every call
+    assert len(cache._cmds) == 2
+    t.scale = -2.0  # seen by the dim-3 launch recorded before (same instance) ...
+    cache.launch(scale_kernel, 3, [t, 1, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [-7, -9, -11])
+    u = Scaled()  # ... and a new instance is re-packed into it as well
+    u.scale = 1.0
+    u.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    cache.launch(scale_kernel, 3, [u, 0, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [1, 2, 3])
+    assert len(cache._cmds) == 2  # one recorded launch per small dim served every call
+
+
+def test_large_launches_share_one_recorded_launch():
+    cache = LaunchCache()
+    n = LaunchCache.SMALL_DIM + 10
+    s = Scaled()
+    s.scale = 1.0
+    s.data = wp.array(np.arange(n + 5, dtype=np.float32), dtype=float, device="cpu")
+    out = wp.zeros(n + 5, dtype=float, device="cpu")
+    cache.launch(scale_kernel, n + 5, [s, 0, out], "cpu")
+    out.zero_()
+    cache.launch(scale_kernel, n, [s, 0, out], "cpu")  # resized, not recorded again
+    expect = np.arange(n + 5, dtype=np.float32)
+    expect[n:] = 0
+    np.testing.assert_array_equal(out.numpy(), expect)
+    assert len(cache._cmds) == 1

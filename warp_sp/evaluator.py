@@ -99,22 +99,23 @@ class _Buffers:
     def __init__(self, device):
         self.device = device
         self._arrays: dict = {}
+        self._views: dict = {}  # id(array) -> (array, its numpy view), see ``view``
         self.launches = K.LaunchCache()
         self.generation = 0
         self.lay = K.Layout()
         self.tab = K.Tables()
         self.out = K.Outputs()
-        self.sizes = None  # the sizes the structs were last wired for
+        self.layout = ((None,) * 5, None)  # (arrays, counts) last written into ``lay`` (see BatchEvaluator._prepare)
+        self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
         a = self._arrays.get(name)
-        dtype = {float: wp.float32, int: wp.int32}.get(dtype, dtype)
-        shape = tuple(max(int(n), 1) for n in shape)
-        if a is not None and a.dtype == dtype and len(a.shape) == len(shape) and all(
-                have >= need for have, need in zip(a.shape, shape)):
+        dtype = _DTYPES.get(dtype, dtype)
+        if a is not None and a.dtype == dtype and _fits(a.shape, shape):  # every axis of a is >= 1
             return a
+        shape = tuple(max(int(n), 1) for n in shape)
         cap = list(shape)
         if a is not None and len(a.shape) == len(shape):
             cap = [max(c, h) for c, h in zip(cap, a.shape)]
@@ -125,8 +126,38 @@ class _Buffers:
         else:
             a = wp.zeros(tuple(cap), dtype=dtype, device=self.device)
         self._arrays[name] = a
+        self._views.clear()  # drop views of replaced arrays
         self.generation += 1
         return a
+
+    def view(self, a: wp.array) -> np.ndarray:
+        """``a.numpy()`` of a host array, built once per array (``numpy()`` makes a new view
+        on every call).  Only for arrays that live on the host (CPU device or pinned)."""
+        hit = self._views.get(id(a))
+        if hit is None or hit[0] is not a:
+            hit = self._views[id(a)] = (a, a.numpy())
+        return hit[1]
+
+
+_DTYPES = {float: wp.float32, int: wp.int32}
+
+
+def _same_objects(a: tuple, b: tuple) -> bool:
+    """Whether two equally long tuples hold the same objects (by identity)."""
+    for x, y in zip(a, b):
+        if x is not y:
+            return False
+    return True
+
+
+def _fits(have: tuple, need: tuple) -> bool:
+    """Whether an array of shape ``have`` holds ``need`` (same rank, every axis as long)."""
+    if len(have) != len(need):
+        return False
+    for h, n in zip(have, need):
+        if h < n:
+            return False
+    return True
 
 
 def _set(struct, name: str, value) -> None:
@@ -276,7 +307,7 @@ class BatchEvaluator:
         state = np.empty((P, 8), np.float32)
         for i, p in enumerate(problems):
             e = p.ego.as_array()
-            if not np.all(np.isfinite(e)):
+            if not all(map(math.isfinite, e.tolist())):  # (cheaper than np.isfinite for 6 values)
                 raise ValueError(f"problem {i}: ego state contains NaN or inf: {p.ego}")
             if not (math.isfinite(p.v_target) and p.v_target >= 0):
                 raise ValueError(f"problem {i}: v_target must be finite and >= 0, got {p.v_target}")
@@ -294,7 +325,7 @@ class BatchEvaluator:
             self._starts.state = dev_state
             self._static_gen += 1
         if self.device.is_cpu:
-            dev_state.numpy()[:P] = state
+            S.view(dev_state)[:P] = state
         else:
             self._wait_host()
             host = S.get("state_host", dev_state.shape, float, pinned=True)
@@ -414,7 +445,7 @@ class BatchEvaluator:
                 self._keepalive = flat
             elif self.device.is_cpu:
                 arr = B.get("cand", (total, 3), float)
-                arr.numpy()[:total] = flat
+                B.view(arr)[:total] = flat
             else:  # host -> pinned staging -> device (asynchronous)
                 self._wait_host()
                 host = B.get("cand_host", (total, 3), float, pinned=True)
@@ -443,6 +474,12 @@ class BatchEvaluator:
             raise ValueError(f"candidates: horizon T must be > 0, got min T = {t_min}")
         if t_max > self.config.max_horizon + 1e-6:
             raise ValueError(f"candidates: T = {t_max} exceeds EvalConfig.max_horizon = {self.config.max_horizon}")
+
+    def check_candidates(self, candidates) -> None:
+        """Raise ValueError for candidates that ``evaluate(validate=True)`` rejects (NaN/inf,
+        T outside (0, max_horizon]).  A planner whose rows all come from a box it checked once
+        (grid cells, points clipped to the grid box) may then evaluate with validate=False."""
+        self._validate_numpy(np.asarray(candidates, dtype=np.float32).reshape(-1, 3))
 
     def _validate_numpy(self, c: np.ndarray) -> None:
         if c.size == 0:
@@ -505,17 +542,22 @@ class BatchEvaluator:
         shape = self.shape_for(n_total)
         direct = shape == "rows" and not factorised
         lay, tab, out = B.lay, B.tab, B.out
-        _set(lay, "cand", cand)
-        _set(lay, "n", N)
-        _set(lay, "identity", 0 if factorised else 1)
-        _set(lay, "lat_idx", lat_idx)
-        _set(lay, "lon_idx", lon_idx)
-        _set(lay, "n_lat", n_lat)
-        _set(lay, "n_lon", n_lon)
-        _set(lay, "lat_src", lat_src)
-        _set(lay, "lon_src", lon_src)
-        sizes = (P, N, n_lat, n_lon, want_traj, direct, shape)
-        if sizes != B.sizes:
+        # skip the field writes where the layout is the last pass's (arrays by identity)
+        arrays, counts = (cand, lat_idx, lon_idx, lat_src, lon_src), (N, n_lat, n_lon, 0 if factorised else 1)
+        last_arrays, last_counts = B.layout
+        if not _same_objects(arrays, last_arrays):
+            for name, a in zip(("cand", "lat_idx", "lon_idx", "lat_src", "lon_src"), arrays):
+                _set(lay, name, a)
+        if counts != last_counts:
+            for name, v in zip(("n", "n_lat", "n_lon", "identity"), counts):
+                _set(lay, name, v)
+        B.layout = (arrays, counts)
+        # The buffers only grow, so a pass of the same mode that needs no more rows than the
+        # last wiring finds the structs wired already (no buffer look-ups on the hot path).
+        mode = (want_traj, direct, factorised, shape)
+        sizes = (P, P * n_lat, P * n_lon, n_total)
+        wired = B.wired
+        if wired is None or wired[0] != mode or not _fits(wired[1], sizes):
             nT = len(COST_TERMS)
             if not direct:
                 _set(tab, "lat", B.get("lat", (P * n_lat, Kmax), wp.vec4))
@@ -544,8 +586,8 @@ class BatchEvaluator:
             _set(out, "best_traj", B.get("best_traj", (P, Kmax, len(TRAJ_FIELDS)), float))
             if want_traj:
                 _set(out, "traj", B.get("traj", (n_total, Kmax, len(TRAJ_FIELDS)), float))
-            B.sizes = sizes
-        _set(out, "want_traj", int(want_traj))
+            _set(out, "want_traj", int(want_traj))
+            B.wired = (mode, sizes)
         return P, N, n_total, n_lat, n_lon, factorised, direct, shape
 
     #: "auto" on CUDA: one thread per (candidate, step) up to this many candidates per pass (the
@@ -561,8 +603,10 @@ class BatchEvaluator:
             return "rows"
         return "steps" if n_total <= self.AUTO_STEPS_MAX else "rows"
 
-    def _issue(self, B: _Buffers, desc, want_traj: bool, chosen: bool, readback: bool) -> None:
-        """Issue one pass on the device (no host synchronisation)."""
+    def _issue(self, B: _Buffers, desc, want_traj: bool, chosen: bool, readback: bool) -> bool:
+        """Issue one pass on the device (no host synchronisation).  Returns whether the argmin
+        ran: on the CPU the rows shape leaves it to the first read that needs it (``_argmin``;
+        a search reading only costs and reasons skips one launch per call)."""
         P, N, n_total, n_lat, n_lon, factorised, direct, shape = desc
         dev, cache = self.device, B.launches
         lay, tab, out = B.lay, B.tab, B.out
@@ -581,8 +625,11 @@ class BatchEvaluator:
                 K.launch_longitudinal_rows(P * n_lon, lay, st, road, obs, ego, lim, tab, device=dev, cache=cache)
                 K.launch_combine_rows(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, pool=self._pool,
                                       chunks=chunks, cache=cache)
-            K.launch_best_rows(P, N, out, device=dev, cache=cache)
+            argmin = chosen or not dev.is_cpu
+            if argmin:
+                K.launch_best_rows(P, N, out, device=dev, cache=cache)
         else:
+            argmin = True
             K.launch_lateral_steps(P * n_lat, P, lay, st, lim, tab, out, device=dev, cache=cache)
             K.launch_longitudinal_steps(P * n_lon, lay, st, road, lim, tab, device=dev, cache=cache)
             K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
@@ -594,6 +641,15 @@ class BatchEvaluator:
             info_h, traj_h = self._host_best(B, P)
             wp.copy(info_h, out.best_info, count=P * K.N_BEST)
             wp.copy(traj_h, out.best_traj, count=P * self.k_max * len(TRAJ_FIELDS))
+        return argmin
+
+    def _argmin(self, B: _Buffers, last: Optional[dict] = None) -> None:
+        """Run the deferred argmin of B's last pass (rows shape on the CPU), once.  ``last``: the
+        pass a result belongs to; a stale one (B ran again since) launches nothing."""
+        last = B.last if last is None else last
+        if last is B.last and not last["argmin"]:
+            K.launch_best_rows(last["P"], last["N"], B.out, device=self.device, cache=B.launches)
+            last["argmin"] = True
 
     def _host_best(self, B: _Buffers, P: int):
         return (B.get("best_info_host", (P, K.N_BEST), float, pinned=True),
@@ -605,9 +661,9 @@ class BatchEvaluator:
         P = len(self._problems)
         cand, N, kind = self._as_warp(candidates, P, validate, B)
         desc = self._prepare(B, cand, N, factors, want_traj)
-        self._issue(B, desc, want_traj, chosen=False, readback=False)
+        argmin = self._issue(B, desc, want_traj, chosen=False, readback=False)
         self._inflight = self.device.is_cuda
-        B.last = {"P": P, "N": N, "chosen": False, "readback": False}
+        B.last = {"P": P, "N": N, "chosen": False, "readback": False, "argmin": argmin}
         return self._results(B, kind if output is None else output, P, N, want_traj)
 
     def _run_graph(self, candidates, factors, validate, output) -> CandidateResults:
@@ -644,13 +700,13 @@ class BatchEvaluator:
         if factors is not None:
             self._graph_fast[(P, N, id(factors), B.generation, self._static_gen)] = (candidates, replay, kind)
         self._inflight = True
-        B.last = {"P": P, "N": N, "chosen": True, "readback": True}
+        B.last = {"P": P, "N": N, "chosen": True, "readback": True, "argmin": True}
         return self._results(B, kind if output is None else output, P, N, False)
 
     def _replayed(self, B: _Buffers, replay, kind, P, N, output) -> CandidateResults:
         replay()
         self._inflight = True
-        B.last = {"P": P, "N": N, "chosen": True, "readback": True}
+        B.last = {"P": P, "N": N, "chosen": True, "readback": True, "argmin": True}
         return self._results(B, kind if output is None else output, P, N, False)
 
     def _capture(self, issue):
@@ -669,6 +725,7 @@ class BatchEvaluator:
             raise RuntimeError("best_plan: call evaluate first")
         P = B.last["P"]
         if not B.last["chosen"]:
+            self._argmin(B)
             K.launch_best_trajectory(P, B.lay, self._starts, self._road, self._lim, B.out, device=self.device,
                                      cache=B.launches)
             B.last["chosen"] = True
@@ -703,54 +760,73 @@ class BatchEvaluator:
         return hit[1:]
 
     def _results(self, B: _Buffers, output, P, N, want_traj) -> CandidateResults:
-        n = P * N
-        out = B.out
-        last = B.last
         if output == "torch" and torch is None:
             raise RuntimeError("output='torch' needs torch")
-        dev = self.device
-        synced = []
+        return CandidateResults(_PassReader(self, B, output, P, N, want_traj))
 
-        def to_torch(a):
-            if dev.is_cuda and not synced:  # torch's stream waits for the kernels on Warp's stream
-                self._torch_stream().wait_stream(dev.stream)
-                synced.append(True)
+
+class _PassReader:
+    """Reads the fields of one pass for its ``CandidateResults``: views of B's output buffers
+    as numpy (cached views on the CPU, a copy from CUDA), torch or Warp arrays."""
+
+    __slots__ = ("ev", "B", "output", "P", "N", "want_traj", "last", "synced")
+
+    def __init__(self, ev: BatchEvaluator, B: _Buffers, output: str, P: int, N: int, want_traj: bool):
+        if output not in ("numpy", "torch", "warp"):
+            raise KeyError(output)
+        self.ev, self.B, self.output, self.P, self.N, self.want_traj = ev, B, output, P, N, want_traj
+        self.last = B.last
+        self.synced = False
+
+    def conv(self, a: wp.array):
+        if self.output == "numpy":
+            return self.numpy(a)
+        if self.output == "torch":
+            dev = self.ev.device
+            if dev.is_cuda and not self.synced:  # torch's stream waits for the kernels on Warp's stream
+                self.ev._torch_stream().wait_stream(dev.stream)
+                self.synced = True
             return wp.to_torch(a)
+        return a
 
-        conv = {"warp": lambda a: a, "torch": to_torch, "numpy": lambda a: a.numpy()}[output]
+    def numpy(self, a: wp.array) -> np.ndarray:
+        return self.B.view(a) if self.ev.device.is_cpu else a.numpy()
 
-        def best_host():
-            if last.get("readback") and dev.is_cuda:
-                wp.synchronize_device(dev)
-                self._inflight = False
-                b = self._host_best(B, P)[0].numpy()[:P, K.N_BEST - 1].astype(np.int64)
-            else:
-                b = out.best_idx.numpy()[:P].astype(np.int64)  # one small copy (and wait) on CUDA
-                b = np.where(b >= N, -1, b)
-            return b
+    def best_host(self) -> np.ndarray:
+        ev, B, P, dev = self.ev, self.B, self.P, self.ev.device
+        if self.last.get("readback") and dev.is_cuda:
+            wp.synchronize_device(dev)
+            ev._inflight = False
+            b = ev._host_best(B, P)[0].numpy()[:P, K.N_BEST - 1].astype(np.int64)
+        else:
+            ev._argmin(B, self.last)
+            b = self.numpy(B.out.best_idx)[:P].astype(np.int64)  # one small copy (and wait) on CUDA
+            b = np.where(b >= self.N, -1, b)
+        return b
 
-        def read(name):
-            if output == "warp":
-                if name == "best":
-                    return out.best_idx
-                if name == "feasible":
-                    return None
-                return {"cost": out.cost, "reasons": out.reasons, "terms": out.terms, "n_steps": out.npts,
-                        "traj": out.traj if want_traj else None}[name]
+    def __call__(self, name: str):
+        out, P, N = self.B.out, self.P, self.N
+        n = P * N
+        if self.output == "warp":
             if name == "best":
-                b = best_host()
-                return int(b[0]) if P == 1 else b
+                self.ev._argmin(self.B, self.last)
+                return out.best_idx
             if name == "feasible":
-                return read("reasons") == 0
-            if name == "traj":
-                if not want_traj:
-                    return None
-                t = conv(out.traj)[:n]
-                return t.reshape(P, N, *t.shape[1:]) if P > 1 else t
-            if name == "terms":
-                t = conv(out.terms)[:, :n]
-                return t.reshape(len(COST_TERMS), P, N) if P > 1 else t
-            a = conv({"cost": out.cost, "reasons": out.reasons, "n_steps": out.npts}[name])[:n]
-            return a.reshape(P, N) if P > 1 else a
-
-        return CandidateResults(read)
+                return None
+            return {"cost": out.cost, "reasons": out.reasons, "terms": out.terms, "n_steps": out.npts,
+                    "traj": out.traj if self.want_traj else None}[name]
+        if name == "best":
+            b = self.best_host()
+            return int(b[0]) if P == 1 else b
+        if name == "feasible":
+            return self("reasons") == 0
+        if name == "traj":
+            if not self.want_traj:
+                return None
+            t = self.conv(out.traj)[:n]
+            return t.reshape(P, N, *t.shape[1:]) if P > 1 else t
+        if name == "terms":
+            t = self.conv(out.terms)[:, :n]
+            return t.reshape(len(COST_TERMS), P, N) if P > 1 else t
+        a = self.conv({"cost": out.cost, "reasons": out.reasons, "n_steps": out.npts}[name])[:n]
+        return a.reshape(P, N) if P > 1 else a

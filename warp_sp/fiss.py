@@ -36,9 +36,6 @@ from .params import SamplingGrid
 from .planning import PlanContext, PlanResult
 
 _INF = float("inf")
-_DIMS = np.arange(3)
-_M_ROWS = 2 * _DIMS  # probe rows x - r_dim
-_P_ROWS = 2 * _DIMS + 1  # probe rows x + r_dim
 
 
 class FissPlusPlanner:
@@ -95,6 +92,9 @@ class FissPlusPlanner:
         self._upper = grid.upper.astype(np.float64)
         self._steps = grid.steps.astype(np.float64)
         self._buf = np.empty((7, 3), np.float32)  # rows of one evaluator call (search or refinement)
+        # Every row plan() evaluates is a grid cell or a point clipped to the grid box, so checking
+        # the cells and the box corners once here lets each call skip the evaluator's validation.
+        evaluator.check_candidates(np.concatenate([self.candidates, np.stack([self._lower, self._upper])]))
         self.prev_cell: Optional[int] = None
         self._estimate = self.estimate_base.copy()
 
@@ -127,10 +127,8 @@ class FissPlusPlanner:
         cand = self.candidates
         buf = self._buf
         nbrs = self.neighbours
-        gen = [False] * N
-        cost = [_INF] * N
-        reason = [0] * N
-        est = self._estimate.copy()  # +inf once generated (initial-guess scan)
+        cost: dict = {}  # generated cell -> its true cost (in generation order)
+        reason: dict = {}  # generated cell -> its rejection bits
         cands: list = []  # (true cost, cell) of every generated cell
         frontier: list = []
         push, pop = heapq.heappush, heapq.heappop
@@ -145,7 +143,7 @@ class FissPlusPlanner:
             k = len(cells)
             rows = buf[:k]
             np.take(cand, cells, axis=0, out=rows)
-            res = ev.evaluate(rows)
+            res = ev.evaluate(rows, validate=False)  # grid rows, checked once in __init__
             n_calls += 1
             n_gen += k
             tot = res.terms.sum(0).tolist()
@@ -155,11 +153,9 @@ class FissPlusPlanner:
                 cj = tot[j]
                 if cj != cj:  # NaN guard (cannot order it)
                     cj = _INF
-                gen[cell] = True
                 cost[cell] = cj
                 reason[cell] = rs[j]
                 push(cands, (cj, cell))
-            est[cells] = _INF
 
         best = -1
         while True:
@@ -169,14 +165,18 @@ class FissPlusPlanner:
                 if n_gen >= N:
                     break
                 # argmin over ungenerated cells; ties -> last scanned, as in the authors' code
+                est = self._estimate
+                if cost:  # generated cells are out
+                    est = est.copy()
+                    est[list(cost)] = _INF
                 start = N - 1 - int(np.argmin(est[::-1]))
             else:
                 start = cands[0][1]
             # FISS+ local search
             centre = start
             while True:
-                new = [j for j in nbrs[centre] if not gen[j]]
-                batch = new if gen[centre] else [centre] + new
+                new = [j for j in nbrs[centre] if j not in cost]
+                batch = new if centre in cost else [centre] + new
                 if batch:
                     generate(batch)
                 cc = cost[centre]
@@ -225,7 +225,7 @@ class FissPlusPlanner:
 
         # roll out the chosen plan (separate buffers)
         t = time.perf_counter()
-        roll = ev.rollout(end[None].astype(np.float32))
+        roll = ev.rollout(end[None].astype(np.float32), validate=False)  # inside the checked box
         n_calls += 1
         traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
         terms = np.asarray(roll.terms[:, 0], dtype=np.float64)
@@ -239,22 +239,27 @@ class FissPlusPlanner:
     def _refine(self, x0: np.ndarray, coarse_cost: float):
         """Projected-gradient refinement around the coarse end state x0 (authors' refine_solution).
 
-        Returns (end state or None, its cost, points generated, evaluator calls, validated, feasible)."""
+        Returns (end state or None, its cost, points generated, evaluator calls, validated, feasible).
+
+        The 3-vectors are Python floats (a handful of numpy calls per iteration cost more than the
+        evaluator call itself); every operation is the float64 one numpy did before, in the
+        same order, and ``np.linalg.norm`` stays numpy's, so the results are bit-identical."""
         ev = self.evaluator
-        lo, hi = self._lower, self._upper
+        lo, hi = self._lower.tolist(), self._upper.tolist()
         buf = self._buf
-        x = x0.copy()
-        r = self._steps.copy()
+        x = [float(v) for v in x0]
+        r = self._steps.tolist()
         refined: list = []  # (cost, seq)
-        points: list = []  # seq -> (end state (3,), reasons)
+        points: list = []  # seq -> (row (3 floats, before the float32 cast), reasons)
         n_pts = n_calls = n_feas = 0
         final = self.refine_final_point
 
-        def run(rows: np.ndarray):
+        def run(rows: list):
             nonlocal n_pts, n_calls, n_feas
-            res = ev.evaluate(rows)
+            k = len(rows)
+            buf[:k] = rows  # float32, as the evaluator sees them
+            res = ev.evaluate(buf[:k], validate=False)  # clipped to the grid box, checked in __init__
             n_calls += 1
-            k = rows.shape[0]
             n_pts += k
             tot = res.terms.sum(0).tolist()
             rs = res.reasons.tolist()
@@ -263,38 +268,36 @@ class FissPlusPlanner:
                 if cj != cj:
                     cj = _INF
                 heapq.heappush(refined, (cj, len(points)))
-                points.append((rows[j].astype(np.float64), rs[j]))
+                points.append((rows[j], rs[j]))
                 n_feas += rs[j] == 0
             return tot
 
         for it in range(self.refine_iters):
             # rows 0..5: x -/+ r per dimension (clipped); row 6: x (see module docstring)
-            probes = np.repeat(x[None], 6, axis=0)
+            xc = [_clip(x[d], lo[d], hi[d]) for d in range(3)]
+            probes = []
             for dim in range(3):
-                probes[2 * dim, dim] -= r[dim]
-                probes[2 * dim + 1, dim] += r[dim]
-            np.clip(probes, lo, hi, out=probes)
+                for sign in (-1.0, 1.0):
+                    row = list(xc)
+                    row[dim] = _clip(x[dim] - r[dim] if sign < 0 else x[dim] + r[dim], lo[dim], hi[dim])
+                    probes.append(row)
             with_x = (not final) or it > 0
-            k = 7 if with_x else 6
-            buf[:6] = probes
-            if with_x:
-                buf[6] = x
-            tot = run(buf[:k])
-            jm, jp = np.asarray(tot[0:6:2]), np.asarray(tot[1:6:2])
-            dx = probes[_P_ROWS, _DIMS] - probes[_M_ROWS, _DIMS]
+            tot = run(probes + [list(x)] if with_x else probes)
             g = np.zeros(3)
-            nz = dx != 0
-            g[nz] = (jp[nz] - jm[nz]) / dx[nz]
-            r *= 0.5
+            for dim in range(3):
+                dx = probes[2 * dim + 1][dim] - probes[2 * dim][dim]
+                if dx != 0:
+                    g[dim] = (tot[2 * dim + 1] - tot[2 * dim]) / dx
+            r = [v * 0.5 for v in r]
             gn = float(np.linalg.norm(g))
             if not math.isfinite(gn):
                 break
             if gn > 0:
-                x = np.clip(x - r * g / gn, lo, hi)
+                gl = g.tolist()
+                x = [_clip(x[d] - r[d] * gl[d] / gn, lo[d], hi[d]) for d in range(3)]
         else:
             if final and self.refine_iters > 0:
-                buf[0] = x
-                run(buf[:1])
+                run([list(x)])
 
         n_valid = 0
         while refined:
@@ -302,10 +305,15 @@ class FissPlusPlanner:
             if c > coarse_cost:
                 break
             n_valid += 1
-            pt, rs = points[seq]
+            row, rs = points[seq]
             if rs == 0:
-                return pt, c, n_pts, n_calls, n_valid, n_feas
+                return np.asarray(row, np.float32).astype(np.float64), c, n_pts, n_calls, n_valid, n_feas
         return None, coarse_cost, n_pts, n_calls, n_valid, n_feas
+
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one float (NaN and a value equal to a bound pass through unchanged)."""
+    return lo if v < lo else (hi if v > hi else v)
 
 
 def make_fiss(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None, **kw) -> FissPlusPlanner:
