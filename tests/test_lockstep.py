@@ -78,6 +78,23 @@ def test_fop_lockstep_equals_per_scenario(scenes, ev):
             assert st["ghost_cycles"] > 0  # finished episodes were kept until the refill
 
 
+def test_start_until_stops_taking_scenarios_and_the_started_ones_finish(scenes, ev):
+    """start_until_s = 0: only the first batch starts; those runs finish unchanged, the rest are
+    left (n_not_started) for a resumed run."""
+    pl = make_planner("fop", 8, ev, PlannerOptions())
+    sub = scenes[:5]
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=20) for s in sub[:2]}
+    got, st = _lockstep(pl, sub, 2, max_cycles=20)  # without a limit: all five
+    assert len(got) == 5 and st["n_not_started"] == 0
+    got = {}
+    st = Lockstep(pl, 2, max_cycles=20, progress=False).run(
+        _items(sub), lambda r, s: got.__setitem__(r["scenario_id"], r), start_until_s=0.0)
+    _assert_same(ref, got)  # the first two, complete
+    assert st["n_not_started"] == 3 and st["n_scenarios"] == 2
+    with pytest.raises(ValueError, match="start_until_s"):
+        Lockstep(pl, 2, progress=False).run(_items(sub), lambda r, s: None, start_until_s=-1.0)
+
+
 def test_paper_box_and_no_safety(scenes, ev):
     """One candidate set for all scenarios; without the safety layer a cycle without a plan ends the run."""
     grid = SamplingGrid.for_n(125)

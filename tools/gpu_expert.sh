@@ -31,6 +31,9 @@
 #                     (build/dev/bev.npy, once), then tools/train_gpu.sh for MIN minutes with the runs
 #                     in build/dev/runs (a later call continues them: --resume); --smoke runs the smoke
 #                     epoch first (the first training call on a machine).  MODELS: NAME:ABLATION:WIDTH[:ego] ...
+#   sweep [CACHE] [P]  the closed loop of the usable test split from its scene cache (default
+#                     build/scene_cache/test), lockstep P (default 256) on this device: FOP-1000 and SP-64
+#                     (SWEEP_SPECS), wall time per planner -> $OUT/sweep_<device>.tgz
 #
 # Everything runs from the repository root; Warp comes from .device/warp-1.5.1.tar.xz (unpacked once
 # into /tmp/site).  Set DEVICE=cpu for a dry run of every stage on the CPU (no payload, tiny sizes).
@@ -108,6 +111,27 @@ train)
   OUT_RESERVE_FILES=$NF OUT_RESERVE_MIB=$MB bash tools/train_gpu.sh --device "$DEVICE" --data "$DEV/ds" \
     --bev-store "$DEV/bev.npy" --runs "$RUNS" --out "$OUT" --minutes "$LEFT" --epochs "${EPOCHS:-10}" \
     --models "$MODELS" $SMOKE "${CPU_ARGS[@]}"
+  ;;
+sweep)
+  # the closed loop of the whole usable test split on this device, lockstep from the test scene cache:
+  # FOP-1000 and SP-64 (default checkpoint); records, tables and wall times -> $OUT/sweep_<dev>.tgz
+  cache=${1:-build/scene_cache/test}; P=${2:-256}
+  [ -f "$cache/index.json" ] || { echo "gpu_expert.sh sweep: $cache: no scene cache" >&2; exit 2; }
+  rc=0
+  for spec in ${SWEEP_SPECS:-fop=1000 sp=64}; do
+    kind=${spec%%=*}
+    t0=$(date +%s.%N)
+    python3 -m eval.sweep --scenarios test --scene-cache "$cache" --lockstep "$P" --device "$DEVICE" \
+      --threads "${THREADS:-8}" --planners "$kind" --n "$spec" --out "$DEV/sweep/$kind" --no-figures \
+      > "$DEV/sweep_$kind.log" 2>&1 || rc=$?
+    t1=$(date +%s.%N)
+    echo "== sweep $spec lockstep $P on $DEVICE: rc=$rc wall $(awk -v a="$t0" -v b="$t1" 'BEGIN { printf "%.1f", b - a }') s" \
+      | tee -a "$DEV/sweep/wall.txt"
+    grep -v "scn/s\|it/s" "$DEV/sweep_$kind.log" | tail -6
+  done
+  cp "$DEV"/sweep_*.log "$DEV/sweep/" 2>/dev/null
+  tar -czf "$OUT/sweep_$DEVICE.tgz" -C "$DEV" sweep
+  exit $rc
   ;;
 *)
   sed -n '2,30p' "$0" >&2

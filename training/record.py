@@ -261,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios per split")
     ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
                     help="stop each scenario after K cycles")
+    ap.add_argument("--start-minutes", type=float, default=None, metavar="M",
+                    help="with --lockstep: start no scenario after M minutes (the running ones finish, the rest "
+                         "are left for --resume); for a device call of fixed length")
     ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
     ap.add_argument("--problems-from", default=None, metavar="CACHE",
                     help="with --merge-only: (re)write problems/<id>.npz of the recorded scenarios from this scene "
@@ -329,6 +332,11 @@ def _main(argv=None) -> int:
     for sp in splits:
         if sp not in SPLITS:
             ap.error(f"argument --splits: unknown split {sp!r}; choose from {', '.join(SPLITS)}")
+    if args.start_minutes is not None:
+        if not (args.start_minutes >= 0):
+            ap.error(f"argument --start-minutes: must be >= 0, got {args.start_minutes}")
+        if not (args.lockstep or args.scene_cache):
+            ap.error("argument --start-minutes: only with --lockstep / --scene-cache")
     cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose)
     if (args.lockstep or args.scene_cache) and not args.merge_only:
@@ -568,7 +576,9 @@ def record_lockstep(args) -> int:
 
     t0 = time.perf_counter()
     try:
-        stats = Lockstep(planner, P, max_cycles=args.max_cycles, desc="record").run(items, on_record, on_cycle)
+        start_s = None if args.start_minutes is None else 60.0 * args.start_minutes
+        stats = Lockstep(planner, P, max_cycles=args.max_cycles, desc="record").run(items, on_record, on_cycle,
+                                                                                    start_until_s=start_s)
     finally:
         fh.close()
     elapsed = time.perf_counter() - t0

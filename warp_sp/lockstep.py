@@ -488,10 +488,15 @@ class Lockstep:
         return _Slot(item, scene, ep, inner, safe, given, sampler, ctx0, t_fill=time.perf_counter())
 
     def run(self, items: Iterable[SceneItem], on_record: Callable[[dict, object], None],
-            on_cycle: Optional[Callable[[str, PlanContext, PlanResult], None]] = None) -> dict:
+            on_cycle: Optional[Callable[[str, PlanContext, PlanResult], None]] = None,
+            start_until_s: Optional[float] = None) -> dict:
         """Run every item; ``on_record(record, scene)`` is called as each scenario ends (scene None
         for a skipped one), ``on_cycle(scenario_id, ctx, result)`` after every executed cycle.
+        ``start_until_s``: start no scenario later than this many seconds into the run (the running
+        ones finish; the rest are left, counted as ``n_not_started``, for a resumed run).
         Returns the run's statistics (batch times per cycle, throughput)."""
+        if start_until_s is not None and not (start_until_s >= 0):
+            raise ValueError(f"Lockstep.run: start_until_s must be >= 0, got {start_until_s!r}")
         from tqdm import tqdm
 
         queue = list(items)
@@ -521,12 +526,16 @@ class Lockstep:
             st["n_scenarios"] += 1
             bar.update(1)
 
+        def closed() -> bool:  # no more scenarios start (the first fill always does)
+            return (start_until_s is not None and st["refills"] > 0
+                    and time.perf_counter() - t_run > start_until_s)
+
         def refill() -> None:
             free = [i for i, s in enumerate(slots) if s is None or s.ghost]
             free += list(range(len(slots), self.batch))
             for i in free:
                 slot = None
-                while queue and slot is None:
+                while queue and slot is None and not closed():
                     it = queue.pop()
                     try:
                         scene = it.load()
@@ -554,7 +563,7 @@ class Lockstep:
             while True:
                 active = [s for s in slots if not s.ghost]
                 if not active:
-                    if not queue:
+                    if not queue or closed():
                         break
                     refill()
                     continue
@@ -624,6 +633,7 @@ class Lockstep:
             bar.close()
         wall = time.perf_counter() - t_run
         st.update(batch=self.batch, planner=self.name, device=self._ev_kw["device"], wall_s=wall,
+                  n_not_started=len(queue),
                   problem_cycles_per_s=st["problem_cycles"] / wall if wall > 0 else None,
                   mean_active=float(np.mean(active_n)) if active_n else None,
                   batch_ms=_stats(batch_ms), iteration_ms=_stats(iter_ms),
