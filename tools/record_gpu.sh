@@ -35,7 +35,8 @@ record)
     [ -f "$chunk/index.json" ] || { echo "error: $chunk: no index.json (not a scene-cache chunk)" >&2; exit 2; }
     name="$(basename "$chunk")"
     if [ "$device" != cpu ] && [ -f .device/warp-1.5.1.tar.xz ]; then
-        mkdir -p /tmp/site && tar -xJf .device/warp-1.5.1.tar.xz -C /tmp/site
+        # unpacked once per machine: another process of the same call may be importing it already
+        [ -f /tmp/site/warp/__init__.py ] || { mkdir -p /tmp/site && tar -xJf .device/warp-1.5.1.tar.xz -C /tmp/site; }
         export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
     fi
     export WARP_CACHE_PATH="${WARP_CACHE_PATH:-$PWD/.warp_cache}" PYTHONUNBUFFERED=1
