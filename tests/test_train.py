@@ -165,6 +165,40 @@ def test_mid_epoch_stop_and_resume_is_exact(tmp_path):
     assert ha[-1]["train_loss"] == pytest.approx(hb[-1]["train_loss"], rel=1e-5)
 
 
+def test_lr_schedule_by_hand():
+    """Warm-up, cosine by steps, and the budget's progress where it is further along."""
+    from training.train import _lr_at
+    peak, mf = 1e-3, 0.01
+    assert _lr_at(0, 100, peak, 10, mf) == pytest.approx(peak / 10)              # warm-up: (0 + 1) / 10
+    assert _lr_at(10, 100, peak, 10, mf) == pytest.approx(peak)                  # end of warm-up: t = 0
+    half = peak * (mf + (1 - mf) * 0.5)                                          # cos(pi / 2) = 0
+    assert _lr_at(55, 100, peak, 10, mf) == pytest.approx(half)                  # t = 45 / 90
+    assert _lr_at(10, 100, peak, 10, mf, progress=0.5) == pytest.approx(half)    # the budget is further along
+    assert _lr_at(55, 100, peak, 10, mf, progress=0.1) == pytest.approx(half)    # the steps are further along
+    assert _lr_at(10, 100, peak, 10, mf, progress=3.0) == pytest.approx(peak * mf)
+    assert _lr_at(5, 100, peak, 10, mf, progress=0.9) == pytest.approx(peak * 6 / 10)  # warm-up first
+
+
+def test_lr_horizon_budget_ends_a_cut_run_at_the_low_rate(tmp_path):
+    """--lr-horizon budget: a run stopped by --max-minutes long before its epochs ends at the final
+    learning rate, where the epoch horizon is still near the peak; it needs a budget."""
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=16, seed=0, image_size=64, use_bev=False)
+    lrs = {}
+    for horizon in ("epochs", "budget"):
+        out = tmp_path / horizon
+        s = main(_args(data, out, "--epochs", 100000, "--batch-size", 4, "--max-minutes", 0.12, "--reserve-s", 0,
+                       "--lr", 1e-3, "--warmup-frac", 0, "--lr-horizon", horizon))
+        assert not s["finished"] and s["stopped_on_budget"]
+        ts = torch.load(out / "last.pt", weights_only=False)["extra"]["train_state"]
+        lrs[horizon] = ts["optimizer"]["param_groups"][0]["lr"]
+        assert (ts["lr_progress"] is None) == (horizon == "epochs")
+    assert lrs["epochs"] > 0.99e-3
+    assert lrs["budget"] < 0.05e-3
+    with pytest.raises(SystemExit, match="--lr-horizon budget needs --max-minutes"):
+        main(_args(data, tmp_path / "x", "--lr-horizon", "budget"))
+
+
 def test_ablation_flags(tmp_path):
     from training.train import main
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=12, seed=0, image_size=64, use_bev=False)

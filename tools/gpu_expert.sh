@@ -104,7 +104,7 @@ train)
   MB=$(( ($(find "$OUT" -maxdepth 1 -type f ! -name '*.log' -printf '%s\n' | awk '{s+=$1} END {print s+0}') + 1048575) / 1048576 ))
   rm -f "$OUT"/*.log   # they travel in summary.tgz (dataset/)
   LEFT=$(awk -v m="$MIN" -v t0="$T0" -v now="$(date +%s)" 'BEGIN { printf "%.2f", m - (now - t0) / 60 }')
-  EXTRA_ARGS="--keep-epochs --val-best-of 64 --select val_bestof_mse ${TRAIN_EXTRA:-}"
+  EXTRA_ARGS="--keep-epochs --val-best-of 64 --select val_bestof_mse --lr-horizon budget ${TRAIN_EXTRA:-}"
   CPU_ARGS=()
   [ "$DEVICE" = cpu ] && CPU_ARGS=(--batch 16 --extra "$EXTRA_ARGS --smoke --max-train-batches 2 --max-val-batches 2")
   [ "$DEVICE" = cpu ] || CPU_ARGS=(--extra "$EXTRA_ARGS")

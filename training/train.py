@@ -78,6 +78,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4, help="AdamW peak learning rate (cosine decay per step)")
     p.add_argument("--min-lr-frac", type=float, default=0.01, help="final lr / peak lr")
     p.add_argument("--warmup-frac", type=float, default=0.02, help="linear lr warm-up, fraction of all steps")
+    p.add_argument("--lr-horizon", choices=("epochs", "budget"), default="epochs",
+                   help="what the cosine decay spans: all --epochs (default), or, with --max-minutes, whichever "
+                        "ends first of the epochs and this call's time budget (a run cut by its budget then "
+                        "still ends at the low learning rate; a resumed run decays the rest over its new budget)")
     p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW decay (weights only, not norms/biases/pos)")
     p.add_argument("--grad-clip", type=float, default=1.0, help="max grad norm (0 = off)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers (render BEVs)")
@@ -151,10 +155,17 @@ class EpochSampler(Sampler[int]):
         return max(0, self.n - self.start)
 
 
-def _lr_at(step: int, total: int, peak: float, warmup: int, min_frac: float) -> float:
+def _lr_at(step: int, total: int, peak: float, warmup: int, min_frac: float,
+           progress: float | None = None) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay from ``peak`` to ``min_frac * peak``.
+
+    The decay's position is the step fraction of ``total``, or ``progress`` (0..1, the share of a
+    time budget spent, ``--lr-horizon budget``) where that is further along."""
     if warmup > 0 and step < warmup:
         return peak * (step + 1) / warmup
     t = min(1.0, (step - warmup) / max(1, total - warmup))
+    if progress is not None:
+        t = max(t, min(1.0, max(0.0, progress)))
     return peak * (min_frac + (1.0 - min_frac) * 0.5 * (1.0 + math.cos(math.pi * t)))
 
 
@@ -296,6 +307,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if v < (1 if name in ("epochs", "batch_size") else 0):
             raise SystemExit(f"--{name.replace('_', '-')} must be >= {1 if name in ('epochs', 'batch_size') else 0}, got {v}")
     select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
+    if args.lr_horizon == "budget" and not math.isfinite(budget):
+        raise SystemExit("--lr-horizon budget needs --max-minutes M > 0")
     if select == "val_bestof_mse" and args.val_best_of <= 0:
         raise SystemExit("--select val_bestof_mse needs --val-best-of K > 0")
     if select == "offline" and args.offline_val <= 0:
@@ -423,7 +436,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best": math.inf, "best_epoch": -1,
-             "best_key": None, "sums": {}, "count": 0}
+             "best_key": None, "sums": {}, "count": 0, "lr_progress": None}
     if resume_state is not None:
         opt.load_state_dict(resume_state["optimizer"])
         if scaler is not None and resume_state.get("scaler"):
@@ -433,6 +446,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if state["best_key"] is None and math.isfinite(state["best"]):  # last.pt of an older version
             state["best_key"] = [state["best"]]
         _set_rng_state(resume_state["rng"])
+    # --lr-horizon budget: the decay runs over this call's budget (less a margin for the last
+    # validation and save), from where a resumed run left it
+    time_horizon = args.lr_horizon == "budget" and math.isfinite(budget)
+    p0 = float(state["lr_progress"] or 0.0)
+    lr_span = max(1.0, 0.92 * budget - (time.time() - t_start))
     history_path = os.path.join(args.out, "history.jsonl")
     if resume_state is None and os.path.exists(history_path):
         os.remove(history_path)
@@ -499,7 +517,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 except StopIteration:
                     break
                 gs = state["global_step"]
-                lr = _lr_at(gs, total_steps, args.lr, warmup, args.min_lr_frac)
+                if time_horizon:
+                    state["lr_progress"] = p0 + (1.0 - p0) * (time.time() - t_start) / lr_span
+                lr = _lr_at(gs, total_steps, args.lr, warmup, args.min_lr_frac, state["lr_progress"])
                 for pg in opt.param_groups:
                     pg["lr"] = lr
                 frac = epoch + bi / batches_per_epoch
