@@ -270,3 +270,16 @@ def test_problems_rebuilt_from_the_cache_equal_the_recorders(tmp_path):
             assert np.array_equal(a[k], b[k]), k
     with pytest.raises(KeyError, match="does not hold"):
         export_problems(tmp_path / "cache", tmp_path / "x", ["nope"])
+
+
+def test_hashed_order_is_a_fixed_permutation_independent_of_what_is_done():
+    """--order hashed: the same files in the same relative order whatever subset is left to do,
+    and not the order by name."""
+    from training.record import hashed_order
+    files = [f"x/{c}_Scene-{i}_1_T-1.xml.gz" for c in ("ARG", "BEL", "CHN", "DEU", "USA") for i in range(8)]
+    full = hashed_order(files)
+    assert sorted(full) == sorted(files) and full != sorted(files)
+    done = set(full[::3])
+    assert hashed_order([f for f in files if f not in done]) == [f for f in full if f not in done]
+    first = {f.split("/")[1][:3] for f in full[:10]}
+    assert len(first) >= 3  # the first ten are spread over the countries

@@ -264,6 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--start-minutes", type=float, default=None, metavar="M",
                     help="with --lockstep: start no scenario after M minutes (the running ones finish, the rest "
                          "are left for --resume); for a device call of fixed length")
+    ap.add_argument("--order", choices=("name", "hashed"), default="name",
+                    help="with --lockstep: the order in which scenarios are started: by name (default), or "
+                         "by a hash of the name, so that a recording cut short (--start-minutes, a snapshot "
+                         "of a running recorder) is a spread sample of the selection, not its first countries")
     ap.add_argument("--merge-only", action="store_true", help="only merge parts/ and write the statistics")
     ap.add_argument("--problems-from", default=None, metavar="CACHE",
                     help="with --merge-only: (re)write problems/<id>.npz of the recorded scenarios from this scene "
@@ -337,6 +341,8 @@ def _main(argv=None) -> int:
             ap.error(f"argument --start-minutes: must be >= 0, got {args.start_minutes}")
         if not (args.lockstep or args.scene_cache):
             ap.error("argument --start-minutes: only with --lockstep / --scene-cache")
+    if args.order != "name" and not (args.lockstep or args.scene_cache):
+        ap.error("argument --order: only with --lockstep / --scene-cache")
     cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose)
     if (args.lockstep or args.scene_cache) and not args.merge_only:
@@ -484,6 +490,15 @@ def _selected_ids(args, cache) -> tuple:
     return [scenario_id_of(f) for f in files], files, split_of
 
 
+def hashed_order(files: list) -> list:
+    """The files ordered by the SHA-1 of their scenario id: fixed for a given selection, independent
+    of which files are already done, and spread over the collection's countries and sources."""
+    import hashlib
+
+    from warp_sp.scenario import scenario_id_of
+    return sorted(files, key=lambda f: hashlib.sha1(scenario_id_of(f).encode()).hexdigest())
+
+
 def record_lockstep(args) -> int:
     """``--lockstep P`` / ``--scene-cache DIR``: the expert recording with ``warp_sp.lockstep`` (P
     scenarios per evaluator call, on --device), from built or cached scenes.  Writes the same
@@ -521,6 +536,8 @@ def record_lockstep(args) -> int:
     _repair_tail(jsonl)
     done = done_ids(jsonl)
     todo = [f for f, sid in zip(files, ids) if sid not in done]
+    if getattr(args, "order", "name") == "hashed":
+        todo = hashed_order(todo)
     items = scene_items(todo, cache)
     cfg = load_config(getattr(args, "config", None), cost=getattr(args, "cost", "ours"))
     options = PlannerOptions(box=cfg.box)  # the expert: safety layer and speed-adaptive box, as the sweeps
@@ -536,7 +553,7 @@ def record_lockstep(args) -> int:
                 "cost_weights": asdict(cfg.weights), "splits": args.splits, "n_files": len(files),
                 "code_commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
-                "mode": "lockstep", "device": device, "threads": threads,
+                "mode": "lockstep", "device": device, "threads": threads, "order": getattr(args, "order", "name"),
                 "scene_cache": None if cache is None else {"folder": str(cache.folder), "entries": len(cache),
                                                            "code_key": cache.index.get("code_key"),
                                                            "precision": cache.index.get("precision")}}
