@@ -22,8 +22,9 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
 
 * **rows** (the CPU shape): one thread per profile row / candidate walks all its time steps.
   Grids use lateral_rows + longitudinal_rows (with per-point obstacle shortlists) +
-  combine_rows; arbitrary samples use one fused kernel, direct_rows.  best_rows is a serial
-  argmin per problem.
+  combine_rows; arbitrary samples use one fused kernel, direct_rows, which on the CPU scans each
+  step's obstacles in an axis-sorted copy and stops early (``obstacles_near``, same results as
+  the full loop).  best_rows is a serial argmin per problem.
 * **steps** (the GPU shape, for latency): one thread per (row, time step) / (candidate, time
   step): lateral_steps, longitudinal_steps, candidate_steps; then candidate_sums reduces each
   candidate's steps (serially, so the sums are deterministic) and argmin_cost picks the best
@@ -75,6 +76,13 @@ class Obstacles:
     geom: wp.array2d(dtype=wp.vec4)  # (P, M) [disc radius, first disc offset, disc spacing, bounding radius]
     count: wp.array(dtype=int)  # (P,) obstacles in use for problem p (<= M)
     steps: int  # S
+    # Per-step sorted copy (rows shape on the CPU, ``obstacles_near``); sorted = 0: not built.
+    sorted: int
+    spose: wp.array2d(dtype=wp.vec4)  # (P * S, M) poses of the present obstacles, ascending along saxis
+    sidx: wp.array2d(dtype=int)  # (P * S, M) obstacle index j of each sorted pose
+    nsorted: wp.array(dtype=int)  # (P * S,) present obstacles (-1: a pose is not finite, scan them all)
+    saxis: wp.array(dtype=int)  # (P * S,) 0: sorted by x, 1: by y
+    gmax: wp.array(dtype=float)  # (P,) largest bounding radius geom[p, j][3] (0 if none)
 
 
 @wp.struct
@@ -452,6 +460,70 @@ def obstacles_at(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDiscs
 
 
 @wp.func
+def obstacle_term(op: wp.vec4, g: wp.vec4, pose: wp.vec4, ego: EgoDiscs, test: int, acc: wp.vec2) -> wp.vec2:
+    """acc = (min squared centre distance, COLLISION bit) updated with one present obstacle
+    (the loop body of ``obstacles_at``: disc tests only while test != 0 and nothing was hit)."""
+    ex = op[0] - pose[0]
+    ey = op[1] - pose[1]
+    d2 = ex * ex + ey * ey
+    best = wp.min(acc[0], d2)
+    hit = int(acc[1])
+    if test != 0 and hit == 0:
+        hit = ego_hits_obstacle(pose, op, g, d2, ego)
+    return wp.vec2(best, float(hit))
+
+
+@wp.func
+def obstacles_near(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDiscs, test: int, start: int) -> wp.vec3:
+    """(min squared centre distance, COLLISION bit, place) = ``obstacles_at`` (the first two bit
+    for bit) from the step's present obstacles sorted along one axis (``Obstacles.spose``).  The
+    pose's place in that order (first key >= the pose's coordinate) is found by walking from
+    ``start`` (the previous step's place, returned as the third value: consecutive poses move
+    little), and each side is scanned outwards until the axis gap e alone reaches both the current
+    minimum (e^2 >= best) and the largest collision reach (e >= ego.bound + gmax).  Every obstacle
+    left out then has d2 >= e^2 >= the minimum and d2 >= reach^2, so it neither lowers the
+    (order-independent) minimum nor hits (float products and sums of non-negative terms are
+    monotone).  Falls back to the full loop where the sorted copy is missing (CUDA) or a pose is
+    not finite.  A NaN pose matches no key and scans every obstacle, as the full loop does."""
+    n = int(-1)
+    row = int(0)
+    if obs.sorted != 0 and step < obs.steps:
+        row = p * obs.steps + step
+        n = obs.nsorted[row]
+    res = wp.vec2(NO_OBSTACLE, 0.0)
+    pos = start
+    if n < 0:
+        res = obstacles_at(obs, p, step, pose, ego, test)
+    elif n > 0:
+        ax = obs.saxis[row]
+        q = pose[ax]
+        reach = ego.bound + obs.gmax[p]
+        lo = wp.min(wp.max(start, 0), n)
+        while lo > 0 and obs.spose[row, lo - 1][ax] >= q:
+            lo = lo - 1
+        while lo < n and obs.spose[row, lo][ax] < q:
+            lo = lo + 1
+        i = lo
+        while i < n:
+            op = obs.spose[row, i]
+            e = op[ax] - q
+            if e >= reach and e * e >= res[0]:
+                break
+            res = obstacle_term(op, obs.geom[p, obs.sidx[row, i]], pose, ego, test, res)
+            i = i + 1
+        i = lo - 1
+        while i >= 0:
+            op = obs.spose[row, i]
+            e = q - op[ax]
+            if e >= reach and e * e >= res[0]:
+                break
+            res = obstacle_term(op, obs.geom[p, obs.sidx[row, i]], pose, ego, test, res)
+            i = i - 1
+        pos = lo
+    return wp.vec3(res[0], res[1], float(pos))
+
+
+@wp.func
 def traj_row(traj: wp.array3d(dtype=float), r: int, k: int, t: float, la: wp.vec4, a: wp.vec4, b: wp.vec4,
              c: wp.vec4, sl: wp.vec4, mo: wp.vec4, pose: wp.vec4):
     """Write trajectory row traj[r, k, :] (warp_sp.containers.TRAJ_FIELDS)."""
@@ -734,6 +806,7 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
     s_jerk = float(0.0)
     s_lat = float(0.0)
     prox = float(0.0)
+    pos = int(0)
     if n > 0:
         cl = quintic(d0, dv0, da0, d1, T)
         co = quartic(sv0, sa0, v1, T)
@@ -752,7 +825,8 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
             test = int(1)
             if (flag & COLLISION) != 0:
                 test = 0
-            oc = obstacles_at(obs, p, tstart + k, pose, ego, test)
+            oc = obstacles_near(obs, p, tstart + k, pose, ego, test, pos)
+            pos = int(oc[2])
             flag = flag | int(oc[1])
             if oc[0] < NO_OBSTACLE:
                 prox = prox + wp.exp(-w.w_dist * wp.sqrt(oc[0]))

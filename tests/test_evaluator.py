@@ -372,3 +372,61 @@ def test_graph_cycle_bookkeeping_on_cpu(monkeypatch):
         assert got.best == want.best
         np.testing.assert_array_equal(ev.best_plan().traj, ref_ev.best_plan().traj)
     assert len(captures) == 3  # 40 (once) and 41
+
+
+def _crowded_problem(rng, along_y: bool, t0: int) -> PlanningProblem:
+    """Many obstacles around the candidates' reach: lanes, crossing cars, pairs at the same spot
+    (ties of the sort key), some absent for a while; the road runs along x or along y."""
+    steps, m = 90, 45
+    u = np.linspace(0, 1, 30)
+    xy = np.stack([200 * u, 12 * np.sin(4 * u)], -1)
+    if along_y:
+        xy = xy[:, ::-1] * np.array([-1.0, 1.0])
+    path = reference_path_from_polyline(xy)
+    from .helpers import frenet_to_cartesian_xy, interpolate
+    center = np.zeros((steps, m, 2))
+    heading = np.zeros((steps, m))
+    valid = np.ones((steps, m), bool)
+    for j in range(m):
+        if j % 9 == 8:  # same place as the previous obstacle
+            center[:, j], heading[:, j] = center[:, j - 1], heading[:, j - 1]
+            continue
+        sj, vj = rng.uniform(25, 140), rng.uniform(-2, 12)
+        ss = sj + vj * 0.1 * np.arange(steps)
+        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-1.0, 1.0)
+        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
+        heading[:, j] = interpolate(path, ss)["theta"] + (np.pi / 2 if j % 7 == 0 else 0.0)
+        if j % 3 == 0:
+            a, b = sorted(rng.integers(0, steps, 2))
+            valid[a:b, j] = False
+    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5.5, m), rng.uniform(1.6, 2.4, m))
+    ego = EgoState(s=rng.uniform(5, 15), s_d=rng.uniform(3, 12), s_dd=0.0, d=rng.uniform(-1, 1), d_d=0.0, d_dd=0.0)
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+@pytest.mark.parametrize("along_y", [False, True])
+def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
+    """direct_rows (arbitrary samples, rows shape on the CPU) scans each step's obstacles sorted
+    along one axis and stops early (kernels.frenet.obstacles_near); the results must be bit for
+    bit those of the loop over every obstacle (``Obstacles.sorted = 0``), for costs, terms,
+    rejection bits and trajectories, also for a batch of problems."""
+    rng = np.random.default_rng(31 + along_y)
+    probs = [_crowded_problem(rng, along_y, t0) for t0 in (0, 5, 40)]
+    ev = BatchEvaluator(EvalConfig(), device="cpu", shape="rows", cpu_threads=1)
+    for problems in (probs[:1], probs):
+        ev.set_problems(problems)
+        assert ev._obs.sorted == 1
+        cand = np.stack([rng.uniform(-2.5, 2.5, 400), rng.uniform(0, 16, 400), rng.uniform(1, 5, 400)], -1)
+        cand = np.broadcast_to(cand.astype(np.float32), (len(problems), 400, 3)).copy()
+        out = {}
+        for flag in (1, 0):
+            ev._obs.sorted = flag
+            r = ev.evaluate(cand, traj=True)
+            out[flag] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps", "traj")}
+        ev._obs.sorted = 1
+        for k in out[0]:
+            np.testing.assert_array_equal(out[1][k], out[0][k], err_msg=k)
+        reasons = out[0]["reasons"]
+        assert ((reasons & REJECT_COLLISION) != 0).mean() > 0.05  # collisions found
+        assert (reasons == 0).any()  # and feasible candidates with a proximity term
+        assert (out[0]["terms"][3][reasons == 0] > 0).all()

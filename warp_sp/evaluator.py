@@ -381,8 +381,49 @@ class BatchEvaluator:
         ob.geom = wp.array(geom, dtype=wp.vec4, device=d)
         ob.count = wp.array(n_obs, dtype=int, device=d)
         ob.steps = S
+        self._sorted_obstacles(ob, pose.reshape(P * S, M, 4), valid.reshape(P * S, M), geom, n_obs)
         self._road, self._obs = road, ob  # new instances: recorded launches re-pack them
         self._static_gen += 1
+
+    def _sorted_obstacles(self, ob, pose: np.ndarray, valid: np.ndarray, geom: np.ndarray, n_obs: np.ndarray) -> None:
+        """Fill the sorted copy of ``Obstacles`` that ``direct_rows`` scans (``kernels.frenet.
+        obstacles_near``): per (problem, step) row the present obstacles in ascending order along
+        the axis (x or y) over which they spread more.  Only on the CPU (the rows shape of
+        arbitrary samples, e.g. FISS+); on CUDA sorted = 0 and the kernels loop over all obstacles."""
+        d = self.device
+        R, M = valid.shape
+        if d.is_cuda or M == 0:
+            S = self._static
+            ob.sorted = 0
+            ob.spose = S.get("dummy_v2", (1, 1), wp.vec4)
+            ob.sidx = S.get("dummy_i2", (1, 1), int)
+            ob.nsorted = S.get("dummy_i1", (1,), int)
+            ob.saxis = S.get("dummy_i1", (1,), int)
+            ob.gmax = S.get("dummy_f1", (1,), float)
+            return
+        P = len(n_obs)
+        present = valid != 0
+        xy = pose[:, :, :2]
+        lo = np.where(present[:, :, None], xy, np.inf).min(axis=1)  # (R, 2)
+        hi = np.where(present[:, :, None], xy, -np.inf).max(axis=1)
+        with np.errstate(invalid="ignore"):
+            axis = ((hi[:, 1] - lo[:, 1]) > (hi[:, 0] - lo[:, 0])).astype(np.int32)  # rows without obstacles: 0
+        key = np.where(present, np.take_along_axis(xy, axis[:, None, None], axis=2)[:, :, 0], np.inf)
+        order = np.argsort(key, axis=1, kind="stable").astype(np.int32)
+        n_sorted = present.sum(axis=1).astype(np.int32)
+        finite = np.where(present, np.isfinite(xy).all(axis=2), True).all(axis=1)
+        n_sorted[~finite] = -1
+        spose = np.take_along_axis(pose, order[:, :, None].astype(np.int64), axis=1)
+        gmax = np.zeros(P, np.float32)
+        for i in range(P):
+            if n_obs[i] > 0:
+                gmax[i] = geom[i, : n_obs[i], 3].max()
+        ob.sorted = 1
+        ob.spose = wp.array(np.ascontiguousarray(spose, np.float32), dtype=wp.vec4, device=d)
+        ob.sidx = wp.array(order, dtype=int, device=d)
+        ob.nsorted = wp.array(n_sorted, dtype=int, device=d)
+        ob.saxis = wp.array(axis, dtype=int, device=d)
+        ob.gmax = wp.array(gmax, dtype=float, device=d)
 
     # -- candidates ---------------------------------------------------------------------------
     def _as_warp(self, candidates, P: int, validate: bool, B: Optional[_Buffers] = None):
