@@ -169,6 +169,7 @@ class Tables:
 @wp.struct
 class Outputs:
     cost: wp.array(dtype=float)  # (P * N,) total cost, +inf if infeasible
+    total: wp.array(dtype=float)  # (P * N,) raw total cost (the terms summed in term order), also if infeasible
     reasons: wp.array(dtype=int)  # (P * N,) rejection bits
     terms: wp.array2d(dtype=float)  # (N_TERMS, P * N)
     npts: wp.array(dtype=int)  # (P * N,) points per candidate
@@ -602,7 +603,8 @@ def ref_d(road: Road, p: int, u: float) -> wp.vec2:
 @wp.func
 def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
                 s_acc: float, s_jerk: float, s_prox: float, s_lat: float, e_end: float):
-    """Weighted Eq. 7 terms (CostTerm order), total cost (inf unless feasible), bits, points.
+    """Weighted Eq. 7 terms (CostTerm order), raw total (their float32 sum in that order, the
+    same as numpy's ``terms.sum(0)``), total cost (inf unless feasible), bits, points.
     e_end = v_target - s_d(T): the speed cost-to-go w_v t_tail e_end^2 joins the speed term."""
     t_speed = w.w_v * (s_speed * dt + w.t_tail * e_end * e_end)
     t_acc = w.w_a * s_acc * dt
@@ -624,6 +626,7 @@ def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights,
     out.terms[4, tid] = t_lat
     out.terms[5, tid] = t_time
     total = t_speed + t_acc + t_jerk + t_obs + t_lat + t_time
+    out.total[tid] = total
     if flag != 0 or not wp.isfinite(total):
         total = wp.inf
     out.cost[tid] = total

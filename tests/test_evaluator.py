@@ -430,3 +430,50 @@ def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
         assert ((reasons & REJECT_COLLISION) != 0).mean() > 0.05  # collisions found
         assert (reasons == 0).any()  # and feasible candidates with a proximity term
         assert (out[0]["terms"][3][reasons == 0] > 0).all()
+
+
+@pytest.mark.parametrize("shape", ["rows", "steps"])
+def test_score_equals_evaluate_and_keeps_the_last_results(shape):
+    """``score`` (FISS+'s small calls): the raw totals and rejection bits of ``evaluate(...,
+    validate=False)`` bit for bit (the kernel's float32 sum of the terms = numpy's terms.sum(0)),
+    for calls of changing size (the owned buffer grows), interleaved with evaluate / rollout calls,
+    invalid rows marked REJECT_INVALID, a batch of problems (general path); and the results of the
+    last ``evaluate`` stay valid (separate buffers)."""
+    rng = np.random.default_rng(41)
+    prob = random_problem(rng, n_obs=8, t0=2)
+    pool = random_candidates(rng, 300)
+    pool[17] = (np.nan, 3.0, 4.0)
+    pool[18] = (0.5, 3.0, 7.0)  # T beyond max_horizon
+    ev = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1)
+    ref = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1)
+    ev.set_problem(prob)
+    ref.set_problem(prob)
+    kept = ev.evaluate(pool[200:260], output="numpy")
+    kept_cost = np.array(kept.cost)
+    at = 0
+    for k in (1, 7, 3, 12, 7, 40, 2, 6):
+        rows = pool[at:at + k]
+        at += k
+        tot, rs = ev.score(rows)
+        want = ref.evaluate(rows, validate=False, output="numpy")
+        assert isinstance(tot, list) and isinstance(rs, list)
+        np.testing.assert_array_equal(np.array(tot, np.float32), want.terms.sum(0))
+        assert rs == want.reasons.tolist()
+        if at % 2:
+            ev.rollout(pool[250:252], validate=False)
+    assert ev.score(pool[17:19])[1] == [REJECT_INVALID, REJECT_INVALID]
+    np.testing.assert_array_equal(kept.cost, kept_cost)  # untouched by the score calls
+    kept.best  # noqa: B018 (the deferred argmin of the kept pass still runs on its own buffers)
+    assert kept.best == (int(np.argmin(kept_cost)) if np.isfinite(kept_cost).any() else -1)
+    # several problems: the general path, problem-major rows
+    probs = [prob, random_problem(rng, n_obs=3, t0=0)]
+    ev.set_problems(probs)
+    ref.set_problems(probs)
+    rows = np.stack([pool[:5], pool[5:10]])
+    tot, rs = ev.score(rows)
+    want = ref.evaluate(rows, validate=False, output="numpy")
+    np.testing.assert_array_equal(np.array(tot, np.float32), want.terms.sum(-2).reshape(-1))
+    assert rs == want.reasons.reshape(-1).tolist()
+    with pytest.raises(ValueError, match="N = 0"):
+        ev.set_problem(prob)
+        ev.score(pool[:0])

@@ -44,22 +44,36 @@ def ego(s_d=8.0, d=0.0, d_d=0.0, s_dd=0.0, s=10.0) -> EgoState:
 
 
 class Spy:
-    """Records the rows of every evaluator.evaluate call (instance attribute shadows the method)."""
+    """Records the rows of every evaluator call that scores candidates, in order: ``evaluate``,
+    ``score`` (FISS+'s search and refinement steps) and ``rollout`` (the last refinement point,
+    the chosen plan); ``kinds`` names the method of each call (instance attributes shadow the
+    methods)."""
+
+    METHODS = ("evaluate", "score", "rollout")
 
     def __init__(self, ev):
         self.ev = ev
         self.calls = []
-        self._orig = ev.evaluate
+        self.kinds = []
 
     def __enter__(self):
-        def spy(cand, *a, **kw):
-            self.calls.append(np.array(cand, dtype=np.float32, copy=True))
-            return self._orig(cand, *a, **kw)
-        self.ev.evaluate = spy
+        for name in self.METHODS:
+            orig = getattr(self.ev, name)
+
+            def spy(cand, *a, _orig=orig, _name=name, **kw):
+                self.calls.append(np.array(cand, dtype=np.float32, copy=True))
+                self.kinds.append(_name)
+                return _orig(cand, *a, **kw)
+            setattr(self.ev, name, spy)
         return self
 
     def __exit__(self, *exc):
-        del self.ev.evaluate
+        for name in self.METHODS:
+            delattr(self.ev, name)
+
+    def scored(self) -> list:
+        """Rows of the calls other than roll-outs."""
+        return [c for c, k in zip(self.calls, self.kinds) if k != "rollout"]
 
 
 @contextlib.contextmanager
@@ -218,6 +232,42 @@ def test_refinement_never_worse_than_coarse(ev, road):
     assert n >= 20 and improved >= n // 2
 
 
+@pytest.mark.parametrize("final", [True, False])
+def test_plan_trajectory_is_the_roll_out_of_its_end_state(ev, road, final):
+    """With refine_final_point the last refinement point is scored by a roll-out, which plan()
+    reuses when that point is the one chosen (one evaluator call less); either way the returned
+    trajectory, terms and cost are exactly a fresh roll-out of the returned end state."""
+    rng = np.random.default_rng(5)
+    scenes = [ObstaclePrediction.empty(STEPS), ObstaclePrediction.static([[40.0, 0.0, 0.0, 4.5, 1.8]], STEPS),
+              ObstaclePrediction.static([[35.0, 1.5, 0.0, 4.5, 1.8], [70.0, -1.5, 0.0, 4.5, 1.8]], STEPS)]
+    p = make_fiss(216, ev, refine_final_point=final)
+    fresh = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+    reused = separate = 0
+    for k in range(30):
+        e = ego(s_d=rng.uniform(1.0, 13.5), d=rng.uniform(-1.2, 1.2), d_d=rng.uniform(-0.5, 0.5),
+                s_dd=rng.uniform(-1.0, 1.0))
+        ctx = ctx_for(road, scenes[k % 3], e)
+        with Spy(ev) as spy:
+            r = p.plan(ctx)
+        if not r.success:
+            continue
+        fresh.set_problem(ctx.problem)
+        roll = fresh.rollout(r.end_state[None].astype(np.float32))
+        n = int(roll.n_steps[0])
+        np.testing.assert_array_equal(r.trajectory, roll.traj[0, :n].astype(np.float64))
+        np.testing.assert_array_equal(r.terms, roll.terms[:, 0].astype(np.float64))
+        assert r.cost == float(roll.terms[:, 0].sum()) and int(roll.reasons[0]) == 0
+        rolls = [c for c, kind in zip(spy.calls, spy.kinds) if kind == "rollout"]
+        assert len(spy.calls) == r.info["n_calls"]
+        if final and r.info["refined"] and len(rolls) == 1:
+            reused += 1  # the final point's roll-out is the plan
+            assert rolls[0].tobytes() == r.end_state.astype(np.float32).tobytes()
+        else:
+            separate += 1
+            assert rolls[-1].tobytes() == r.end_state.astype(np.float32).tobytes()
+    assert separate > 0 and (reused > 0 or not final)
+
+
 def test_refinement_bound_is_enforced(ev, road):
     """_refine returns nothing when every refined point costs more than the coarse plan, and the
     cheapest feasible refined point when the bound is loose."""
@@ -323,7 +373,7 @@ def test_refinement_literal_variant(ev, road):
     with Spy(ev) as spy:
         r = p.plan(ctx)
     assert r.success and r.cost <= r.info["coarse_cost"] and r.info["n_refine_points"] == 21
-    assert [len(c) for c in spy.calls[-3:]] == [7, 7, 7]
+    assert [len(c) for c in spy.scored()[-3:]] == [7, 7, 7]  # (the chosen plan's roll-out follows)
 
 
 # -- failure --------------------------------------------------------------------------------

@@ -108,6 +108,7 @@ class _Buffers:
         self.layout = ((None,) * 5, None)  # (arrays, counts) last written into ``lay`` (see BatchEvaluator._prepare)
         self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
+        self.wired_small = None  # the layout ``score`` wired (see BatchEvaluator._score_cpu)
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
@@ -216,8 +217,9 @@ class BatchEvaluator:
         self._w = self._weights(config)
         self._main = _Buffers(self.device)
         self._aux = _Buffers(self.device)
+        self._small = _Buffers(self.device)  # ``score`` (small searches), see _score_cpu
         self._static = _Buffers(self.device)
-        for B in (self._main, self._aux):
+        for B in (self._main, self._aux, self._small):
             self._wire_dummies(B)
         self._road = K.Road()
         self._obs = K.Obstacles()
@@ -285,7 +287,8 @@ class BatchEvaluator:
                         ("near", i2), ("near_n", i2)):
             setattr(B.tab, name, a)
         B.tab.near_cap = self.list_cap
-        for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float))):
+        for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float)),
+                        ("total", S.get("dummy_f1", (1,), float))):
             setattr(B.out, name, a)
 
     # -- problems ---------------------------------------------------------------------------
@@ -303,19 +306,20 @@ class BatchEvaluator:
         evaluation or, with ``graph=True``, by the captured graph)."""
         problems = _to_problem_list(problems)
         P = len(problems)
-        key = tuple((id(p.path), id(p.obstacles)) for p in problems)
-        state = np.empty((P, 8), np.float32)
+        key = tuple([(id(p.path), id(p.obstacles)) for p in problems])
+        state = []  # (P, 8) rows of Python floats; float32 once written into the start-state buffer
         for i, p in enumerate(problems):
-            e = p.ego.as_array()
-            if not all(map(math.isfinite, e.tolist())):  # (cheaper than np.isfinite for 6 values)
+            e = p.ego  # the float64 values of EgoState.as_array(), without the array
+            row = [float(e.s), float(e.s_d), float(e.s_dd), float(e.d), float(e.d_d), float(e.d_dd)]
+            if not all(map(math.isfinite, row)):  # (cheaper than np.isfinite for 6 values)
                 raise ValueError(f"problem {i}: ego state contains NaN or inf: {p.ego}")
             if not (math.isfinite(p.v_target) and p.v_target >= 0):
                 raise ValueError(f"problem {i}: v_target must be finite and >= 0, got {p.v_target}")
             if not (isinstance(p.t0, (int, np.integer)) and 0 <= p.t0 < 2 ** 24):
                 raise ValueError(f"problem {i}: t0 must be an int in [0, 2^24), got {p.t0!r}")
-            state[i, :6] = e
-            state[i, 6] = p.v_target
-            state[i, 7] = p.t0
+            row.append(float(p.v_target))
+            row.append(float(p.t0))  # exact below 2^24
+            state.append(row)
         if key != self._static_key:
             self._upload_static(problems)
             self._static_key = key
@@ -561,6 +565,52 @@ class BatchEvaluator:
         results of the last ``evaluate`` call stay valid."""
         return self._run(self._aux, candidates, None, True, validate, output)
 
+    #: ``score``: the CPU fast path's buffer starts with this many rows (it grows when needed).
+    SCORE_ROWS = 8
+
+    def score(self, candidates) -> tuple:
+        """(total, reasons) of a few candidates of the single problem set, as Python lists: the raw
+        total cost (the cost terms summed in float32 in term order, i.e. ``CandidateResults.total``;
+        finite also for infeasible rows) and the rejection bits of each row.
+
+        For searches that score a handful of rows per step (FISS+), with the same kernels and
+        results as ``evaluate(candidates, validate=False)`` but without its generality: no
+        validation (a NaN/inf row or a T outside (0, max_horizon] is marked REJECT_INVALID by
+        the kernel), no argmin, no trajectories, and separate buffers, so the results of the last
+        ``evaluate`` call stay valid.  On the CPU with one problem, numpy (k, 3) rows are copied
+        into an owned buffer that is wired once and scored by one recorded ``direct_rows``
+        launch (the rows shape); anything else takes the general path (``evaluate``'s) on the
+        same buffers."""
+        B = self._small
+        c = candidates
+        if (self.device.is_cpu and self.shape != "steps" and type(c) is np.ndarray and c.ndim == 2
+                and c.shape[1] == 3 and self._problems is not None and len(self._problems) == 1):
+            k = c.shape[0]
+            if k == 0:
+                raise ValueError("candidates: N = 0, nothing to evaluate")
+            return self._score_cpu(B, c, k)
+        res = self._run(B, c, None, False, False, "numpy")
+        return res.total.reshape(-1).tolist(), res.reasons.reshape(-1).tolist()
+
+    def _score_cpu(self, B: _Buffers, c: np.ndarray, k: int) -> tuple:
+        """``score`` on the CPU: B's layout is wired for ``cap`` rows of its own candidate buffer
+        (n = cap, so every row is problem 0's) and stays so until a larger call or a general pass
+        on B rewires it; each call copies its rows in and launches direct_rows over k rows."""
+        fast = B.wired_small
+        if fast is None or k > fast[0] or B.layout is not fast[1] or B.generation != fast[2]:
+            cap = max(k, self.SCORE_ROWS, 0 if fast is None else fast[0])
+            arr = B.get("cand", (cap, 3), float)
+            cap = arr.shape[0]
+            self._prepare(B, arr, cap, None, False)
+            fast = B.wired_small = (cap, B.layout, B.generation, B.view(arr), B.view(B.out.total),
+                                    B.view(B.out.reasons))
+        cand_h, total_h, reasons_h = fast[3:]
+        cand_h[:k] = c
+        K.launch_direct_rows(k, B.lay, self._starts, self._road, self._obs, self._ego, self._lim, self._w, B.out,
+                             device=self.device, cache=B.launches)
+        B.last = None  # (no result object refers to this pass)
+        return total_h[:k].tolist(), reasons_h[:k].tolist()
+
     def _prepare(self, B: _Buffers, cand, N: int, factors, want_traj: bool):
         """Wire B's structs for this pass (P problems x N candidates); returns the pass description."""
         if self._problems is None:
@@ -618,6 +668,7 @@ class BatchEvaluator:
                 _set(out, "kflag", B.get("kflag", (n_total, Kmax), int))
                 _set(out, "kprox", B.get("kprox", (n_total, Kmax), float))
             _set(out, "cost", B.get("cost", (n_total,), float))
+            _set(out, "total", B.get("total", (n_total,), float))
             _set(out, "reasons", B.get("reasons", (n_total,), int))
             _set(out, "terms", B.get("terms", (nT, n_total), float, grow_axis=1))
             _set(out, "npts", B.get("npts", (n_total,), int))

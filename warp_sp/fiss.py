@@ -11,14 +11,18 @@ state.  Follows the authors' public code (SS47816/fiss_plus_planner, ``fiss_plan
   (sum of the cost terms, finite also for infeasible rows) goes into the heaps, and whose
   feasibility bits are only *looked at* when the cell is popped for validation;
 * the six axis neighbours of a search centre (plus the centre if new) are generated in ONE
-  evaluator call; each refinement iteration is one call of up to 7 end states;
+  evaluator call; each refinement iteration is one call of up to 7 end states; these calls use
+  ``BatchEvaluator.score`` (raw totals and rejection bits as lists, one recorded kernel launch on
+  the CPU), the same numbers as ``evaluate``;
 * the estimate's speed range is the grid's ``v_range`` (the authors use the target speed as
   the highest sampled speed; this project's grids are fixed).
 
 Refinement points: with ``refine_final_point=True`` (default, as in the authors' code) the
 stepped point x_k of iteration k is evaluated together with iteration k+1's six probes, and the
 last one in a final 1-row call, so 6 + 7 + 7 + 1 = 21 end states in 4 calls for 3 iterations
-(the coarse point itself is known and not re-evaluated).  With ``refine_final_point=False``
+(the coarse point itself is known and not re-evaluated).  That final call is a roll-out (with
+the trajectory): when the last point is the one chosen, it is the plan's roll-out, and plan()
+makes no separate roll-out call.  With ``refine_final_point=False``
 each iteration evaluates x and its six probes in one 7-row call (3 calls, 21 rows; the first
 row repeats the coarse plan and the last step is never evaluated).
 """
@@ -95,24 +99,36 @@ class FissPlusPlanner:
         # Every row plan() evaluates is a grid cell or a point clipped to the grid box, so checking
         # the cells and the box corners once here lets each call skip the evaluator's validation.
         evaluator.check_candidates(np.concatenate([self.candidates, np.stack([self._lower, self._upper])]))
+        # history term: squared index offsets per dimension, (n, n) tables (see _set_history)
+        self._offset2 = [(np.arange(m)[:, None] - np.arange(m)[None, :]) ** 2 for m in self.sizes]
         self.prev_cell: Optional[int] = None
-        self._estimate = self.estimate_base.copy()
+        self._picked_roll = None  # the final refinement point's roll-out, if _refine picked that point
+        self.reset()
 
     # -- state ------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the history cell (next cycle is a first cycle)."""
         self.prev_cell = None
-        self._estimate = self.estimate_base.copy()
+        self._set_estimate(self.estimate_base.copy())
 
     def estimate(self) -> np.ndarray:
         """(N,) estimated cost of every cell for the next cycle (incl. the history term)."""
         return self._estimate.copy()
 
+    def _set_estimate(self, est: np.ndarray) -> None:
+        self._estimate = est
+        # the first search start of the next cycle: argmin over all cells, ties -> the last one
+        self._start0 = self.n - 1 - int(np.argmin(est[::-1]))
+
     def _set_history(self, cell: int) -> None:
         if cell != self.prev_cell:
             self.prev_cell = cell
-            d2 = ((self.index3 - self.index3[cell]) ** 2).sum(1)
-            self._estimate = self.estimate_base + self.history_weight * d2 / self._hist_norm
+            # d2 = sum over dimensions of (index - index of cell)^2, as the int array
+            # ((index3 - index3[cell]) ** 2).sum(1), built from the per-dimension tables
+            i, j, k = np.unravel_index(cell, self.sizes)
+            od, ov, ot = self._offset2
+            d2 = (od[i][:, None, None] + ov[j][None, :, None] + ot[k][None, None, :]).reshape(-1)
+            self._set_estimate(self.estimate_base + self.history_weight * d2 / self._hist_norm)
 
     # -- planning -----------------------------------------------------------------------------
     def plan(self, ctx: PlanContext) -> PlanResult:
@@ -125,11 +141,11 @@ class FissPlusPlanner:
         t = time.perf_counter()
         N = self.n
         cand = self.candidates
-        buf = self._buf
         nbrs = self.neighbours
+        score = ev.score
         cost: dict = {}  # generated cell -> its true cost (in generation order)
         reason: dict = {}  # generated cell -> its rejection bits
-        cands: list = []  # (true cost, cell) of every generated cell
+        cands: list = []  # heap of (true cost, cell) of every generated cell not yet validated
         frontier: list = []
         push, pop = heapq.heappush, heapq.heappop
         n_calls = 0
@@ -138,25 +154,6 @@ class FissPlusPlanner:
         n_outer = 0
         n_feas = 0
 
-        def generate(cells: list) -> None:
-            nonlocal n_calls, n_gen, n_feas
-            k = len(cells)
-            rows = buf[:k]
-            np.take(cand, cells, axis=0, out=rows)
-            res = ev.evaluate(rows, validate=False)  # grid rows, checked once in __init__
-            n_calls += 1
-            n_gen += k
-            tot = res.terms.sum(0).tolist()
-            rs = res.reasons.tolist()
-            n_feas += rs.count(0)
-            for j, cell in enumerate(cells):
-                cj = tot[j]
-                if cj != cj:  # NaN guard (cannot order it)
-                    cj = _INF
-                cost[cell] = cj
-                reason[cell] = rs[j]
-                push(cands, (cj, cell))
-
         best = -1
         while True:
             n_outer += 1
@@ -164,25 +161,37 @@ class FissPlusPlanner:
             if not cands:
                 if n_gen >= N:
                     break
-                # argmin over ungenerated cells; ties -> last scanned, as in the authors' code
-                est = self._estimate
-                if cost:  # generated cells are out
-                    est = est.copy()
+                if cost:  # argmin over ungenerated cells; ties -> last scanned, as in the authors' code
+                    est = self._estimate.copy()
                     est[list(cost)] = _INF
-                start = N - 1 - int(np.argmin(est[::-1]))
+                    start = N - 1 - int(np.argmin(est[::-1]))
+                else:
+                    start = self._start0
             else:
                 start = cands[0][1]
-            # FISS+ local search
+            # FISS+ local search: generate the centre's new axis neighbours (and the centre if
+            # new) in one evaluator call, step to the cheapest frontier cell not above its centre
             centre = start
             while True:
                 new = [j for j in nbrs[centre] if j not in cost]
                 batch = new if centre in cost else [centre] + new
                 if batch:
-                    generate(batch)
+                    tot, rs = score(cand[batch])  # grid rows, checked once in __init__
+                    n_calls += 1
+                    n_gen += len(batch)
+                    n_feas += rs.count(0)
+                    st = sum(tot)
+                    if st != st:  # NaN guard (a NaN cannot be ordered)
+                        tot = [_INF if c != c else c for c in tot]
+                    cost.update(zip(batch, tot))
+                    reason.update(zip(batch, rs))
+                    for item in zip(tot, batch):
+                        push(cands, item)
                 cc = cost[centre]
                 for j in new:
-                    if cost[j] <= cc:
-                        push(frontier, (cost[j], j))
+                    cj = cost[j]
+                    if cj <= cc:
+                        push(frontier, (cj, j))
                 if not frontier:
                     break
                 centre = pop(frontier)[1]
@@ -199,7 +208,6 @@ class FissPlusPlanner:
                 "n_refine_points": 0}
         if best < 0:
             timings["total"] = time.perf_counter() - t_start
-            info["n_calls"] = n_calls
             return PlanResult(success=False, n_evaluated=n_gen, n_validated=n_valid, n_feasible=n_feas,
                               timings=timings, info=info)
         self._set_history(best)
@@ -212,6 +220,7 @@ class FissPlusPlanner:
         # FISS+ refinement
         t = time.perf_counter()
         n_ref = 0
+        roll = None
         if self.refine_iters > 0:
             r_end, r_cost, n_ref, n_rcalls, n_rvalid, n_rfeas = self._refine(end, coarse_cost)
             n_calls += n_rcalls
@@ -220,13 +229,16 @@ class FissPlusPlanner:
             if r_end is not None:
                 end, chosen_cost = r_end, r_cost
                 info["refined"] = True
+                roll = self._picked_roll
+            self._picked_roll = None
         info["n_refine_points"] = n_ref
         timings["refine"] = time.perf_counter() - t
 
-        # roll out the chosen plan (separate buffers)
+        # roll out the chosen plan (separate buffers), unless the refinement's last call did
         t = time.perf_counter()
-        roll = ev.rollout(end[None].astype(np.float32), validate=False)  # inside the checked box
-        n_calls += 1
+        if roll is None:
+            roll = ev.rollout(end[None].astype(np.float32), validate=False)  # inside the checked box
+            n_calls += 1
         traj = np.asarray(roll.traj[0, : int(roll.n_steps[0])], dtype=np.float64)
         terms = np.asarray(roll.terms[:, 0], dtype=np.float64)
         timings["rollout"] = time.perf_counter() - t
@@ -240,66 +252,79 @@ class FissPlusPlanner:
         """Projected-gradient refinement around the coarse end state x0 (authors' refine_solution).
 
         Returns (end state or None, its cost, points generated, evaluator calls, validated, feasible).
+        With ``refine_final_point`` the last point is evaluated by a roll-out (with its trajectory,
+        the same scores as ``score``): when it is the point returned, plan() reuses that roll-out
+        (``_picked_roll``) instead of rolling the plan out once more.
 
         The 3-vectors are Python floats (a handful of numpy calls per iteration cost more than the
         evaluator call itself); every operation is the float64 one numpy did before, in the
-        same order, and ``np.linalg.norm`` stays numpy's, so the results are bit-identical."""
+        same order, and the gradient norm is numpy's (``np.linalg.norm`` of a float64 vector is
+        sqrt(g.dot(g))), so the results are bit-identical."""
         ev = self.evaluator
-        lo, hi = self._lower.tolist(), self._upper.tolist()
-        buf = self._buf
-        x = [float(v) for v in x0]
-        r = self._steps.tolist()
+        lo0, lo1, lo2 = self._lower.tolist()
+        hi0, hi1, hi2 = self._upper.tolist()
+        flat = self._buf.reshape(-1)  # rows of one call, row-major (float32, as the evaluator sees them)
+        x0, x1, x2 = (float(v) for v in x0)
+        r0, r1, r2 = self._steps.tolist()
         refined: list = []  # (cost, seq)
         points: list = []  # seq -> (row (3 floats, before the float32 cast), reasons)
         n_pts = n_calls = n_feas = 0
         final = self.refine_final_point
+        final_roll = None
+        self._picked_roll = None
+        clip = _clip
 
-        def run(rows: list):
-            nonlocal n_pts, n_calls, n_feas
+        def run(rows: list, roll: bool = False):
+            nonlocal n_pts, n_calls, n_feas, final_roll
             k = len(rows)
-            buf[:k] = rows  # float32, as the evaluator sees them
-            res = ev.evaluate(buf[:k], validate=False)  # clipped to the grid box, checked in __init__
+            flat[: 3 * k] = [v for row in rows for v in row]
+            if roll:  # clipped to the grid box, checked in __init__
+                final_roll = ev.rollout(self._buf[:k], validate=False)
+                tot, rs = final_roll.terms.sum(0).tolist(), final_roll.reasons.tolist()
+            else:
+                tot, rs = ev.score(self._buf[:k])
             n_calls += 1
             n_pts += k
-            tot = res.terms.sum(0).tolist()
-            rs = res.reasons.tolist()
+            base = len(points)
             for j in range(k):
                 cj = tot[j]
                 if cj != cj:
                     cj = _INF
-                heapq.heappush(refined, (cj, len(points)))
+                heapq.heappush(refined, (cj, base + j))
                 points.append((rows[j], rs[j]))
-                n_feas += rs[j] == 0
+            n_feas += rs.count(0)
             return tot
 
         for it in range(self.refine_iters):
-            # rows 0..5: x -/+ r per dimension (clipped); row 6: x (see module docstring)
-            xc = [_clip(x[d], lo[d], hi[d]) for d in range(3)]
-            probes = []
-            for dim in range(3):
-                for sign in (-1.0, 1.0):
-                    row = list(xc)
-                    row[dim] = _clip(x[dim] - r[dim] if sign < 0 else x[dim] + r[dim], lo[dim], hi[dim])
-                    probes.append(row)
-            with_x = (not final) or it > 0
-            tot = run(probes + [list(x)] if with_x else probes)
-            g = np.zeros(3)
-            for dim in range(3):
-                dx = probes[2 * dim + 1][dim] - probes[2 * dim][dim]
-                if dx != 0:
-                    g[dim] = (tot[2 * dim + 1] - tot[2 * dim]) / dx
-            r = [v * 0.5 for v in r]
-            gn = float(np.linalg.norm(g))
+            # rows 0..5: x -/+ r per dimension (clipped, the other coordinates: x clipped); row 6: x
+            # (see module docstring)
+            c0, c1, c2 = clip(x0, lo0, hi0), clip(x1, lo1, hi1), clip(x2, lo2, hi2)
+            m0, p0 = clip(x0 - r0, lo0, hi0), clip(x0 + r0, lo0, hi0)
+            m1, p1 = clip(x1 - r1, lo1, hi1), clip(x1 + r1, lo1, hi1)
+            m2, p2 = clip(x2 - r2, lo2, hi2), clip(x2 + r2, lo2, hi2)
+            rows = [[m0, c1, c2], [p0, c1, c2], [c0, m1, c2], [c0, p1, c2], [c0, c1, m2], [c0, c1, p2]]
+            if (not final) or it > 0:
+                rows.append([x0, x1, x2])
+            tot = run(rows)
+            dx0, dx1, dx2 = p0 - m0, p1 - m1, p2 - m2
+            g0 = (tot[1] - tot[0]) / dx0 if dx0 != 0 else 0.0
+            g1 = (tot[3] - tot[2]) / dx1 if dx1 != 0 else 0.0
+            g2 = (tot[5] - tot[4]) / dx2 if dx2 != 0 else 0.0
+            r0, r1, r2 = r0 * 0.5, r1 * 0.5, r2 * 0.5
+            ga = np.array((g0, g1, g2))
+            gn = math.sqrt(ga.dot(ga))  # np.linalg.norm(ga), bit for bit
             if not math.isfinite(gn):
                 break
             if gn > 0:
-                gl = g.tolist()
-                x = [_clip(x[d] - r[d] * gl[d] / gn, lo[d], hi[d]) for d in range(3)]
+                x0 = clip(x0 - r0 * g0 / gn, lo0, hi0)
+                x1 = clip(x1 - r1 * g1 / gn, lo1, hi1)
+                x2 = clip(x2 - r2 * g2 / gn, lo2, hi2)
         else:
             if final and self.refine_iters > 0:
-                run([list(x)])
+                run([[x0, x1, x2]], roll=True)
 
         n_valid = 0
+        last = len(points) - 1
         while refined:
             c, seq = heapq.heappop(refined)
             if c > coarse_cost:
@@ -307,6 +332,8 @@ class FissPlusPlanner:
             n_valid += 1
             row, rs = points[seq]
             if rs == 0:
+                if final_roll is not None and seq == last:
+                    self._picked_roll = final_roll
                 return np.asarray(row, np.float32).astype(np.float64), c, n_pts, n_calls, n_valid, n_feas
         return None, coarse_cost, n_pts, n_calls, n_valid, n_feas
 
