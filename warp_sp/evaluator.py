@@ -435,6 +435,15 @@ class BatchEvaluator:
         rows are the candidates, zero-copy where possible (small CPU numpy inputs are copied
         into an owned buffer, which is cheaper than wrapping them)."""
         B = B or self._main
+        c = candidates
+        if (type(c) is np.ndarray and c.ndim == 2 and c.shape[1] == 3 and P == 1 and 0 < c.shape[0] <= _SMALL
+                and self.device.is_cpu):  # the common small CPU case of the numpy branch below, first
+            total = c.shape[0]
+            if validate:
+                self._validate_numpy(c)
+            arr = B.get("cand", (total, 3), float)
+            B.view(arr)[:total] = c
+            return arr, total, "numpy"
         if torch is not None and isinstance(candidates, torch.Tensor):
             t = candidates
             if t.dim() not in (2, 3) or t.shape[-1] != 3:
@@ -706,7 +715,10 @@ class BatchEvaluator:
         if self.device.is_cuda:  # the start states (32 bytes per problem), from pinned memory
             wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
         if want_traj:
-            out.traj.zero_()
+            if dev.is_cpu:  # the rows read back (rows >= n_steps of a candidate stay 0)
+                B.view(out.traj)[:n_total] = 0.0
+            else:
+                out.traj.zero_()
         if shape == "rows":
             chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
             if direct:

@@ -70,6 +70,7 @@ class FissPlusPlanner:
         self.n = grid.size
         self.candidates = np.ascontiguousarray(grid.candidates(), dtype=np.float32)  # (N, 3)
         self.index3 = np.stack(np.unravel_index(np.arange(self.n), self.sizes), axis=1)  # (N, 3) int
+        self._index3_tuples = [tuple(int(v) for v in i3) for i3 in self.index3]
         # Estimated cost without history (authors' sample_end_frenet_states).
         (d_lo, d_hi), (v_lo, v_hi), (t_lo, t_hi) = grid.d_range, grid.v_range, grid.t_range
         c = self.candidates.astype(np.float64)
@@ -213,7 +214,7 @@ class FissPlusPlanner:
         self._set_history(best)
         coarse_cost = cost[best]
         end = cand[best].astype(np.float64)
-        info.update(coarse_cell=best, coarse_index=tuple(int(v) for v in self.index3[best]),
+        info.update(coarse_cell=best, coarse_index=self._index3_tuples[best],
                     coarse_end_state=end.copy(), coarse_cost=coarse_cost)
         chosen_cost = coarse_cost
 
@@ -273,6 +274,7 @@ class FissPlusPlanner:
         final_roll = None
         self._picked_roll = None
         clip = _clip
+        push = heapq.heappush
 
         def run(rows: list, roll: bool = False):
             nonlocal n_pts, n_calls, n_feas, final_roll
@@ -286,12 +288,11 @@ class FissPlusPlanner:
             n_calls += 1
             n_pts += k
             base = len(points)
-            for j in range(k):
-                cj = tot[j]
-                if cj != cj:
-                    cj = _INF
-                heapq.heappush(refined, (cj, base + j))
-                points.append((rows[j], rs[j]))
+            st = sum(tot)
+            keys = [_INF if c != c else c for c in tot] if st != st else tot  # NaN guard
+            for item in zip(keys, range(base, base + k)):
+                push(refined, item)
+            points.extend(zip(rows, rs))
             n_feas += rs.count(0)
             return tot
 
