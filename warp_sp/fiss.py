@@ -147,8 +147,9 @@ class FissPlusPlanner:
         cost: dict = {}  # generated cell -> its true cost (in generation order)
         reason: dict = {}  # generated cell -> its rejection bits
         cands: list = []  # heap of (true cost, cell) of every generated cell not yet validated
+        fresh: list = []  # (true cost, cell) generated since cands was last heapified
         frontier: list = []
-        push, pop = heapq.heappush, heapq.heappop
+        push, pop, heapify = heapq.heappush, heapq.heappop, heapq.heapify
         n_calls = 0
         n_gen = 0
         n_valid = 0
@@ -159,6 +160,10 @@ class FissPlusPlanner:
         while True:
             n_outer += 1
             # initial guess / restart point
+            if fresh:  # (the heap's pop order is the order of the (cost, cell) pairs alone)
+                cands.extend(fresh)
+                fresh.clear()
+                heapify(cands)
             if not cands:
                 if n_gen >= N:
                     break
@@ -186,17 +191,19 @@ class FissPlusPlanner:
                         tot = [_INF if c != c else c for c in tot]
                     cost.update(zip(batch, tot))
                     reason.update(zip(batch, rs))
-                    for item in zip(tot, batch):
-                        push(cands, item)
-                cc = cost[centre]
-                for j in new:
-                    cj = cost[j]
-                    if cj <= cc:
-                        push(frontier, (cj, j))
+                    fresh.extend(zip(tot, batch))
+                    cc = cost[centre]
+                    for cj, j in zip(tot[len(batch) - len(new):], new):
+                        if cj <= cc:
+                            push(frontier, (cj, j))
                 if not frontier:
                     break
                 centre = pop(frontier)[1]
             # validation of the cheapest generated candidate
+            if fresh:
+                cands.extend(fresh)
+                fresh.clear()
+                heapify(cands)
             if not cands:
                 break
             c_best, cell = pop(cands)
