@@ -7,6 +7,7 @@ Usage (any sampler)::
     res = ev.evaluate(candidates)                          # (N, 3) torch / numpy / warp
     res.best, res.cost[res.best], res.terms[:, res.best]   # read lazily
     plan = ev.best_plan()                                  # the argmin's trajectory, one copy
+    total, reasons = ev.score(rows)                        # a few rows of a search (FISS+), as lists
 
 Buffers are allocated on first use with a capacity and reused by every later call (they
 grow only when a call needs more).  Road and obstacle uploads are cached: calling
