@@ -372,3 +372,108 @@ def test_graph_cycle_bookkeeping_on_cpu(monkeypatch):
         assert got.best == want.best
         np.testing.assert_array_equal(ev.best_plan().traj, ref_ev.best_plan().traj)
     assert len(captures) == 3  # 40 (once) and 41
+
+
+def _crowded_problem(rng, along_y: bool, t0: int) -> PlanningProblem:
+    """Many obstacles around the candidates' reach: lanes, crossing cars, pairs at the same spot
+    (ties of the sort key), some absent for a while; the road runs along x or along y."""
+    steps, m = 90, 45
+    u = np.linspace(0, 1, 30)
+    xy = np.stack([200 * u, 12 * np.sin(4 * u)], -1)
+    if along_y:
+        xy = xy[:, ::-1] * np.array([-1.0, 1.0])
+    path = reference_path_from_polyline(xy)
+    from .helpers import frenet_to_cartesian_xy, interpolate
+    center = np.zeros((steps, m, 2))
+    heading = np.zeros((steps, m))
+    valid = np.ones((steps, m), bool)
+    for j in range(m):
+        if j % 9 == 8:  # same place as the previous obstacle
+            center[:, j], heading[:, j] = center[:, j - 1], heading[:, j - 1]
+            continue
+        sj, vj = rng.uniform(25, 140), rng.uniform(-2, 12)
+        ss = sj + vj * 0.1 * np.arange(steps)
+        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-1.0, 1.0)
+        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
+        heading[:, j] = interpolate(path, ss)["theta"] + (np.pi / 2 if j % 7 == 0 else 0.0)
+        if j % 3 == 0:
+            a, b = sorted(rng.integers(0, steps, 2))
+            valid[a:b, j] = False
+    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5.5, m), rng.uniform(1.6, 2.4, m))
+    ego = EgoState(s=rng.uniform(5, 15), s_d=rng.uniform(3, 12), s_dd=0.0, d=rng.uniform(-1, 1), d_d=0.0, d_dd=0.0)
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+@pytest.mark.parametrize("along_y", [False, True])
+def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
+    """direct_rows (arbitrary samples, rows shape on the CPU) scans each step's obstacles sorted
+    along one axis and stops early (kernels.frenet.obstacles_near); the results must be bit for
+    bit those of the loop over every obstacle (``Obstacles.sorted = 0``), for costs, terms,
+    rejection bits and trajectories, also for a batch of problems."""
+    rng = np.random.default_rng(31 + along_y)
+    probs = [_crowded_problem(rng, along_y, t0) for t0 in (0, 5, 40)]
+    ev = BatchEvaluator(EvalConfig(), device="cpu", shape="rows", cpu_threads=1)
+    for problems in (probs[:1], probs):
+        ev.set_problems(problems)
+        assert ev._obs.sorted == 1
+        cand = np.stack([rng.uniform(-2.5, 2.5, 400), rng.uniform(0, 16, 400), rng.uniform(1, 5, 400)], -1)
+        cand = np.broadcast_to(cand.astype(np.float32), (len(problems), 400, 3)).copy()
+        out = {}
+        for flag in (1, 0):
+            ev._obs.sorted = flag
+            r = ev.evaluate(cand, traj=True)
+            out[flag] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps", "traj")}
+        ev._obs.sorted = 1
+        for k in out[0]:
+            np.testing.assert_array_equal(out[1][k], out[0][k], err_msg=k)
+        reasons = out[0]["reasons"]
+        assert ((reasons & REJECT_COLLISION) != 0).mean() > 0.05  # collisions found
+        assert (reasons == 0).any()  # and feasible candidates with a proximity term
+        assert (out[0]["terms"][3][reasons == 0] > 0).all()
+
+
+@pytest.mark.parametrize("shape", ["rows", "steps"])
+def test_score_equals_evaluate_and_keeps_the_last_results(shape):
+    """``score`` (FISS+'s small calls): the raw totals and rejection bits of ``evaluate(...,
+    validate=False)`` bit for bit (the kernel's float32 sum of the terms = numpy's terms.sum(0)),
+    for calls of changing size (the owned buffer grows), interleaved with evaluate / rollout calls,
+    invalid rows marked REJECT_INVALID, a batch of problems (general path); and the results of the
+    last ``evaluate`` stay valid (separate buffers)."""
+    rng = np.random.default_rng(41)
+    prob = random_problem(rng, n_obs=8, t0=2)
+    pool = random_candidates(rng, 300)
+    pool[17] = (np.nan, 3.0, 4.0)
+    pool[18] = (0.5, 3.0, 7.0)  # T beyond max_horizon
+    ev = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1)
+    ref = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1)
+    ev.set_problem(prob)
+    ref.set_problem(prob)
+    kept = ev.evaluate(pool[200:260], output="numpy")
+    kept_cost = np.array(kept.cost)
+    at = 0
+    for k in (1, 7, 3, 12, 7, 40, 2, 6):
+        rows = pool[at:at + k]
+        at += k
+        tot, rs = ev.score(rows)
+        want = ref.evaluate(rows, validate=False, output="numpy")
+        assert isinstance(tot, list) and isinstance(rs, list)
+        np.testing.assert_array_equal(np.array(tot, np.float32), want.terms.sum(0))
+        assert rs == want.reasons.tolist()
+        if at % 2:
+            ev.rollout(pool[250:252], validate=False)
+    assert ev.score(pool[17:19])[1] == [REJECT_INVALID, REJECT_INVALID]
+    np.testing.assert_array_equal(kept.cost, kept_cost)  # untouched by the score calls
+    kept.best  # noqa: B018 (the deferred argmin of the kept pass still runs on its own buffers)
+    assert kept.best == (int(np.argmin(kept_cost)) if np.isfinite(kept_cost).any() else -1)
+    # several problems: the general path, problem-major rows
+    probs = [prob, random_problem(rng, n_obs=3, t0=0)]
+    ev.set_problems(probs)
+    ref.set_problems(probs)
+    rows = np.stack([pool[:5], pool[5:10]])
+    tot, rs = ev.score(rows)
+    want = ref.evaluate(rows, validate=False, output="numpy")
+    np.testing.assert_array_equal(np.array(tot, np.float32), want.terms.sum(-2).reshape(-1))
+    assert rs == want.reasons.reshape(-1).tolist()
+    with pytest.raises(ValueError, match="N = 0"):
+        ev.set_problem(prob)
+        ev.score(pool[:0])

@@ -7,6 +7,7 @@ Usage (any sampler)::
     res = ev.evaluate(candidates)                          # (N, 3) torch / numpy / warp
     res.best, res.cost[res.best], res.terms[:, res.best]   # read lazily
     plan = ev.best_plan()                                  # the argmin's trajectory, one copy
+    total, reasons = ev.score(rows)                        # a few rows of a search (FISS+), as lists
 
 Buffers are allocated on first use with a capacity and reused by every later call (they
 grow only when a call needs more).  Road and obstacle uploads are cached: calling
@@ -108,6 +109,7 @@ class _Buffers:
         self.layout = ((None,) * 5, None)  # (arrays, counts) last written into ``lay`` (see BatchEvaluator._prepare)
         self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
+        self.wired_small = None  # the layout ``score`` wired (see BatchEvaluator._score_cpu)
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
@@ -216,8 +218,9 @@ class BatchEvaluator:
         self._w = self._weights(config)
         self._main = _Buffers(self.device)
         self._aux = _Buffers(self.device)
+        self._small = _Buffers(self.device)  # ``score`` (small searches), see _score_cpu
         self._static = _Buffers(self.device)
-        for B in (self._main, self._aux):
+        for B in (self._main, self._aux, self._small):
             self._wire_dummies(B)
         self._road = K.Road()
         self._obs = K.Obstacles()
@@ -285,7 +288,8 @@ class BatchEvaluator:
                         ("near", i2), ("near_n", i2)):
             setattr(B.tab, name, a)
         B.tab.near_cap = self.list_cap
-        for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float))):
+        for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float)),
+                        ("total", S.get("dummy_f1", (1,), float))):
             setattr(B.out, name, a)
 
     # -- problems ---------------------------------------------------------------------------
@@ -303,19 +307,20 @@ class BatchEvaluator:
         evaluation or, with ``graph=True``, by the captured graph)."""
         problems = _to_problem_list(problems)
         P = len(problems)
-        key = tuple((id(p.path), id(p.obstacles)) for p in problems)
-        state = np.empty((P, 8), np.float32)
+        key = tuple([(id(p.path), id(p.obstacles)) for p in problems])
+        state = []  # (P, 8) rows of Python floats; float32 once written into the start-state buffer
         for i, p in enumerate(problems):
-            e = p.ego.as_array()
-            if not all(map(math.isfinite, e.tolist())):  # (cheaper than np.isfinite for 6 values)
+            e = p.ego  # the float64 values of EgoState.as_array(), without the array
+            row = [float(e.s), float(e.s_d), float(e.s_dd), float(e.d), float(e.d_d), float(e.d_dd)]
+            if not all(map(math.isfinite, row)):  # (cheaper than np.isfinite for 6 values)
                 raise ValueError(f"problem {i}: ego state contains NaN or inf: {p.ego}")
             if not (math.isfinite(p.v_target) and p.v_target >= 0):
                 raise ValueError(f"problem {i}: v_target must be finite and >= 0, got {p.v_target}")
             if not (isinstance(p.t0, (int, np.integer)) and 0 <= p.t0 < 2 ** 24):
                 raise ValueError(f"problem {i}: t0 must be an int in [0, 2^24), got {p.t0!r}")
-            state[i, :6] = e
-            state[i, 6] = p.v_target
-            state[i, 7] = p.t0
+            row.append(float(p.v_target))
+            row.append(float(p.t0))  # exact below 2^24
+            state.append(row)
         if key != self._static_key:
             self._upload_static(problems)
             self._static_key = key
@@ -381,8 +386,49 @@ class BatchEvaluator:
         ob.geom = wp.array(geom, dtype=wp.vec4, device=d)
         ob.count = wp.array(n_obs, dtype=int, device=d)
         ob.steps = S
+        self._sorted_obstacles(ob, pose.reshape(P * S, M, 4), valid.reshape(P * S, M), geom, n_obs)
         self._road, self._obs = road, ob  # new instances: recorded launches re-pack them
         self._static_gen += 1
+
+    def _sorted_obstacles(self, ob, pose: np.ndarray, valid: np.ndarray, geom: np.ndarray, n_obs: np.ndarray) -> None:
+        """Fill the sorted copy of ``Obstacles`` that ``direct_rows`` scans (``kernels.frenet.
+        obstacles_near``): per (problem, step) row the present obstacles in ascending order along
+        the axis (x or y) over which they spread more.  Only on the CPU (the rows shape of
+        arbitrary samples, e.g. FISS+); on CUDA sorted = 0 and the kernels loop over all obstacles."""
+        d = self.device
+        R, M = valid.shape
+        if d.is_cuda or M == 0:
+            S = self._static
+            ob.sorted = 0
+            ob.spose = S.get("dummy_v2", (1, 1), wp.vec4)
+            ob.sidx = S.get("dummy_i2", (1, 1), int)
+            ob.nsorted = S.get("dummy_i1", (1,), int)
+            ob.saxis = S.get("dummy_i1", (1,), int)
+            ob.gmax = S.get("dummy_f1", (1,), float)
+            return
+        P = len(n_obs)
+        present = valid != 0
+        xy = pose[:, :, :2]
+        lo = np.where(present[:, :, None], xy, np.inf).min(axis=1)  # (R, 2)
+        hi = np.where(present[:, :, None], xy, -np.inf).max(axis=1)
+        with np.errstate(invalid="ignore"):
+            axis = ((hi[:, 1] - lo[:, 1]) > (hi[:, 0] - lo[:, 0])).astype(np.int32)  # rows without obstacles: 0
+        key = np.where(present, np.take_along_axis(xy, axis[:, None, None], axis=2)[:, :, 0], np.inf)
+        order = np.argsort(key, axis=1, kind="stable").astype(np.int32)
+        n_sorted = present.sum(axis=1).astype(np.int32)
+        finite = np.where(present, np.isfinite(xy).all(axis=2), True).all(axis=1)
+        n_sorted[~finite] = -1
+        spose = np.take_along_axis(pose, order[:, :, None].astype(np.int64), axis=1)
+        gmax = np.zeros(P, np.float32)
+        for i in range(P):
+            if n_obs[i] > 0:
+                gmax[i] = geom[i, : n_obs[i], 3].max()
+        ob.sorted = 1
+        ob.spose = wp.array(np.ascontiguousarray(spose, np.float32), dtype=wp.vec4, device=d)
+        ob.sidx = wp.array(order, dtype=int, device=d)
+        ob.nsorted = wp.array(n_sorted, dtype=int, device=d)
+        ob.saxis = wp.array(axis, dtype=int, device=d)
+        ob.gmax = wp.array(gmax, dtype=float, device=d)
 
     # -- candidates ---------------------------------------------------------------------------
     def _as_warp(self, candidates, P: int, validate: bool, B: Optional[_Buffers] = None):
@@ -390,6 +436,15 @@ class BatchEvaluator:
         rows are the candidates, zero-copy where possible (small CPU numpy inputs are copied
         into an owned buffer, which is cheaper than wrapping them)."""
         B = B or self._main
+        c = candidates
+        if (type(c) is np.ndarray and c.ndim == 2 and c.shape[1] == 3 and P == 1 and 0 < c.shape[0] <= _SMALL
+                and self.device.is_cpu):  # the common small CPU case of the numpy branch below, first
+            total = c.shape[0]
+            if validate:
+                self._validate_numpy(c)
+            arr = B.get("cand", (total, 3), float)
+            B.view(arr)[:total] = c
+            return arr, total, "numpy"
         if torch is not None and isinstance(candidates, torch.Tensor):
             t = candidates
             if t.dim() not in (2, 3) or t.shape[-1] != 3:
@@ -520,6 +575,52 @@ class BatchEvaluator:
         results of the last ``evaluate`` call stay valid."""
         return self._run(self._aux, candidates, None, True, validate, output)
 
+    #: ``score``: the CPU fast path's buffer starts with this many rows (it grows when needed).
+    SCORE_ROWS = 8
+
+    def score(self, candidates) -> tuple:
+        """(total, reasons) of a few candidates of the single problem set, as Python lists: the raw
+        total cost (the cost terms summed in float32 in term order, i.e. ``CandidateResults.total``;
+        finite also for infeasible rows) and the rejection bits of each row.
+
+        For searches that score a handful of rows per step (FISS+), with the same kernels and
+        results as ``evaluate(candidates, validate=False)`` but without its generality: no
+        validation (a NaN/inf row or a T outside (0, max_horizon] is marked REJECT_INVALID by
+        the kernel), no argmin, no trajectories, and separate buffers, so the results of the last
+        ``evaluate`` call stay valid.  On the CPU with one problem, numpy (k, 3) rows are copied
+        into an owned buffer that is wired once and scored by one recorded ``direct_rows``
+        launch (the rows shape); anything else takes the general path (``evaluate``'s) on the
+        same buffers."""
+        B = self._small
+        c = candidates
+        if (self.device.is_cpu and self.shape != "steps" and type(c) is np.ndarray and c.ndim == 2
+                and c.shape[1] == 3 and self._problems is not None and len(self._problems) == 1):
+            k = c.shape[0]
+            if k == 0:
+                raise ValueError("candidates: N = 0, nothing to evaluate")
+            return self._score_cpu(B, c, k)
+        res = self._run(B, c, None, False, False, "numpy")
+        return res.total.reshape(-1).tolist(), res.reasons.reshape(-1).tolist()
+
+    def _score_cpu(self, B: _Buffers, c: np.ndarray, k: int) -> tuple:
+        """``score`` on the CPU: B's layout is wired for ``cap`` rows of its own candidate buffer
+        (n = cap, so every row is problem 0's) and stays so until a larger call or a general pass
+        on B rewires it; each call copies its rows in and launches direct_rows over k rows."""
+        fast = B.wired_small
+        if fast is None or k > fast[0] or B.layout is not fast[1] or B.generation != fast[2]:
+            cap = max(k, self.SCORE_ROWS, 0 if fast is None else fast[0])
+            arr = B.get("cand", (cap, 3), float)
+            cap = arr.shape[0]
+            self._prepare(B, arr, cap, None, False)
+            fast = B.wired_small = (cap, B.layout, B.generation, B.view(arr), B.view(B.out.total),
+                                    B.view(B.out.reasons))
+        cand_h, total_h, reasons_h = fast[3:]
+        cand_h[:k] = c
+        K.launch_direct_rows(k, B.lay, self._starts, self._road, self._obs, self._ego, self._lim, self._w, B.out,
+                             device=self.device, cache=B.launches)
+        B.last = None  # (no result object refers to this pass)
+        return total_h[:k].tolist(), reasons_h[:k].tolist()
+
     def _prepare(self, B: _Buffers, cand, N: int, factors, want_traj: bool):
         """Wire B's structs for this pass (P problems x N candidates); returns the pass description."""
         if self._problems is None:
@@ -577,6 +678,7 @@ class BatchEvaluator:
                 _set(out, "kflag", B.get("kflag", (n_total, Kmax), int))
                 _set(out, "kprox", B.get("kprox", (n_total, Kmax), float))
             _set(out, "cost", B.get("cost", (n_total,), float))
+            _set(out, "total", B.get("total", (n_total,), float))
             _set(out, "reasons", B.get("reasons", (n_total,), int))
             _set(out, "terms", B.get("terms", (nT, n_total), float, grow_axis=1))
             _set(out, "npts", B.get("npts", (n_total,), int))
@@ -614,7 +716,10 @@ class BatchEvaluator:
         if self.device.is_cuda:  # the start states (32 bytes per problem), from pinned memory
             wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
         if want_traj:
-            out.traj.zero_()
+            if dev.is_cpu:  # the rows read back (rows >= n_steps of a candidate stay 0)
+                B.view(out.traj)[:n_total] = 0.0
+            else:
+                out.traj.zero_()
         if shape == "rows":
             chunks = self.cpu_threads if (dev.is_cpu and n_total >= 2048) else 1
             if direct:
