@@ -20,7 +20,7 @@ import json, shutil, sys
 from pathlib import Path
 snap, srcs = Path(sys.argv[1]), [Path(s) for s in sys.argv[2:]]
 VARYING = {"counts", "splits", "lockstep", "wall_s_this_run", "cycles_this_run", "cycles_per_s_this_run",
-           "scene_cache", "n_files", "order", "code_commit", "created", "command", "threads", "runner", "stats", "selection", "limit"}
+           "scene_cache", "n_files", "workers", "order", "code_commit", "created", "command", "threads", "runner", "stats", "selection", "limit"}
 def expert(m):
     return {k: v for k, v in m.items() if k not in VARYING}
 manifests = [json.loads((s / "manifest.json").read_text()) for s in srcs]
