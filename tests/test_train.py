@@ -199,6 +199,30 @@ def test_lr_horizon_budget_ends_a_cut_run_at_the_low_rate(tmp_path):
         main(_args(data, tmp_path / "x", "--lr-horizon", "budget"))
 
 
+def test_init_from_a_checkpoint_copies_its_weights_and_refuses_another_architecture(tmp_path):
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=12, seed=0, image_size=64, use_bev=False)
+    main(_args(data, tmp_path / "a", "--epochs", 1))
+    src = tmp_path / "a" / "best.pt"
+    main(_args(data, tmp_path / "b", "--epochs", 1, "--init", src, "--lr", 0, "--weight-decay", 0, "--seed", 9))
+    a, b = CVAE_params(src), CVAE_params(tmp_path / "b" / "last.pt")
+    assert a.keys() == b.keys() and len(a) > 10
+    for k in a:  # lr 0: the weights are the source's (BatchNorm buffers move with the forward passes)
+        assert torch.equal(a[k], b[k]), k
+    fresh = CVAE_params(tmp_path / "a" / "last.pt")
+    main(_args(data, tmp_path / "c", "--epochs", 1, "--lr", 0, "--weight-decay", 0, "--seed", 9))
+    assert any(not torch.equal(fresh[k], v) for k, v in CVAE_params(tmp_path / "c" / "last.pt").items())
+    with pytest.raises(SystemExit, match="--init .*width_mult"):
+        main(_args(data, tmp_path / "d", "--epochs", 1, "--init", src, "--width-mult", 0.25))
+    with pytest.raises(SystemExit, match="--init .*nope.pt"):
+        main(_args(data, tmp_path / "e", "--epochs", 1, "--init", tmp_path / "nope.pt"))
+
+
+def CVAE_params(path):
+    model, _, _ = load_checkpoint(path)
+    return {k: v.detach().float().clone() for k, v in model.named_parameters()}
+
+
 def test_ablation_flags(tmp_path):
     from training.train import main
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=12, seed=0, image_size=64, use_bev=False)

@@ -123,6 +123,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
     p.add_argument("--smoke", action="store_true", help="tiny config (width 0.125, 2 epochs, batch 8) for CI")
     p.add_argument("--init-resnet", default=None, help="local torchvision resnet18 state dict (width 1 only)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from the weights of a trained CVAE checkpoint (fine-tuning on a new dataset); its "
+                        "architecture (width, blocks, prior, ego state) must be the one these arguments build, "
+                        "its box and BEV settings those of --data; the optimiser and schedule start fresh")
     p.add_argument("--amp", action="store_true", help="autocast on CUDA (bf16 by default)")
     p.add_argument("--amp-dtype", choices=["bf16", "fp16"], default="bf16")
     p.add_argument("--channels-last", action="store_true", help="channels_last memory format for the backbone")
@@ -286,6 +290,24 @@ def _bev_contract(ds: ExpertDataset, c: int, s: int) -> dict:
     return bev
 
 
+_INIT_FIELDS = ("in_channels", "image_size", "n_bev_tokens", "n_x_tokens", "token_dim", "latent_dim", "n_heads",
+                "ffn_dim", "width_mult", "n_blocks", "prior", "ego_state", "box_lo", "box_hi", "bev")
+
+
+def _init_from(model: CVAE, config: CVAEConfig, path: str) -> None:
+    """--init: copy a trained checkpoint's weights into ``model`` (same architecture, box and BEV)."""
+    try:
+        src, cfg, _ = load_checkpoint(path)
+    except (OSError, CheckpointError, RuntimeError, KeyError, ValueError) as e:
+        raise SystemExit(f"error: --init {path}: {e}") from None
+    a, b = cfg.to_dict(), config.to_dict()
+    diff = [k for k in _INIT_FIELDS if a.get(k) != b.get(k)]
+    if diff:
+        raise SystemExit(f"error: --init {path}: the checkpoint's {', '.join(diff)} differ from what these arguments "
+                         f"and --data give ({', '.join(f'{k}={a.get(k)!r} vs {b.get(k)!r}' for k in diff[:3])})")
+    model.load_state_dict({k: v.float() for k, v in src.state_dict().items()})
+
+
 def _fmt_min(seconds: float) -> str:
     return f"{seconds / 60:.1f} min" if math.isfinite(seconds) else "?"
 
@@ -378,6 +400,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
             _log(f"backbone initialised from {args.init_resnet}")
+        if args.init:
+            _init_from(model, config, args.init)
+            _log(f"weights initialised from {args.init}")
     else:
         if (config.in_channels, config.image_size) != (c, s):
             raise CheckpointError(f"{last_path}: model expects {config.in_channels}x{config.image_size}^2 BEVs, "
