@@ -206,17 +206,23 @@ def test_history_reduces_generated_cells(ev, road):
 
 # -- refinement -----------------------------------------------------------------------------
 
-def test_refinement_never_worse_than_coarse(ev, road):
-    rng = np.random.default_rng(1)
+def _random_case(road, rng, k):
+    """Planning context k of a random sequence: no obstacle, one ahead, or two staggered, and a
+    random ego state."""
     scenes = [ObstaclePrediction.empty(STEPS), ObstaclePrediction.static([[40.0, 0.0, 0.0, 4.5, 1.8]], STEPS),
               ObstaclePrediction.static([[35.0, 1.5, 0.0, 4.5, 1.8], [70.0, -1.5, 0.0, 4.5, 1.8]], STEPS)]
+    e = ego(s_d=rng.uniform(1.0, 13.5), d=rng.uniform(-1.2, 1.2), d_d=rng.uniform(-0.5, 0.5),
+            s_dd=rng.uniform(-1.0, 1.0))
+    return ctx_for(road, scenes[k % 3], e)
+
+
+def test_refinement_never_worse_than_coarse(ev, road):
+    rng = np.random.default_rng(1)
     p = make_fiss(125, ev)
     improved = 0
     n = 0
     for k in range(24):
-        e = ego(s_d=rng.uniform(1.0, 13.5), d=rng.uniform(-1.2, 1.2), d_d=rng.uniform(-0.5, 0.5),
-                s_dd=rng.uniform(-1.0, 1.0))
-        ctx = ctx_for(road, scenes[k % 3], e)
+        ctx = _random_case(road, rng, k)
         with Spy(ev) as spy:
             r = p.plan(ctx)
         if not r.success:
@@ -238,15 +244,11 @@ def test_plan_trajectory_is_the_roll_out_of_its_end_state(ev, road, final):
     reuses when that point is the one chosen (one evaluator call less); either way the returned
     trajectory, terms and cost are exactly a fresh roll-out of the returned end state."""
     rng = np.random.default_rng(5)
-    scenes = [ObstaclePrediction.empty(STEPS), ObstaclePrediction.static([[40.0, 0.0, 0.0, 4.5, 1.8]], STEPS),
-              ObstaclePrediction.static([[35.0, 1.5, 0.0, 4.5, 1.8], [70.0, -1.5, 0.0, 4.5, 1.8]], STEPS)]
     p = make_fiss(216, ev, refine_final_point=final)
     fresh = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
     reused = separate = 0
     for k in range(30):
-        e = ego(s_d=rng.uniform(1.0, 13.5), d=rng.uniform(-1.2, 1.2), d_d=rng.uniform(-0.5, 0.5),
-                s_dd=rng.uniform(-1.0, 1.0))
-        ctx = ctx_for(road, scenes[k % 3], e)
+        ctx = _random_case(road, rng, k)
         with Spy(ev) as spy:
             r = p.plan(ctx)
         if not r.success:
