@@ -9,3 +9,5 @@ python tools/ablation_table.py FOP-1000=$R/fop-1000.jsonl \
 # the default checkpoint re-run at this commit (same outcomes in 190 of 190 scenarios as the 12-15 run)
 python tools/ablation_table.py "SP-64 default + warm start (12-15 run)"=$S/ego_warm/sp-64.slim.jsonl \
   "SP-64 default + warm start (rerun 12-21)"=$F/default_rerun/sp-64.slim.jsonl
+python tools/ablation_table.py "SP-64 default, no warm start (12-15 run)"=$S/ego/sp-64.slim.jsonl \
+  "SP-64 default, no warm start (rerun 12-21)"=$F/default_nowarm_rerun/sp-64.slim.jsonl
