@@ -6,8 +6,9 @@
 # machine stays warm for 30 s after a call, and what a call left in ignored folders of the tree
 # (build/, .device/) is still there in the next call on the same machine.  So:
 #
-#   here:  python -m warp_sp.scene_cache pack build/scene_cache/trainval --out build/chunks --chunk-mib 13.4
-#          (three chunks: 13.4, 13.4 and 2.8 MiB, BEV maps included)
+#   here:  python -m warp_sp.scene_cache pack build/scene_cache/trainval --out build/chunks --chunk-mib 9
+#          (four chunks of 10-11.6 MiB and 2.8 MiB on disk, BEV maps included: the 64 MiB of a call are
+#          counted in disk blocks, so check `du -sk` of the tree, .device and the chunk before a call)
 #   call 1 (carry .device, build/chunks/chunk-00, build/scene_cache/bundled):
 #       bash tools/gpu_expert.sh checks; bash tools/gpu_expert.sh record build/chunks/chunk-00
 #   call 2, at once (carry build/chunks/chunk-01, build/chunks/chunk-02):
