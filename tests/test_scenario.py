@@ -708,6 +708,26 @@ def test_esp_ceuta_reference_path_follows_the_ego():
     assert np.sum(reasons & 1) == 0  # no speed-limit violation
 
 
+@pytest.mark.parametrize("sid", ["USA_US101-26_1_T-1", "USA_US101-29_1_T-1"])
+def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
+    """The route changes into the goal's lane in the section that holds the goal.  The route
+    planner's default ends that lane change at the goal's centre, so the path crossed the goal
+    region 0.1-0.3 rad off the lane (outside the goal's orientation interval; up to 0.09 1/m on a
+    straight freeway).  Now the lane change spans the section: on the path, some point of the goal
+    region has the goal's heading, and the path stays almost straight."""
+    from warp_sp.scene_cache import GoalArrays
+
+    sc = build_scene(_shared(sid + ".xml.gz"))
+    g = GoalArrays.from_commonroad(sc.goal)
+    p = sc.path
+    ahead = p.s >= sc.initial_state.s
+    assert np.max(np.abs(p.kappa[ahead])) < 0.02
+    hits = [(bool(g._position_in(0, x, y)), bool(g._angle_in(th, *g.intervals[0, 4:6])))
+            for x, y, th in zip(p.x[ahead][::5], p.y[ahead][::5], p.theta[ahead][::5])]
+    assert any(pos for pos, _ in hits)  # the path crosses the goal region
+    assert any(pos and ori for pos, ori in hits)  # at the goal's heading
+
+
 # --- 5. road boundary -----------------------------------------------------------------------
 
 def test_off_road_synthetic(tmp_path):

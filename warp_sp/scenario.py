@@ -487,6 +487,29 @@ def _angle_diff(a: float, b: float) -> float:
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
+def _lane_change_strategy():
+    """commonroad-route-planner's default path generation, except that a lane change whose
+    section holds the goal spans the whole section instead of ending at the goal's centre
+    (``_plan_route`` takes it only where the default's path misses the goal's heading)."""
+    from commonroad_route_planner.lane_changing.lane_change_methods.method_interface import LaneChangeMethod
+    from commonroad_route_planner.route_generation_strategies.default_generation_strategy import (
+        DefaultGenerationStrategy)
+
+    class LaneChangeOverSection(DefaultGenerationStrategy):
+        @staticmethod
+        def generate_route(lanelet_network, lanelet_ids, initial_state, goal_region,
+                           prohibited_lanelet_ids=None, lane_change_method=LaneChangeMethod.QUINTIC_SPLINE):
+            # the goal region is only used to place the end of a lane change: leave it out there
+            route = DefaultGenerationStrategy.generate_route(
+                lanelet_network=lanelet_network, lanelet_ids=lanelet_ids, initial_state=initial_state,
+                goal_region=None, prohibited_lanelet_ids=prohibited_lanelet_ids,
+                lane_change_method=lane_change_method)
+            route.goal_region = goal_region
+            return route
+
+    return LaneChangeOverSection
+
+
 def _plan_route(scenario, pp, name: str):
     """Route planner (shortest route, fewest lane changes) -> (polyline (P, 2), lanelet ids, note).
 
@@ -527,16 +550,63 @@ def _plan_route(scenario, pp, name: str):
             routes = aligned
         elif not aligned:
             note = f"no start lanelet within {math.degrees(START_ALIGN_MAX):.0f} deg of the ego heading (min {math.degrees(min(mis)):.0f} deg)"
+    def reference(strategy=None):
+        kw = {} if strategy is None else {"generation_strategy": strategy}
+        try:
+            ref = ReferencePathPlanner(scenario.lanelet_network, pp, routes, logging_level=logging.CRITICAL,
+                                       **kw).plan_shortest_reference_path(
+                retrieve_shortest=True, consider_least_lance_changes=True)
+        except Exception as e:  # noqa: BLE001
+            raise ScenarioError(f"{name}: no route found ({type(e).__name__}: {str(e)[:160]})") from None
+        poly = np.asarray(ref.reference_path, dtype=float)
+        if poly.ndim != 2 or len(poly) < 2:
+            raise ScenarioError(f"{name}: no route found (empty reference path)")
+        return poly, [int(i) for i in ref.lanelet_ids]
+
+    poly, ids = reference()
+    # The default ends a lane change whose section holds the goal at the goal's centre, so the
+    # path may cross the goal region mid-change, off the lane's heading and outside the goal's
+    # orientation interval (USA_US101-26_1_T-1, USA_US101-29_1_T-1: 0.1-0.3 rad, up to 0.09 1/m
+    # on a straight freeway).  Then the same lane change over the whole section is taken, if its
+    # path meets the goal's heading.  (Where the goal lies in the lane-change section of an
+    # intersection, CHN_SIND-861_1353_T-1428, the default's path is the one through the goal.)
+    met = goal_pose_length(poly, pp.goal)
+    if met is not None and met < GOAL_POSE_MIN_M:
+        alt, alt_ids = reference(_lane_change_strategy())
+        if goal_pose_length(alt, pp.goal) > met:
+            poly, ids = alt, alt_ids
+            note = "; ".join(filter(None, [note, f"lane change over its whole section (the default path met the goal's "
+                                                 f"position and heading over {met:.1f} m)"]))
+    return poly, ids, note
+
+
+#: [m] a reference path that meets the goal's position and heading over less than this is re-planned
+#: with the lane change over its whole section (``_plan_route``)
+GOAL_POSE_MIN_M = 2.0
+
+
+def goal_pose_length(poly: np.ndarray, goal, step: float = 0.25) -> Optional[float]:
+    """[m] length of the polyline (P, 2) that lies in the position of a goal state whose orientation
+    interval holds the polyline's heading there (time and speed not checked), probed every ``step``
+    metres; None when no goal state constrains both position and orientation, or the goal's
+    shapes are not supported by ``scene_cache.GoalArrays``."""
+    from .scene_cache import CacheError, GoalArrays
     try:
-        ref = ReferencePathPlanner(scenario.lanelet_network, pp, routes,
-                                   logging_level=logging.CRITICAL).plan_shortest_reference_path(
-            retrieve_shortest=True, consider_least_lance_changes=True)
-    except Exception as e:  # noqa: BLE001
-        raise ScenarioError(f"{name}: no route found ({type(e).__name__}: {str(e)[:160]})") from None
-    poly = np.asarray(ref.reference_path, dtype=float)
-    if poly.ndim != 2 or len(poly) < 2:
-        raise ScenarioError(f"{name}: no route found (empty reference path)")
-    return poly, [int(i) for i in ref.lanelet_ids], note
+        g = GoalArrays.from_commonroad(goal)
+    except CacheError:
+        return None
+    states = [k for k in range(g.n_states) if g.has_position[k] and not math.isnan(g.intervals[k, 4])]
+    seg = np.diff(poly, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    if not states or len(poly) < 2 or not np.any(seg_len > 0):
+        return None
+    c = np.r_[0.0, np.cumsum(seg_len)]
+    u = np.arange(0.0, c[-1], step)
+    j = np.clip(np.searchsorted(c, u, side="right") - 1, 0, len(seg) - 1)
+    x, y = np.interp(u, c, poly[:, 0]), np.interp(u, c, poly[:, 1])
+    h = np.arctan2(seg[j, 1], seg[j, 0])
+    ok = [any(g.pose_in(k, float(a), float(b), float(t)) for k in states) for a, b, t in zip(x, y, h)]
+    return float(np.sum(ok) * step)
 
 
 def _extend_polyline(poly: np.ndarray, lanelet_network, last_id: int, min_ext: float = EXTENSION_M) -> np.ndarray:

@@ -488,6 +488,13 @@ class GoalArrays:
                 return True
         return False
 
+    def pose_in(self, g: int, x: float, y: float, orientation: float) -> bool:
+        """Whether goal state ``g`` holds the position and orientation (time and speed not checked)."""
+        if self.has_position[g] and not self._position_in(g, x, y):
+            return False
+        o_lo, o_hi = self.intervals[g, 4:6]
+        return bool(math.isnan(o_lo) or self._angle_in(orientation, o_lo, o_hi))
+
     def time_ok(self, time_step) -> bool:
         """Whether some goal state's time-step interval holds ``time_step``."""
         t = self.intervals[:, :2]
