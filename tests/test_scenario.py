@@ -715,6 +715,7 @@ def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
     region 0.1-0.3 rad off the lane (outside the goal's orientation interval; up to 0.09 1/m on a
     straight freeway).  Now the lane change spans the section: on the path, some point of the goal
     region has the goal's heading, and the path stays almost straight."""
+    from warp_sp.scenario import GOAL_POSE_MIN_M, goal_pose_length
     from warp_sp.scene_cache import GoalArrays
 
     sc = build_scene(_shared(sid + ".xml.gz"))
@@ -722,10 +723,37 @@ def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
     p = sc.path
     ahead = p.s >= sc.initial_state.s
     assert np.max(np.abs(p.kappa[ahead])) < 0.02
-    hits = [(bool(g._position_in(0, x, y)), bool(g._angle_in(th, *g.intervals[0, 4:6])))
-            for x, y, th in zip(p.x[ahead][::5], p.y[ahead][::5], p.theta[ahead][::5])]
-    assert any(pos for pos, _ in hits)  # the path crosses the goal region
-    assert any(pos and ori for pos, ori in hits)  # at the goal's heading
+    # every probe of the path (0.5 m apart) inside the goal's position also has the goal's heading,
+    # and they span more than the re-planning threshold
+    pts = [(x, y, th) for x, y, th in zip(p.x[ahead][::5], p.y[ahead][::5], p.theta[ahead][::5])
+           if g.pose_in(0, x, y, 0.0) or g._position_in(0, x, y)]
+    assert len(pts) * 0.5 >= GOAL_POSE_MIN_M
+    assert all(g.pose_in(0, x, y, th) for x, y, th in pts)
+    xy = np.stack([p.x[ahead], p.y[ahead]], axis=1)
+    assert goal_pose_length(xy, sc.goal) >= GOAL_POSE_MIN_M
+
+
+def test_goal_pose_length_hand_computed(tmp_path):
+    """A straight 20 m polyline heading +x through a 4 m x 2 m goal rectangle centred at x = 10:
+    4 m of it meet the goal when the orientation interval holds 0, none when it does not; a goal
+    state without orientation, or a goal without position, is not measured (None)."""
+    from commonroad.common.util import AngleInterval, Interval
+    from commonroad.geometry.shape import Rectangle
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.scenario.state import CustomState
+
+    from warp_sp.scenario import goal_pose_length
+
+    poly = np.array([[0.0, 0.0], [20.0, 0.0]])
+    rect = Rectangle(4.0, 2.0, center=np.array([10.0, 0.0]))
+
+    def goal(**kw):
+        return GoalRegion([CustomState(time_step=Interval(0, 10), **kw)])
+
+    assert goal_pose_length(poly, goal(position=rect, orientation=AngleInterval(-0.2, 0.2))) == pytest.approx(4.0, abs=0.3)
+    assert goal_pose_length(poly, goal(position=rect, orientation=AngleInterval(0.5, 0.9))) == 0.0
+    assert goal_pose_length(poly, goal(position=rect)) is None
+    assert goal_pose_length(poly, goal(orientation=AngleInterval(-0.2, 0.2))) is None
 
 
 # --- 5. road boundary -----------------------------------------------------------------------

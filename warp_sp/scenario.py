@@ -572,8 +572,11 @@ def _plan_route(scenario, pp, name: str):
     # intersection, CHN_SIND-861_1353_T-1428, the default's path is the one through the goal.)
     met = goal_pose_length(poly, pp.goal)
     if met is not None and met < GOAL_POSE_MIN_M:
-        alt, alt_ids = reference(_lane_change_strategy())
-        if goal_pose_length(alt, pp.goal) > met:
+        try:
+            alt, alt_ids = reference(_lane_change_strategy())
+        except ScenarioError:  # the default path stands
+            alt = None
+        if alt is not None and (goal_pose_length(alt, pp.goal) or 0.0) > met:
             poly, ids = alt, alt_ids
             note = "; ".join(filter(None, [note, f"lane change over its whole section (the default path met the goal's "
                                                  f"position and heading over {met:.1f} m)"]))
@@ -595,6 +598,10 @@ def goal_pose_length(poly: np.ndarray, goal, step: float = 0.25) -> Optional[flo
         g = GoalArrays.from_commonroad(goal)
     except CacheError:
         return None
+    # (goal states with a position but no orientation are left out: this measure is about the
+    # heading; a goal with such a state is met by position, and its default path is kept)
+    if any(g.has_position[k] and math.isnan(g.intervals[k, 4]) for k in range(g.n_states)):
+        return None
     states = [k for k in range(g.n_states) if g.has_position[k] and not math.isnan(g.intervals[k, 4])]
     seg = np.diff(poly, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
@@ -605,7 +612,10 @@ def goal_pose_length(poly: np.ndarray, goal, step: float = 0.25) -> Optional[flo
     j = np.clip(np.searchsorted(c, u, side="right") - 1, 0, len(seg) - 1)
     x, y = np.interp(u, c, poly[:, 0]), np.interp(u, c, poly[:, 1])
     h = np.arctan2(seg[j, 1], seg[j, 0])
-    ok = [any(g.pose_in(k, float(a), float(b), float(t)) for k in states) for a, b, t in zip(x, y, h)]
+    try:
+        ok = [any(g.pose_in(k, float(a), float(b), float(t)) for k in states) for a, b, t in zip(x, y, h)]
+    except AssertionError:  # an orientation interval wider than pi (CommonRoad asserts on it too)
+        return None
     return float(np.sum(ok) * step)
 
 
