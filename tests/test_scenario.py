@@ -726,7 +726,7 @@ def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
     # every probe of the path (0.5 m apart) inside the goal's position also has the goal's heading,
     # and they span more than the re-planning threshold
     pts = [(x, y, th) for x, y, th in zip(p.x[ahead][::5], p.y[ahead][::5], p.theta[ahead][::5])
-           if g.pose_in(0, x, y, 0.0) or g._position_in(0, x, y)]
+           if g._position_in(0, x, y)]
     assert len(pts) * 0.5 >= GOAL_POSE_MIN_M
     assert all(g.pose_in(0, x, y, th) for x, y, th in pts)
     xy = np.stack([p.x[ahead], p.y[ahead]], axis=1)

@@ -205,20 +205,20 @@ def test_init_from_a_checkpoint_copies_its_weights_and_refuses_another_architect
     main(_args(data, tmp_path / "a", "--epochs", 1))
     src = tmp_path / "a" / "best.pt"
     main(_args(data, tmp_path / "b", "--epochs", 1, "--init", src, "--lr", 0, "--weight-decay", 0, "--seed", 9))
-    a, b = CVAE_params(src), CVAE_params(tmp_path / "b" / "last.pt")
+    a, b = _cvae_params(src), _cvae_params(tmp_path / "b" / "last.pt")
     assert a.keys() == b.keys() and len(a) > 10
     for k in a:  # lr 0: the weights are the source's (BatchNorm buffers move with the forward passes)
         assert torch.equal(a[k], b[k]), k
-    fresh = CVAE_params(tmp_path / "a" / "last.pt")
+    fresh = _cvae_params(tmp_path / "a" / "last.pt")
     main(_args(data, tmp_path / "c", "--epochs", 1, "--lr", 0, "--weight-decay", 0, "--seed", 9))
-    assert any(not torch.equal(fresh[k], v) for k, v in CVAE_params(tmp_path / "c" / "last.pt").items())
+    assert any(not torch.equal(fresh[k], v) for k, v in _cvae_params(tmp_path / "c" / "last.pt").items())
     with pytest.raises(SystemExit, match="--init .*width_mult"):
         main(_args(data, tmp_path / "d", "--epochs", 1, "--init", src, "--width-mult", 0.25))
     with pytest.raises(SystemExit, match="--init .*nope.pt"):
         main(_args(data, tmp_path / "e", "--epochs", 1, "--init", tmp_path / "nope.pt"))
 
 
-def CVAE_params(path):
+def _cvae_params(path):
     model, _, _ = load_checkpoint(path)
     return {k: v.detach().float().clone() for k, v in model.named_parameters()}
 

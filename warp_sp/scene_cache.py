@@ -502,17 +502,10 @@ class GoalArrays:
 
     def is_reached(self, x: float, y: float, orientation: float, velocity: float, time_step) -> bool:
         for g in range(self.n_states):
-            t_lo, t_hi, v_lo, v_hi, o_lo, o_hi = self.intervals[g]
-            ok = True
-            if not math.isnan(t_lo):
-                ok = ok and (t_lo <= time_step <= t_hi)
-            if self.has_position[g]:
-                ok = ok and self._position_in(g, x, y)
-            if not math.isnan(o_lo):
-                ok = ok and self._angle_in(orientation, o_lo, o_hi)
-            if not math.isnan(v_lo):
-                ok = ok and (v_lo <= velocity <= v_hi)
-            if ok:
+            t_lo, t_hi, v_lo, v_hi = self.intervals[g, :4]
+            if not math.isnan(t_lo) and not (t_lo <= time_step <= t_hi):
+                continue
+            if self.pose_in(g, x, y, orientation) and (math.isnan(v_lo) or v_lo <= velocity <= v_hi):
                 return True
         return False
 
