@@ -197,6 +197,30 @@ def test_timed_v_target_hand_computed():
     assert timed_v_target(14.0, 60.0, 20, None, 0.1) == 14.0
 
 
+def test_timed_v_target_with_the_ego_speed_hand_computed():
+    """With the ego's speed the target is the cruise speed reached at 1 m/s^2 that still arrives:
+    e = v_c t - (v_c - v) |v_c - v| / (2 a)."""
+    from warp_sp.closed_loop import GOAL_SCHEDULE_ACCEL, timed_v_target
+    assert GOAL_SCHEDULE_ACCEL == 1.0
+    timing = (30.0, 45.0, 100, 100)  # the middle, 37.5 m, at step 100: 10 s from step 0
+    # standing: 5 s to 5 m/s (12.5 m), then 5 s at 5 m/s (25 m); the average would be 3.75
+    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=0.0) == pytest.approx(5.0)
+    assert timed_v_target(14.0, 0.0, 0, timing, 0.1) == pytest.approx(3.75)
+    # at the average speed already: hold it
+    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=3.75) == pytest.approx(3.75)
+    # too fast: brake to v_c, e = v_c t + (v - v_c)^2 / 2 (10 - sqrt(75) = 1.3397 m/s less)
+    v_c = timed_v_target(14.0, 0.0, 0, timing, 0.1, v=5.0)
+    assert v_c == pytest.approx(5.0 - (10.0 - 75.0 ** 0.5))
+    assert v_c * 10.0 + (5.0 - v_c) ** 2 / 2.0 == pytest.approx(37.5)
+    # out of reach at 1 m/s^2 (60 m from standstill in 10 s): the fastest schedule, 10 m/s, capped
+    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=0.0) == pytest.approx(10.0)
+    assert timed_v_target(4.0, 0.0, 0, timing, 0.1, v=0.0) == pytest.approx(4.0)
+    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=0.0, accel=2.0) == pytest.approx(20.0 - 250.0 ** 0.5)
+    # past the middle of the range before the window: wait; once open: nominal
+    assert timed_v_target(14.0, 40.0, 50, timing, 0.1, v=3.0) == 0.0
+    assert timed_v_target(14.0, 0.0, 100, timing, 0.1, v=0.0) == 14.0
+
+
 def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
     """For every bundled scene whose goal opens later, the probed range meets the goal at the
     window's first step and the ego's first target speed does not exceed the nominal one."""

@@ -173,6 +173,35 @@ def test_episode_records_layers_and_the_papers_failure(ev, monkeypatch):
             assert rec["reason"] == "no_feasible_trajectory" and rec["n_cycles"] == 5
 
 
+def test_a_start_outside_the_drivable_area_arms_the_off_road_check_later(ev, monkeypatch):
+    """An ego placed at the very end of the map (its rear overhangs the road's start, as in
+    DEU_test_overtaking_right_broad_lane_marking) has not left the road: the check is armed at the
+    first executed pose inside the area, and leaving after that still ends the run "off_road"."""
+    import warp_sp.closed_loop as cl
+    from warp_sp.scenario import EGO_LENGTH
+    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
+    road = [8.0, 30.0]  # [m] the road's x extent; the start pose x = 10 has its rear at 7.7 m
+    monkeypatch.setattr(cl, "off_road", lambda sc, x, y, th, el=EGO_LENGTH, ew=0.0: not (
+        road[0] <= x - 0.5 * el and x + 0.5 * el <= road[1]))
+    planner = SafePlanner(make_fop(125, ev), SafetyConfig())
+    planner.reset()
+    rec = cl.run_scenario(_FakeScene(n_steps=60), planner)
+    assert rec["start_off_road"] and rec["reason"] == "off_road"
+    assert 2.0 < rec["n_cycles"] * 0.1 < 4.0  # left at x + 2.3 m > 30 m, about 17 m from the start at 8 m/s
+    # never inside: never armed, the run goes on to its time budget
+    road[:] = [50.0, 60.0]
+    planner.reset()
+    rec = cl.run_scenario(_FakeScene(n_steps=20), planner)
+    assert rec["start_off_road"] and rec["reason"] == "timeout" and rec["n_cycles"] == 20
+    # a start inside is armed from the first step: the same road end, the same failure
+    road[:] = [0.0, 30.0]
+    planner.reset()
+    rec = cl.run_scenario(_FakeScene(n_steps=60), planner)
+    assert not rec["start_off_road"] and rec["reason"] == "off_road"
+
+
 def test_registry_builds_every_planner_with_the_horizon_box(ev):
     from warp_sp.params import sampling_box
     opts = PlannerOptions(box=sampling_box(t_range=(1.0, 5.0)), adaptive_speed=False)

@@ -11,8 +11,12 @@ pose is checked independently of the planner: against the obstacles' true orient
 end of the reference path, then the time budget.
 
 Goal timing (ours, ``goal_timing``; on by default): a goal whose time window opens after the start
-lowers each cycle's target speed (``timed_v_target``) so that the ego reaches the goal's range
-along the reference path when the window opens, instead of passing it early.
+sets each cycle's target speed (``timed_v_target``: the cruise speed that, reached from the ego's
+speed at 1 m/s^2, arrives in the goal's range along the reference path when the window opens), so
+that the ego neither passes the goal early nor, starting slow, arrives late.
+
+Off road: a run whose footprint starts outside the drivable area (an ego placed at the very end of
+the map) is checked from its first pose inside it (``record["start_off_road"]``).
 
 Outcomes (``record["reason"]``):
   success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
@@ -78,6 +82,8 @@ def goal_windows(scene) -> list:
 GOAL_PROBE_DS = 0.5
 #: [steps] a window longer than this (or open-ended) is aimed at this far after its opening
 GOAL_AIM_MAX_STEPS = 100
+#: [m/s^2] the acceleration of the schedule that ``timed_v_target`` aims with (a comfortable one)
+GOAL_SCHEDULE_ACCEL = 1.0
 
 
 def timed_goal(scene) -> Optional[tuple]:
@@ -104,19 +110,33 @@ def timed_goal(scene) -> Optional[tuple]:
     return float(s[hit].min()), float(s[hit].max()), int(k_lo), int(k_hi)
 
 
-def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float) -> float:
+def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float,
+                   v: Optional[float] = None, accel: Optional[float] = None) -> float:
     """[m/s] target speed that arrives in the goal's arc-length range when its window opens
-    (ours, beyond the paper): before step k_lo the speed that covers the distance to the middle of
-    [s_lo, s_hi] by the middle of the window (0 inside the range: wait there), capped at
-    v_nominal; v_nominal once the window is open, without a timed goal, or past the range."""
+    (ours, beyond the paper): before step k_lo, the cruise speed that covers the distance e to the
+    middle of [s_lo, s_hi] by the middle of the window (0 inside the range past its middle: wait
+    there), capped at v_nominal; v_nominal once the window is open, without a timed goal, or past
+    the range.
+
+    v: the ego's speed [m/s]; None gives the average speed e / t.  With v, the cruise speed v_c
+    is reached from v at ``accel`` [m/s^2] (None: ``GOAL_SCHEDULE_ACCEL``) first: e = v_c t - (v_c - v) |v_c - v| / (2 accel), so a
+    standing ego aims above the average speed (it loses distance while it speeds up) and a fast
+    one below it."""
     if timing is None:
         return float(v_nominal)
     s_lo, s_hi, k_lo, k_hi = timing
     if step >= k_lo or s > s_hi:
         return float(v_nominal)
     k_mid = 0.5 * (k_lo + min(k_hi, k_lo + GOAL_AIM_MAX_STEPS))
-    need = max(0.0, 0.5 * (s_lo + s_hi) - s) / max((k_mid - step) * dt, dt)
-    return float(min(v_nominal, need))
+    t = max((k_mid - step) * dt, dt)
+    dist = max(0.0, 0.5 * (s_lo + s_hi) - s)
+    if v is None or dist == 0.0:
+        return float(min(v_nominal, dist / t))
+    accel = GOAL_SCHEDULE_ACCEL if accel is None else float(accel)
+    short = dist - float(v) * t  # > 0: holding v arrives short, speed up
+    at = accel * t
+    u = at - math.sqrt(max(at * at - 2.0 * accel * abs(short), 0.0))
+    return float(min(v_nominal, max(0.0, float(v) + math.copysign(u, short))))
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
@@ -166,6 +186,11 @@ class Episode:
         self.step = int(scene.t_start)
         self.ego = EgoState(**vars(scene.initial_state))
         x, y, th, v = (float(u) for u in scene.initial_pose)
+        # A footprint that starts outside the drivable area (the ego placed at the very end of the
+        # map) has not left it: the off-road check is armed at the first executed pose inside it.
+        self.start_off_road = bool(check_off_road and _check(scene, "off_road", off_road)(
+            x, y, th, self.ego_length, self.ego_width))
+        self.road_armed = not self.start_off_road
         self.poses = [[x, y, th]]
         self.executed = [[self.step, x, y, th, v, self.ego.s, self.ego.d]]
         self.cycle_ms: list = []
@@ -207,7 +232,7 @@ class Episode:
         problem = self.scene.problem(self.ego, t0=self.step)
         if self.timing is not None:
             problem = dataclasses.replace(problem, v_target=timed_v_target(
-                problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt))
+                problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt, v=self.ego.s_d))
         return PlanContext(problem=problem, step=self.step, previous_end=self.previous_end,
                            ego_poses=np.asarray(self.poses, dtype=np.float64), scene=self.scene)
 
@@ -260,9 +285,11 @@ class Episode:
         el, ew = self.ego_length, self.ego_width
         self.min_rect = min(self.min_rect, _check(sc, "min_obstacle_distance", min_obstacle_distance)(
             x, y, th, self.step, el, ew))
+        outside = self.check_off_road and _check(sc, "off_road", off_road)(x, y, th, el, ew)
+        self.road_armed = self.road_armed or (self.check_off_road and not outside)
         if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
             self.reason = "collision"
-        elif self.check_off_road and _check(sc, "off_road", off_road)(x, y, th, el, ew):
+        elif outside and self.road_armed:
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
@@ -297,6 +324,7 @@ class Episode:
             "capped": bool(sc.capped),
             "v_target": float(sc.v_target),
             "goal_timing": None if self.timing is None else [round(float(u), 3) for u in self.timing],
+            "start_off_road": self.start_off_road,
             "goal_reached": self.goal_hit,
             "path_end_reached": self.path_end_hit,
             "goal_reachable": getattr(sc, "goal_reachable", None),
