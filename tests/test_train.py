@@ -165,6 +165,33 @@ def test_mid_epoch_stop_and_resume_is_exact(tmp_path):
     assert ha[-1]["train_loss"] == pytest.approx(hb[-1]["train_loss"], rel=1e-5)
 
 
+def test_a_resumed_epoch_times_its_steps_without_the_loaders_start_up(tmp_path, monkeypatch):
+    """Resumed 2 steps before a loss flush, the first step rate must not include the loader's
+    start-up: on an H100 the first resumed model read 2 steps + 20 s of worker start-up as its step
+    time, reserved minutes for validation and stopped at once (0.4 min of a 5.3 min budget)."""
+    import time as _time
+
+    from training import dataset as ds_mod
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=4, n_samples=84, seed=0, image_size=32, use_bev=False)
+    out = tmp_path / "run"
+    base = ["--epochs", 1, "--batch-size", 2, "--width-mult", 0.125]
+    s = main(_args(data, out, *base, "--stop-after-steps", 23))
+    assert s["stopped_on_budget"] and s["step_in_epoch"] == 23
+    get = ds_mod.ExpertDataset.__getitem__
+    slow = {"first": True}
+
+    def slow_start(self, i):  # the first item after the resume comes 6 s late (a worker's start-up)
+        if slow["first"]:
+            slow["first"] = False
+            _time.sleep(6.0)
+        return get(self, i)
+
+    monkeypatch.setattr(ds_mod.ExpertDataset, "__getitem__", slow_start)
+    s = main(_args(data, out, *base, "--resume", "--max-minutes", 0.45))
+    assert s["finished"] and s["step_in_epoch"] == 0 and s["epoch"] == 1, s
+
+
 def test_lr_schedule_by_hand():
     """Warm-up, cosine by steps, and the budget's progress where it is further along."""
     from training.train import _lr_at

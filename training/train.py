@@ -541,6 +541,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     bev_b, x, *ego = next(it)
                 except StopIteration:
                     break
+                if bi == start:  # the step rate is timed from the first batch: not the loader's start-up
+                    t_first = time.time()
                 gs = state["global_step"]
                 if time_horizon:
                     state["lr_progress"] = p0 + (1.0 - p0) * (time.time() - t_start) / lr_span
@@ -580,7 +582,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     flush(acc, terms, epoch, bi, bar, lr)
                     acc = None
                     now = time.time()
-                    timing["mean_step"] = (now - t_ep) / (bi + 1 - start)
+                    if bi > start:  # a resumed epoch's first flush may come after 2 steps: 1 timed
+                        timing["mean_step"] = (now - t_first) / (bi - start)
                     if not progress and args.log_every_s > 0 and now - last_log >= args.log_every_s \
                             and bi + 1 < batches_per_epoch:
                         last_log = now
