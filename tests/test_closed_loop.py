@@ -212,8 +212,13 @@ def test_timed_v_target_with_the_ego_speed_hand_computed():
     v_c = timed_v_target(14.0, 0.0, 0, timing, 0.1, v=5.0)
     assert v_c == pytest.approx(5.0 - (10.0 - 75.0 ** 0.5))
     assert v_c * 10.0 + (5.0 - v_c) ** 2 / 2.0 == pytest.approx(37.5)
-    # out of reach at 1 m/s^2 (60 m from standstill in 10 s): the fastest schedule, 10 m/s, capped
-    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=0.0) == pytest.approx(10.0)
+    # out of reach at 1 m/s^2 (60 m from standstill in 10 s): the ramp's end speed 2 e / t - v
+    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=0.0) == pytest.approx(12.0)
+    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=11.5) == pytest.approx(0.5)  # brake harder
+    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=14.0) == 0.0
+    # continuous where the schedule just fits: |e - v t| = accel t^2 / 2 (v = 1: v + accel t = 11)
+    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=1.0) == pytest.approx(11.0)
+    assert timed_v_target(14.0, -22.5 - 1e-6, 0, timing, 0.1, v=1.0) == pytest.approx(11.0, abs=1e-5)
     assert timed_v_target(4.0, 0.0, 0, timing, 0.1, v=0.0) == pytest.approx(4.0)
     assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=0.0, accel=2.0) == pytest.approx(20.0 - 250.0 ** 0.5)
     # past the middle of the range before the window: wait; once open: nominal

@@ -119,9 +119,11 @@ def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple
     the range.
 
     v: the ego's speed [m/s]; None gives the average speed e / t.  With v, the cruise speed v_c
-    is reached from v at ``accel`` [m/s^2] (None: ``GOAL_SCHEDULE_ACCEL``) first: e = v_c t - (v_c - v) |v_c - v| / (2 accel), so a
-    standing ego aims above the average speed (it loses distance while it speeds up) and a fast
-    one below it."""
+    is reached from v at ``accel`` [m/s^2] (None: ``GOAL_SCHEDULE_ACCEL``) first:
+    e = v_c t - (v_c - v) |v_c - v| / (2 accel), so a standing ego aims above the average speed
+    (it loses distance while it speeds up) and a fast one below it.  Where no such v_c exists
+    (the speed change takes longer than t at ``accel``), the target is the end speed of the
+    constant-acceleration ramp that covers e in t: v_c = 2 e / t - v."""
     if timing is None:
         return float(v_nominal)
     s_lo, s_hi, k_lo, k_hi = timing
@@ -135,8 +137,12 @@ def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple
     accel = GOAL_SCHEDULE_ACCEL if accel is None else float(accel)
     short = dist - float(v) * t  # > 0: holding v arrives short, speed up
     at = accel * t
-    u = at - math.sqrt(max(at * at - 2.0 * accel * abs(short), 0.0))
-    return float(min(v_nominal, max(0.0, float(v) + math.copysign(u, short))))
+    disc = at * at - 2.0 * accel * abs(short)
+    if disc >= 0.0:
+        v_c = float(v) + math.copysign(at - math.sqrt(disc), short)
+    else:  # out of reach at ``accel``: the constant-acceleration ramp that arrives at t (v_c = 2 e / t - v)
+        v_c = 2.0 * dist / t - float(v)
+    return float(min(v_nominal, max(0.0, v_c)))
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
