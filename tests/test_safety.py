@@ -202,6 +202,37 @@ def test_a_start_outside_the_drivable_area_arms_the_off_road_check_later(ev, mon
     assert not rec["start_off_road"] and rec["reason"] == "off_road"
 
 
+def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev, monkeypatch):
+    """Where the route ends inside the arc range of a goal whose window opens later (as in
+    DEU_Flensburg-64_1_T-1), reaching the route end does not end the run before the goal can be
+    met; once the ego is past the range it does."""
+    import warp_sp.closed_loop as cl
+    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
+    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
+    monkeypatch.setattr(cl, "reached_path_end", lambda sc, s: s >= 12.0)  # the ego starts at s = 10
+
+    def run(timing, goal):
+        monkeypatch.setattr(cl, "is_goal_reached", lambda sc, x, y, th, v, step: goal(x, step))
+        planner = SafePlanner(make_fop(125, ev), SafetyConfig())
+        planner.reset()
+        ep = Episode(_FakeScene(n_steps=60), "x", goal_timing=False)
+        ep.timing = timing  # (s_lo, s_hi, k_lo, k_hi): what timed_goal finds for a real goal
+        while not ep.done:
+            ep.advance(planner.plan(ep.context()), 1.0)
+        return ep.record()
+
+    # the goal [11, 60] m opens at step 8; the route end (12 m) comes at about step 3
+    rec = run((11.0, 60.0, 8, 20), lambda x, step: step >= 8 and 11.0 <= x <= 60.0)
+    assert rec["reason"] == "goal_reached" and rec["n_cycles"] == 8
+    # without a timed goal the route end ends the run as before
+    rec = run(None, lambda x, step: step >= 8 and 11.0 <= x <= 60.0)
+    assert rec["reason"] == "path_end" and rec["n_cycles"] < 8
+    # past the goal's range before it opens: the route end ends the run
+    rec = run((11.0, 13.0, 40, 50), lambda x, step: step >= 40 and 11.0 <= x <= 13.0)
+    assert rec["reason"] == "path_end" and rec["n_cycles"] < 40
+
+
 def test_registry_builds_every_planner_with_the_horizon_box(ev):
     from warp_sp.params import sampling_box
     opts = PlannerOptions(box=sampling_box(t_range=(1.0, 5.0)), adaptive_speed=False)

@@ -299,12 +299,20 @@ class Episode:
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
-        elif _check(sc, "reached_path_end", reached_path_end)(self.ego.s):
+        elif _check(sc, "reached_path_end", reached_path_end)(self.ego.s) and not self._waiting_for_goal():
             self.reason, self.success, self.path_end_hit = "path_end", True, True
         if self.reason is not None:
             self.done = True
         self._check_budget()
         return self.done
+
+    def _waiting_for_goal(self) -> bool:
+        """Inside the arc-length range of a goal whose window has not opened yet: the route's end
+        (often just past such a goal) does not end the run before the goal can be met."""
+        if self.timing is None:
+            return False
+        s_lo, s_hi, k_lo, _ = self.timing
+        return self.step < k_lo and s_lo <= self.ego.s <= s_hi
 
     def record(self) -> dict:
         sc = self.scene
