@@ -20,7 +20,7 @@ the map) is checked from its first pose inside it (``record["start_off_road"]``)
 
 Outcomes (``record["reason"]``):
   success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
-           route end), "window_end" (the end of a capped 15 s window reached without failure,
+           route end; not while inside the range of a timed goal that has not opened yet), "window_end" (the end of a capped 15 s window reached without failure,
            only for scenes with ``scene.capped``; see ``warp_sp.scenario``);
   failure: "collision", "off_road" (the footprint left the drivable area), "timeout",
            "no_feasible_trajectory" (no plan at all: only without the safety layer, or when even
