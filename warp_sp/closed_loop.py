@@ -20,8 +20,9 @@ the map) is checked from its first pose inside it (``record["start_off_road"]``)
 
 Outcomes (``record["reason"]``):
   success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
-           route end; not while inside the range of a timed goal that has not opened yet), "window_end" (the end of a capped 15 s window reached without failure,
-           only for scenes with ``scene.capped``; see ``warp_sp.scenario``);
+           route end; not while inside the range of a timed goal that has not opened yet),
+           "window_end" (the end of a capped 15 s window reached without failure, only for
+           scenes with ``scene.capped``; see ``warp_sp.scenario``);
   failure: "collision", "off_road" (the footprint left the drivable area), "timeout",
            "no_feasible_trajectory" (no plan at all: only without the safety layer, or when even
            the emergency stop is kinematically impossible), "planner_error" (an exception in
@@ -111,7 +112,7 @@ def timed_goal(scene) -> Optional[tuple]:
 
 
 def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float,
-                   v: Optional[float] = None, accel: Optional[float] = None) -> float:
+                   v: Optional[float] = None, accel: float = GOAL_SCHEDULE_ACCEL) -> float:
     """[m/s] target speed that arrives in the goal's arc-length range when its window opens
     (ours, beyond the paper): before step k_lo, the cruise speed that covers the distance e to the
     middle of [s_lo, s_hi] by the middle of the window (0 inside the range past its middle: wait
@@ -119,7 +120,7 @@ def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple
     the range.
 
     v: the ego's speed [m/s]; None gives the average speed e / t.  With v, the cruise speed v_c
-    is reached from v at ``accel`` [m/s^2] (None: ``GOAL_SCHEDULE_ACCEL``) first:
+    is reached from v at ``accel`` [m/s^2] first:
     e = v_c t - (v_c - v) |v_c - v| / (2 accel), so a standing ego aims above the average speed
     (it loses distance while it speeds up) and a fast one below it.  Where no such v_c exists
     (the speed change takes longer than t at ``accel``), the target is the end speed of the
@@ -134,7 +135,6 @@ def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple
     dist = max(0.0, 0.5 * (s_lo + s_hi) - s)
     if v is None or dist == 0.0:
         return float(min(v_nominal, dist / t))
-    accel = GOAL_SCHEDULE_ACCEL if accel is None else float(accel)
     short = dist - float(v) * t  # > 0: holding v arrives short, speed up
     at = accel * t
     disc = at * at - 2.0 * accel * abs(short)
@@ -291,11 +291,9 @@ class Episode:
         el, ew = self.ego_length, self.ego_width
         self.min_rect = min(self.min_rect, _check(sc, "min_obstacle_distance", min_obstacle_distance)(
             x, y, th, self.step, el, ew))
-        outside = self.check_off_road and _check(sc, "off_road", off_road)(x, y, th, el, ew)
-        self.road_armed = self.road_armed or (self.check_off_road and not outside)
         if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
             self.reason = "collision"
-        elif outside and self.road_armed:
+        elif self._left_road(x, y, th):
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
@@ -305,6 +303,16 @@ class Episode:
             self.done = True
         self._check_budget()
         return self.done
+
+    def _left_road(self, x: float, y: float, th: float) -> bool:
+        """Whether this executed pose is off road after the footprint has been on it (the check is
+        armed at the first pose inside the drivable area; from the start where that one is)."""
+        if not self.check_off_road:
+            return False
+        outside = bool(_check(self.scene, "off_road", off_road)(x, y, th, self.ego_length, self.ego_width))
+        left = outside and self.road_armed
+        self.road_armed = self.road_armed or not outside
+        return left
 
     def _waiting_for_goal(self) -> bool:
         """Inside the arc-length range of a goal whose window has not opened yet: the route's end
