@@ -148,6 +148,44 @@ def test_loss_terms_and_kl():
     assert torch.allclose(o0["loss"], o0["rec"] + o0["kl"])
 
 
+def _grads(cfg: CVAEConfig, state: dict, bev: torch.Tensor, x: torch.Tensor) -> tuple[dict, dict]:
+    m = CVAE(cfg)
+    m.load_state_dict(state)
+    out = m(bev, x, generator=torch.Generator().manual_seed(7))
+    out["loss"].backward()
+    return {k: float(v.detach()) for k, v in out.items() if v.ndim == 0}, \
+        {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+
+def test_free_nats_split_the_kl_gradient_between_prior_and_posterior():
+    """kl_free_nats: below the threshold only the prior is pulled toward the posterior; above it the
+    gradient is the plain ELBO's.  Checked against models that differ only in that field (or beta)."""
+    base = small_cfg(dropout=0.0)
+    state = CVAE(base).state_dict()
+    bev, x = rand_bev(3), torch.rand(3, 3) * 2 - 1
+    t0, g0 = _grads(base, state, bev, x)
+    assert t0["kl"] > 1e-3  # an untrained posterior differs from the prior
+    # a threshold far above the KL: the loss carries the threshold, the posterior gets no KL gradient
+    big = 50.0
+    tb, gb = _grads(small_cfg(dropout=0.0, kl_free_nats=big), state, bev, x)
+    assert tb["kl"] == pytest.approx(t0["kl"], rel=1e-6)  # the reported KL is the plain one
+    assert tb["loss"] == pytest.approx(t0["rec"] + big + t0["gen"], rel=1e-5)
+    _, g_rec = _grads(small_cfg(dropout=0.0, beta=0.0), state, bev, x)  # no KL gradient at all
+    for name in ("q_mu.weight", "q_logvar.weight", "x_embed.weight"):
+        assert torch.allclose(gb[name], g_rec[name], atol=1e-7), name
+        assert not torch.allclose(gb[name], g0[name], atol=1e-7), name
+    for name in ("p_mu.weight", "p_logvar.weight"):  # the prior's KL pull is unchanged
+        assert torch.allclose(gb[name], g0[name], atol=1e-7), name
+    # a threshold below the KL: exactly the ELBO
+    ts, gs = _grads(small_cfg(dropout=0.0, kl_free_nats=1e-6), state, bev, x)
+    assert ts["loss"] == pytest.approx(t0["loss"], rel=1e-6)
+    for name, g in g0.items():
+        assert torch.allclose(gs[name], g, atol=1e-6, rtol=1e-5), name
+    with pytest.raises(ValueError, match="kl_free_nats"):
+        small_cfg(kl_free_nats=-1.0)
+    assert CVAEConfig.from_dict({k: v for k, v in base.to_dict().items() if k != "kl_free_nats"}) == base
+
+
 def _synthetic_batch(n: int = 8, s: int = 64):
     from training.dataset import synthetic_render
     rng = np.random.default_rng(0)

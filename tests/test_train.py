@@ -615,12 +615,14 @@ def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=24, seed=5, image_size=64, use_bev=True)
     env = {**os.environ, "RESERVE_S": "5", "PYTHON": sys.executable}
     base = ["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(data), "--device", "cpu",
-            "--models", "tiny:std_prior:0.125", "--batch", "8", "--workers", "0", "--minutes", "4"]
+            "--models", "tiny:std_prior:0.125:-:2.5", "--batch", "8", "--workers", "0", "--minutes", "4"]
     out1 = tmp_path / "out1"
     p = subprocess.run(base + ["--epochs", "1", "--runs", str(tmp_path / "runs1"), "--out", str(out1)], cwd=REPO,
                        env=env, capture_output=True, text=True, timeout=400)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-2000:]
     assert "== smoke run finished an epoch" in p.stdout and "[tiny] epoch 1/1 " in p.stdout
+    # the spec's 5th field is the model's free nats, stored in its config
+    assert json.load(open(tmp_path / "runs1" / "tiny" / "config.json"))["model"]["kl_free_nats"] == 2.5
     files = sorted(os.listdir(out1))
     assert files == ["summary.tgz", "tiny.best.tar", "tiny.last.tar"]
     assert sum(os.path.getsize(out1 / f) for f in files) <= 64 * 2 ** 20
@@ -635,6 +637,9 @@ def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
     bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(tmp_path / "nothing"),
                           "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "samples.npz" in bad.stderr
+    bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(data), "--models", "a:full:0.25:-:x",
+                          "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "FREE_NATS" in bad.stderr
 
 
 def test_best_of_k_metric_kept_epochs_and_selection(tmp_path):

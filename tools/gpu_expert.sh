@@ -26,7 +26,7 @@
 #   record CHUNK [P]  the dense-FOP expert of one scene-cache chunk, lockstep P (default 256), on CUDA
 #                     (tools/record_gpu.sh); $OUT/<chunk>.tar.gz (parts, problems, records, manifest), and a
 #                     copy kept in build/dev/rec/ for the merge on this machine
-#   train MIN [--smoke] [MODELS]
+#   train MIN [--smoke] [MODELS]  (MODELS: NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]] ...)
 #                     export the BEV scenes of the chunks on this machine (CHUNKS, default build/chunks/chunk-*),
 #                     merge build/dev/rec/*.tar with them into build/dev/ds, render the BEV store
 #                     (build/dev/bev.npy, once), then tools/train_gpu.sh for MIN minutes with the runs

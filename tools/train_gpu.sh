@@ -7,7 +7,8 @@
 #   --data DIR          dataset folder: manifest.json, samples.npz, scenes/ (problems/ only for
 #                       --offline-val)                                                  [required]
 #   --minutes M         wall budget of the whole call, smoke and packing included (default 9)
-#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego], trained in this order of priority
+#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]], trained in this order of
+#                       priority (FREE_NATS: --kl-free-nats of that model, ours; default 0, the paper's ELBO)
 #                       (default "full:full:1.0 no_gen:no_gen:1.0"; the second call of the paper's set:
 #                       "std_prior:std_prior:1.0 ego:full:1.0:ego").  At width 1.0 a model's fp16
 #                       weights are 22 MiB, so $OUT brings back two per call, and its resume state
@@ -76,8 +77,10 @@ PACK_LIMITS="--max-files $(( 8 - ${OUT_RESERVE_FILES:-0} )) --max-total-mib $(( 
 PY=${PYTHON:-python}
 NAMES=""
 for spec in $MODELS; do
-  IFS=: read -r name ab width ego <<<"$spec"
-  [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego])"
+  IFS=: read -r name ab width ego fn <<<"$spec"
+  [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]])"
+  case "${ego:-}" in ""|ego|-) ;; *) die "--models: '$spec': the 4th field is 'ego' or '-', got '$ego'";; esac
+  awk -v f="${fn:-0}" 'BEGIN { exit !(f ~ /^[0-9]+(\.[0-9]+)?$/) }' || die "--models: '$spec': FREE_NATS must be a number >= 0, got '$fn'"
   NAMES="${NAMES:+$NAMES,}$name"
 done
 
@@ -171,12 +174,13 @@ fi
 ( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS --quiet; done ) &
 PACKER=$!
 RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin before the call's limit
-train_one() {  # name ablation width ego minutes
-  local name=$1 ab=$2 width=$3 ego=$4 minutes=$5 egoflag="" ov=""
-  [ "$ego" = ego ] && egoflag="--ego-state"
+train_one() {  # name ablation width ego free_nats minutes
+  local name=$1 ab=$2 width=$3 ego=$4 fn=$5 minutes=$6 egoflag="" ov=""
+  [ "$ego" = ego ] && egoflag=" --ego-state"
+  [ -n "$fn" ] && egoflag="$egoflag --kl-free-nats $fn"
   [ "$OVAL" != "0" ] && ov="--offline-val $OVAL"
   mkdir -p "$RUNS/$name"
-  echo "== $name: --ablation $ab --width-mult $width $egoflag for at most $minutes min"
+  echo "== $name: --ablation $ab --width-mult $width$egoflag for at most $minutes min"
   $PY -m training.train --data "$DATA" --out "$RUNS/$name" --ablation "$ab" --width-mult "$width" $egoflag \
     --epochs "$EPOCHS" --batch-size "$BATCH" --device "$DEVICE" $AMP --workers "$WORKERS" --max-minutes "$minutes" \
     --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $STORE_ARG $EXTRA 2>&1 \
@@ -185,16 +189,16 @@ train_one() {  # name ablation width ego minutes
 PIDS=""
 i=0
 for spec in $MODELS; do
-  IFS=: read -r name ab width ego <<<"$spec"
+  IFS=: read -r name ab width ego fn <<<"$spec"
   LEFT=$(( $(left_s) - RESERVE_S ))
   if [ "$PARALLEL" = yes ]; then SHARE=$LEFT; else SHARE=$(( LEFT / (N_MODELS - i) )); fi
   if [ "$SHARE" -lt 20 ]; then echo "== $name: no time left (${SHARE} s), skipped"; i=$((i + 1)); continue; fi
   MIN=$($PY -c "print(round($SHARE / 60, 2))")
   if [ "$PARALLEL" = yes ]; then
-    train_one "$name" "$ab" "$width" "$ego" "$MIN" & PIDS="$PIDS $!"
+    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN" & PIDS="$PIDS $!"
     sleep 2
   else
-    train_one "$name" "$ab" "$width" "$ego" "$MIN"
+    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN"
   fi
   i=$((i + 1))
 done

@@ -102,6 +102,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                    help="override the preset's prior")
     p.add_argument("--gen-weight", type=float, default=None, help="override the preset's generative MSE weight")
     p.add_argument("--beta", type=float, default=1.0, help="KL weight")
+    p.add_argument("--kl-free-nats", type=float, default=0.0,
+                   help="free nats of the posterior against posterior collapse (0 = the paper's ELBO; ours)")
     p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
     p.add_argument("--select", default="auto",
                    choices=["auto", "offline", "val_prior_mse", "val_bestof_mse", "val_loss", "val_prior_mean_mse"],
@@ -395,7 +397,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
                             n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
                             gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state,
-                            box_lo=box_lo, box_hi=box_hi, bev=bev)
+                            kl_free_nats=args.kl_free_nats, box_lo=box_lo, box_hi=box_hi, bev=bev)
         model = CVAE(config)
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
@@ -437,7 +439,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         json.dump({"model": config.to_dict(), "args": args_d, "n_params": n_params, "select": select,
                    "threads": threads, "n_train": len(train_ds), "n_val": len(val_ds)}, f, indent=2)
     _log(f"CVAE {n_params / 1e6:.2f} M params | prior={config.prior} gen_weight={config.gen_weight} "
-         f"beta={config.beta} width={config.width_mult}{' ego' if config.ego_state else ''} | "
+         f"beta={config.beta} width={config.width_mult}{' ego' if config.ego_state else ''}"
+         f"{f' free_nats={config.kl_free_nats:g}' if config.kl_free_nats > 0 else ''} | "
          f"train {len(train_ds)} val {len(val_ds)} | {device} | workers {args.workers} | select {select}")
 
     # -- data ----------------------------------------------------------------------------------

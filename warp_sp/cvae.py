@@ -84,6 +84,12 @@ class CVAEConfig:
         (Linear heads on the mean-pooled context, ablation), "standard" (fixed N(0, I), ablation).
     gen_weight: weight gamma of the generative MSE term |x_hat(z_p) - x|^2 (0 = ablation).
     beta: KL weight.  box_lo / box_hi: normalisation box of x (d [m], s_d [m/s], T [s]).
+    kl_free_nats: free nats of the posterior (0 = the paper's ELBO).  Not in the paper: against the
+        posterior collapse seen in training (KL ~0.02 nats, so the 64 prior samples decode to nearly one
+        end state).  The KL is split by its gradient: KL(sg(q) || p) always trains the prior, and the
+        posterior's part max(KL(q || sg(p)), kl_free_nats) leaves q free to carry up to kl_free_nats
+        nats about x.  Above the threshold the gradient is exactly the ELBO's; the reported kl is the
+        plain KL(q || p).
     ego_state: add the ego's Frenet start state (s_d, s_dd, d, d_d; scaled by EGO_SCALE) as one more
         context token (65 tokens).  Not in the paper: below ~4 m/s the ego moves less than a pixel
         per BEV frame, so the image barely shows the ego's speed, which the expert's label depends on.
@@ -111,6 +117,7 @@ class CVAEConfig:
     box_lo: tuple[float, float, float] = _DEFAULT_LO
     box_hi: tuple[float, float, float] = _DEFAULT_HI
     ego_state: bool = False  # beyond the paper: the ego's Frenet state as one extra context token
+    kl_free_nats: float = 0.0  # beyond the paper: free nats of the posterior (0 = plain ELBO)
     bev: tuple = ()  # BevConfig.to_dict() as sorted (field, value) pairs; () = legacy default
 
     def __post_init__(self) -> None:
@@ -160,6 +167,8 @@ class CVAEConfig:
         check(self.prior in _PRIORS, f"prior must be one of {_PRIORS}, got {self.prior!r}")
         check(is_num(self.gen_weight) and self.gen_weight >= 0, f"gen_weight must be >= 0, got {self.gen_weight!r}")
         check(is_num(self.beta) and self.beta >= 0, f"beta must be >= 0, got {self.beta!r}")
+        check(is_num(self.kl_free_nats) and self.kl_free_nats >= 0,
+              f"kl_free_nats must be >= 0, got {self.kl_free_nats!r}")
         for name in ("box_lo", "box_hi"):
             v = getattr(self, name)
             check(isinstance(v, tuple) and len(v) == 3 and all(is_num(e) for e in v),
@@ -388,7 +397,7 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # CVAE
 # ----------------------------------------------------------------------------------------------
 #: Config fields added after CHECKPOINT_VERSION 1, and the value older checkpoints imply.
-_ADDED_FIELDS = {"ego_state": False, "bev": ()}
+_ADDED_FIELDS = {"ego_state": False, "bev": (), "kl_free_nats": 0.0}
 
 #: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
 EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
@@ -521,7 +530,8 @@ class CVAE(nn.Module):
         """bev uint8 (B, C, S, S), x_norm (B, 3) normalised labels ->
         dict(loss, rec, kl, gen, x_hat_q, x_hat_p, mu_q, logvar_q, mu_p, logvar_p).
 
-        loss = rec + beta * beta_scale * kl + gen_weight * gen (scalars, batch means; computed in fp32).
+        loss = rec + beta * beta_scale * kl_term + gen_weight * gen (scalars, batch means; fp32), where
+        kl_term is the KL (config.kl_free_nats = 0) or its free-nats split (see CVAEConfig).
         x_hat_p decodes one z ~ p(z|y) per example (no gradient when gen_weight == 0)."""
         return self.losses(self.encode_context(bev, ego), x_norm, beta_scale, generator)
 
@@ -541,8 +551,15 @@ class CVAE(nn.Module):
         rec = ((x_hat_q.float() - x_norm) ** 2).sum(-1).mean()
         gen = ((x_hat_p.float() - x_norm) ** 2).sum(-1).mean()
         kl = gaussian_kl(mu_q.float(), lv_q.float(), mu_p.float(), lv_p.float()).mean()
+        if cfg.kl_free_nats > 0:
+            # the same gradient as kl above the threshold; below it only the prior is pulled
+            kl_prior = gaussian_kl(mu_q.detach().float(), lv_q.detach().float(), mu_p.float(), lv_p.float()).mean()
+            kl_post = gaussian_kl(mu_q.float(), lv_q.float(), mu_p.detach().float(), lv_p.detach().float()).mean()
+            kl_term = kl_prior + torch.clamp(kl_post, min=cfg.kl_free_nats) - kl_prior.detach()
+        else:
+            kl_term = kl
         bs = beta_scale if isinstance(beta_scale, torch.Tensor) else float(beta_scale)  # tensor: no recompiles
-        loss = rec + (cfg.beta * bs) * kl + (cfg.gen_weight * gen if cfg.gen_weight > 0 else 0.0)
+        loss = rec + (cfg.beta * bs) * kl_term + (cfg.gen_weight * gen if cfg.gen_weight > 0 else 0.0)
         return dict(loss=loss, rec=rec, kl=kl, gen=gen, x_hat_q=x_hat_q, x_hat_p=x_hat_p,
                     mu_q=mu_q, logvar_q=lv_q, mu_p=mu_p, logvar_p=lv_p)
 
