@@ -25,6 +25,7 @@ import argparse
 import csv
 import datetime as _dt
 import json
+import math
 import os
 import sys
 import time
@@ -65,7 +66,8 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
     return PlannerOptions(box=sampling_box(t_range=t_range, d_range=b.d_range, v_range=b.v_range),
                           safety=SafetyConfig(enabled=bool(opts.get("safety", True))), checkpoint=checkpoint,
                           adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
-                          warm_start=opts.get("warm_start", "on") == "on")
+                          warm_start=opts.get("warm_start", "on") == "on",
+                          sp_temperature=float(opts.get("sp_temperature", 1.0)))
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -384,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warm-start", choices=("on", "off"), default="on",
                     help="SP adds last cycle's chosen end state to its CVAE samples (on, default: ours; "
                          "off: the paper's SP)")
+    ap.add_argument("--sp-temperature", type=float, default=1.0, metavar="TAU",
+                    help="SP samples z = mu + TAU sigma eps from the CVAE prior (default 1: the paper; ours)")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -419,8 +423,11 @@ def _main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"argument --t-range: expected T_min,T_max with 0 < T_min <= T_max <= 5, got {args.t_range!r}")
+    if not (math.isfinite(args.sp_temperature) and args.sp_temperature > 0):
+        ap.error(f"argument --sp-temperature: expected a number > 0, got {args.sp_temperature!r}")
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
-               "speed_box": args.speed_box, "warm_start": args.warm_start}
+               "speed_box": args.speed_box, "warm_start": args.warm_start,
+               "sp_temperature": args.sp_temperature}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:

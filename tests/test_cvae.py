@@ -361,6 +361,41 @@ def test_ego_state_token_changes_prior_and_round_trips(tmp_path):
     assert torch.allclose(a, b)
 
 
+def test_v_target_feature_conditions_the_prior_and_is_validated(tmp_path):
+    from warp_sp.cvae import V_TARGET_SCALE, ego_features, ego_input
+    fr = [[0.0, 8.0, 0.5, 0.3, 0.1, 0.0]]
+    base = ego_features(fr)
+    e5 = ego_features(fr, 28.0)
+    assert base.shape == (1, 4) and e5.shape == (1, 5)
+    assert torch.equal(e5[:, :4], base) and float(e5[0, 4]) == pytest.approx(28.0 / V_TARGET_SCALE)
+    assert ego_features(np.zeros((3, 6)), np.array([1.0, 2.0, 3.0])).shape == (3, 5)
+    with pytest.raises(ValueError, match="v_target"):
+        ego_features(np.zeros((3, 6)), np.array([1.0, 2.0]))
+    with pytest.raises(ValueError, match="v_target"):
+        ego_features(fr, float("nan"))
+    with pytest.raises(ValueError, match="ego_state"):
+        small_cfg(ego_v_target=True)
+    cfg = small_cfg(ego_state=True, ego_v_target=True)
+    assert ego_input(small_cfg(), fr, 5.0) is None  # no ego token at all
+    assert ego_input(small_cfg(ego_state=True), fr, 5.0).shape == (1, 4)  # v_target ignored
+    with pytest.raises(ValueError, match="v_target"):
+        ego_input(cfg, fr)
+    m = CVAE(cfg).eval()
+    bev = rand_bev(1)
+    slow, fast = ego_input(cfg, fr, 13.5), ego_input(cfg, fr, 28.0)
+    assert m.encode_context(bev, slow).shape == (1, 5, 32)
+    assert not torch.allclose(m.prior(m.encode_context(bev, slow))[0], m.prior(m.encode_context(bev, fast))[0])
+    p = tmp_path / "v.pt"
+    save_checkpoint(p, m)
+    m2, cfg2, _ = load_checkpoint(p)
+    assert cfg2.ego_v_target and cfg2 == cfg
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    assert torch.allclose(m.sample(bev, 4, generator=g1, ego=fast), m2.sample(bev, 4, generator=g2, ego=fast))
+    legacy = small_cfg(ego_state=True).to_dict()
+    del legacy["ego_v_target"], legacy["kl_free_nats"]
+    assert CVAEConfig.from_dict(legacy) == small_cfg(ego_state=True)
+
+
 # ----------------------------------------------------------------------------------------------
 def test_config_carries_bev_settings_and_reads_legacy_dicts():
     bev = {"version": 1, "size_px": 64, "extent_m": 100.0, "n_frames": 3, "v_route": 102}

@@ -137,6 +137,57 @@ def test_static_buffer_path_equals_eager_and_is_seeded():
     assert torch.equal(ref, first[0])
 
 
+def test_a_v_target_model_is_fed_the_cycles_target_speed():
+    """CVAEConfig.ego_v_target: the sampler passes the problem's v_target as the 5th ego feature,
+    the same as sampling the model by hand with ego_features(frenet, v_target)."""
+    from warp_sp.cvae import ego_features
+    torch.set_num_threads(1)
+    prob, bev = _scene(parked_at=50.0)
+    torch.manual_seed(4)
+    m = CVAE(CVAEConfig(width_mult=0.125, ego_state=True, ego_v_target=True)).eval()
+    s = CVAESampler(m, 16, seed=7, graph=False)
+    out = {}
+    for vt in (13.5, 28.0):
+        c = _ctx(prob, bev, 0)
+        c = PlanContext(PlanningProblem(prob.path, prob.obstacles, prob.ego, vt, 0), 0, ego_poses=c.ego_poses, scene=bev)
+        s.reset()
+        out[vt] = s.propose(c).clone()
+        g = torch.Generator().manual_seed(7)
+        ref = m.sample(torch.from_numpy(s.render(c)).unsqueeze(0), 16, generator=g,
+                       ego=ego_features(prob.ego.as_array(), vt))
+        assert torch.equal(out[vt], ref), vt
+    assert not torch.equal(out[13.5], out[28.0])
+
+
+def test_temperature_scales_the_prior_noise_on_both_paths():
+    """temperature tau: the samples are the decodes of mu + tau sigma eps for the same eps, on the
+    eager and the static-buffer path alike; the prior-mean row stays; tau must be > 0."""
+    torch.set_num_threads(1)
+    prob, bev = _scene(parked_at=50.0)
+    m = _model(2)
+    ref = CVAESampler(m, 24, include_mean=True, seed=7, graph=False)
+    eager = CVAESampler(m, 24, include_mean=True, seed=7, graph=False, temperature=2.5)
+    static = CVAESampler(m, 24, include_mean=True, seed=7, graph=True, temperature=2.5)
+    c = _ctx(prob, bev, 0)
+    x1, a, b = ref.propose(c).clone(), eager.propose(c).clone(), static.propose(c).clone()
+    assert torch.equal(a, b) and torch.equal(a[0], x1[0])  # row 0: the prior mean, whatever tau
+    # by hand: the same noise, scaled
+    g = torch.Generator().manual_seed(7)
+    eps = torch.randn((24, m.config.latent_dim), generator=g) * 2.5
+    eps[0] = 0.0
+    img = torch.from_numpy(ref.render(c)).unsqueeze(0)
+    assert torch.allclose(a, m.decode_prior(m.encode_context(img), eps), atol=1e-6)
+    assert not torch.equal(a[1:], x1[1:])
+    with pytest.raises(ValueError, match="temperature"):
+        CVAESampler(m, 4, temperature=0.0)
+    # the lockstep batch (one encode of all stacks) applies it too, per slot's own noise stream
+    from warp_sp.lockstep import cvae_propose_batch
+    mk = lambda seed: CVAESampler(m, 24, include_mean=True, seed=seed, graph=False, temperature=2.5)  # noqa: E731
+    batch = cvae_propose_batch([mk(7), mk(8)], [c, _ctx(prob, bev, 1)])
+    alone = torch.stack([mk(7).propose(c), mk(8).propose(_ctx(prob, bev, 1))])
+    assert torch.allclose(batch, alone, atol=1e-4) and torch.allclose(batch[0], a, atol=1e-4)
+
+
 def test_bev_contract_is_checked_when_the_sampler_is_built(tmp_path):
     prob, bev = _scene()
     small = CVAE(CVAEConfig(width_mult=0.125, image_size=64, n_bev_tokens=4,

@@ -144,6 +144,25 @@ def test_smoke_train_and_resume(tmp_path):
     assert [h["epoch"] for h in hist] == [1, 2, 3]
 
 
+def test_ego_state_with_v_target_and_free_nats_train(tmp_path):
+    """--ego-state --ego-v-target --kl-free-nats: the model's ego token carries the samples' v_target
+    (5 features), its config says so, and the loss holds the free-nats floor."""
+    from training.dataset import ExpertDataset
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=4, n_samples=40, seed=0, image_size=64, use_bev=False)
+    ds = ExpertDataset(data, "train", with_ego=True, with_v_target=True)
+    assert ds[0][2].shape == (5,) and float(ds[0][2][4]) == pytest.approx(10.0 / 14.0)
+    out = tmp_path / "run"
+    s = main(_args(data, out, "--epochs", 1, "--ego-state", "--ego-v-target", "--kl-free-nats", 50))
+    assert s["finished"]
+    _, cfg, _ = load_checkpoint(out / "best.pt")
+    assert cfg.ego_state and cfg.ego_v_target and cfg.kl_free_nats == 50.0
+    h = json.loads(open(out / "history.jsonl").readline())
+    assert h["train_loss"] >= 50.0 > h["train_kl"]  # the floor, not the (small) KL itself, is in the loss
+    with pytest.raises(SystemExit, match="ego-state"):
+        main(_args(data, tmp_path / "r2", "--ego-v-target"))
+
+
 def test_mid_epoch_stop_and_resume_is_exact(tmp_path):
     """A run interrupted mid-epoch (as by --max-minutes) and resumed equals an uninterrupted run."""
     from training.train import main

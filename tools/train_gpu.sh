@@ -7,8 +7,9 @@
 #   --data DIR          dataset folder: manifest.json, samples.npz, scenes/ (problems/ only for
 #                       --offline-val)                                                  [required]
 #   --minutes M         wall budget of the whole call, smoke and packing included (default 9)
-#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]], trained in this order of
-#                       priority (FREE_NATS: --kl-free-nats of that model, ours; default 0, the paper's ELBO)
+#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego|egov|-[:FREE_NATS]], trained in this order of
+#                       priority (ego: --ego-state; egov: --ego-state --ego-v-target; FREE_NATS:
+#                       --kl-free-nats of that model; ours, default 0, the paper's ELBO)
 #                       (default "full:full:1.0 no_gen:no_gen:1.0"; the second call of the paper's set:
 #                       "std_prior:std_prior:1.0 ego:full:1.0:ego").  At width 1.0 a model's fp16
 #                       weights are 22 MiB, so $OUT brings back two per call, and its resume state
@@ -79,7 +80,7 @@ NAMES=""
 for spec in $MODELS; do
   IFS=: read -r name ab width ego fn <<<"$spec"
   [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]])"
-  case "${ego:-}" in ""|ego|-) ;; *) die "--models: '$spec': the 4th field is 'ego' or '-', got '$ego'";; esac
+  case "${ego:-}" in ""|ego|egov|-) ;; *) die "--models: '$spec': the 4th field is 'ego', 'egov' or '-', got '$ego'";; esac
   awk -v f="${fn:-0}" 'BEGIN { exit !(f ~ /^[0-9]+(\.[0-9]+)?$/) }' || die "--models: '$spec': FREE_NATS must be a number >= 0, got '$fn'"
   NAMES="${NAMES:+$NAMES,}$name"
 done
@@ -177,6 +178,7 @@ RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin befo
 train_one() {  # name ablation width ego free_nats minutes
   local name=$1 ab=$2 width=$3 ego=$4 fn=$5 minutes=$6 egoflag="" ov=""
   [ "$ego" = ego ] && egoflag=" --ego-state"
+  [ "$ego" = egov ] && egoflag=" --ego-state --ego-v-target"
   [ -n "$fn" ] && egoflag="$egoflag --kl-free-nats $fn"
   [ "$OVAL" != "0" ] && ov="--offline-val $OVAL"
   mkdir -p "$RUNS/$name"

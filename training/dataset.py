@@ -301,9 +301,11 @@ class ExpertDataset(Dataset):
     (pass the model config's).  Labels are not clipped."""
 
     def __init__(self, root: str | os.PathLike, split: str | None = "train", render_fn: RenderFn | None = None,
-                 box_lo=None, box_hi=None, max_cached_scenes: int = 32, with_ego: bool = False) -> None:
+                 box_lo=None, box_hi=None, max_cached_scenes: int = 32, with_ego: bool = False,
+                 with_v_target: bool = False) -> None:
         self.root = os.fspath(root)
         self.with_ego = bool(with_ego)
+        self.with_v_target = bool(with_v_target)  # the ego features get v_target as a 5th (CVAEConfig.ego_v_target)
         arrs = load_samples(self.root)
         mpath = os.path.join(self.root, "manifest.json")
         self.manifest: dict[str, Any] = {}
@@ -333,6 +335,9 @@ class ExpertDataset(Dataset):
         hi = mhi if box_hi is None else np.asarray(box_hi, np.float64)
         self.box_lo, self.box_hi = lo, hi
         self.x_norm = (2.0 * (self.labels - lo) / (hi - lo) - 1.0).astype(np.float32)
+        if self.with_v_target and not (self.with_ego and np.isfinite(self.v_target).all()):
+            raise ValueError(f"{self.root}: ego features with v_target need with_ego and a finite v_target per sample "
+                             f"(samples.npz of a recorder from 2026-12-15 on)")
         self.render_fn = render_fn
         self.bev_config: dict = dataset_bev_config(self.manifest)
         self.max_cached_scenes = int(max_cached_scenes)
@@ -377,12 +382,13 @@ class ExpertDataset(Dataset):
         return img
 
     def __getitem__(self, i: int):
-        """(bev uint8 (C,S,S), x_norm (3,)), plus the ego features (4,) when ``with_ego``."""
+        """(bev uint8 (C,S,S), x_norm (3,)), plus the ego features (4,) when ``with_ego`` ((5,) with
+        ``with_v_target``)."""
         bev = torch.from_numpy(np.ascontiguousarray(self.render(i)))
         x = torch.from_numpy(self.x_norm[i].copy())
         if self.with_ego:
             from warp_sp.cvae import ego_features
-            return bev, x, ego_features(self.frenet[i])[0]
+            return bev, x, ego_features(self.frenet[i], self.v_target[i] if self.with_v_target else None)[0]
         return bev, x
 
     @property
@@ -483,8 +489,9 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
         ego[:, k, 0] = _SYN_X0 + frenet[:, 0] - (2 - k) * 0.1 * label[:, 1]
         ego[:, k, 1] = frenet[:, 3]
     split = (scen >= n_scenes - n_val_scenes).astype(np.uint8)
+    v_target = np.full(n_samples, 10.0, np.float32)  # the problems' target speed (problems/ below)
     np.savez(os.path.join(root, "samples.npz"), scenario_index=scen, step=step, label=label, frenet=frenet,
-             ego_pose=ego, split=split, scenario_ids=ids)
+             ego_pose=ego, split=split, scenario_ids=ids, v_target=v_target)
     manifest = {"format": "warp_sp.expert_dataset", "version": 1, "synthetic": True, "seed": seed,
                 "n_samples": int(n_samples), "n_scenes": int(n_scenes), "scene_kind": sorted(set(kinds)),
                 "image_size": int(image_size), "n_train": int((split == 0).sum()), "n_val": int((split == 1).sum()),

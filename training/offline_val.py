@@ -97,7 +97,7 @@ class OfflineValidator:
         if not (isinstance(n_samples, int) and n_samples >= 1):
             raise ValueError(f"offline validation: n_samples must be an int >= 1, got {n_samples!r}")
         self.root, self.n_samples, self.seed, self.batch = str(root), n_samples, int(seed), max(1, int(batch))
-        ds = ExpertDataset(self.root, "val", with_ego=with_ego)
+        ds = ExpertDataset(self.root, "val", with_ego=with_ego)  # v_target comes from the problems below
         if len(ds) == 0:
             raise ValueError(f"{self.root}: the val split is empty (offline validation needs val frames)")
         self.frames = np.unique(np.round(np.linspace(0, len(ds) - 1, min(n_frames, len(ds)))).astype(np.int64))
@@ -116,6 +116,7 @@ class OfflineValidator:
             self.problems.append(PlanningProblem(path, obs, EgoState.from_array(ds.frenet[i]), vt, int(ds.step[i])))
         self.labels = ds.labels[self.frames].astype(np.float32)
         self.frenet = ds.frenet[self.frames].astype(np.float32)
+        self.v_target = np.array([p.v_target for p in self.problems], np.float32)  # the problems' own
         self.bevs = torch.stack([torch.from_numpy(np.ascontiguousarray(ds.render(int(i)))) for i in self.frames])
 
         from warp_sp.evaluator import BatchEvaluator  # Warp, only here
@@ -166,8 +167,8 @@ class OfflineValidator:
                 b = min(self.n_frames, a + batch)
                 ego = None
                 if cfg.ego_state:
-                    from warp_sp.cvae import ego_features
-                    ego = ego_features(self.frenet[a:b]).to(device)
+                    from warp_sp.cvae import ego_input
+                    ego = ego_input(cfg, self.frenet[a:b], self.v_target[a:b]).to(device)
                 ctx = model.encode_context(self.bevs[a:b].to(device), ego).float()  # (B, T, E)
                 k = self.n_samples
                 ctx_rep = ctx.repeat_interleave(k, 0)

@@ -102,6 +102,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                    help="override the preset's prior")
     p.add_argument("--gen-weight", type=float, default=None, help="override the preset's generative MSE weight")
     p.add_argument("--beta", type=float, default=1.0, help="KL weight")
+    p.add_argument("--ego-v-target", action="store_true",
+                   help="with --ego-state: the cycle's target speed as a 5th ego feature (ours)")
     p.add_argument("--kl-free-nats", type=float, default=0.0,
                    help="free nats of the posterior against posterior collapse (0 = the paper's ELBO; ours)")
     p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
@@ -293,7 +295,7 @@ def _bev_contract(ds: ExpertDataset, c: int, s: int) -> dict:
 
 
 _INIT_FIELDS = ("in_channels", "image_size", "n_bev_tokens", "n_x_tokens", "token_dim", "latent_dim", "n_heads",
-                "ffn_dim", "width_mult", "n_blocks", "prior", "ego_state", "box_lo", "box_hi", "bev")
+                "ffn_dim", "width_mult", "n_blocks", "prior", "ego_state", "ego_v_target", "box_lo", "box_hi", "bev")
 
 
 def _init_from(model: CVAE, config: CVAEConfig, path: str) -> None:
@@ -333,6 +335,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
     if args.lr_horizon == "budget" and not math.isfinite(budget):
         raise SystemExit("--lr-horizon budget needs --max-minutes M > 0")
+    if args.ego_v_target and not args.ego_state:
+        raise SystemExit("--ego-v-target needs --ego-state")
     if select == "val_bestof_mse" and args.val_best_of <= 0:
         raise SystemExit("--select val_bestof_mse needs --val-best-of K > 0")
     if select == "offline" and args.offline_val <= 0:
@@ -397,7 +401,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
                             n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
                             gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state,
-                            kl_free_nats=args.kl_free_nats, box_lo=box_lo, box_hi=box_hi, bev=bev)
+                            kl_free_nats=args.kl_free_nats, ego_v_target=args.ego_v_target, box_lo=box_lo, box_hi=box_hi, bev=bev)
         model = CVAE(config)
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
@@ -416,9 +420,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                   f"dataset's {box_lo}..{box_hi}")
         model.train()
     train_ds = ExpertDataset(args.data, "train", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
-                             with_ego=config.ego_state)
+                             with_ego=config.ego_state, with_v_target=config.ego_v_target)
     val_ds = ExpertDataset(args.data, "val", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
-                           with_ego=config.ego_state)
+                           with_ego=config.ego_state, with_v_target=config.ego_v_target)
     raw = model.to(device)
     if args.channels_last:
         raw = raw.to(memory_format=torch.channels_last)
@@ -439,7 +443,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         json.dump({"model": config.to_dict(), "args": args_d, "n_params": n_params, "select": select,
                    "threads": threads, "n_train": len(train_ds), "n_val": len(val_ds)}, f, indent=2)
     _log(f"CVAE {n_params / 1e6:.2f} M params | prior={config.prior} gen_weight={config.gen_weight} "
-         f"beta={config.beta} width={config.width_mult}{' ego' if config.ego_state else ''}"
+         f"beta={config.beta} width={config.width_mult}{' ego' if config.ego_state else ''}{'+v_target' if config.ego_v_target else ''}"
          f"{f' free_nats={config.kl_free_nats:g}' if config.kl_free_nats > 0 else ''} | "
          f"train {len(train_ds)} val {len(val_ds)} | {device} | workers {args.workers} | select {select}")
 

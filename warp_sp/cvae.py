@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import torch
 import torch.nn as nn
@@ -98,6 +98,10 @@ class CVAEConfig:
         Empty for checkpoints written before the BEV contract: they were trained on the default
         BevConfig at ``image_size`` px with ``in_channels`` frames (``warp_sp.sparse.bev_config_of``).
         If given, its size_px / n_frames must equal image_size / in_channels.
+    ego_v_target: with ego_state, the cycle's target speed v_target (the speed term's goal, which
+        the goal timing changes per cycle) as a 5th ego feature.  Not in the paper: the expert's
+        label depends on it and the BEV does not show it (a 28 m/s motorway target and a 13.5 m/s
+        urban one look alike), so a model without it guesses the speed regime.
     """
 
     in_channels: int = 3
@@ -118,6 +122,7 @@ class CVAEConfig:
     box_hi: tuple[float, float, float] = _DEFAULT_HI
     ego_state: bool = False  # beyond the paper: the ego's Frenet state as one extra context token
     kl_free_nats: float = 0.0  # beyond the paper: free nats of the posterior (0 = plain ELBO)
+    ego_v_target: bool = False  # beyond the paper: v_target as one more ego feature (needs ego_state)
     bev: tuple = ()  # BevConfig.to_dict() as sorted (field, value) pairs; () = legacy default
 
     def __post_init__(self) -> None:
@@ -169,6 +174,8 @@ class CVAEConfig:
         check(is_num(self.beta) and self.beta >= 0, f"beta must be >= 0, got {self.beta!r}")
         check(is_num(self.kl_free_nats) and self.kl_free_nats >= 0,
               f"kl_free_nats must be >= 0, got {self.kl_free_nats!r}")
+        check(isinstance(self.ego_v_target, bool), f"ego_v_target must be a bool, got {self.ego_v_target!r}")
+        check(self.ego_state or not self.ego_v_target, "ego_v_target needs ego_state")
         for name in ("box_lo", "box_hi"):
             v = getattr(self, name)
             check(isinstance(v, tuple) and len(v) == 3 and all(is_num(e) for e in v),
@@ -397,17 +404,38 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # CVAE
 # ----------------------------------------------------------------------------------------------
 #: Config fields added after CHECKPOINT_VERSION 1, and the value older checkpoints imply.
-_ADDED_FIELDS = {"ego_state": False, "bev": (), "kl_free_nats": 0.0}
+_ADDED_FIELDS = {"ego_state": False, "bev": (), "kl_free_nats": 0.0, "ego_v_target": False}
 
 #: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
 EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
+#: Scale of the optional 5th ego feature, v_target [m/s] (CVAEConfig.ego_v_target).
+V_TARGET_SCALE = 14.0
 
 
-def ego_features(frenet) -> torch.Tensor:
-    """(B, 6) Frenet states [s, s_d, s_dd, d, d_d, d_dd] -> (B, 4) scaled ego features."""
+def ego_features(frenet, v_target=None) -> torch.Tensor:
+    """(B, 6) Frenet states [s, s_d, s_dd, d, d_d, d_dd] -> (B, 4) scaled ego features; with
+    ``v_target`` ((B,) or a scalar [m/s]) -> (B, 5), v_target / V_TARGET_SCALE appended."""
     f = torch.as_tensor(frenet, dtype=torch.float32)
     f = f.reshape(-1, 6)[:, [1, 2, 3, 4]]
-    return f / torch.tensor(EGO_SCALE, dtype=torch.float32, device=f.device)
+    f = f / torch.tensor(EGO_SCALE, dtype=torch.float32, device=f.device)
+    if v_target is None:
+        return f
+    vt = torch.as_tensor(v_target, dtype=torch.float32, device=f.device).reshape(-1)
+    if vt.numel() == 1:
+        vt = vt.expand(f.shape[0])
+    if vt.shape[0] != f.shape[0] or not bool(torch.isfinite(vt).all()):
+        raise ValueError(f"ego_features: v_target must be {f.shape[0]} finite speeds, got {tuple(vt.shape)}")
+    return torch.cat([f, (vt / V_TARGET_SCALE)[:, None]], 1)
+
+
+def ego_input(config: "CVAEConfig", frenet, v_target=None) -> Optional[torch.Tensor]:
+    """What ``encode_context`` takes as ``ego`` for a model of this config: None without
+    ego_state, else ``ego_features(frenet[, v_target])``."""
+    if not config.ego_state:
+        return None
+    if config.ego_v_target and v_target is None:
+        raise ValueError("this CVAE is conditioned on v_target: pass the cycle's target speed")
+    return ego_features(frenet, v_target if config.ego_v_target else None)
 
 
 class CVAE(nn.Module):
@@ -431,7 +459,7 @@ class CVAE(nn.Module):
         self.bev_proj = nn.Conv2d(self.backbone.out_channels, e, 1)
         self.bev_pos = nn.Parameter(torch.randn(nt, e) * 0.02)
         if cfg.ego_state:
-            self.ego_embed = nn.Linear(len(EGO_SCALE), e)
+            self.ego_embed = nn.Linear(len(EGO_SCALE) + int(cfg.ego_v_target), e)
         # posterior
         self.x_embed = nn.Linear(3, nx * e)
         self.x_pos = nn.Parameter(torch.randn(nx, e) * 0.02)
@@ -567,12 +595,13 @@ class CVAE(nn.Module):
     @torch.inference_mode()
     def sample(self, bev_or_ctx: torch.Tensor, n: int, include_mean: bool = False,
                generator: torch.Generator | None = None, clip: bool = True,
-               ego: torch.Tensor | None = None) -> torch.Tensor:
+               ego: torch.Tensor | None = None, temperature: float = 1.0) -> torch.Tensor:
         """n end states for ONE scene: z_i ~ p(z|y), x_i = f(z_i, y).
 
         bev_or_ctx: uint8 BEV (1, C, S, S) / (C, S, S), or a context from encode_context (1, T, E).
         The context is encoded once and shared by all n latents (one batched decode).
-        include_mean=True makes row 0 the decode of the prior mean.  Returns (n, 3) float32 in SI units
+        include_mean=True makes row 0 the decode of the prior mean.  temperature scales the prior's
+        standard deviation (z_i = mu_p + temperature * sigma_p * eps_i; 1 = the paper).  Returns (n, 3) float32 in SI units
         (d, s_d, T), clipped to the box (clip=True), on the model's device.  Runs in eval mode (the
         module's train/eval mode is restored afterwards)."""
         if not (isinstance(n, int) and n >= 1):
@@ -593,6 +622,8 @@ class CVAE(nn.Module):
                 raise ValueError(f"sample() takes one scene, got a batch of {ctx.shape[0]}")
             eps = torch.randn((n, self.config.latent_dim), generator=generator, device=ctx.device,
                               dtype=torch.float32)
+            if temperature != 1.0:
+                eps = eps * float(temperature)
             if include_mean:
                 eps[0] = 0.0
             x = self.decode_prior(ctx, eps, clip=clip)

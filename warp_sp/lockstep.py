@@ -177,7 +177,7 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
     if exact_encode:
         return _torch().stack([s.propose(c) for s, c in zip(samplers, ctxs)])
     torch = _torch()
-    from .cvae import ego_features
+    from .cvae import ego_input
 
     s0 = samplers[0]
     model = s0.model
@@ -187,7 +187,8 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
         bev_t = torch.from_numpy(bev).to(model.device)
         ego = None
         if model.config.ego_state:
-            ego = ego_features(np.stack([c.problem.ego.as_array() for c in ctxs])).to(model.device)
+            ego = ego_input(model.config, np.stack([c.problem.ego.as_array() for c in ctxs]),
+                            np.array([c.problem.v_target for c in ctxs], np.float32)).to(model.device)
         was_training = model.training
         model.eval()
         try:
@@ -195,6 +196,8 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
             mu, lv = model.prior(ctx)  # (P, latent)
             eps = torch.stack([torch.randn((n, mu.shape[1]), generator=s._gen, device=mu.device, dtype=mu.dtype)
                                for s in samplers])
+            if s0.temperature != 1.0:
+                eps = eps * s0.temperature
             if s0.include_mean:
                 eps[:, 0] = 0.0
             z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps  # (P, N, latent)

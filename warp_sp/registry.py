@@ -31,7 +31,9 @@ class PlannerOptions:
     checkpoint: the SP checkpoint (None: the bundled default).
     fallback_n: SP's fallback grid size (the paper: 125 = 5 x 5 x 5; 0 = none).
     warm_start: SP adds last cycle's chosen end state to its samples (ours, the default; False =
-      the paper's SP)."""
+      the paper's SP).
+    sp_temperature: scale of the CVAE prior's standard deviation when SP samples (ours; 1 = the
+      paper's sampler)."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -41,12 +43,15 @@ class PlannerOptions:
     speed_margin: float = SPEED_MARGIN  # top speed of the box = margin * the scene's initial speed ...
     speed_cap: float = SPEED_CAP  # [m/s] ... at most this (below the vehicle's v_max)
     warm_start: bool = True
+    sp_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
         _check(isinstance(self.safety, SafetyConfig), "PlannerOptions.safety must be a SafetyConfig")
         _check(isinstance(self.fallback_n, int) and self.fallback_n >= 0, "PlannerOptions.fallback_n must be >= 0")
         _check(math.isfinite(self.speed_margin) and self.speed_margin >= 1.0, "PlannerOptions.speed_margin must be >= 1")
+        _check(isinstance(self.sp_temperature, (int, float)) and math.isfinite(self.sp_temperature)
+               and self.sp_temperature > 0, "PlannerOptions.sp_temperature must be a number > 0")
         _check(math.isfinite(self.speed_cap) and self.speed_cap >= self.box.v_range[1],
                "PlannerOptions.speed_cap must be >= the box's top speed")
 
@@ -73,7 +78,8 @@ class PlannerOptions:
         return {"d_range": list(self.box.d_range), "v_range": list(self.box.v_range),
                 "t_range": list(self.box.t_range), "safety": asdict(self.safety), "checkpoint": self.checkpoint,
                 "fallback_n": self.fallback_n, "adaptive_speed": self.adaptive_speed,
-                "speed_margin": self.speed_margin, "speed_cap": self.speed_cap}
+                "speed_margin": self.speed_margin, "speed_cap": self.speed_cap, "warm_start": self.warm_start,
+                "sp_temperature": self.sp_temperature}
 
 
 @dataclass(frozen=True)
@@ -210,7 +216,8 @@ def _sp(n, evaluator, options):
     if key not in _MODELS:  # one model per checkpoint and device, shared by every SP planner
         _MODELS[key] = load_checkpoint(key[0], device=key[1])[0]
     return make_sparse_planner(n, evaluator, model=_MODELS[key], fallback_n=options.fallback_n,
-                               fallback_box=options.box, warm_start=options.warm_start)
+                               fallback_box=options.box, warm_start=options.warm_start,
+                               temperature=float(options.sp_temperature))
 
 
 def _ensure_builtins() -> None:

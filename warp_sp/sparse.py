@@ -18,6 +18,7 @@ generator, so they propose the same samples up to bf16 rounding.
 """
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Optional
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from .bev import BevConfig, BevRenderer, BevScene, ego_pose_stack
-from .cvae import CVAE, CheckpointError, CVAEConfig, ego_features, load_checkpoint
+from .cvae import CVAE, CheckpointError, CVAEConfig, ego_input, load_checkpoint
 from .evaluator import BatchEvaluator
 from .params import SamplingGrid
 from .planners import GridSampler, SamplingPlanner
@@ -94,12 +95,18 @@ class CVAESampler:
     The noise is drawn by ``torch.randn`` from a generator seeded with ``seed`` (``reset()``
     re-seeds it), outside the graph and in the same order as ``CVAE.sample``, so eager and graph
     paths see the same noise.  With the graph path, ``propose`` returns the static output buffer,
-    overwritten by the next call."""
+    overwritten by the next call.
+    temperature: scale of the prior's standard deviation (ours; 1 = the paper's sampler): the
+        noise is multiplied by it, so a wider prior covers more of the box with the same N."""
 
     def __init__(self, model: CVAE, n: int, bev_config: Optional[BevConfig] = None, include_mean: bool = False,
-                 seed: int = 0, graph: Optional[bool] = None, amp="auto", channels_last: Optional[bool] = None):
+                 seed: int = 0, graph: Optional[bool] = None, amp="auto", channels_last: Optional[bool] = None,
+                 temperature: float = 1.0):
         if not (isinstance(n, int) and n >= 1):
             raise ValueError(f"CVAESampler: n must be an int >= 1, got {n!r}")
+        if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"CVAESampler: temperature must be a number > 0, got {temperature!r}")
+        self.temperature = float(temperature)
         if bev_config is None:
             bev_config = bev_config_of(model.config)
         else:
@@ -127,7 +134,7 @@ class CVAESampler:
         self._bev_host = torch.zeros(shape, dtype=torch.uint8, pin_memory=dev.type == "cuda")
         self._bev_np = self._bev_host.numpy()[0]
         self._bev_t = self._bev_host if dev.type == "cpu" else torch.zeros(shape, dtype=torch.uint8, device=dev)
-        self._ego_t = torch.zeros((1, 4), dtype=torch.float32, device=dev)
+        self._ego_t = torch.zeros((1, 4 + int(model.config.ego_v_target)), dtype=torch.float32, device=dev)
         self._eps = torch.zeros((n, model.config.latent_dim), dtype=torch.float32, device=dev)
         self._out: Optional[torch.Tensor] = None
         self._cuda_graph = None
@@ -177,6 +184,8 @@ class CVAESampler:
 
     def _run_static(self) -> torch.Tensor:
         torch.randn(self._eps.shape, generator=self._gen, device=self.device, dtype=torch.float32, out=self._eps)
+        if self.temperature != 1.0:
+            self._eps.mul_(self.temperature)
         if self.include_mean:
             self._eps[0] = 0.0
         if self.device.type != "cuda":
@@ -199,12 +208,13 @@ class CVAESampler:
             self._bev_t.copy_(self._bev_host, non_blocking=True)
         cfg = self.model.config
         if cfg.ego_state:
-            self._ego_t.copy_(ego_features(ctx.problem.ego.as_array()), non_blocking=True)
+            self._ego_t.copy_(ego_input(cfg, ctx.problem.ego.as_array(), ctx.problem.v_target), non_blocking=True)
         if self.graph:
             x = self._run_static()
         else:
             ego = self._ego_t if cfg.ego_state else None
-            x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego)
+            x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego,
+                                  temperature=self.temperature)
         if x.device.type == "cuda":
             torch.cuda.synchronize(x.device)
         t2 = time.perf_counter()
@@ -215,7 +225,8 @@ class CVAESampler:
 def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
                         include_mean: bool = False, model: Optional[CVAE] = None,
                         bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
-                        fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False) -> SamplingPlanner:
+                        fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False,
+                        temperature: float = 1.0) -> SamplingPlanner:
     """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
     ``fallback_box`` (default: the paper's box).
 
@@ -233,7 +244,8 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
                               f"accepts 0 < T <= max_horizon = {evaluator.config.max_horizon:g} s")
     if bev_config is not None:
         check_bev_contract(cfg, bev_config, source)
-    sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph)
+    sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph,
+                          temperature=temperature)
     fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
     return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start)
 
