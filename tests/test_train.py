@@ -144,6 +144,30 @@ def test_smoke_train_and_resume(tmp_path):
     assert [h["epoch"] for h in hist] == [1, 2, 3]
 
 
+def test_planning_problem_leaves_out_obstacles_never_present(tmp_path):
+    """A scene's obstacle that is valid at no recorded step has no size: the rebuilt problem leaves
+    it out (the evaluator's disc cover divides by the width), the others are unchanged."""
+    from training.dataset import planning_problem
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.containers import EgoState, PlanningProblem
+    from warp_sp.params import EvalConfig
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=1, n_samples=4, seed=0, image_size=64, use_bev=True)
+    sid = str(np.load(os.path.join(data, "samples.npz"))["scenario_ids"][0])
+    prob_f, scene_f = (os.path.join(data, d, sid + ".npz") for d in ("problems", "scenes"))
+    path, obs, vt = planning_problem(prob_f, scene_f)
+    z = dict(np.load(scene_f))
+    k, m = z["obstacle_valid"].shape
+    z["obstacle_boxes"] = np.concatenate([z["obstacle_boxes"], np.zeros((k, 1, 5), z["obstacle_boxes"].dtype)], 1)
+    z["obstacle_valid"] = np.concatenate([z["obstacle_valid"], np.zeros((k, 1), bool)], 1)
+    np.savez(scene_f, **z)
+    path2, obs2, _ = planning_problem(prob_f, scene_f)
+    assert m >= 1 and obs2.valid.shape == obs.valid.shape == (k, m)
+    assert np.array_equal(obs2.width, obs.width) and np.all(obs2.width > 0)
+    ev = BatchEvaluator(EvalConfig())
+    ev.set_problem(PlanningProblem(path2, obs2, EgoState(1, 5, 0, 0, 0, 0), vt, 0))
+    assert ev.evaluate(np.array([[0.0, 5.0, 4.0]], np.float32)).feasible.shape == (1,)
+
+
 def test_ego_state_with_v_target_and_free_nats_train(tmp_path):
     """--ego-state --ego-v-target --kl-free-nats: the model's ego token carries the samples' v_target
     (5 features), its config says so, and the loss holds the free-nats floor."""
@@ -550,6 +574,11 @@ def test_offline_validator_equals_per_frame_evaluation(recorded):
     for k in ("oval_cost_ratio_median", "oval_cost_ratio_mean"):
         assert rec[k] == pytest.approx(ref[k], rel=1e-5, nan_ok=True), k
     assert np.array_equal(v.sample(m), v.sample(m))  # fixed noise: the metric moves only with the model
+    # a temperature scales that noise, as the sampler does (warp_sp.sparse.CVAESampler)
+    with torch.no_grad():
+        hot = m.decode_prior(m.encode_context(v.bevs[:1]), 2.0 * v._eps[0]).numpy()
+    assert np.allclose(v.sample(m, temperature=2.0)[0], hot, atol=1e-5)
+    assert not np.allclose(v.sample(m, temperature=2.0), v.sample(m))
 
 
 def test_training_selects_by_the_offline_metric(tmp_path):

@@ -9,12 +9,15 @@
 #   here:  python -m warp_sp.scene_cache pack build/scene_cache/trainval --out build/chunks --chunk-mib 9
 #          (four chunks of 10-11.6 MiB and 2.8 MiB on disk, BEV maps included: the 64 MiB of a call are
 #          counted in disk blocks, so check `du -sk` of the tree, .device and the chunk before a call)
-#   call 1 (carry .device, build/chunks/chunk-00, build/scene_cache/bundled):
-#       bash tools/gpu_expert.sh checks; bash tools/gpu_expert.sh record build/chunks/chunk-00
-#   call 2, at once (carry build/chunks/chunk-01, build/chunks/chunk-02):
-#       bash tools/gpu_expert.sh record build/chunks/chunk-01 && bash tools/gpu_expert.sh record build/chunks/chunk-02
-#       && bash tools/gpu_expert.sh train 5.5 --smoke
-#   call 3, at once (carry nothing new):  bash tools/gpu_expert.sh train 9.3
+#   What ran on 2026-12-21 (one H200, 1 098 s of device time from the first start to the last file):
+#   call 1 (carry .device, build/chunks/chunk-00; 61 MiB on disk with the 20.7 MiB tree), 57 s:
+#       bash tools/gpu_expert.sh record build/chunks/chunk-00 256
+#   call 2, at once (carry build/chunks/chunk-01 .. chunk-03; the payload and chunk-00 stay), 552 s:
+#       for c in 01 02 03; do bash tools/gpu_expert.sh record build/chunks/chunk-$c 256; done
+#       EPOCHS=30 bash tools/gpu_expert.sh train <the rest of the call's 9.4 min> --smoke "MODELS"
+#       (the four chunks' recording: 229 s, all 1 903 usable train/val scenarios, 125 013 dense cycles)
+#   call 3, at once (carry nothing new):  EPOCHS=30 bash tools/gpu_expert.sh train 9.2 "MODELS"
+#   (the checks, with build/scene_cache/bundled carried, fit call 1 instead of chunk-03's 2.9 MiB.)
 #
 #   Or, with a dataset recorded on the CPU (python -m training.record --lockstep 32 --scene-cache
 #   build/scene_cache/trainval: about 30 min for all 1 903 scenarios on 2 cores), one call without Warp:

@@ -7,7 +7,9 @@
 #       NS    SP sample counts, e.g. "64" or "1,8,16,64,125"
 #       WARM  on (ours, the default) | off (the paper's SP)
 #   env: CACHE (default build/scene_cache/test; python -m warp_sp.scene_cache build --splits test
-#        --out build/scene_cache/test), P (lockstep batch, default 64), THREADS (default 2)
+#        --out build/scene_cache/test), P (lockstep batch, default 64), THREADS (default 2),
+#        TEMPERATURE (the prior's sampling temperature, --sp-temperature; default 1, the paper; a run
+#        with another one goes to OUT/<model>_t<TEMPERATURE>[_nowarm]), SCENARIOS (default test)
 set -euo pipefail
 out=${1:?usage: OUT NS WARM NAME=CKPT ...}; ns=${2:?NS}; warm=${3:?WARM on|off}; shift 3
 [ $# -ge 1 ] || { echo "sp_model_sweep.sh: no NAME=CKPT given" >&2; exit 2; }
@@ -18,8 +20,11 @@ for spec in "$@"; do
   name=${spec%%=*}; ckpt=${spec#*=}
   [ -f "$ckpt" ] || { echo "sp_model_sweep.sh: $ckpt: no such checkpoint" >&2; exit 2; }
   dir="$out/$name"
-  [ "$warm" = off ] && dir="$out/${name}_nowarm"
-  echo "== $(date -Is) $name ($ckpt) N=$ns warm start $warm -> $dir"
-  python3 -m eval.sweep --scenarios test --scene-cache "$cache" --lockstep "${P:-64}" --threads "${THREADS:-2}" \
-    --planners sp --n "sp=$ns" --checkpoint "$ckpt" --warm-start "$warm" --out "$dir" --no-figures 2>&1 | tail -3
+  tau=${TEMPERATURE:-1}
+  [ "$tau" != 1 ] && dir="${dir}_t$tau"
+  [ "$warm" = off ] && dir="${dir}_nowarm"
+  echo "== $(date -Is) $name ($ckpt) N=$ns warm start $warm temperature $tau -> $dir"
+  python3 -m eval.sweep --scenarios "${SCENARIOS:-test}" --scene-cache "$cache" --lockstep "${P:-64}" --threads "${THREADS:-2}" \
+    --planners sp --n "sp=$ns" --checkpoint "$ckpt" --warm-start "$warm" --sp-temperature "$tau" --out "$dir" \
+    --no-figures 2>&1 | tail -3
 done

@@ -281,6 +281,9 @@ def planning_problem(problem_npz: str, scene_npz: str):
         boxes = np.asarray(z["obstacle_boxes"], np.float64)
         valid = np.asarray(z["obstacle_valid"], bool)
         so = np.asarray(z["origin"], np.float64) if "origin" in z.files else np.zeros(2)
+    if len(boxes):  # an obstacle never present in the recorded steps has no size: left out
+        keep = valid.any(0)
+        boxes, valid = boxes[:, keep], valid[:, keep]
     center = boxes[..., :2] + so
     length = np.where(valid, boxes[..., 3], 0.0).max(0) if len(boxes) else np.zeros(boxes.shape[1])
     width = np.where(valid, boxes[..., 4], 0.0).max(0) if len(boxes) else np.zeros(boxes.shape[1])

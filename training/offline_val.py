@@ -149,8 +149,10 @@ class OfflineValidator:
         return feas, cost
 
     @torch.no_grad()
-    def sample(self, model, device: Optional[torch.device] = None, batch: int = 32) -> np.ndarray:
-        """(F, n_samples, 3) prior samples of ``model`` for the fixed frames and the fixed noise."""
+    def sample(self, model, device: Optional[torch.device] = None, batch: int = 32,
+               temperature: float = 1.0) -> np.ndarray:
+        """(F, n_samples, 3) prior samples of ``model`` for the fixed frames and the fixed noise,
+        scaled by ``temperature`` (the sampler's, ``warp_sp.sparse.CVAESampler``)."""
         device = device or model.device
         cfg = model.config
         if self._eps is None or self._eps.shape[-1] != cfg.latent_dim:
@@ -174,16 +176,16 @@ class OfflineValidator:
                 ctx_rep = ctx.repeat_interleave(k, 0)
                 mu, lv = model.prior(ctx)
                 z = (mu.repeat_interleave(k, 0) + torch.exp(0.5 * lv).repeat_interleave(k, 0)
-                     * self._eps[a:b].reshape(-1, cfg.latent_dim).to(device))
+                     * (float(temperature) * self._eps[a:b].reshape(-1, cfg.latent_dim)).to(device))
                 x = model.denormalize_x(model.decode(z, ctx_rep).float(), clip=True)
                 out.append(x.reshape(b - a, k, 3).cpu().numpy())
         finally:
             model.train(was)
         return np.concatenate(out)
 
-    def __call__(self, model, device: Optional[torch.device] = None) -> dict[str, Any]:
+    def __call__(self, model, device: Optional[torch.device] = None, temperature: float = 1.0) -> dict[str, Any]:
         t = time.time()
-        samples = self.sample(model, device)
+        samples = self.sample(model, device, temperature=temperature)
         feas, cost = self._evaluate(samples)
         rec = score_samples(feas, cost, self.expert_cost)
         rec["oval_time_s"] = time.time() - t
@@ -200,8 +202,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="CVAE device")
     ap.add_argument("--eval-device", default="cpu", help="Warp evaluator device")
     ap.add_argument("--threads", type=int, default=1, help="torch / OpenCV / evaluator CPU threads")
+    ap.add_argument("--temperature", type=float, nargs="+", default=[1.0], metavar="TAU",
+                    help="prior temperatures to score (the sampler's; default 1)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
+    if not all(math.isfinite(t) and t > 0 for t in args.temperature):
+        ap.error(f"argument --temperature: every value must be a number > 0, got {args.temperature}")
     from warp_sp.cvae import CheckpointError, load_checkpoint
     from warp_sp.runtime import set_threads
     threads = set_threads(args.threads)
@@ -214,13 +220,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 validators[cfg.ego_state] = OfflineValidator(args.data, args.frames, args.samples, args.seed,
                                                              with_ego=cfg.ego_state, eval_device=args.eval_device,
                                                              cpu_threads=args.threads)
-            rec = validators[cfg.ego_state](model)
-            rows.append({"checkpoint": ck, **rec})
-            print(f"{ck}: offline pB {rec['oval_pB']:.3f} (feasible share {rec['oval_feasible_share']:.3f}), "
-                  f"best-of-{args.samples} cost / expert: median {rec['oval_cost_ratio_median']:.3f}, "
-                  f"mean {rec['oval_cost_ratio_mean']:.3f} | {rec['oval_n_frames']} frames "
-                  f"({rec['oval_n_expert_infeasible']} expert-infeasible left out) | {rec['oval_time_s']:.1f} s",
-                  flush=True)
+            for tau in args.temperature:
+                rec = validators[cfg.ego_state](model, temperature=tau)
+                rows.append({"checkpoint": ck, "temperature": tau, **rec})
+                print(f"{ck} (temperature {tau:g}): offline pB {rec['oval_pB']:.3f} (feasible share "
+                      f"{rec['oval_feasible_share']:.3f}), best-of-{args.samples} cost / expert: median "
+                      f"{rec['oval_cost_ratio_median']:.3f}, mean {rec['oval_cost_ratio_mean']:.3f} | "
+                      f"{rec['oval_n_frames']} frames ({rec['oval_n_expert_infeasible']} expert-infeasible left out) "
+                      f"| {rec['oval_time_s']:.1f} s", flush=True)
     except (CheckpointError, FileNotFoundError, ValueError) as e:
         print(f"offline_val: {e}", file=sys.stderr)
         return 2
