@@ -120,6 +120,19 @@ def test_sp_lockstep_equals_per_scenario(scenes, ev):
     assert st["isolated_batches"] == 0
 
 
+def test_sp_temperature_reaches_every_lockstep_slot(scenes, ev):
+    """PlannerOptions.sp_temperature: each slot's sampler copy keeps it, so lockstep equals the
+    per-scenario loop at that temperature too, and the executed runs differ from temperature 1."""
+    hot = make_planner("sp", 8, ev, PlannerOptions(sp_temperature=3.0, warm_start=False))
+    cold = make_planner("sp", 8, ev, PlannerOptions(warm_start=False))
+    sub = scenes[:2]
+    ref = {s.scenario_id: run_scenario(s, hot, max_cycles=15) for s in sub}
+    got, _ = _lockstep(hot, sub, 2, max_cycles=15, exact_encode=True)
+    _assert_same(ref, got)
+    base = {s.scenario_id: run_scenario(s, cold, max_cycles=15) for s in sub}
+    assert any(base[k]["executed"] != ref[k]["executed"] for k in ref)
+
+
 def test_sp_warm_start_lockstep_equals_per_scenario_and_uses_the_previous_end(scenes, ev):
     """With warm_start every SP cycle evaluates N + 1 candidates (the last chosen end state added),
     lockstep and per-scenario alike; the outcome records stay identical."""

@@ -9,7 +9,8 @@
 #   env: CACHE (default build/scene_cache/test; python -m warp_sp.scene_cache build --splits test
 #        --out build/scene_cache/test), P (lockstep batch, default 64), THREADS (default 2),
 #        TEMPERATURE (the prior's sampling temperature, --sp-temperature; default 1, the paper; a run
-#        with another one goes to OUT/<model>_t<TEMPERATURE>[_nowarm]), SCENARIOS (default test)
+#        with another one goes to OUT/<model>_t<TEMPERATURE>[_nowarm]), SCENARIOS (default test),
+#        RESUME (non-empty: --resume, continue runs that were cut short)
 set -euo pipefail
 out=${1:?usage: OUT NS WARM NAME=CKPT ...}; ns=${2:?NS}; warm=${3:?WARM on|off}; shift 3
 [ $# -ge 1 ] || { echo "sp_model_sweep.sh: no NAME=CKPT given" >&2; exit 2; }
@@ -26,5 +27,5 @@ for spec in "$@"; do
   echo "== $(date -Is) $name ($ckpt) N=$ns warm start $warm temperature $tau -> $dir"
   python3 -m eval.sweep --scenarios "${SCENARIOS:-test}" --scene-cache "$cache" --lockstep "${P:-64}" --threads "${THREADS:-2}" \
     --planners sp --n "sp=$ns" --checkpoint "$ckpt" --warm-start "$warm" --sp-temperature "$tau" --out "$dir" \
-    --no-figures 2>&1 | tail -3
+    ${RESUME:+--resume} --no-figures 2>&1 | tail -3
 done

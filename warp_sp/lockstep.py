@@ -377,7 +377,7 @@ def _stateful(sampler) -> bool:
 def _slot_sampler(sampler):
     from .sparse import CVAESampler
     s = CVAESampler(sampler.model, sampler.n, bev_config=sampler.bev_config, include_mean=sampler.include_mean,
-                    seed=sampler.seed)
+                    seed=sampler.seed, temperature=sampler.temperature)
     return s
 
 
