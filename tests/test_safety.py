@@ -233,6 +233,36 @@ def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev, mon
     assert rec["reason"] == "path_end" and rec["n_cycles"] < 40
 
 
+def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(monkeypatch):
+    """SinD's maps end about where the route does: in the step that reaches the route's end, the
+    front of the footprint can cross the map's open end.  Only the part past the route's end being
+    off the map is not "off_road"; a footprint that also leaves the road sideways is, and so is one
+    whose route end does not end the run (a goal still to come)."""
+    import warp_sp.closed_loop as cl
+    from warp_sp.scenario import EGO_LENGTH, EGO_WIDTH, PATH_END_TOL
+    road_end, half_width = 30.0, 1.75  # the map: x in [0, 30], |y| <= 1.75 (the path is the x axis)
+    monkeypatch.setattr(cl, "off_road", lambda sc, x, y, th, el=EGO_LENGTH, ew=EGO_WIDTH: not (
+        x + 0.5 * el <= road_end + 1e-9 and x - 0.5 * el >= 0.0 and abs(y) + 0.5 * ew <= half_width + 1e-9))
+    sc = _FakeScene()
+    sc.s_route_end = road_end
+    ep = Episode(sc, "x", goal_timing=False)
+
+    def at(s, y=0.0):
+        ep.ego = EgoState(s=s, s_d=10.0, s_dd=0.0, d=y, d_d=0.0, d_dd=0.0)
+        ep.road_armed = True
+        return ep._left_road(s, y, 0.0)
+
+    s_front = road_end - 0.5 * EGO_LENGTH  # the front bumper reaches the map's end here
+    assert s_front > road_end - PATH_END_TOL  # so the route end is always reached by then
+    assert not at(s_front - 0.5)  # on the road
+    assert not at(s_front + 0.3)  # only the front is past the route's (and the map's) end
+    assert not at(road_end + 1.0)  # the centre past the end as well
+    assert at(s_front + 0.3, y=1.2)  # past the end and off the side: off road
+    assert at(10.0, y=1.2)  # off the side, far from the end
+    ep.timing = (0.0, 400.0, 200, 210)  # inside a goal that opens later: the route end does not end the run
+    assert at(s_front + 0.3)
+
+
 def test_registry_builds_every_planner_with_the_horizon_box(ev):
     from warp_sp.params import sampling_box
     opts = PlannerOptions(box=sampling_box(t_range=(1.0, 5.0)), adaptive_speed=False)

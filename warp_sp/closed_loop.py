@@ -310,9 +310,28 @@ class Episode:
         if not self.check_off_road:
             return False
         outside = bool(_check(self.scene, "off_road", off_road)(x, y, th, self.ego_length, self.ego_width))
-        left = outside and self.road_armed
+        left = outside and self.road_armed and not self._out_only_past_route_end(x, y, th)
         self.road_armed = self.road_armed or not outside
         return left
+
+    def _out_only_past_route_end(self, x: float, y: float, th: float) -> bool:
+        """Whether the footprint leaves the road only beyond the route's end, where the run ends as
+        "path_end" in this very step: the route often ends where the map does (SinD's maps end
+        about 2 m past it), and a front bumper crossing that open end has not left the road.  The
+        footprint is cut at the route's end (along the heading) and its rear part tested."""
+        s_end = float(self.scene.s_route_end)
+        front = s_end - self.ego.s  # [m] from the centre to the route's end, along the path
+        if not (front < 0.5 * self.ego_length) or self._waiting_for_goal():
+            return False
+        if not _check(self.scene, "reached_path_end", reached_path_end)(self.ego.s):
+            return False
+        rear = -0.5 * self.ego_length
+        length = front - rear
+        if length <= 0.0:
+            return True
+        mid = 0.5 * (front + rear)
+        cx, cy = x + mid * math.cos(th), y + mid * math.sin(th)
+        return not bool(_check(self.scene, "off_road", off_road)(cx, cy, th, length, self.ego_width))
 
     def _waiting_for_goal(self) -> bool:
         """Inside the arc-length range of a goal whose window has not opened yet: the route's end
