@@ -59,7 +59,7 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
     """``PlannerOptions`` from the sweep's plain-dict options (picklable across worker processes);
     ``box`` is the config file's sampling box (its T range is replaced by ``opts["t_range"]``)."""
     from warp_sp.params import SAMPLING_BOX, sampling_box
-    from warp_sp.registry import PlannerOptions
+    from warp_sp.registry import SP_TEMPERATURE, PlannerOptions
     from warp_sp.safety import SafetyConfig
     b = box or SAMPLING_BOX
     t_range = tuple(opts.get("t_range") or b.t_range)
@@ -67,7 +67,7 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           safety=SafetyConfig(enabled=bool(opts.get("safety", True))), checkpoint=checkpoint,
                           adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
                           warm_start=opts.get("warm_start", "on") == "on",
-                          sp_temperature=float(opts.get("sp_temperature", 1.0)))
+                          sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)))
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -386,8 +386,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warm-start", choices=("on", "off"), default="on",
                     help="SP adds last cycle's chosen end state to its CVAE samples (on, default: ours; "
                          "off: the paper's SP)")
-    ap.add_argument("--sp-temperature", type=float, default=1.0, metavar="TAU",
-                    help="SP samples z = mu + TAU sigma eps from the CVAE prior (default 1: the paper; ours)")
+    from warp_sp.registry import SP_TEMPERATURE
+    ap.add_argument("--sp-temperature", type=float, default=SP_TEMPERATURE, metavar="TAU",
+                    help=f"SP samples z = mu + TAU sigma eps from the CVAE prior (default {SP_TEMPERATURE:g}: ours; "
+                         "1: the paper's SP, with --warm-start off)")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)

@@ -14,6 +14,12 @@ from typing import Callable, Optional
 from .params import SAMPLING_BOX, SPEED_CAP, SPEED_MARGIN, SamplingGrid, adaptive_top_speed
 from .safety import SafePlanner, SafetyConfig
 
+#: SP's default sampling temperature (ours; the paper samples at 1).  Chosen on the validation
+#: split with the offline metrics (``python -m training.offline_val --temperature 1 2 3``): 2
+#: lowered the offline p_B of every model (e.g. 0.133 -> 0.099) at the best cost ratio; 3 helped
+#: p_B a little more but cost more.
+SP_TEMPERATURE = 2.0
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -32,8 +38,8 @@ class PlannerOptions:
     fallback_n: SP's fallback grid size (the paper: 125 = 5 x 5 x 5; 0 = none).
     warm_start: SP adds last cycle's chosen end state to its samples (ours, the default; False =
       the paper's SP).
-    sp_temperature: scale of the CVAE prior's standard deviation when SP samples (ours; 1 = the
-      paper's sampler)."""
+    sp_temperature: scale of the CVAE prior's standard deviation when SP samples (ours, default
+      ``SP_TEMPERATURE`` = 2; 1 = the paper's sampler)."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -43,7 +49,7 @@ class PlannerOptions:
     speed_margin: float = SPEED_MARGIN  # top speed of the box = margin * the scene's initial speed ...
     speed_cap: float = SPEED_CAP  # [m/s] ... at most this (below the vehicle's v_max)
     warm_start: bool = True
-    sp_temperature: float = 1.0
+    sp_temperature: float = SP_TEMPERATURE
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
