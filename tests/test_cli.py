@@ -308,8 +308,11 @@ def test_manifest_versions_are_real():
 def test_first_timed_cycle_is_no_outlier(tmp_path):
     """A fresh process on a cold kernel cache (the Warp compile has to happen, as on a fresh
     clone) running every planner on two bundled scenarios: no scenario's first timed cycle may
-    exceed 20x its median cycle (it was ~10000x when the compile landed in it), and every
-    planner's warm-up is in the manifest."""
+    exceed 100x its median cycle (it was ~10000x when the compile landed in it: seconds against
+    sub-millisecond cycles), and every planner's warm-up is in the manifest.  The margin is wide
+    because FISS+'s first call is a cold search (2-3x its warm calls) and a shared machine adds
+    milliseconds of scheduling noise to 0.6 ms cycles (20x failed once that way, at 12.99 ms
+    against a 0.64 ms median, while a sweep shared the 2 cores)."""
     out = tmp_path / "run"
     r = _cli(["eval.sweep", "--scenarios", str(DATA), "--limit", "2", "--planners", "fop,fiss,sp", "--n",
               "fop=125;fiss=125;sp=8", "--workers", "1", "--out", str(out), "--no-figures"],
@@ -322,7 +325,7 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
         for rec in recs:
             c = np.asarray(rec["cycle_times_ms"], float)
             assert len(c) >= 5, (key, rec["scenario_id"])
-            assert c[0] <= 20 * np.median(c), (key, rec["scenario_id"], c[:5], np.median(c))
+            assert c[0] <= 100 * np.median(c), (key, rec["scenario_id"], c[:5], np.median(c))
     man = json.loads((out / "manifest.json").read_text())
     assert sorted(w["planner"] for w in man["warmup"]) == ["FISS+-125", "FOP-125", "SP-8"]
     assert all(w["warmup_s"] > 0 for w in man["warmup"])
