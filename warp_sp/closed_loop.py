@@ -297,7 +297,7 @@ class Episode:
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
-        elif _check(sc, "reached_path_end", reached_path_end)(self.ego.s) and not self._waiting_for_goal():
+        elif self._route_end_ends_run():
             self.reason, self.success, self.path_end_hit = "path_end", True, True
         if self.reason is not None:
             self.done = True
@@ -321,9 +321,7 @@ class Episode:
         footprint is cut at the route's end (along the heading) and its rear part tested."""
         s_end = float(self.scene.s_route_end)
         front = s_end - self.ego.s  # [m] from the centre to the route's end, along the path
-        if not (front < 0.5 * self.ego_length) or self._waiting_for_goal():
-            return False
-        if not _check(self.scene, "reached_path_end", reached_path_end)(self.ego.s):
+        if not (front < 0.5 * self.ego_length and self._route_end_ends_run()):
             return False
         rear = -0.5 * self.ego_length
         length = front - rear
@@ -332,6 +330,10 @@ class Episode:
         mid = 0.5 * (front + rear)
         cx, cy = x + mid * math.cos(th), y + mid * math.sin(th)
         return not bool(_check(self.scene, "off_road", off_road)(cx, cy, th, length, self.ego_width))
+
+    def _route_end_ends_run(self) -> bool:
+        """The ego is at the route's end (``reached_path_end``) and no goal still to come holds it."""
+        return _check(self.scene, "reached_path_end", reached_path_end)(self.ego.s) and not self._waiting_for_goal()
 
     def _waiting_for_goal(self) -> bool:
         """Inside the arc-length range of a goal whose window has not opened yet: the route's end

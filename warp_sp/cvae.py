@@ -189,6 +189,11 @@ class CVAEConfig:
         return tuple(max(1, int(round(c * self.width_mult))) for c in (64, 128, 256, 512))  # type: ignore
 
     @property
+    def ego_dim(self) -> int:
+        """Features of the ego-state token (``ego_input``): 4, plus v_target with ego_v_target; 0 without it."""
+        return (len(EGO_SCALE) + int(self.ego_v_target)) if self.ego_state else 0
+
+    @property
     def bev_grid(self) -> int:
         """Side of the layer4 map (8 for 256 px)."""
         return self.image_size // 32
@@ -459,7 +464,7 @@ class CVAE(nn.Module):
         self.bev_proj = nn.Conv2d(self.backbone.out_channels, e, 1)
         self.bev_pos = nn.Parameter(torch.randn(nt, e) * 0.02)
         if cfg.ego_state:
-            self.ego_embed = nn.Linear(len(EGO_SCALE) + int(cfg.ego_v_target), e)
+            self.ego_embed = nn.Linear(cfg.ego_dim, e)
         # posterior
         self.x_embed = nn.Linear(3, nx * e)
         self.x_pos = nn.Parameter(torch.randn(nx, e) * 0.02)

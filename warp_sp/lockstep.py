@@ -194,12 +194,7 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
         try:
             ctx = model.encode_context(bev_t, ego)  # (P, T, E)
             mu, lv = model.prior(ctx)  # (P, latent)
-            eps = torch.stack([torch.randn((n, mu.shape[1]), generator=s._gen, device=mu.device, dtype=mu.dtype)
-                               for s in samplers])
-            if s0.temperature != 1.0:
-                eps = eps * s0.temperature
-            if s0.include_mean:
-                eps[:, 0] = 0.0
+            eps = torch.stack([s.draw_noise() for s in samplers]).to(mu.dtype)
             z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps  # (P, N, latent)
             P = len(samplers)
             x = model.denormalize_x(model.decode(z.reshape(P * n, -1), ctx.repeat_interleave(n, 0)).float(),
@@ -374,13 +369,6 @@ def _stateful(sampler) -> bool:
     return _is_cvae(sampler)
 
 
-def _slot_sampler(sampler):
-    from .sparse import CVAESampler
-    s = CVAESampler(sampler.model, sampler.n, bev_config=sampler.bev_config, include_mean=sampler.include_mean,
-                    seed=sampler.seed, temperature=sampler.temperature)
-    return s
-
-
 # ---------------------------------------------------------------------------------------------
 # the driver
 # ---------------------------------------------------------------------------------------------
@@ -479,7 +467,7 @@ class Lockstep:
         inner = self.spec.inner_for(ctx0)
         sampler = None
         if _stateful(inner.sampler):
-            sampler = _slot_sampler(inner.sampler)
+            sampler = inner.sampler.slot_copy()
             sampler.reset()
         if inner.fallback is not None and hasattr(inner.fallback, "reset"):
             inner.fallback.reset()

@@ -134,7 +134,7 @@ class CVAESampler:
         self._bev_host = torch.zeros(shape, dtype=torch.uint8, pin_memory=dev.type == "cuda")
         self._bev_np = self._bev_host.numpy()[0]
         self._bev_t = self._bev_host if dev.type == "cpu" else torch.zeros(shape, dtype=torch.uint8, device=dev)
-        self._ego_t = torch.zeros((1, 4 + int(model.config.ego_v_target)), dtype=torch.float32, device=dev)
+        self._ego_t = torch.zeros((1, model.config.ego_dim), dtype=torch.float32, device=dev)  # unused without ego_state
         self._eps = torch.zeros((n, model.config.latent_dim), dtype=torch.float32, device=dev)
         self._out: Optional[torch.Tensor] = None
         self._cuda_graph = None
@@ -144,6 +144,24 @@ class CVAESampler:
 
     def reset(self) -> None:
         self._gen.manual_seed(self.seed)
+
+    def slot_copy(self) -> "CVAESampler":
+        """A sampler with this one's settings (model, N, BEV, seed, temperature, graph path) and its
+        own seed stream and renderer: one per lockstep slot, so a slot samples as this one would."""
+        return CVAESampler(self.model, self.n, bev_config=self.bev_config, include_mean=self.include_mean,
+                           seed=self.seed, graph=self.graph, amp=self.amp, temperature=self.temperature)
+
+    def draw_noise(self, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The next cycle's (n, latent_dim) noise from this sampler's seed stream: standard normal
+        times the temperature, row 0 zeroed with include_mean (the prior mean); into ``out`` if given.
+        Every path (graph, eager through ``CVAE.sample``, the lockstep batch) draws the same."""
+        eps = torch.randn((self.n, self.model.config.latent_dim), generator=self._gen, device=self.device,
+                          dtype=torch.float32, out=out)
+        if self.temperature != 1.0:
+            eps.mul_(self.temperature)
+        if self.include_mean:
+            eps[0] = 0.0
+        return eps
 
     # -- BEV ------------------------------------------------------------------------------------
     def _renderer_for(self, scene) -> BevRenderer:
@@ -183,11 +201,7 @@ class CVAESampler:
         self._cuda_graph = g
 
     def _run_static(self) -> torch.Tensor:
-        torch.randn(self._eps.shape, generator=self._gen, device=self.device, dtype=torch.float32, out=self._eps)
-        if self.temperature != 1.0:
-            self._eps.mul_(self.temperature)
-        if self.include_mean:
-            self._eps[0] = 0.0
+        self.draw_noise(out=self._eps)
         if self.device.type != "cuda":
             self._out = self._body()  # the graph path's code, without capture
             return self._out
