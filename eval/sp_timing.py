@@ -62,6 +62,13 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=5, help="untimed cycles per row (>= 1)")
     ap.add_argument("--exec", default=None, help="eager,graph (default: eager on the CPU, both on CUDA)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads and evaluator CPU threads")
+    ap.add_argument("--no-warm-start", action="store_true",
+                    help="the paper's SP: no previous-plan candidate (default: the registry's planner, with it)")
+    ap.add_argument("--width-mult", type=float, default=None,
+                    help="time an untrained model of the checkpoint's config at this ResNet18 width instead "
+                         "(latency only: the samples, and so the fallback rate, are not the trained model's)")
+    ap.add_argument("--temperature", type=float, default=None,
+                    help="prior sampling temperature (default: the registry's, warp_sp.registry.SP_TEMPERATURE)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.export:
@@ -80,6 +87,7 @@ def main(argv=None) -> int:
     from warp_sp.evaluator import BatchEvaluator
     from warp_sp.params import EvalConfig
     from warp_sp.planning import PlanContext
+    from warp_sp.registry import PlannerOptions
     from warp_sp.sparse import DEFAULT_CHECKPOINT, make_sparse_planner
 
     if args.warmup < 1 or args.threads < 1:
@@ -90,18 +98,30 @@ def main(argv=None) -> int:
     execs = (args.exec or ("eager,graph" if dev.startswith("cuda") else "eager")).split(",")
     if not set(execs) <= {"eager", "graph"}:
         ap.error(f"--exec: unknown {sorted(set(execs) - {'eager', 'graph'})}")
+    opts = PlannerOptions()
+    warm = opts.warm_start and not args.no_warm_start
+    temperature = opts.sp_temperature if args.temperature is None else args.temperature
     model, cfg, _ = load_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT, device=dev)
+    trained = args.width_mult is None
+    if not trained:
+        from dataclasses import replace as _replace
+
+        from warp_sp.cvae import CVAE
+        torch.manual_seed(0)
+        cfg = _replace(cfg, width_mult=float(args.width_mult))
+        model = CVAE(cfg).to(dev).eval()
     evs = {ex: BatchEvaluator(EvalConfig(), device=dev, cpu_threads=args.threads, graph=(ex == "graph"))
            for ex in execs}
     rows = []
     for n, ex in [(int(v), ex) for v in args.n.split(",") for ex in execs]:
-        planner = make_sparse_planner(n, evs[ex], model=model)
+        planner = make_sparse_planner(n, evs[ex], model=model, warm_start=warm, temperature=temperature)
         stages: dict = {}
         totals = []
+        prev = None
         for c in range(args.cycles + args.warmup):
             t0 = min(t_start + c, max(obs.n_steps - 1, 0))
             prob = PlanningProblem(rp, obs, ego, vt, t0)
-            ctx = PlanContext(prob, t0, ego_poses=np.asarray([pose]), scene=bs)
+            ctx = PlanContext(prob, t0, ego_poses=np.asarray([pose]), scene=bs, previous_end=prev)
             if dev.startswith("cuda"):
                 torch.cuda.synchronize()
             t = time.perf_counter()
@@ -109,6 +129,7 @@ def main(argv=None) -> int:
             if dev.startswith("cuda"):
                 wp.synchronize_device(dev)
             el = time.perf_counter() - t
+            prev = res.end_state if res.success else None
             if c < args.warmup:
                 continue  # warm-up
             totals.append(el * 1e3)
@@ -125,8 +146,9 @@ def main(argv=None) -> int:
     vers = {"python": platform.python_version(), "torch": torch.__version__, "warp": wp.config.version,
             "numpy": np.__version__}
     out = {"device": dev, "device_name": name, "versions": vers, "commit": git_commit(),
-           "threads": args.threads, "warmup": args.warmup, "cycles": args.cycles,
-           "scenario": sid, "cvae_width_mult": cfg.width_mult, "rows": rows,
+           "threads": args.threads, "warmup": args.warmup, "cycles": args.cycles, "warm_start": warm,
+           "temperature": temperature,
+           "scenario": sid, "cvae_width_mult": cfg.width_mult, "trained_model": trained, "rows": rows,
            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,11 +24,15 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
   Grids use lateral_rows + longitudinal_rows (with per-point obstacle shortlists) +
   combine_rows; arbitrary samples use one fused kernel, direct_rows, which on the CPU scans each
   step's obstacles in an axis-sorted copy and stops early (``obstacles_near``, same results as
-  the full loop).  best_rows is a serial argmin per problem.
-* **steps** (the GPU shape, for latency): one thread per (row, time step) / (candidate, time
-  step): lateral_steps, longitudinal_steps, candidate_steps; then candidate_sums reduces each
-  candidate's steps (serially, so the sums are deterministic) and argmin_cost picks the best
-  with 32-bit atomics.
+  the full loop).  best_rows is a serial argmin per problem.  Tables are row-major (rows, K).
+* **steps** (the GPU shape, for latency): one thread per (step, row) / (step, candidate), the step
+  being the slow index so that a warp reads one step of 32 rows: profile_steps (both profiles),
+  optionally shortlist_steps (per-point obstacle shortlists, for large grid passes), and
+  candidate_steps; then candidate_sums reduces each candidate's steps (in step order, so the
+  sums are deterministic) and argmin_cost picks the best with 32-bit atomics.  Tables and the
+  per-step outputs are step-major (K, rows).  The serial chain of one thread (its loads, one
+  after the other) is what a small pass waits for, so candidate_sums issues four steps' loads at
+  a time.
 
 best_trajectory writes the argmin candidate's trajectory and a summary row for every problem.
 """
@@ -49,8 +53,9 @@ OFFROAD = wp.constant(64)
 
 N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
 N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
-#: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, index (-1: none).
-N_BEST = wp.constant(12)
+#: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, feasible candidates
+#: of the problem, index (-1: none).
+N_BEST = wp.constant(13)
 NO_OBSTACLE = wp.constant(1.0e30)
 
 
@@ -149,7 +154,7 @@ class Layout:
 
 @wp.struct
 class Tables:
-    """Profile tables (intermediate results)."""
+    """Profile tables (intermediate results).  The (rows, K) tables are (K, rows) in the steps shape."""
 
     lat: wp.array2d(dtype=wp.vec4)  # (P * n_lat, K) (d, d_d, d_dd, d_ddd)
     lat_sum: wp.array(dtype=wp.vec3)  # (P * n_lat,) (sum d_dd^2, sum d_ddd^2, sum d^2)   [rows shape]
@@ -160,10 +165,14 @@ class Tables:
     lon_d: wp.array2d(dtype=wp.vec2)  # (d_left, d_right) corridor at s(t_k)
     lon_sum: wp.array(dtype=wp.vec3)  # (P * n_lon,) (sum (v_t - s_d)^2, sum s_dd^2, sum s_ddd^2) [rows shape]
     lon_flag: wp.array(dtype=int)  # (P * n_lon,) rejection bits                        [rows shape]
-    lon_kflag: wp.array2d(dtype=int)  # (P * n_lon, K) rejection bits per point          [steps shape]
-    near: wp.array2d(dtype=int)  # (P * n_lon, K * cap) obstacle shortlist per point   [rows shape]
-    near_n: wp.array2d(dtype=int)  # (P * n_lon, K) shortlist length, -1 = all obstacles [rows shape]
+    lon_kflag: wp.array2d(dtype=int)  # (K, P * n_lon) rejection bits per point          [steps shape]
+    # Obstacle shortlists per longitudinal point: rows shape (P * n_lon, K * cap) and (P * n_lon, K);
+    # steps shape, where ``shortlist`` != 0, (K, P * n_lon * cap) and (K, P * n_lon).
+    near: wp.array2d(dtype=int)  # obstacle indices
+    near_n: wp.array2d(dtype=int)  # shortlist length, -1 = all obstacles
     near_cap: int
+    shortlist: int  # steps shape: candidate_steps scans the shortlists (else every obstacle)
+    lat_dk: wp.array2d(dtype=float)  # (P, K) max |d| over the lateral rows at step k  [steps shape, shortlist]
 
 
 @wp.struct
@@ -175,10 +184,11 @@ class Outputs:
     npts: wp.array(dtype=int)  # (P * N,) points per candidate
     want_traj: int
     traj: wp.array3d(dtype=float)  # (P * N, K, N_TRAJ) if want_traj
-    kflag: wp.array2d(dtype=int)  # (P * N, K) rejection bits per point        [steps shape]
-    kprox: wp.array2d(dtype=float)  # (P * N, K) exp(-w_dist min dist) per point  [steps shape]
+    kflag: wp.array2d(dtype=int)  # (K, P * N) rejection bits per point        [steps shape]
+    kprox: wp.array2d(dtype=float)  # (K, P * N) exp(-w_dist min dist) per point  [steps shape]
     best_cost: wp.array(dtype=float)  # (P,)
     best_idx: wp.array(dtype=int)  # (P,) argmin, N if none feasible
+    n_feas: wp.array(dtype=int)  # (P,) feasible candidates
     best_info: wp.array2d(dtype=float)  # (P, N_BEST)
     best_traj: wp.array3d(dtype=float)  # (P, K, N_TRAJ)
 
@@ -443,21 +453,66 @@ def ego_hits_obstacle(pose: wp.vec4, op: wp.vec4, g: wp.vec4, d2: float, ego: Eg
 @wp.func
 def obstacles_at(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDiscs, test: int) -> wp.vec2:
     """(min squared centre distance (NO_OBSTACLE if none present), COLLISION bit) of one ego pose
-    against every obstacle present at absolute step ``step``; disc tests only when test != 0."""
-    best = float(NO_OBSTACLE)
-    hit = int(0)
+    against every obstacle present at absolute step ``step``; disc tests only when test != 0.
+    (A version issuing four obstacles' loads per iteration was 40 % slower on an H200 for
+    19040 candidates and no faster for 1000: more registers, fewer threads in flight.)"""
+    acc = wp.vec2(NO_OBSTACLE, 0.0)
     if step < obs.steps:
         row = p * obs.steps + step
         for j in range(obs.count[p]):
             if obs.valid[row, j] != 0:
+                acc = obstacle_term(obs.pose[row, j], obs.geom[p, j], pose, ego, test, acc)
+    return acc
+
+
+@wp.func
+def obstacles_listed(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDiscs, test: int,
+                     near: wp.array2d(dtype=int), i0: int, i1: int, cnt: int) -> wp.vec2:
+    """``obstacles_at`` over a point's shortlist near[i0, i1 + jj], jj < cnt (cnt < 0: every
+    obstacle, 0: none); the same result wherever the shortlist holds every obstacle that can be
+    the nearest or within collision reach (``point_shortlist``)."""
+    acc = wp.vec2(NO_OBSTACLE, 0.0)
+    if cnt < 0:
+        acc = obstacles_at(obs, p, step, pose, ego, test)
+    elif cnt > 0 and step < obs.steps:
+        row = p * obs.steps + step
+        for jj in range(cnt):
+            j = near[i0, i1 + jj]
+            if obs.valid[row, j] != 0:
+                acc = obstacle_term(obs.pose[row, j], obs.geom[p, j], pose, ego, test, acc)
+    return acc
+
+
+@wp.func
+def point_shortlist(obs: Obstacles, p: int, step: int, b: wp.vec4, D: float, ego: EgoDiscs,
+                    near: wp.array2d(dtype=int), i0: int, i1: int, cap: int) -> int:
+    """Obstacle shortlist of one reference point b (x_r, y_r, ...) at absolute step ``step``,
+    written to near[i0, i1 + c], c < cap; returns its length (-1: more than cap, scan them all).
+
+    Every ego position at this point is P = R + d n with |d| <= D, so |P - O| lies in
+    [|R - O| - D, |R - O| + D].  Kept: the obstacles that can be the nearest
+    (|R - O| - D <= min(|R - O'| + D)) and those within collision reach
+    (|R - O| <= D + ego bound + obstacle bound)."""
+    cnt = int(0)
+    m_obs = obs.count[p]
+    if step < obs.steps and m_obs > 0:
+        row = p * obs.steps + step
+        upper = float(1.0e30)
+        for j in range(m_obs):
+            if obs.valid[row, j] != 0:
                 op = obs.pose[row, j]
-                ex = op[0] - pose[0]
-                ey = op[1] - pose[1]
-                d2 = ex * ex + ey * ey
-                best = wp.min(best, d2)
-                if test != 0 and hit == 0:
-                    hit = ego_hits_obstacle(pose, op, obs.geom[p, j], d2, ego)
-    return wp.vec2(best, float(hit))
+                upper = wp.min(upper, wp.length(wp.vec2(op[0] - b[0], op[1] - b[1])) + D)
+        for j in range(m_obs):
+            if obs.valid[row, j] != 0:
+                op = obs.pose[row, j]
+                dist = wp.length(wp.vec2(op[0] - b[0], op[1] - b[1]))
+                if dist - D <= upper or dist <= D + ego.bound + obs.geom[p, j][3]:
+                    if cnt >= 0 and cnt < cap:
+                        near[i0, i1 + cnt] = j
+                        cnt = cnt + 1
+                    else:
+                        cnt = -1
+    return cnt
 
 
 @wp.func
@@ -694,7 +749,8 @@ def longitudinal_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: 
             tab.lon_b[r, k] = b
             tab.lon_c[r, k] = ref_c(road, p, u)
             tab.lon_d[r, k] = ref_d(road, p, u)
-            # Obstacle shortlist for this point.  Every ego position at this step is
+            # Obstacle shortlist for this point (the criterion of ``point_shortlist``, inline here for
+            # the same reason as combine_rows' scan).  Every ego position at this step is
             # P = R + d n with |d| <= D, so |P - O| lies in [|R - O| - D, |R - O| + D].
             # Keep the obstacles that can be the nearest (|R - O| - D <= min(|R - O'| + D))
             # and those within collision reach (|R - O| <= D + ego bound + obstacle bound).
@@ -728,7 +784,9 @@ def longitudinal_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: 
 def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
                  out: Outputs, tid_offset: int):
     """Per candidate (grid profiles): Cartesian transform, limits, collision, cost terms.
-    tid_offset: first candidate of this launch (CPU launches split across threads)."""
+    tid_offset: first candidate of this launch (CPU launches split across threads).  The
+    shortlist scan stays inline: written with ``obstacles_listed`` this kernel took 30 ms instead
+    of 21 ms for 256 x 19040 candidates on an H200 (2026-12-21)."""
     tid = wp.tid() + tid_offset
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
@@ -845,108 +903,139 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
 
 @wp.kernel
 def best_rows(n_per_problem: int, out: Outputs):
-    """Serial argmin of problem p's feasible costs (lowest index on ties; N if none)."""
+    """Serial argmin of problem p's feasible costs (lowest index on ties; N if none) and their count."""
     p = wp.tid()
     best = float(wp.inf)
     idx = n_per_problem
+    cnt = int(0)
     base = p * n_per_problem
     for i in range(n_per_problem):
         c = out.cost[base + i]
+        if c < wp.inf:
+            cnt = cnt + 1
         if c < best:
             best = c
             idx = i
     out.best_cost[p] = best
     out.best_idx[p] = idx
+    out.n_feas[p] = cnt
 
 
 # --- steps shape (GPU) --------------------------------------------------------------------------
+#
+# Thread index = k * rows + r (the step k is the slow index): the 32 threads of a warp work on 32
+# consecutive rows / candidates at one step, so they read the same obstacle poses (one broadcast
+# per load instead of 32 scattered rows) and consecutive entries of the step-major tables
+# (Tables.lat etc. and Outputs.kflag / kprox are (K, rows) in this shape).
 
 @wp.kernel
-def lateral_steps(lay: Layout, st: Starts, lim: Limits, tab: Tables, out: Outputs, n_problems: int):
-    """One thread per (lateral row, step).  Threads 0..P-1 also reset the argmin of this pass."""
-    tid = wp.tid()
-    K = lim.k_max
-    r = tid // K
-    k = tid - r * K
-    if tid < n_problems:
-        out.best_cost[tid] = wp.inf
-        out.best_idx[tid] = lay.n
-    if r >= n_problems * lay.n_lat:
+def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables, out: Outputs, n_problems: int,
+                  lat_rows: int, lon_rows: int):
+    """One thread per (profile row, step): the lateral rows 0..lat_rows-1 (quintic; with
+    shortlists also the largest |d| per problem and step, tab.lat_dk, zeroed before), then the
+    longitudinal rows (quartic, path lookup, longitudinal bits).  Threads 0..P-1 also reset the
+    argmin of this pass."""
+    gid = wp.tid()
+    R = lat_rows + lon_rows
+    k = gid // R
+    r = gid - k * R
+    if gid < n_problems:
+        out.best_cost[gid] = wp.inf
+        out.best_idx[gid] = lay.n
+        out.n_feas[gid] = 0
+    if k >= lim.k_max:
         return
-    p = r // lay.n_lat
-    d1 = lay.lat_src[r, 0]
-    T = lay.lat_src[r, 2]
-    n = n_points(T, lim.dt, lim.k_max)
-    if not wp.isfinite(d1):
-        n = 0
-    if k < n:
-        d0 = st.state[p, 3]
-        v0 = st.state[p, 4]
-        a0 = st.state[p, 5]
-        tab.lat[r, k] = quintic_point(d0, v0, a0, quintic(d0, v0, a0, d1, T), float(k) * lim.dt)
+    t = float(k) * lim.dt
+    if r < lat_rows:
+        p = r // lay.n_lat
+        d1 = lay.lat_src[r, 0]
+        T = lay.lat_src[r, 2]
+        n = n_points(T, lim.dt, lim.k_max)
+        if wp.isfinite(d1) and k < n:
+            d0 = st.state[p, 3]
+            v0 = st.state[p, 4]
+            a0 = st.state[p, 5]
+            la = quintic_point(d0, v0, a0, quintic(d0, v0, a0, d1, T), t)
+            tab.lat[k, r] = la
+            if tab.shortlist != 0:
+                wp.atomic_max(tab.lat_dk, p, k, wp.abs(la[0]))
+    else:
+        ro = r - lat_rows
+        p = ro // lay.n_lon
+        v1 = lay.lon_src[ro, 1]
+        T = lay.lon_src[ro, 2]
+        n = n_points(T, lim.dt, lim.k_max)
+        if wp.isfinite(v1) and k < n:
+            sv0 = st.state[p, 1]
+            sa0 = st.state[p, 2]
+            a = quartic_point(st.state[p, 0], sv0, sa0, quartic(sv0, sa0, v1, T), t)
+            u = path_u(road, p, a[0])
+            tab.lon_kflag[k, ro] = lon_point_flags(a, u, road.rows[p], lim)
+            tab.lon_a[k, ro] = a
+            tab.lon_b[k, ro] = ref_b(road, p, u)
+            tab.lon_c[k, ro] = ref_c(road, p, u)
+            tab.lon_d[k, ro] = ref_d(road, p, u)
 
 
 @wp.kernel
-def longitudinal_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables):
-    """One thread per (longitudinal row, step): quartic, path lookup, longitudinal bits."""
-    tid = wp.tid()
-    K = lim.k_max
-    r = tid // K
-    k = tid - r * K
+def shortlist_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, tab: Tables, lon_rows: int):
+    """One thread per (longitudinal row, step): the obstacle shortlist of the point (after
+    profile_steps; D = the problem's largest |d| at that step)."""
+    gid = wp.tid()
+    k = gid // lon_rows
+    r = gid - k * lon_rows
     p = r // lay.n_lon
-    v1 = lay.lon_src[r, 1]
-    T = lay.lon_src[r, 2]
-    n = n_points(T, lim.dt, lim.k_max)
-    if not wp.isfinite(v1):
-        n = 0
+    n = n_points(lay.lon_src[r, 2], lim.dt, lim.k_max)
     if k < n:
-        sv0 = st.state[p, 1]
-        sa0 = st.state[p, 2]
-        a = quartic_point(st.state[p, 0], sv0, sa0, quartic(sv0, sa0, v1, T), float(k) * lim.dt)
-        u = path_u(road, p, a[0])
-        tab.lon_kflag[r, k] = lon_point_flags(a, u, road.rows[p], lim)
-        tab.lon_a[r, k] = a
-        tab.lon_b[r, k] = ref_b(road, p, u)
-        tab.lon_c[r, k] = ref_c(road, p, u)
-        tab.lon_d[r, k] = ref_d(road, p, u)
+        cap = tab.near_cap
+        D = tab.lat_dk[p, k] + 1.0e-3
+        tab.near_n[k, r] = point_shortlist(obs, p, int(st.state[p, 7]) + k, tab.lon_b[k, r], D, ego, tab.near, k,
+                                           r * cap, cap)
 
 
 @wp.kernel
 def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
-                    out: Outputs):
-    """One thread per (candidate, step): Cartesian point, per-point bits, collision and proximity."""
+                    out: Outputs, n_total: int):
+    """One thread per (step, candidate): Cartesian point, per-point bits, collision and proximity."""
     gid = wp.tid()
-    K = lim.k_max
-    tid = gid // K
-    k = gid - tid * K
+    k = gid // n_total
+    tid = gid - k * n_total
     n = candidate_points(lay, tid, lim)
     if k < n:
         p = tid // lay.n
         lr = lat_row_of(lay, tid)
         orow = lon_row_of(lay, tid)
-        la = tab.lat[lr, k]
-        a = tab.lon_a[orow, k]
-        b = tab.lon_b[orow, k]
-        c = tab.lon_c[orow, k]
+        la = tab.lat[k, lr]
+        a = tab.lon_a[k, orow]
+        b = tab.lon_b[k, orow]
+        c = tab.lon_c[k, orow]
+        bnd = tab.lon_d[k, orow]
+        kf = tab.lon_kflag[k, orow]
+        cnt = int(-1)
+        if tab.shortlist != 0:
+            cnt = tab.near_n[k, orow]
         sl = frenet_slope(la, a, c[1], lim.min_sd)
         mo = cartesian_motion(la, a, c, sl)
         pose = cartesian_pose(la, b, mo)
-        flag = point_flags(sl, mo, lim) | tab.lon_kflag[orow, k] | road_flags(la[0], mo, c[1], tab.lon_d[orow, k],
-                                                                            ego, lim)
-        oc = obstacles_at(obs, p, int(st.state[p, 7]) + k, pose, ego, 1)
+        flag = point_flags(sl, mo, lim) | kf | road_flags(la[0], mo, c[1], bnd, ego, lim)
+        step = int(st.state[p, 7]) + k
+        oc = obstacles_listed(obs, p, step, pose, ego, 1, tab.near, k, orow * tab.near_cap, cnt)
         flag = flag | int(oc[1])
         prox = float(0.0)
         if oc[0] < NO_OBSTACLE:
             prox = wp.exp(-w.w_dist * wp.sqrt(oc[0]))
-        out.kflag[tid, k] = flag
-        out.kprox[tid, k] = prox
+        out.kflag[k, tid] = flag
+        out.kprox[k, tid] = prox
         if out.want_traj != 0:
             traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
 
 
 @wp.kernel
 def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables, out: Outputs):
-    """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost."""
+    """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost
+    and count of the feasible ones.  Four steps per iteration, their loads issued first; the
+    steps past the last point are read at the last point and added as zeros (x + 0 = x), so the
+    sums are those of the serial loop, bit for bit."""
     tid = wp.tid()
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
@@ -961,21 +1050,64 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
     s_jerk = float(0.0)
     s_lat = float(0.0)
     prox = float(0.0)
-    for k in range(n):
-        la = tab.lat[lr, k]
-        a = tab.lon_a[orow, k]
-        flag = flag | out.kflag[tid, k]
-        prox = prox + out.kprox[tid, k]
-        e = vt - a[1]
+    last = n - 1
+    k = int(0)
+    while k < n:
+        k1 = wp.min(k + 1, last)
+        k2 = wp.min(k + 2, last)
+        k3 = wp.min(k + 3, last)
+        la0 = tab.lat[k, lr]
+        la1 = tab.lat[k1, lr]
+        la2 = tab.lat[k2, lr]
+        la3 = tab.lat[k3, lr]
+        a0 = tab.lon_a[k, orow]
+        a1 = tab.lon_a[k1, orow]
+        a2 = tab.lon_a[k2, orow]
+        a3 = tab.lon_a[k3, orow]
+        f0 = out.kflag[k, tid]
+        f1 = out.kflag[k1, tid]
+        f2 = out.kflag[k2, tid]
+        f3 = out.kflag[k3, tid]
+        x0 = out.kprox[k, tid]
+        x1 = out.kprox[k1, tid]
+        x2 = out.kprox[k2, tid]
+        x3 = out.kprox[k3, tid]
+        flag = flag | f0 | f1 | f2 | f3
+        e = vt - a0[1]
         s_speed = s_speed + e * e
-        s_acc = s_acc + a[2] * a[2] + la[2] * la[2]
-        s_jerk = s_jerk + a[3] * a[3] + la[3] * la[3]
-        s_lat = s_lat + la[0] * la[0]
+        s_acc = s_acc + a0[2] * a0[2] + la0[2] * la0[2]
+        s_jerk = s_jerk + a0[3] * a0[3] + la0[3] * la0[3]
+        s_lat = s_lat + la0[0] * la0[0]
+        prox = prox + x0
+        if k + 1 < n:
+            e = vt - a1[1]
+            s_speed = s_speed + e * e
+            s_acc = s_acc + a1[2] * a1[2] + la1[2] * la1[2]
+            s_jerk = s_jerk + a1[3] * a1[3] + la1[3] * la1[3]
+            s_lat = s_lat + la1[0] * la1[0]
+            prox = prox + x1
+        if k + 2 < n:
+            e = vt - a2[1]
+            s_speed = s_speed + e * e
+            s_acc = s_acc + a2[2] * a2[2] + la2[2] * la2[2]
+            s_jerk = s_jerk + a2[3] * a2[3] + la2[3] * la2[3]
+            s_lat = s_lat + la2[0] * la2[0]
+            prox = prox + x2
+        if k + 3 < n:
+            e = vt - a3[1]
+            s_speed = s_speed + e * e
+            s_acc = s_acc + a3[2] * a3[2] + la3[2] * la3[2]
+            s_jerk = s_jerk + a3[3] * a3[3] + la3[3] * la3[3]
+            s_lat = s_lat + la3[0] * la3[0]
+            prox = prox + x3
+        k = k + 4
     write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat,
                 vt - lay.cand[tid, 1])
     c = out.cost[tid]
     if c < wp.inf:
-        wp.atomic_min(out.best_cost, p, c)
+        wp.atomic_add(out.n_feas, p, 1)
+        if c < out.best_cost[p]:  # (a plain read first: most candidates skip the atomic)
+            wp.atomic_min(out.best_cost, p, c)
 
 
 @wp.kernel
@@ -993,7 +1125,8 @@ def argmin_cost(n_per_problem: int, out: Outputs):
 def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outputs):
     """One thread per (problem, step): the argmin candidate's trajectory row, recomputed from its
     end state with the same functions (zeros past its last point or if none is feasible), and
-    the problem's summary row best_info[p] = (cost, terms, d_f, s_d_f, T, n_steps, index or -1)."""
+    the problem's summary row best_info[p] = (cost, terms, d_f, s_d_f, T, n_steps, feasible count,
+    index or -1)."""
     tid = wp.tid()
     K = lim.k_max
     p = tid // K
@@ -1034,12 +1167,13 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outpu
             out.best_info[p, N_TERMS + 2] = lay.cand[ci, 1]
             out.best_info[p, N_TERMS + 3] = lay.cand[ci, 2]
             out.best_info[p, N_TERMS + 4] = float(n)
-            out.best_info[p, N_TERMS + 5] = float(i)
+            out.best_info[p, N_TERMS + 6] = float(i)
         else:
             out.best_info[p, 0] = wp.inf
             for j in range(N_TERMS + 4):
                 out.best_info[p, 1 + j] = 0.0
-            out.best_info[p, N_TERMS + 5] = -1.0
+            out.best_info[p, N_TERMS + 6] = -1.0
+        out.best_info[p, N_TERMS + 5] = float(out.n_feas[p])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1134,27 +1268,32 @@ def launch_direct_rows(n_total, lay, st, road, obs, ego, lim, w, out, *, device,
 
 
 def launch_best_rows(n_problems, n_per_problem, out, *, device, cache=None):
-    """Writes out.best_cost and out.best_idx (serial argmin per problem)."""
+    """Writes out.best_cost, out.best_idx and out.n_feas (serial argmin and count per problem)."""
     _launch(best_rows, n_problems, [n_per_problem, out], device, cache)
 
 
-def launch_lateral_steps(n_rows, n_problems, lay, st, lim, tab, out, *, device, cache=None):
-    """Writes tab.lat for n_rows lateral rows x K steps; resets out.best_cost / best_idx."""
-    _launch(lateral_steps, max(n_rows, n_problems) * lim.k_max, [lay, st, lim, tab, out, n_problems], device, cache)
+def launch_profile_steps(lat_rows, lon_rows, n_problems, lay, st, road, lim, tab, out, *, device, cache=None):
+    """Writes tab.lat (lat_rows lateral rows) and tab.lon_a/b/c/d, lon_kflag (lon_rows rows), each
+    (K, rows), and with tab.shortlist set tab.lat_dk (zeroed here); resets out.best_cost / best_idx /
+    n_feas."""
+    if tab.shortlist != 0:
+        tab.lat_dk.zero_()
+    dim = max((lat_rows + lon_rows) * lim.k_max, n_problems)
+    _launch(profile_steps, dim, [lay, st, road, lim, tab, out, n_problems, lat_rows, lon_rows], device, cache)
 
 
-def launch_longitudinal_steps(n_rows, lay, st, road, lim, tab, *, device, cache=None):
-    """Writes tab.lon_a/b/c/d and tab.lon_kflag for n_rows longitudinal rows x K steps."""
-    _launch(longitudinal_steps, n_rows * lim.k_max, [lay, st, road, lim, tab], device, cache)
+def launch_shortlist_steps(lon_rows, lay, st, obs, ego, lim, tab, *, device, cache=None):
+    """Writes tab.near and tab.near_n ((K, ...) each) for lon_rows longitudinal rows (needs tab.lat_dk)."""
+    _launch(shortlist_steps, lon_rows * lim.k_max, [lay, st, obs, ego, lim, tab, lon_rows], device, cache)
 
 
 def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
-    """Writes out.kflag, out.kprox (and traj) for n_total candidates x K steps."""
-    _launch(candidate_steps, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out], device, cache)
+    """Writes out.kflag, out.kprox ((K, n_total) each; and traj) for n_total candidates x K steps."""
+    _launch(candidate_steps, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out, n_total], device, cache)
 
 
 def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
-    """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost."""
+    """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost, atomic count into out.n_feas."""
     _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache)
 
 

@@ -54,3 +54,32 @@ def with_random_corridor(rng, prob, half_width=2.3, wobble=0.8):
     dl = half_width + wobble * np.sin(s / rng.uniform(8, 20) + rng.uniform(0, 2 * np.pi))
     dr = -half_width - wobble * np.sin(s / rng.uniform(8, 20) + rng.uniform(0, 2 * np.pi))
     return PlanningProblem(prob.path.with_corridor(dl, dr), prob.obstacles, prob.ego, prob.v_target, prob.t0)
+
+
+def crowded_problem(rng, along_y: bool, t0: int) -> PlanningProblem:
+    """Many obstacles around the candidates' reach: lanes, crossing cars, pairs at the same spot
+    (ties of the sort key), some absent for a while; the road runs along x or along y."""
+    steps, m = 90, 45
+    u = np.linspace(0, 1, 30)
+    xy = np.stack([200 * u, 12 * np.sin(4 * u)], -1)
+    if along_y:
+        xy = xy[:, ::-1] * np.array([-1.0, 1.0])
+    path = reference_path_from_polyline(xy)
+    center = np.zeros((steps, m, 2))
+    heading = np.zeros((steps, m))
+    valid = np.ones((steps, m), bool)
+    for j in range(m):
+        if j % 9 == 8:  # same place as the previous obstacle
+            center[:, j], heading[:, j] = center[:, j - 1], heading[:, j - 1]
+            continue
+        sj, vj = rng.uniform(25, 140), rng.uniform(-2, 12)
+        ss = sj + vj * 0.1 * np.arange(steps)
+        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-1.0, 1.0)
+        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
+        heading[:, j] = interpolate(path, ss)["theta"] + (np.pi / 2 if j % 7 == 0 else 0.0)
+        if j % 3 == 0:
+            a, b = sorted(rng.integers(0, steps, 2))
+            valid[a:b, j] = False
+    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5.5, m), rng.uniform(1.6, 2.4, m))
+    ego = EgoState(s=rng.uniform(5, 15), s_d=rng.uniform(3, 12), s_dd=0.0, d=rng.uniform(-1, 1), d_d=0.0, d_dd=0.0)
+    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)

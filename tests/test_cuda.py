@@ -15,7 +15,7 @@ from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
 from warp_sp.params import EvalConfig, SamplingGrid
 from warp_sp.reference import evaluate_reference
 
-from .helpers import assert_matches, random_candidates, random_problem, with_random_corridor
+from .helpers import assert_matches, crowded_problem, random_candidates, random_problem, with_random_corridor
 
 init_warp()
 HAS_CUDA = wp.get_cuda_device_count() > 0
@@ -74,7 +74,7 @@ def _same(a, b):
 
 
 def _same_plan(p, q):
-    for name in ("index", "cost", "terms", "end_state", "n_steps", "traj"):
+    for name in ("index", "cost", "terms", "end_state", "n_steps", "n_feasible", "traj"):
         np.testing.assert_array_equal(getattr(p, name), getattr(q, name), err_msg=name)
 
 
@@ -126,6 +126,26 @@ def test_graph_batch_of_problems():
         _same_plan(eager.best_plan(), graph.best_plan())
 
 
+def test_graph_of_a_reused_torch_buffer_equals_eager():
+    """A sampler's static CUDA output buffer, refilled in place every cycle and evaluated without
+    validation (SP's cycle): the graph that copies it in and replays equals eager evaluation."""
+    import torch
+
+    rng = np.random.default_rng(13)
+    probs = _cycles(rng)
+    eager = BatchEvaluator(EvalConfig(), device=DEV)
+    graph = BatchEvaluator(EvalConfig(), device=DEV, graph=True)
+    buf = torch.empty((65, 3), dtype=torch.float32, device=DEV)
+    for prob in probs:
+        buf.copy_(torch.from_numpy(random_candidates(rng, 65)).to(DEV))
+        for ev in (eager, graph):
+            ev.set_problem(prob)
+        re, rg = eager.evaluate(buf, validate=False), graph.evaluate(buf, validate=False)
+        _same(re, rg)
+        _same_plan(eager.best_plan(), graph.best_plan())
+    assert any(k[0] == "torch" for k in graph._graph_fast)
+
+
 def test_rows_and_steps_agree_on_cuda():
     rng = np.random.default_rng(8)
     prob = random_problem(rng, n_obs=10)
@@ -140,6 +160,42 @@ def test_rows_and_steps_agree_on_cuda():
     np.testing.assert_array_equal(out["rows"][0], out["steps"][0])
     fin = np.isfinite(out["rows"][1])
     np.testing.assert_allclose(out["rows"][1][fin], out["steps"][1][fin], rtol=1e-5)
+    # the dense grid's captured cycle (steps shape with shortlists) = its eager pass, bit for bit
+    g = BatchEvaluator(EvalConfig(), device=DEV, graph=True)
+    g.set_problem(prob)
+    assert g.shape_for(len(grid)) == "steps" and len(grid) >= g.steps_shortlist_min
+    for _ in range(2):  # capture, then replay
+        r = g.evaluate(grid, factors=f, output="numpy")
+        np.testing.assert_array_equal(np.array(r.reasons), out["steps"][0])
+        np.testing.assert_array_equal(np.array(r.cost), out["steps"][1])
+        assert g.best_plan().index[0] == out["steps"][2]
+
+
+def test_steps_shortlists_equal_the_full_loop_on_cuda():
+    """The steps shape's obstacle shortlists (large grid passes) against its loop over every
+    obstacle, bit for bit, for a batch of crowded problems (also with overflowing shortlists),
+    and against the float64 oracle."""
+    rng = np.random.default_rng(77)
+    probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
+    grid = SamplingGrid.uniform(7).candidates()
+    factors = factorize(grid)
+    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
+    for cap in (8, 1):
+        out = {}
+        for smin in (0, 10 ** 9):
+            ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps", list_cap=cap)
+            ev.steps_shortlist_min = smin
+            ev.set_problems(probs)
+            r = ev.evaluate(cand, factors=factors, output="numpy")
+            assert ev._main.tab.shortlist == int(smin == 0)
+            out[smin] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
+            out[smin]["best"] = ev.best_plan().index
+        for k in out[0]:
+            np.testing.assert_array_equal(out[0][k], out[10 ** 9][k], err_msg=k)
+    ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps")
+    ev.steps_shortlist_min = 0
+    ev.set_problem(probs[1])
+    assert_matches(ev.evaluate(grid, factors=factors, output="numpy"), evaluate_reference(probs[1], grid))
 
 
 def _bundled_scenes():

@@ -17,7 +17,7 @@ from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
-from .helpers import assert_matches, random_candidates, random_problem
+from .helpers import assert_matches, crowded_problem, random_candidates, random_problem
 
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -312,6 +312,8 @@ def test_best_plan_is_the_argmin_and_its_trajectory(device, shape, grid):
     for p, prob in enumerate(probs):
         ref = evaluate_reference(prob, cand[p])
         assert bp.index[p] == res.best[p]
+        # the feasible count of the summary row (counted on the device) = the oracle's
+        assert bp.n_feasible[p] == int(np.isfinite(cost[p]).sum()) == int(np.isfinite(ref["cost"]).sum())
         if ref["best"] < 0:
             assert bp.index[p] == -1 and bp.trajectory(p) is None
             continue
@@ -374,36 +376,6 @@ def test_graph_cycle_bookkeeping_on_cpu(monkeypatch):
     assert len(captures) == 3  # 40 (once) and 41
 
 
-def _crowded_problem(rng, along_y: bool, t0: int) -> PlanningProblem:
-    """Many obstacles around the candidates' reach: lanes, crossing cars, pairs at the same spot
-    (ties of the sort key), some absent for a while; the road runs along x or along y."""
-    steps, m = 90, 45
-    u = np.linspace(0, 1, 30)
-    xy = np.stack([200 * u, 12 * np.sin(4 * u)], -1)
-    if along_y:
-        xy = xy[:, ::-1] * np.array([-1.0, 1.0])
-    path = reference_path_from_polyline(xy)
-    from .helpers import frenet_to_cartesian_xy, interpolate
-    center = np.zeros((steps, m, 2))
-    heading = np.zeros((steps, m))
-    valid = np.ones((steps, m), bool)
-    for j in range(m):
-        if j % 9 == 8:  # same place as the previous obstacle
-            center[:, j], heading[:, j] = center[:, j - 1], heading[:, j - 1]
-            continue
-        sj, vj = rng.uniform(25, 140), rng.uniform(-2, 12)
-        ss = sj + vj * 0.1 * np.arange(steps)
-        dj = rng.choice([-3.5, 0.0, 3.5]) + rng.uniform(-1.0, 1.0)
-        center[:, j] = frenet_to_cartesian_xy(path, ss, np.full(steps, dj))
-        heading[:, j] = interpolate(path, ss)["theta"] + (np.pi / 2 if j % 7 == 0 else 0.0)
-        if j % 3 == 0:
-            a, b = sorted(rng.integers(0, steps, 2))
-            valid[a:b, j] = False
-    obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5.5, m), rng.uniform(1.6, 2.4, m))
-    ego = EgoState(s=rng.uniform(5, 15), s_d=rng.uniform(3, 12), s_dd=0.0, d=rng.uniform(-1, 1), d_d=0.0, d_dd=0.0)
-    return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
-
-
 @pytest.mark.parametrize("along_y", [False, True])
 def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
     """direct_rows (arbitrary samples, rows shape on the CPU) scans each step's obstacles sorted
@@ -411,7 +383,7 @@ def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
     bit those of the loop over every obstacle (``Obstacles.sorted = 0``), for costs, terms,
     rejection bits and trajectories, also for a batch of problems."""
     rng = np.random.default_rng(31 + along_y)
-    probs = [_crowded_problem(rng, along_y, t0) for t0 in (0, 5, 40)]
+    probs = [crowded_problem(rng, along_y, t0) for t0 in (0, 5, 40)]
     ev = BatchEvaluator(EvalConfig(), device="cpu", shape="rows", cpu_threads=1)
     for problems in (probs[:1], probs):
         ev.set_problems(problems)
@@ -430,6 +402,38 @@ def test_sorted_obstacle_scan_equals_the_full_loop(along_y):
         assert ((reasons & REJECT_COLLISION) != 0).mean() > 0.05  # collisions found
         assert (reasons == 0).any()  # and feasible candidates with a proximity term
         assert (out[0]["terms"][3][reasons == 0] > 0).all()
+
+
+@pytest.mark.parametrize("list_cap", [8, 1])
+def test_steps_shortlists_equal_the_full_obstacle_loop(list_cap):
+    """The steps shape (CUDA's) scans per-point obstacle shortlists for large grid passes
+    (``steps_shortlist_min``): bit for bit the results of its loop over every obstacle, also where
+    a shortlist overflows its capacity (list_cap = 1: the point scans every obstacle), for a batch
+    of crowded problems; and the same as the rows shape to float32 summation order."""
+    rng = np.random.default_rng(77)
+    probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
+    grid = SamplingGrid.uniform(7).candidates()
+    factors = factorize(grid)
+    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
+    out = {}
+    for name, shape, smin in (("short", "steps", 0), ("full", "steps", 10 ** 9), ("rows", "rows", 0)):
+        ev = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1, list_cap=list_cap)
+        ev.steps_shortlist_min = smin
+        ev.set_problems(probs)
+        r = ev.evaluate(cand, factors=factors, output="numpy")
+        assert ev._main.tab.shortlist == int(name == "short")
+        out[name] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
+        out[name]["best"] = ev.best_plan().index
+    for k in out["full"]:
+        np.testing.assert_array_equal(out["short"][k], out["full"][k], err_msg=k)
+        if k in ("reasons", "n_steps", "best"):
+            np.testing.assert_array_equal(out["rows"][k], out["full"][k], err_msg=k)
+        else:
+            fin = np.isfinite(out["full"][k])
+            np.testing.assert_allclose(out["rows"][k][fin], out["full"][k][fin], rtol=2e-6, err_msg=k)
+    reasons = out["full"]["reasons"]
+    assert ((reasons & REJECT_COLLISION) != 0).mean() > 0.05 and (reasons == 0).any()
+    assert (out["full"]["terms"][3][reasons == 0] > 0).all()  # proximity terms of feasible candidates
 
 
 @pytest.mark.parametrize("shape", ["rows", "steps"])

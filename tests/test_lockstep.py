@@ -162,6 +162,14 @@ def test_with_previous_end_shapes_and_missing_rows():
     import torch
     t = with_previous_end(torch.as_tensor(np.stack([c, c])), [b, a])
     assert tuple(t.shape) == (2, 5, 3) and torch.equal(t[0, -1], torch.as_tensor(c[0]))
+    # the planner's buffered torch path (one (N + 1, 3) buffer reused every cycle) gives the same rows
+    from warp_sp.planners import SamplingPlanner
+    pl = SamplingPlanner(sampler=None, evaluator=None, name="sp", warm_start=True)
+    for ctx, shift in ((a, 0.0), (b, 1.0), (a, 2.0)):
+        tc = torch.as_tensor(c + shift)
+        got = pl._with_previous_end(tc, ctx)
+        assert torch.equal(got, torch.as_tensor(with_previous_end(c + shift, [ctx])))
+    assert got is pl._warm_buf[0]
 
 
 class _Raising:

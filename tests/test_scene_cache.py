@@ -324,3 +324,23 @@ print(json.dumps({{'n_cycles': recs[0]['n_cycles'], 'reason': recs[0]['reason'],
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["mods"] == [] and res["n_cycles"] > 0
     assert (tmp_path / "bev.npz").is_file()
+
+
+class _OtherBestPlan:  # a changed result container (its source differs from warp_sp.containers')
+    extra = 1
+
+
+class _OtherReferencePath:  # a changed scene container
+    extra = 2
+
+
+def test_code_key_follows_the_scene_containers_only(monkeypatch):
+    """The cache key changes with a container a scene is made of (ReferencePath) and not with the
+    evaluator's result containers (BestPlan), so evaluator work keeps the built caches."""
+    from warp_sp import containers
+    from warp_sp.scene_cache import code_key
+    k0 = code_key()
+    monkeypatch.setattr(containers, "BestPlan", _OtherBestPlan)
+    assert code_key() == k0
+    monkeypatch.setattr(containers, "ReferencePath", _OtherReferencePath)
+    assert code_key() != k0

@@ -287,6 +287,7 @@ class BestPlan:
     terms: np.ndarray  # (P, len(COST_TERMS)) float64
     end_state: np.ndarray  # (P, 3) float64 [d_f [m], s_d_f [m/s], T [s]]
     n_steps: np.ndarray  # (P,) int64 points of the trajectory
+    n_feasible: np.ndarray  # (P,) int64 feasible candidates of the pass
     traj: np.ndarray  # (P, K_max, len(TRAJ_FIELDS)) float64, rows >= n_steps are 0
 
     def trajectory(self, p: int = 0) -> Optional[np.ndarray]:

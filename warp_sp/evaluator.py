@@ -16,13 +16,18 @@ uploads the start state (ego state, target speed, start step).
 
 ``evaluate`` issues the kernels and returns without waiting for them (``CandidateResults``
 reads its fields lazily).  With ``graph=True`` on CUDA, one cycle (start-state upload ->
-evaluation -> argmin -> chosen trajectory -> copy of the chosen plan to pinned host memory)
-is captured once per shape and replayed with ``wp.capture_launch``.
+evaluation -> argmin -> chosen trajectory -> one copy of the summary and the chosen plan to
+pinned host memory) is captured once per shape and replayed with ``wp.capture_launch``; a
+reused CUDA tensor evaluated without validation (a sampler's static output buffer) is copied in
+by the graph itself.  ``best_plan`` then waits once and reads the plan, its cost terms and the
+pass's feasible count (``BestPlan.n_feasible``) from that copy.
 
 Launch shapes (``shape``): "rows" walks the time steps of a candidate in one thread (the CPU
 default: cheapest there, with obstacle shortlists for grids and one fused kernel for arbitrary
-samples); "steps" runs one thread per (candidate, time step) and reduces afterwards (the CUDA
-default: latency).  Both give the same results (tested against the float64 oracle).
+samples); "steps" runs one thread per (time step, candidate) and reduces afterwards (the CUDA
+default up to ``AUTO_STEPS_MAX`` candidates: latency), with obstacle shortlists for grid passes
+of at least ``steps_shortlist_min`` candidates.  Both give the same results (tested against the
+float64 oracle; the shortlists and the full scan bit for bit).
 """
 from __future__ import annotations
 
@@ -101,6 +106,7 @@ class _Buffers:
         self.device = device
         self._arrays: dict = {}
         self._views: dict = {}  # id(array) -> (array, its numpy view), see ``view``
+        self._split: dict = {}  # name -> (flat array, its views), see ``get_best``
         self.launches = K.LaunchCache()
         self.generation = 0
         self.lay = K.Layout()
@@ -131,6 +137,26 @@ class _Buffers:
         self._views.clear()  # drop views of replaced arrays
         self.generation += 1
         return a
+
+    def get_best(self, P: int, k_max: int, pinned: bool = False) -> tuple:
+        """(best_info (P, N_BEST), best_traj (P, k_max, len(TRAJ_FIELDS)), flat (P, W)): strided Warp
+        views of one float32 allocation whose row p is problem p's summary then its trajectory, so
+        that the chosen plans of the first P problems come back in one contiguous copy."""
+        F = len(TRAJ_FIELDS)
+        name = "best_host" if pinned else "best"
+        flat = self.get(name, (P, K.N_BEST + k_max * F), float, pinned=pinned)
+        hit = self._split.get(name)
+        if hit is None or hit[0] is not flat:
+            row = flat.strides[0]
+            dev = "cpu" if (pinned and self.device.is_cuda) else self.device
+            pin = pinned and self.device.is_cuda
+            cap = flat.shape[0]
+            info = wp.array(ptr=flat.ptr, dtype=float, shape=(cap, K.N_BEST), strides=(row, 4),
+                            capacity=flat.capacity, device=dev, pinned=pin)
+            traj = wp.array(ptr=flat.ptr + 4 * K.N_BEST, dtype=float, shape=(cap, k_max, F),
+                            strides=(row, 4 * F, 4), capacity=flat.capacity - 4 * K.N_BEST, device=dev, pinned=pin)
+            hit = self._split[name] = (flat, info, traj)
+        return hit[1], hit[2], hit[0]
 
     def view(self, a: wp.array) -> np.ndarray:
         """``a.numpy()`` of a host array, built once per array (``numpy()`` makes a new view
@@ -285,9 +311,10 @@ class BatchEvaluator:
         for name, a in (("lat", v2), ("lat_sum", S.get("dummy_v3", (1,), wp.vec3)),
                         ("lat_dmax", S.get("dummy_f1", (1,), float)), ("lon_a", v2), ("lon_b", v2), ("lon_c", v2),
                         ("lon_sum", S.get("dummy_v3", (1,), wp.vec3)), ("lon_flag", i1), ("lon_kflag", i2),
-                        ("near", i2), ("near_n", i2)):
+                        ("near", i2), ("near_n", i2), ("lat_dk", f2)):
             setattr(B.tab, name, a)
         B.tab.near_cap = self.list_cap
+        B.tab.shortlist = 0
         for name, a in (("kflag", i2), ("kprox", f2), ("traj", S.get("dummy_f3", (1, 1, len(TRAJ_FIELDS)), float)),
                         ("total", S.get("dummy_f1", (1,), float))):
             setattr(B.out, name, a)
@@ -642,6 +669,7 @@ class BatchEvaluator:
         factorised = factors is not None
         shape = self.shape_for(n_total)
         direct = shape == "rows" and not factorised
+        shortlist = shape == "steps" and factorised and n_total >= self.steps_shortlist_min
         lay, tab, out = B.lay, B.tab, B.out
         # skip the field writes where the layout is the last pass's (arrays by identity)
         arrays, counts = (cand, lat_idx, lon_idx, lat_src, lon_src), (N, n_lat, n_lon, 0 if factorised else 1)
@@ -655,12 +683,12 @@ class BatchEvaluator:
         B.layout = (arrays, counts)
         # The buffers only grow, so a pass of the same mode that needs no more rows than the
         # last wiring finds the structs wired already (no buffer look-ups on the hot path).
-        mode = (want_traj, direct, factorised, shape)
+        mode = (want_traj, direct, factorised, shape, shortlist)
         sizes = (P, P * n_lat, P * n_lon, n_total)
         wired = B.wired
         if wired is None or wired[0] != mode or not _fits(wired[1], sizes):
             nT = len(COST_TERMS)
-            if not direct:
+            if shape == "rows" and not direct:  # profile tables, (rows, K): one thread walks a row
                 _set(tab, "lat", B.get("lat", (P * n_lat, Kmax), wp.vec4))
                 _set(tab, "lon_a", B.get("lon_a", (P * n_lon, Kmax), wp.vec4))
                 _set(tab, "lon_b", B.get("lon_b", (P * n_lon, Kmax), wp.vec4))
@@ -673,10 +701,20 @@ class BatchEvaluator:
                 _set(tab, "lon_flag", B.get("lon_flag", (P * n_lon,), int))
                 _set(tab, "near", B.get("near", (P * n_lon, Kmax * self.list_cap), int))
                 _set(tab, "near_n", B.get("near_n", (P * n_lon, Kmax), int))
-            if shape == "steps":
-                _set(tab, "lon_kflag", B.get("lon_kflag", (P * n_lon, Kmax), int))
-                _set(out, "kflag", B.get("kflag", (n_total, Kmax), int))
-                _set(out, "kprox", B.get("kprox", (n_total, Kmax), float))
+            if shape == "steps":  # step-major (K, rows): a warp reads one step of 32 rows
+                _set(tab, "lat", B.get("lat_k", (Kmax, P * n_lat), wp.vec4, grow_axis=1))
+                _set(tab, "lon_a", B.get("lon_a_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
+                _set(tab, "lon_b", B.get("lon_b_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
+                _set(tab, "lon_c", B.get("lon_c_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
+                _set(tab, "lon_d", B.get("lon_d_k", (Kmax, P * n_lon), wp.vec2, grow_axis=1))
+                _set(tab, "lon_kflag", B.get("lon_kflag", (Kmax, P * n_lon), int, grow_axis=1))
+                _set(out, "kflag", B.get("kflag", (Kmax, n_total), int, grow_axis=1))
+                _set(out, "kprox", B.get("kprox", (Kmax, n_total), float, grow_axis=1))
+                if shortlist:
+                    _set(tab, "near", B.get("near_k", (Kmax, P * n_lon * self.list_cap), int, grow_axis=1))
+                    _set(tab, "near_n", B.get("near_n_k", (Kmax, P * n_lon), int, grow_axis=1))
+                    _set(tab, "lat_dk", B.get("lat_dk", (P, Kmax), float))
+            _set(tab, "shortlist", int(shortlist))
             _set(out, "cost", B.get("cost", (n_total,), float))
             _set(out, "total", B.get("total", (n_total,), float))
             _set(out, "reasons", B.get("reasons", (n_total,), int))
@@ -684,18 +722,25 @@ class BatchEvaluator:
             _set(out, "npts", B.get("npts", (n_total,), int))
             _set(out, "best_cost", B.get("best_cost", (P,), float))
             _set(out, "best_idx", B.get("best_idx", (P,), int))
-            _set(out, "best_info", B.get("best_info", (P, K.N_BEST), float))
-            _set(out, "best_traj", B.get("best_traj", (P, Kmax, len(TRAJ_FIELDS)), float))
+            _set(out, "n_feas", B.get("n_feas", (P,), int))
+            info, traj, _ = B.get_best(P, Kmax)
+            _set(out, "best_info", info)
+            _set(out, "best_traj", traj)
             if want_traj:
                 _set(out, "traj", B.get("traj", (n_total, Kmax, len(TRAJ_FIELDS)), float))
             _set(out, "want_traj", int(want_traj))
             B.wired = (mode, sizes)
-        return P, N, n_total, n_lat, n_lon, factorised, direct, shape
+        return P, N, n_total, n_lat, n_lon, factorised, direct, shape, shortlist
 
     #: "auto" on CUDA: one thread per (candidate, step) up to this many candidates per pass (the
     #: latency case: one or a few problems), one thread per candidate above it (the throughput case:
-    #: 256 x 19040 took 36 ms with steps and 17 ms with rows on an H200).
+    #: 256 x 19040 on an H200, 2026-12-21: rows 21 ms, steps with shortlists 23.6 ms, without 41 ms).
     AUTO_STEPS_MAX = 65536
+    #: steps shape, grids: from this many candidates per pass on, candidate_steps scans per-point
+    #: obstacle shortlists (built by one more kernel) instead of every obstacle.  On an H200
+    #: (2026-12-21, 20 obstacles, captured): N = 19040 0.162 ms with them, 0.178 ms without;
+    #: N = 1000 0.064-0.073 ms without, 0.082 ms with (results/2026-12-21_gpu_latency/).
+    steps_shortlist_min = 4096
 
     def shape_for(self, n_total: int) -> str:
         """The launch shape of a pass over n_total candidates (see ``shape``)."""
@@ -709,7 +754,7 @@ class BatchEvaluator:
         """Issue one pass on the device (no host synchronisation).  Returns whether the argmin
         ran: on the CPU the rows shape leaves it to the first read that needs it (``_argmin``;
         a search reading only costs and reasons skips one launch per call)."""
-        P, N, n_total, n_lat, n_lon, factorised, direct, shape = desc
+        P, N, n_total, n_lat, n_lon, factorised, direct, shape, shortlist = desc
         dev, cache = self.device, B.launches
         lay, tab, out = B.lay, B.tab, B.out
         st, road, obs, ego, lim, w = self._starts, self._road, self._obs, self._ego, self._lim, self._w
@@ -735,17 +780,16 @@ class BatchEvaluator:
                 K.launch_best_rows(P, N, out, device=dev, cache=cache)
         else:
             argmin = True
-            K.launch_lateral_steps(P * n_lat, P, lay, st, lim, tab, out, device=dev, cache=cache)
-            K.launch_longitudinal_steps(P * n_lon, lay, st, road, lim, tab, device=dev, cache=cache)
+            K.launch_profile_steps(P * n_lat, P * n_lon, P, lay, st, road, lim, tab, out, device=dev, cache=cache)
+            if shortlist:
+                K.launch_shortlist_steps(P * n_lon, lay, st, obs, ego, lim, tab, device=dev, cache=cache)
             K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
             K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
             K.launch_argmin(n_total, N, out, device=dev, cache=cache)
         if chosen:
             K.launch_best_trajectory(P, lay, st, road, lim, out, device=dev, cache=cache)
         if readback:
-            info_h, traj_h = self._host_best(B, P)
-            wp.copy(info_h, out.best_info, count=P * K.N_BEST)
-            wp.copy(traj_h, out.best_traj, count=P * self.k_max * len(TRAJ_FIELDS))
+            self._read_best(B, P)
         return argmin
 
     def _argmin(self, B: _Buffers, last: Optional[dict] = None) -> None:
@@ -757,8 +801,14 @@ class BatchEvaluator:
             last["argmin"] = True
 
     def _host_best(self, B: _Buffers, P: int):
-        return (B.get("best_info_host", (P, K.N_BEST), float, pinned=True),
-                B.get("best_traj_host", (P, self.k_max, len(TRAJ_FIELDS)), float, pinned=True))
+        """The pinned host copies (best_info, best_traj, flat) of the chosen plans (CUDA)."""
+        return B.get_best(P, self.k_max, pinned=True)
+
+    def _read_best(self, B: _Buffers, P: int) -> None:
+        """Issue the one device -> host copy of the first P problems' summaries and plans."""
+        flat_h = self._host_best(B, P)[2]
+        flat_d = B.get_best(P, self.k_max)[2]
+        wp.copy(flat_h, flat_d, count=P * flat_d.shape[1])
 
     def _run(self, B: _Buffers, candidates, factors, want_traj, validate, output) -> CandidateResults:
         if self._problems is None:
@@ -785,6 +835,16 @@ class BatchEvaluator:
             hit = self._graph_fast.get((P, factors.n, id(factors), B.generation, self._static_gen))
             if hit is not None and hit[0] is candidates:
                 return self._replayed(B, hit[1], hit[2], P, factors.n, output)
+        # the same CUDA tensor again without validation (a sampler's static output buffer): a graph
+        # that also copies it in, replayed after torch's stream, with no other host work
+        tkey = None
+        if (factors is None and not validate and torch is not None and isinstance(candidates, torch.Tensor)
+                and candidates.is_cuda and candidates.dtype == torch.float32 and candidates.is_contiguous()):
+            tkey = ("torch", P, candidates.data_ptr(), tuple(candidates.shape), self._static_gen)
+            hit = self._graph_fast.get(tkey)
+            if hit is not None and hit[3] == B.generation:
+                self.device.stream.wait_stream(self._torch_stream())
+                return self._replayed(B, hit[1], "torch", P, hit[2], output)
         src, N, kind = self._as_warp(candidates, P, validate, B)
         n_total = P * N
         own = B.get("cand_graph", (n_total, 3), float)
@@ -794,6 +854,8 @@ class BatchEvaluator:
         key = (desc, B.generation, self._static_gen, id(factors))
         replay = self._graphs.get(key)
         if replay is not None:
+            if tkey is not None:
+                self._keep_source_graph(B, tkey, candidates, src, own, desc, N)
             return self._replayed(B, replay, kind, P, N, output)
         self._issue(B, desc, False, chosen=True, readback=True)  # this call's results, eagerly
         wp.synchronize_device(self.device)
@@ -804,9 +866,19 @@ class BatchEvaluator:
         self._graphs[(desc, B.generation, self._static_gen, id(factors))] = replay  # buffers may have grown
         if factors is not None:
             self._graph_fast[(P, N, id(factors), B.generation, self._static_gen)] = (candidates, replay, kind)
+        if tkey is not None:
+            self._keep_source_graph(B, tkey, candidates, src, own, desc, N)
         self._inflight = True
         B.last = {"P": P, "N": N, "chosen": True, "readback": True, "argmin": True}
         return self._results(B, kind if output is None else output, P, N, False)
+
+    def _keep_source_graph(self, B: _Buffers, tkey, tensor, src, own, desc, N) -> None:
+        """Capture (source tensor -> the graph's candidate buffer, then the pass) for the torch fast
+        path of ``_run_graph``; the entry keeps the tensor, so its address stays its own."""
+        n = desc[2] * 3
+        replay = self._capture(lambda: (wp.copy(own, src, count=n),
+                                        self._issue(B, desc, False, chosen=True, readback=True)))
+        self._graph_fast[tkey] = (tensor, replay, N, B.generation)
 
     def _replayed(self, B: _Buffers, replay, kind, P, N, output) -> CandidateResults:
         replay()
@@ -835,21 +907,21 @@ class BatchEvaluator:
                                      cache=B.launches)
             B.last["chosen"] = True
         if self.device.is_cpu:
-            info = B.out.best_info.numpy()[:P]
-            traj = B.out.best_traj.numpy()[:P]
+            info = B.view(B.out.best_info)[:P]
+            traj = B.view(B.out.best_traj)[:P]
         else:
-            info_h, traj_h = self._host_best(B, P)
             if not B.last["readback"]:
-                wp.copy(info_h, B.out.best_info, count=P * K.N_BEST)
-                wp.copy(traj_h, B.out.best_traj, count=P * self.k_max * len(TRAJ_FIELDS))
+                self._read_best(B, P)
                 B.last["readback"] = True
             wp.synchronize_device(self.device)
             self._inflight = False
-            info, traj = info_h.numpy()[:P], traj_h.numpy()[:P]
+            info_h, traj_h, _ = self._host_best(B, P)
+            info, traj = B.view(info_h)[:P], B.view(traj_h)[:P]
         nT = len(COST_TERMS)
         return BestPlan(index=info[:, K.N_BEST - 1].astype(np.int64), cost=info[:, 0].astype(np.float64),
                         terms=info[:, 1:1 + nT].astype(np.float64), end_state=info[:, 1 + nT:4 + nT].astype(np.float64),
-                        n_steps=info[:, 4 + nT].astype(np.int64), traj=traj.astype(np.float64))
+                        n_steps=info[:, 4 + nT].astype(np.int64), n_feasible=info[:, 5 + nT].astype(np.int64),
+                        traj=traj.astype(np.float64))
 
     def _factor_arrays(self, f: GridFactors, P: int):
         key = (id(f), P)
@@ -902,7 +974,7 @@ class _PassReader:
         if self.last.get("readback") and dev.is_cuda:
             wp.synchronize_device(dev)
             ev._inflight = False
-            b = ev._host_best(B, P)[0].numpy()[:P, K.N_BEST - 1].astype(np.int64)
+            b = B.view(ev._host_best(B, P)[0])[:P, K.N_BEST - 1].astype(np.int64)
         else:
             ev._argmin(B, self.last)
             b = self.numpy(B.out.best_idx)[:P].astype(np.int64)  # one small copy (and wait) on CUDA

@@ -56,27 +56,51 @@ class SamplingPlanner:
         self.fallback = fallback
         self.name = name or sampler.name
         self.warm_start = bool(warm_start)
+        self._warm_buf = None  # (device rows (N + 1, 3), pinned host row (3,)) of the torch warm start
 
     def reset(self) -> None:
         for s in (self.sampler, self.fallback):
             if s is not None and hasattr(s, "reset"):
                 s.reset()
 
+    def _with_previous_end(self, cand, ctx):
+        """``with_previous_end(cand, [ctx])``; for an (N, 3) torch tensor into a buffer of this
+        planner (two copies, no allocation: the CUDA cycle's sampler output stays on the device)."""
+        if not hasattr(cand, "detach") or cand.dim() != 2:
+            return with_previous_end(cand, [ctx])
+        import torch
+        n = cand.shape[0]
+        buf = self._warm_buf
+        if buf is None or buf[0].shape[0] != n + 1 or buf[0].device != cand.device or buf[0].dtype != cand.dtype:
+            pin = cand.device.type == "cuda"
+            buf = self._warm_buf = (torch.empty((n + 1, 3), dtype=cand.dtype, device=cand.device),
+                                    torch.empty(3, dtype=cand.dtype, pin_memory=pin))
+        rows, host = buf
+        rows[:n].copy_(cand)
+        if ctx.previous_end is None:
+            rows[n].copy_(cand[0])
+        else:
+            host.copy_(torch.from_numpy(np.asarray(ctx.previous_end, np.float32).reshape(3)))
+            rows[n].copy_(host, non_blocking=True)  # (the cycle's best_plan waits before host is reused)
+        return rows
+
     def _propose_evaluate_select(self, sampler, ctx, timings, key):
         t = time.perf_counter()
         cand = sampler.propose(ctx)
         if self.warm_start and sampler is self.sampler:
-            cand = with_previous_end(cand, [ctx])
+            cand = self._with_previous_end(cand, ctx)
         timings[f"{key}sample"] = time.perf_counter() - t
         for k, v in getattr(sampler, "last_timings", {}).items():
             timings[f"{key}{k}"] = v
         t = time.perf_counter()
-        res = self.evaluator.evaluate(cand, factors=getattr(sampler, "factors", None))
+        # no validation: the kernels mark a NaN/inf row or a T outside (0, max_horizon] as
+        # REJECT_INVALID, and on CUDA the check would wait for the sampler's kernels
+        res = self.evaluator.evaluate(cand, factors=getattr(sampler, "factors", None), validate=False)
         timings[f"{key}evaluate"] = time.perf_counter() - t
         t = time.perf_counter()
-        best = self.evaluator.best_plan()  # the one wait for the device
+        best = self.evaluator.best_plan()  # the one wait for the device (plan, summary, feasible count)
         n_eval = int(len(cand))
-        n_feas = _count(res.feasible)
+        n_feas = int(best.n_feasible[0])
         timings[f"{key}select"] = time.perf_counter() - t
         return res, best, n_eval, n_feas
 
@@ -120,13 +144,6 @@ def with_previous_end(cand, ctxs: list):
     c = np.asarray(cand, np.float32)
     extra = np.stack([np.asarray(r, np.float32) for r in rows])
     return np.concatenate([c, extra], 0) if single else np.concatenate([c, extra[:, None, :]], 1)
-
-
-def _count(mask) -> int:
-    try:
-        return int(mask.sum())
-    except Exception:  # pragma: no cover
-        return int(np.asarray(mask).sum())
 
 
 def make_fop(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None) -> SamplingPlanner:

@@ -35,7 +35,7 @@ File format (one ``.npz`` per scene, two members): ``header`` (JSON as uint8: fo
 code key, source SHA-1, library versions, scalars, the array table) and ``payload`` (the arrays'
 bytes, xz-compressed).  A cache folder holds ``<scenario_id>.npz`` files and ``index.json``
 (one entry per scenario, skipped ones with their reason).  An entry is rebuilt when its source
-file's SHA-1, the code key (a hash of the scene-building code: ``CODE_FILES``) or the library
+file's SHA-1, the code key (a hash of the scene-building code: ``CODE_FILES``, ``CODE_CONTAINERS``, ``CODE_PARAMS``) or the library
 versions change; ``load_scene`` refuses an entry written by other scene code.
 
 CLI: ``python -m warp_sp.scene_cache build|pack|export-bev|info`` (``tools/build_scene_cache.py``).
@@ -63,8 +63,11 @@ from .containers import EgoState, ObstaclePrediction, PlanningProblem, Reference
 FORMAT_VERSION = 2  # 2: the drivable corridor (ReferencePath.d_left / d_right)
 #: files whose content decides what a built scene contains (their hash is the cache's code key);
 #: a change of what this module stores or how it encodes it bumps FORMAT_VERSION instead
-CODE_FILES = ("warp_sp/scenario.py", "warp_sp/refpath.py", "warp_sp/containers.py", "warp_sp/bev.py",
-              "warp_sp/corridor.py")
+CODE_FILES = ("warp_sp/scenario.py", "warp_sp/refpath.py", "warp_sp/bev.py", "warp_sp/corridor.py")
+#: the containers a scene is made of (hashed by source, so that a change to another container of
+#: warp_sp.containers, such as the evaluator's results, keeps the built scenes)
+CODE_CONTAINERS = ("ReferencePath", "EgoState", "ObstaclePrediction", "PlanningProblem", "ROAD_COLUMNS",
+                   "CORRIDOR_NONE")
 #: what the scene code takes from warp_sp.params (hashed by source or value, so that a change
 #: elsewhere in params.py, such as a cost weight, does not invalidate the built scenes)
 CODE_PARAMS = ("adaptive_top_speed", "sampling_box", "SamplingGrid", "SAMPLING_BOX", "SPEED_MARGIN", "SPEED_CAP")
@@ -107,16 +110,21 @@ _QUANTA = {"path_x": (1e-5, 2), "path_y": (1e-5, 2), "path_theta": (1e-7, 2), "p
 
 
 def code_key() -> str:
-    """SHA-1 (16 hex digits) of the scene-building code (``CODE_FILES``) of this checkout."""
+    """SHA-1 (16 hex digits) of the scene-building code (``CODE_FILES``, the ``CODE_CONTAINERS`` of
+    warp_sp.containers, the ``CODE_PARAMS`` of warp_sp.params) of this checkout."""
     import inspect
 
-    from . import params
+    from . import containers, params
 
     h = hashlib.sha1()
     for rel in CODE_FILES:
         p = _PKG_ROOT / rel
         h.update(rel.encode())
         h.update(p.read_bytes() if p.is_file() else b"<missing>")
+    for name in CODE_CONTAINERS:
+        obj = getattr(containers, name)
+        h.update(f"containers.{name}".encode())
+        h.update((inspect.getsource(obj) if isinstance(obj, type) else repr(obj)).encode())
     for name in CODE_PARAMS:
         obj = getattr(params, name)
         h.update(f"params.{name}".encode())
@@ -1190,7 +1198,7 @@ def main(argv=None) -> int:
 
 __all__ = ["CacheConfig", "CacheError", "CachedScene", "GoalArrays", "SceneCache", "cache_scene", "save_scene",
            "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "rects_overlap",
-           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES", "CODE_PARAMS"]
+           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES", "CODE_CONTAINERS", "CODE_PARAMS"]
 
 if __name__ == "__main__":
     sys.exit(main())
