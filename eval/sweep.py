@@ -67,7 +67,8 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           safety=SafetyConfig(enabled=bool(opts.get("safety", True))), checkpoint=checkpoint,
                           adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
                           warm_start=opts.get("warm_start", "on") == "on",
-                          sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)))
+                          sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)),
+                          sp_refine=int(opts.get("sp_refine", 0)))
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -390,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-temperature", type=float, default=SP_TEMPERATURE, metavar="TAU",
                     help=f"SP samples z = mu + TAU sigma eps from the CVAE prior (default {SP_TEMPERATURE:g}: ours; "
                          "1: the paper's SP, with --warm-start off)")
+    ap.add_argument("--sp-refine", type=int, default=0, metavar="R",
+                    help="SP evaluates the chosen end state's 6 neighbours up to R times and keeps a cheaper "
+                         "feasible one (ours; default 0: the paper's SP)")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -427,9 +431,11 @@ def _main(argv=None) -> int:
         ap.error(f"argument --t-range: expected T_min,T_max with 0 < T_min <= T_max <= 5, got {args.t_range!r}")
     if not (math.isfinite(args.sp_temperature) and args.sp_temperature > 0):
         ap.error(f"argument --sp-temperature: expected a number > 0, got {args.sp_temperature!r}")
+    if args.sp_refine < 0:
+        ap.error(f"argument --sp-refine: expected an int >= 0, got {args.sp_refine}")
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
-               "sp_temperature": args.sp_temperature}
+               "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:

@@ -86,6 +86,18 @@ def test_sweep_bad_n(value, message, capsys):
     assert _err_line(capsys).startswith(f"eval.sweep: error: {message}")
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--sp-refine", "-1"], "argument --sp-refine: expected an int >= 0, got -1"),
+    (["--sp-refine", "x"], "argument --sp-refine: invalid int value: 'x'"),
+    (["--sp-temperature", "0"], "argument --sp-temperature: expected a number > 0, got 0.0"),
+])
+def test_sweep_bad_sp_options(args, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        sweep_main(["--planners", "sp", *args])
+    assert e.value.code == 2
+    assert _err_line(capsys).startswith(f"eval.sweep: error: {message}")
+
+
 def test_bad_planner_and_limit(capsys):
     with pytest.raises(SystemExit) as e:
         sweep_main(["--planners", "fop,rrt"])

@@ -149,6 +149,51 @@ def test_sp_warm_start_lockstep_equals_per_scenario_and_uses_the_previous_end(sc
                for k in ref)  # the extra candidate changes something
 
 
+def test_sp_refine_lockstep_equals_per_scenario_and_lowers_plan_costs(scenes, ev):
+    """PlannerOptions.sp_refine: lockstep equals the per-scenario loop (stencil evaluations,
+    counts and executed plans), and each cycle's plan costs no more than the unrefined one would
+    from the same state (checked on one planning context)."""
+    pl = make_planner("sp", 8, ev, PlannerOptions(sp_refine=2))
+    sub = scenes[:3]
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
+    got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
+    _assert_same(ref, got)
+    for r in ref.values():  # 9 samples + at least one stencil of 6 per planned cycle
+        assert r["mean_n_evaluated"] >= 9 + 6
+    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, ev, PlannerOptions()), max_cycles=25) for s in sub}
+    assert any(plain[k]["executed"] != ref[k]["executed"] for k in ref)
+
+
+def test_refine_stencil_and_one_refined_plan(scenes, ev):
+    from warp_sp.params import SamplingGrid
+    from warp_sp.planners import REFINE_STEP, GridSampler, SamplingPlanner, refine_stencil
+    from warp_sp.planning import PlanContext
+    st = refine_stencil(np.array([[0.5, 10.0, 4.0]]))
+    assert st.shape == (1, 6, 3)
+    want = [[0.5 - REFINE_STEP[0], 10, 4], [0.5 + REFINE_STEP[0], 10, 4], [0.5, 10 - REFINE_STEP[1], 4],
+            [0.5, 10 + REFINE_STEP[1], 4], [0.5, 10, 4 - REFINE_STEP[2]], [0.5, 10, 4 + REFINE_STEP[2]]]
+    np.testing.assert_allclose(st[0], want, rtol=1e-6)
+    # at the box's corner the stencil stays in the box (the clipped rows repeat the end state)
+    box = SamplingGrid.uniform(5)
+    corner = np.array([[box.d_range[1], box.v_range[0], box.t_range[0]]])
+    st = refine_stencil(corner, box)[0]
+    for axis, (lo, hi) in enumerate((box.d_range, box.v_range, box.t_range)):
+        assert st[:, axis].min() >= np.float32(lo) and st[:, axis].max() <= np.float32(hi)
+    np.testing.assert_allclose(st[1], corner[0]) and np.testing.assert_allclose(st[2], corner[0])
+    np.testing.assert_allclose(st[4], corner[0])
+    with pytest.raises(ValueError, match="refine_box"):
+        SamplingPlanner(GridSampler(box), ev, refine=1)
+    scene = scenes[0]
+    ctx = PlanContext(scene.problem(scene.initial_state, scene.t_start), scene.t_start, scene=scene)
+    fop = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), ev, refine=3, refine_box=SamplingGrid.uniform(5))
+    r = fop.plan(ctx)
+    plain = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), ev).plan(ctx)
+    assert r.success and plain.success and r.cost <= plain.cost and r.n_evaluated >= 125 + 6
+    if r.cost < plain.cost:  # moved: the chosen end state is off the grid by whole steps
+        steps = (r.end_state - plain.end_state) / np.asarray(REFINE_STEP)
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-3)
+
+
 def test_with_previous_end_shapes_and_missing_rows():
     from warp_sp.planners import with_previous_end
     from warp_sp.planning import PlanContext

@@ -303,6 +303,21 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
         fallback[fail] = True
         tick("fallback", t)
     ok = ch.best >= 0
+    active = ok.copy()  # 6. refinement (SamplingPlanner.refine): the problems still improving
+    for _ in range(getattr(planner, "refine", 0)):
+        if not active.any():
+            break
+        from .planners import refine_stencil
+        t = time.perf_counter()
+        stencil = refine_stencil(ends, planner.refine_box)
+        rch = _select(ev.evaluate(stencil, output="numpy", validate=False), P)
+        n_eval[active] += stencil.shape[1]
+        n_feas[active] += rch.n_feas[active]
+        active &= (rch.best >= 0) & (rch.cost < ch.cost)
+        ends[active] = stencil[active, rch.best[active]]
+        ch.cost[active] = rch.cost[active]
+        ch.terms[active] = rch.terms[active]
+        tick("refine", t)
     trajs = [None] * P
     if ok.any():
         t = time.perf_counter()

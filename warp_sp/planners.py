@@ -32,6 +32,29 @@ class GridSampler:
         return self.candidates
 
 
+#: steps of SP's refinement stencil (ours): [m, m/s, s] along d_f, s_d_f and T, about half the
+#: spacing of the FOP-1000 grid over the paper's box (0.38 m, 1.6 m/s, 0.22 s)
+REFINE_STEP = (0.2, 0.5, 0.1)
+
+
+def refine_stencil(ends, box: Optional[SamplingGrid] = None, step=REFINE_STEP) -> np.ndarray:
+    """(P, 6, 3) float32 candidates: each of the P (3,) end states moved by -/+ one step along d_f,
+    s_d_f and T (in that order), clipped to ``box``'s ranges (a row clipped onto its end state
+    repeats it and cannot win).  Without the clip, a time cost that falls with T pulls the
+    horizon below the box's shortest one, cycle after cycle through the warm start: the issue-11
+    dead ends (on the val split 243 of 398 SP runs ended without a feasible plan)."""
+    e = np.asarray(ends, np.float64).reshape(-1, 1, 3)
+    delta = np.zeros((6, 3))
+    for axis in range(3):
+        delta[2 * axis, axis] = -step[axis]
+        delta[2 * axis + 1, axis] = step[axis]
+    out = e + delta[None]
+    if box is not None:
+        for axis, (lo, hi) in enumerate((box.d_range, box.v_range, box.t_range)):
+            out[..., axis] = np.clip(out[..., axis], lo, hi)
+    return out.astype(np.float32)
+
+
 class SamplingPlanner:
     """Evaluate the sampler's candidates in one batch and take the cheapest feasible one;
     if none is feasible and a fallback sampler is given, evaluate the fallback's candidates.
@@ -43,6 +66,9 @@ class SamplingPlanner:
       4. select: the argmin and its trajectory, written on the device by the same pass and read
          back in one copy (``BatchEvaluator.best_plan``)    -> timings["select"]
       5. fallback sampler if nothing is feasible (2-4 again) -> timings["fallback"]
+      6. refine (``refine`` > 0, ours): evaluate the chosen end state's 6 neighbours within
+         ``refine_box`` (``refine_stencil``) and keep a cheaper feasible one, up to ``refine``
+         times -> timings["refine"]
 
     warm_start (ours, for learned samplers): stage 2 adds one candidate, the end state that the
     planner chose last cycle (``PlanContext.previous_end``, same d_f, s_d_f and T: the same end
@@ -50,12 +76,19 @@ class SamplingPlanner:
     """
 
     def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
-                 name: Optional[str] = None, warm_start: bool = False):
+                 name: Optional[str] = None, warm_start: bool = False, refine: int = 0,
+                 refine_box: Optional[SamplingGrid] = None):
+        if not (isinstance(refine, int) and refine >= 0):
+            raise ValueError(f"refine must be an int >= 0, got {refine!r}")
+        if refine and not isinstance(refine_box, SamplingGrid):
+            raise ValueError("refine needs refine_box, the SamplingGrid whose ranges the stencil stays in")
+        self.refine_box = refine_box
         self.sampler = sampler
         self.evaluator = evaluator
         self.fallback = fallback
         self.name = name or sampler.name
         self.warm_start = bool(warm_start)
+        self.refine = refine
         self._warm_buf = None  # (device rows (N + 1, 3), pinned host row (3,)) of the torch warm start
 
     def reset(self) -> None:
@@ -121,6 +154,18 @@ class SamplingPlanner:
             n_eval += n_fb
             n_feas += n_fb_feas
             timings["fallback"] = time.perf_counter() - t
+        # 6. refinement around the chosen end state
+        if self.refine and best.index[0] >= 0:
+            t = time.perf_counter()
+            for _ in range(self.refine):
+                self.evaluator.evaluate(refine_stencil(best.end_state[0], self.refine_box)[0], validate=False)
+                nb = self.evaluator.best_plan()
+                n_eval += 6
+                n_feas += int(nb.n_feasible[0])
+                if nb.index[0] < 0 or not nb.cost[0] < best.cost[0]:
+                    break
+                best = nb
+            timings["refine"] = time.perf_counter() - t
         if best.index[0] < 0:
             return PlanResult(success=False, n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas,
                               fallback=fallback, timings=timings)

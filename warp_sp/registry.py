@@ -39,7 +39,9 @@ class PlannerOptions:
     warm_start: SP adds last cycle's chosen end state to its samples (ours, the default; False =
       the paper's SP).
     sp_temperature: scale of the CVAE prior's standard deviation when SP samples (ours, default
-      ``SP_TEMPERATURE`` = 2; 1 = the paper's sampler)."""
+      ``SP_TEMPERATURE`` = 2; 1 = the paper's sampler).
+    sp_refine: SP's refinement steps around the chosen end state (ours, ``SamplingPlanner.refine``;
+      0 = none, the paper's SP)."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -50,6 +52,7 @@ class PlannerOptions:
     speed_cap: float = SPEED_CAP  # [m/s] ... at most this (below the vehicle's v_max)
     warm_start: bool = True
     sp_temperature: float = SP_TEMPERATURE
+    sp_refine: int = 0
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
@@ -58,6 +61,8 @@ class PlannerOptions:
         _check(math.isfinite(self.speed_margin) and self.speed_margin >= 1.0, "PlannerOptions.speed_margin must be >= 1")
         _check(isinstance(self.sp_temperature, (int, float)) and math.isfinite(self.sp_temperature)
                and self.sp_temperature > 0, "PlannerOptions.sp_temperature must be a number > 0")
+        _check(isinstance(self.sp_refine, int) and not isinstance(self.sp_refine, bool) and self.sp_refine >= 0,
+               "PlannerOptions.sp_refine must be an int >= 0")
         _check(math.isfinite(self.speed_cap) and self.speed_cap >= self.box.v_range[1],
                "PlannerOptions.speed_cap must be >= the box's top speed")
 
@@ -85,7 +90,7 @@ class PlannerOptions:
                 "t_range": list(self.box.t_range), "safety": asdict(self.safety), "checkpoint": self.checkpoint,
                 "fallback_n": self.fallback_n, "adaptive_speed": self.adaptive_speed,
                 "speed_margin": self.speed_margin, "speed_cap": self.speed_cap, "warm_start": self.warm_start,
-                "sp_temperature": self.sp_temperature}
+                "sp_temperature": self.sp_temperature, "sp_refine": self.sp_refine}
 
 
 @dataclass(frozen=True)
@@ -223,7 +228,7 @@ def _sp(n, evaluator, options):
         _MODELS[key] = load_checkpoint(key[0], device=key[1])[0]
     return make_sparse_planner(n, evaluator, model=_MODELS[key], fallback_n=options.fallback_n,
                                fallback_box=options.box, warm_start=options.warm_start,
-                               temperature=float(options.sp_temperature))
+                               temperature=float(options.sp_temperature), refine=options.sp_refine)
 
 
 def _ensure_builtins() -> None:

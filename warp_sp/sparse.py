@@ -29,7 +29,7 @@ import torch
 from .bev import BevConfig, BevRenderer, BevScene, ego_pose_stack
 from .cvae import CVAE, CheckpointError, CVAEConfig, ego_input, load_checkpoint
 from .evaluator import BatchEvaluator
-from .params import SamplingGrid
+from .params import SAMPLING_BOX, SamplingGrid
 from .planners import GridSampler, SamplingPlanner
 from .planning import PlanContext
 
@@ -240,7 +240,7 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
                         include_mean: bool = False, model: Optional[CVAE] = None,
                         bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
                         fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False,
-                        temperature: float = 1.0) -> SamplingPlanner:
+                        temperature: float = 1.0, refine: int = 0) -> SamplingPlanner:
     """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
     ``fallback_box`` (default: the paper's box).
 
@@ -261,7 +261,8 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
     sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph,
                           temperature=temperature)
     fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
-    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start)
+    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start,
+                           refine=refine, refine_box=fallback_box or SAMPLING_BOX)
 
 
 def _torch_device(evaluator: BatchEvaluator) -> str:
