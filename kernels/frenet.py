@@ -656,6 +656,15 @@ def ref_d(road: Road, p: int, u: float) -> wp.vec2:
 
 
 @wp.func
+def add_step_terms(acc: wp.vec4, la: wp.vec4, a: wp.vec4, vt: float) -> wp.vec4:
+    """acc + one point's Eq. 7 integrands: (v_target - s_d)^2, s_dd^2 + d_dd^2, s_ddd^2 + d_ddd^2,
+    d^2 (la = (d, d_d, d_dd, d_ddd), a = (s, s_d, s_dd, s_ddd)), each added left to right."""
+    e = vt - a[1]
+    return wp.vec4(acc[0] + e * e, acc[1] + a[2] * a[2] + la[2] * la[2], acc[2] + a[3] * a[3] + la[3] * la[3],
+                   acc[3] + la[0] * la[0])
+
+
+@wp.func
 def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
                 s_acc: float, s_jerk: float, s_prox: float, s_lat: float, e_end: float):
     """Weighted Eq. 7 terms (CostTerm order), raw total (their float32 sum in that order, the
@@ -862,10 +871,7 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
     vt = st.state[p, 6]
     tstart = int(st.state[p, 7])
     m = road.rows[p]
-    s_speed = float(0.0)
-    s_acc = float(0.0)
-    s_jerk = float(0.0)
-    s_lat = float(0.0)
+    acc = wp.vec4(0.0, 0.0, 0.0, 0.0)  # add_step_terms
     prox = float(0.0)
     pos = int(0)
     if n > 0:
@@ -891,14 +897,10 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
             flag = flag | int(oc[1])
             if oc[0] < NO_OBSTACLE:
                 prox = prox + wp.exp(-w.w_dist * wp.sqrt(oc[0]))
-            e = vt - a[1]
-            s_speed = s_speed + e * e
-            s_acc = s_acc + a[2] * a[2] + la[2] * la[2]
-            s_jerk = s_jerk + a[3] * a[3] + la[3] * la[3]
-            s_lat = s_lat + la[0] * la[0]
+            acc = add_step_terms(acc, la, a, vt)
             if out.want_traj != 0:
                 traj_row(out.traj, tid, k, t, la, a, b, c, sl, mo, pose)
-    write_terms(out, tid, n, T, flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat, vt - v1)
+    write_terms(out, tid, n, T, flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3], vt - v1)
 
 
 @wp.kernel
@@ -1033,9 +1035,9 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
 @wp.kernel
 def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables, out: Outputs):
     """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost
-    and count of the feasible ones.  Four steps per iteration, their loads issued first; the
-    steps past the last point are read at the last point and added as zeros (x + 0 = x), so the
-    sums are those of the serial loop, bit for bit."""
+    and count of the feasible ones.  Four steps per iteration, their loads issued first (past the
+    last point the index is clamped to it and the step is not added), so the sums are those of
+    the serial loop, bit for bit."""
     tid = wp.tid()
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
@@ -1045,10 +1047,7 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
     if n == 0:
         flag = INVALID
     vt = st.state[p, 6]
-    s_speed = float(0.0)
-    s_acc = float(0.0)
-    s_jerk = float(0.0)
-    s_lat = float(0.0)
+    acc = wp.vec4(0.0, 0.0, 0.0, 0.0)  # add_step_terms
     prox = float(0.0)
     last = n - 1
     k = int(0)
@@ -1064,44 +1063,24 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
         a1 = tab.lon_a[k1, orow]
         a2 = tab.lon_a[k2, orow]
         a3 = tab.lon_a[k3, orow]
-        f0 = out.kflag[k, tid]
-        f1 = out.kflag[k1, tid]
-        f2 = out.kflag[k2, tid]
-        f3 = out.kflag[k3, tid]
         x0 = out.kprox[k, tid]
         x1 = out.kprox[k1, tid]
         x2 = out.kprox[k2, tid]
         x3 = out.kprox[k3, tid]
-        flag = flag | f0 | f1 | f2 | f3
-        e = vt - a0[1]
-        s_speed = s_speed + e * e
-        s_acc = s_acc + a0[2] * a0[2] + la0[2] * la0[2]
-        s_jerk = s_jerk + a0[3] * a0[3] + la0[3] * la0[3]
-        s_lat = s_lat + la0[0] * la0[0]
+        flag = flag | out.kflag[k, tid] | out.kflag[k1, tid] | out.kflag[k2, tid] | out.kflag[k3, tid]
+        acc = add_step_terms(acc, la0, a0, vt)
         prox = prox + x0
         if k + 1 < n:
-            e = vt - a1[1]
-            s_speed = s_speed + e * e
-            s_acc = s_acc + a1[2] * a1[2] + la1[2] * la1[2]
-            s_jerk = s_jerk + a1[3] * a1[3] + la1[3] * la1[3]
-            s_lat = s_lat + la1[0] * la1[0]
+            acc = add_step_terms(acc, la1, a1, vt)
             prox = prox + x1
         if k + 2 < n:
-            e = vt - a2[1]
-            s_speed = s_speed + e * e
-            s_acc = s_acc + a2[2] * a2[2] + la2[2] * la2[2]
-            s_jerk = s_jerk + a2[3] * a2[3] + la2[3] * la2[3]
-            s_lat = s_lat + la2[0] * la2[0]
+            acc = add_step_terms(acc, la2, a2, vt)
             prox = prox + x2
         if k + 3 < n:
-            e = vt - a3[1]
-            s_speed = s_speed + e * e
-            s_acc = s_acc + a3[2] * a3[2] + la3[2] * la3[2]
-            s_jerk = s_jerk + a3[3] * a3[3] + la3[3] * la3[3]
-            s_lat = s_lat + la3[0] * la3[0]
+            acc = add_step_terms(acc, la3, a3, vt)
             prox = prox + x3
         k = k + 4
-    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, s_speed, s_acc, s_jerk, prox, s_lat,
+    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3],
                 vt - lay.cand[tid, 1])
     c = out.cost[tid]
     if c < wp.inf:

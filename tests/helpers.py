@@ -83,3 +83,28 @@ def crowded_problem(rng, along_y: bool, t0: int) -> PlanningProblem:
     obs = ObstaclePrediction(center, heading, valid, rng.uniform(3.5, 5.5, m), rng.uniform(1.6, 2.4, m))
     ego = EgoState(s=rng.uniform(5, 15), s_d=rng.uniform(3, 12), s_dd=0.0, d=rng.uniform(-1, 1), d_d=0.0, d_dd=0.0)
     return PlanningProblem(path, obs, ego, v_target=13.5, t0=t0)
+
+
+def shortlist_passes(device: str, list_cap: int, variants) -> tuple:
+    """(problems, grid, {name: cost, reasons, terms, n_steps, best}) of one grid pass over a batch
+    of three crowded problems per variant (name, shape, steps_shortlist_min); asserts that the
+    steps shape scanned shortlists exactly where steps_shortlist_min = 0."""
+    from warp_sp.evaluator import BatchEvaluator, factorize
+    from warp_sp.params import EvalConfig, SamplingGrid
+
+    rng = np.random.default_rng(77)
+    probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
+    grid = SamplingGrid.uniform(7).candidates()
+    factors = factorize(grid)
+    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
+    out = {}
+    for name, shape, smin in variants:
+        ev = BatchEvaluator(EvalConfig(), device=device, shape=shape, cpu_threads=1, list_cap=list_cap)
+        ev.steps_shortlist_min = smin
+        ev.set_problems(probs)
+        r = ev.evaluate(cand, factors=factors, output="numpy")
+        assert ev._main.tab.shortlist == int(shape == "steps" and smin == 0)
+        out[name] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
+        out[name]["best"] = ev.best_plan().index
+    return probs, grid, out
+

@@ -15,7 +15,7 @@ from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
 from warp_sp.params import EvalConfig, SamplingGrid
 from warp_sp.reference import evaluate_reference
 
-from .helpers import assert_matches, crowded_problem, random_candidates, random_problem, with_random_corridor
+from .helpers import assert_matches, random_candidates, random_problem, shortlist_passes, with_random_corridor
 
 init_warp()
 HAS_CUDA = wp.get_cuda_device_count() > 0
@@ -175,23 +175,11 @@ def test_steps_shortlists_equal_the_full_loop_on_cuda():
     """The steps shape's obstacle shortlists (large grid passes) against its loop over every
     obstacle, bit for bit, for a batch of crowded problems (also with overflowing shortlists),
     and against the float64 oracle."""
-    rng = np.random.default_rng(77)
-    probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
-    grid = SamplingGrid.uniform(7).candidates()
-    factors = factorize(grid)
-    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
     for cap in (8, 1):
-        out = {}
-        for smin in (0, 10 ** 9):
-            ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps", list_cap=cap)
-            ev.steps_shortlist_min = smin
-            ev.set_problems(probs)
-            r = ev.evaluate(cand, factors=factors, output="numpy")
-            assert ev._main.tab.shortlist == int(smin == 0)
-            out[smin] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
-            out[smin]["best"] = ev.best_plan().index
-        for k in out[0]:
-            np.testing.assert_array_equal(out[0][k], out[10 ** 9][k], err_msg=k)
+        probs, grid, out = shortlist_passes(DEV, cap, (("short", "steps", 0), ("full", "steps", 10 ** 9)))
+        for k in out["full"]:
+            np.testing.assert_array_equal(out["short"][k], out["full"][k], err_msg=k)
+    factors = factorize(grid)
     ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps")
     ev.steps_shortlist_min = 0
     ev.set_problem(probs[1])

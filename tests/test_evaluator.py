@@ -17,7 +17,7 @@ from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
-from .helpers import assert_matches, crowded_problem, random_candidates, random_problem
+from .helpers import assert_matches, crowded_problem, random_candidates, random_problem, shortlist_passes
 
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -410,20 +410,8 @@ def test_steps_shortlists_equal_the_full_obstacle_loop(list_cap):
     (``steps_shortlist_min``): bit for bit the results of its loop over every obstacle, also where
     a shortlist overflows its capacity (list_cap = 1: the point scans every obstacle), for a batch
     of crowded problems; and the same as the rows shape to float32 summation order."""
-    rng = np.random.default_rng(77)
-    probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
-    grid = SamplingGrid.uniform(7).candidates()
-    factors = factorize(grid)
-    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
-    out = {}
-    for name, shape, smin in (("short", "steps", 0), ("full", "steps", 10 ** 9), ("rows", "rows", 0)):
-        ev = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1, list_cap=list_cap)
-        ev.steps_shortlist_min = smin
-        ev.set_problems(probs)
-        r = ev.evaluate(cand, factors=factors, output="numpy")
-        assert ev._main.tab.shortlist == int(name == "short")
-        out[name] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
-        out[name]["best"] = ev.best_plan().index
+    _, _, out = shortlist_passes("cpu", list_cap, (("short", "steps", 0), ("full", "steps", 10 ** 9),
+                                                   ("rows", "rows", 0)))
     for k in out["full"]:
         np.testing.assert_array_equal(out["short"][k], out["full"][k], err_msg=k)
         if k in ("reasons", "n_steps", "best"):
