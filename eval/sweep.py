@@ -209,6 +209,10 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
         "goal_rate_reachable": (sum(1 for r in reach if r.get("reason") == "goal_reached") / len(reach))
         if reach else None,
         "outcomes": {k: sum(1 for r in recs if r.get("reason") == k) for k in OUTCOMES},
+        # collisions the ego is at fault for (warp_sp.closed_loop.classify_collision; records
+        # written before the classification count as at fault)
+        "collisions_at_fault": sum(1 for r in recs if r.get("reason") == "collision"
+                                   and (r.get("collision") or {}).get("at_fault", True)),
         "failures": {k: sum(1 for r in recs if not r.get("success") and r.get("reason") == k)
                      for k in sorted({r.get("reason") for r in recs if not r.get("success")})},
         "layer_steps": layer_steps,
@@ -307,15 +311,18 @@ def markdown_table(summary: dict) -> str:
             "the route's end and the end of a capped window. safety steps: executed steps planned by the safety "
             "layer.\n")
     # outcomes per planner and N
-    out += "\n| Planner | N | runs | " + " | ".join(OUTCOMES) + " | previous | stop | emergency |\n"
-    out += "|---|---|---|" + "---|" * (len(OUTCOMES) + 3) + "\n"
+    out += ("\n| Planner | N | runs | " + " | ".join(OUTCOMES) + " | collision at fault | previous | stop | emergency |\n")
+    out += "|---|---|---|" + "---|" * (len(OUTCOMES) + 4) + "\n"
     for r in rows:
         ls = r.get("layer_steps") or {}
         out += (f"| {r['planner']} | {r['N']} | {r['n_scenarios']} | "
                 + " | ".join(str(r.get("outcomes", {}).get(k, 0)) for k in OUTCOMES)
+                + f" | {r.get('collisions_at_fault', 0)}"
                 + f" | {ls.get('previous', 0)} | {ls.get('stop', 0)} | {ls.get('emergency', 0)} |\n")
     pop = summary.get("population") or {}
-    out += (f"\nOutcome counts per run; the last three columns count executed steps per safety layer. "
+    out += (f"\nOutcome counts per run; collision at fault: the collisions of the ego's making (nuPlan's "
+            "rule: not when the ego stands or is hit from behind); the last three columns count executed steps "
+            "per safety layer. "
             f"Scenarios run: {pop.get('run', '?')}, skipped at load: {pop.get('skipped', 0)}"
             + (" (" + ", ".join(f"{k}: {v}" for k, v in (pop.get("skip_reasons") or {}).items()) + ")"
                if pop.get("skipped") else "") + ".\n")

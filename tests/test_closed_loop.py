@@ -128,6 +128,9 @@ def test_collision_is_detected(scenes):
     assert not rec["success"] and rec["reason"] == "collision"
     assert rec["min_obstacle_distance"] == 0.0
     assert rec["J_terms"]["obstacle"] > 0
+    # driving at constant speed into a standing box: the ego's fault
+    assert rec["collision"]["type"] == "stopped_obstacle" and rec["collision"]["at_fault"]
+    assert rec["collision"]["obstacle"] == 0 and rec["collision"]["ego_speed"] > 1.0
 
 
 def test_failing_planner(scenes):
@@ -247,3 +250,45 @@ def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
         ep = Episode(sc, "probe")
         assert ep.context().problem.v_target <= sc.v_target
     assert seen >= 1, "no bundled scene with a late goal window: the test would check nothing"
+
+
+def _moving(boxes_v, n_steps=10, dt=0.1):
+    """A scene stand-in with obstacles (x, y, heading, length, width, v) moving along their
+    heading at v [m/s], positioned so that they are at (x, y) at step 5."""
+    from types import SimpleNamespace
+    b = np.asarray(boxes_v, dtype=np.float64).reshape(-1, 6)
+    k = np.arange(n_steps, dtype=np.float64)[:, None] - 5.0
+    cx = b[None, :, 0] + b[None, :, 5] * np.cos(b[None, :, 2]) * k * dt
+    cy = b[None, :, 1] + b[None, :, 5] * np.sin(b[None, :, 2]) * k * dt
+    obs = ObstaclePrediction(np.stack([cx, cy], -1), np.broadcast_to(b[None, :, 2], (n_steps, len(b))).copy(),
+                             np.ones((n_steps, len(b)), bool), b[:, 3], b[:, 4])
+    return SimpleNamespace(obstacles=obs, dt=dt)
+
+
+def test_collisions_are_classified_by_who_hit_whom():
+    """nuPlan's at-fault rule on hand-placed rectangles (ego 4.569 x 1.844 at the origin, heading
+    0): a standing ego hit from behind and a faster car from behind are not the ego's fault; a
+    standing car ahead, a car the ego's front touches and a side contact are."""
+    from warp_sp.closed_loop import classify_collision
+    L, W = 4.569, 1.844
+    cases = [  # (obstacle x, y, heading, length, width, v), ego speed, type, at fault
+        ((-4.5, 0.0, 0.0, 4.8, 2.0, 2.0), 0.0, "stopped_ego", False),
+        ((4.5, 0.0, 0.0, 4.8, 2.0, 0.0), 5.0, "stopped_obstacle", True),
+        ((-4.5, 0.0, 0.0, 4.8, 2.0, 8.0), 5.0, "active_rear", False),
+        ((4.5, 0.0, 0.0, 4.8, 2.0, 2.0), 5.0, "active_front", True),
+        ((-0.5, 1.8, 0.0, 3.0, 2.0, 5.0), 5.0, "active_lateral", True),
+    ]
+    for box, v, kind, fault in cases:
+        c = classify_collision(_moving([box]), 0.0, 0.0, 0.0, v, 5, L, W)
+        assert c is not None and c["type"] == kind and c["at_fault"] is fault, (box, c)
+        assert c["obstacle"] == 0 and c["ego_speed"] == v
+        assert c["obstacle_speed"] == pytest.approx(box[5], abs=1e-9)
+    # 10 cm behind the ego's rear: no contact
+    assert classify_collision(_moving([(-(0.5 * L + 2.4 + 0.1), 0.0, 0.0, 4.8, 2.0, 8.0)]), 0, 0, 0, 5.0, 5, L, W) is None
+    # hit from behind and touching the car ahead at once: the ego is at fault
+    both = _moving([(-4.5, 0.0, 0.0, 4.8, 2.0, 8.0), (4.5, 0.0, 0.0, 4.8, 2.0, 2.0)])
+    c = classify_collision(both, 0.0, 0.0, 0.0, 5.0, 5, L, W)
+    assert c["type"] == "active_front" and c["at_fault"] and c["obstacle"] == 1
+    # the rule turns with the ego: heading pi/2, the car behind sits at -y
+    c = classify_collision(_moving([(0.0, -4.5, 0.5 * math.pi, 4.8, 2.0, 8.0)]), 0.0, 0.0, 0.5 * math.pi, 5.0, 5, L, W)
+    assert c["type"] == "active_rear" and not c["at_fault"]

@@ -96,3 +96,25 @@ def test_p_b_of_lockstep_records_counts_executed_cycles():
     assert _row("sp", 64, lock, {"a", "b"})["p_B"] == pytest.approx(4 / 40)
     assert _row("sp", 64, per, {"a", "b"})["p_B"] == pytest.approx(4 / 40)
     assert _row("fop", 1000, lock, {"a", "b"})["p_B"] is None
+
+
+def test_paired_ratio_hand_cases():
+    """Scaling every scenario by 1.1 is +10 % with a zero-width interval; equal runs are 0 %; the
+    interval of a noisy pair contains its ratio, and the counts are the per-scenario signs."""
+    import numpy as np
+
+    from warp_sp.results import paired_ratio
+    a = np.array([100.0, 200.0, 400.0, 800.0])
+    r = paired_ratio(a, 1.1 * a, n_boot=500)
+    assert r["ratio"] == pytest.approx(0.1) and r["ci95"] == pytest.approx((0.1, 0.1))
+    assert r["median_ratio"] == pytest.approx(0.1) and (r["lower"], r["higher"]) == (0, 4)
+    r = paired_ratio(a, a, n_boot=200)
+    assert r["ratio"] == 0.0 and r["ci95"] == (0.0, 0.0) and (r["lower"], r["higher"]) == (0, 0)
+    b = np.array([90.0, 230.0, 380.0, 900.0])  # mean 400 vs 375: +6.67 %
+    r = paired_ratio(a, b, n_boot=4000, seed=3)
+    assert r["ratio"] == pytest.approx(400.0 / 375.0 - 1.0)
+    assert r["ci95"][0] <= r["ratio"] <= r["ci95"][1] and r["ci95"][0] < 0.0 < r["ci95"][1]
+    assert (r["lower"], r["higher"], r["n"]) == (2, 2, 4)
+    assert paired_ratio(a, b, n_boot=4000, seed=3) == r  # seeded
+    with pytest.raises(ValueError):
+        paired_ratio(a, b[:3])

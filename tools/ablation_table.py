@@ -6,7 +6,11 @@ several closed-loop runs (one planner and N each), from their records.
 Each row is ``eval.sweep``'s table row (``_row``) of one run, with J̄ and J̄ plan over the
 scenarios that every given run completes successfully, so the rows are comparable (each run's
 own table.md uses its own set).  The planner kind (and so whether p_B applies) comes from the
-records' "planner" label (e.g. "SP-64").  Prints a Markdown table.
+records' "planner" label (e.g. "SP-64").  Prints a Markdown table.  Collisions are given as
+"all (at fault)" (``warp_sp.closed_loop.classify_collision``; records without the classification
+count as at fault).  The last column compares each run's J̄ with the first run's over the same
+scenarios (``warp_sp.results.paired_ratio``): the ratio of the means with its paired-bootstrap
+95 % interval, and in how many scenarios the run's J is lower / higher.
 """
 from __future__ import annotations
 
@@ -39,18 +43,30 @@ def main(argv: list) -> int:
             print(f"ablation_table: {path}: {e.strerror}", file=sys.stderr)
             return 2
     from eval.sweep import _row, _specs
+    from warp_sp.results import paired_ratio
     kind_of = {s.label: k for k, s in _specs().items()}
     common = set.intersection(*[{r["scenario_id"] for r in recs if r["success"] and r.get("J_total") is not None}
                                 for recs in runs.values()])
     print(f"common-success set: {len(common)} scenarios\n")
-    print("| run | goal | goal, reachable | collisions | N_fail | p_B | J̄ (common) | J̄ plan (common) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| run | goal | goal, reachable | collisions (at fault) | N_fail | p_B | J̄ (common) | J̄ plan (common) "
+          "| J̄ vs the first run (95 % CI; lower / higher) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ids = sorted(common)
+    first = None
     for name, recs in runs.items():
+        by_id = {r["scenario_id"]: r["J_total"] for r in recs if r["scenario_id"] in common}
+        js = [by_id[i] for i in ids]
+        if first is None:
+            first, cmp = js, "–"
+        else:
+            pr = paired_ratio(first, js)
+            cmp = (f"{100 * pr['ratio']:+.1f} % ({100 * pr['ci95'][0]:+.1f} … {100 * pr['ci95'][1]:+.1f} %; "
+                   f"{pr['lower']} / {pr['higher']})")
         label, _, n = str(recs[0].get("planner", "")).rpartition("-")
         row = _row(kind_of.get(label, label.lower()), int(n) if n.isdigit() else 0, recs, common)
         print(f"| {name} | {_pct(row['goal_rate'])} | {_pct(row['goal_rate_reachable'])} | "
-              f"{row['outcomes'].get('collision', 0)} | {_pct(row['N_fail'])} | {_pct(row['p_B'])} | "
-              f"{row['J_bar']:.1f} | {row['J_plan_bar']:.1f} |")
+              f"{row['outcomes'].get('collision', 0)} ({row['collisions_at_fault']}) | {_pct(row['N_fail'])} | "
+              f"{_pct(row['p_B'])} | {row['J_bar']:.1f} | {row['J_plan_bar']:.1f} | {cmp} |")
     return 0
 
 

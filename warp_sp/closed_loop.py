@@ -48,8 +48,9 @@ from .cost import cost_terms, terms_dict
 from .params import CostWeights
 from .planning import PlanContext
 from .safety import LAYER_CODE, LAYERS
-from .scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides, is_goal_reached,
-                       min_center_distance, min_obstacle_distance, off_road, reached_path_end, scenario_id_of)
+from .scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides,
+                       is_goal_reached, min_center_distance, min_obstacle_distance, off_road, reached_path_end,
+                       rect_overlap, scenario_id_of)
 
 from .results import FAILURE_REASONS, SUCCESS_REASONS  # noqa: E402  (declared once, with OUTCOMES)
 
@@ -156,6 +157,60 @@ def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_
     return terms_dict(cost_terms(s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist, v_target, weights, dt))
 
 
+#: How a collision happened, after nuPlan's ``no_ego_at_fault_collisions`` metric: the ego stands
+#: (speed <= STOPPED_SPEED); the obstacle stands; the obstacle comes from behind (its centre more
+#: than 150 deg off the ego's heading, seen from the ego's centre); the ego's front edge touches
+#: it; any other contact (lateral).  The ego is at fault in the last three but the rear one.
+COLLISION_TYPES = ("stopped_ego", "stopped_obstacle", "active_rear", "active_front", "active_lateral")
+AT_FAULT_TYPES = ("stopped_obstacle", "active_front", "active_lateral")
+STOPPED_SPEED = 0.05  #: [m/s] nuPlan's threshold of a standing vehicle
+
+
+def classify_collision(scene: Scene, x: float, y: float, heading: float, speed: float, step: int,
+                       ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH) -> Optional[dict]:
+    """What the ego rectangle at (x, y, heading) [m, rad], moving at ``speed`` [m/s], hits at
+    absolute step ``step``: None without contact, else a dict with ``type`` (COLLISION_TYPES),
+    ``at_fault``, the ``obstacle`` column, ``ego_speed`` and ``obstacle_speed`` [m/s] (from its
+    positions one step apart).  With several obstacles in contact, one the ego is at fault for
+    wins.  NumPy only.  Lateral contacts count as at fault (nuPlan: only where the ego straddles
+    lanes or leaves the drivable area; we do not check that, so the count is conservative)."""
+    ob = scene.obstacles
+    if step < 0 or step >= ob.n_steps:
+        return None
+    idx = np.nonzero(ob.valid[step])[0]
+    if len(idx) == 0:
+        return None
+    hit = rect_overlap(x, y, heading, ego_length, ego_width, ob.center[step, idx, 0], ob.center[step, idx, 1],
+                       ob.heading[step, idx], ob.length[idx], ob.width[idx])
+    c, s = math.cos(heading), math.sin(heading)
+    front = (x + 0.5 * ego_length * c, y + 0.5 * ego_length * s)  # the front edge: a rectangle of width 0
+    best = None
+    for j in idx[hit]:
+        j = int(j)
+        other = step - 1 if step > 0 and ob.valid[step - 1, j] else (step + 1 if step + 1 < ob.n_steps
+                                                                      and ob.valid[step + 1, j] else None)
+        v_obs = (float(np.linalg.norm(ob.center[step, j] - ob.center[other, j])) / (abs(step - other) * scene.dt)
+                 if other is not None else 0.0)
+        dx, dy = ob.center[step, j, 0] - x, ob.center[step, j, 1] - y
+        angle = abs(math.atan2(-s * dx + c * dy, c * dx + s * dy))
+        if speed <= STOPPED_SPEED:
+            kind = "stopped_ego"
+        elif v_obs <= STOPPED_SPEED:
+            kind = "stopped_obstacle"
+        elif angle > math.radians(150.0):
+            kind = "active_rear"
+        elif bool(rect_overlap(front[0], front[1], heading + 0.5 * math.pi, ego_width, 0.0, ob.center[step, j, 0],
+                               ob.center[step, j, 1], ob.heading[step, j], ob.length[j], ob.width[j])):
+            kind = "active_front"
+        else:
+            kind = "active_lateral"
+        info = {"type": kind, "at_fault": kind in AT_FAULT_TYPES, "obstacle": j, "ego_speed": float(speed),
+                "obstacle_speed": v_obs}
+        if best is None or (info["at_fault"] and not best["at_fault"]):
+            best = info
+    return best
+
+
 def _stats(ms: list) -> dict:
     if not ms:
         return {"mean_cycle_ms": None, "p95_cycle_ms": None, "std_cycle_ms": None, "max_cycle_ms": None}
@@ -212,6 +267,7 @@ class Episode:
         self.min_rect = math.inf
         self.plans: list = []
         self.reason: Optional[str] = None
+        self.collision: Optional[dict] = None  # classify_collision of the colliding step
         self.success = False
         self.error: Optional[str] = None
         self.goal_hit = self.path_end_hit = False
@@ -293,6 +349,7 @@ class Episode:
             x, y, th, self.step, el, ew))
         if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
             self.reason = "collision"
+            self.collision = _check(sc, "classify_collision", classify_collision)(x, y, th, v, self.step, el, ew)
         elif self._left_road(x, y, th):
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
@@ -382,6 +439,7 @@ class Episode:
             "J_terms": {k: v_ for k, v_ in terms.items() if k != "total"},
             "mean_plan_cost": float(np.mean(self.plan_costs)) if self.plan_costs else None,
             "min_obstacle_distance": _finite_or_none(self.min_rect),
+            "collision": self.collision,
             "n_fallback": int(self.n_fallback),
             "fallback_rate": self.n_fallback / n_plans if cyc else None,
             "mean_n_evaluated": float(np.mean(self.n_eval)) if self.n_eval else None,
@@ -420,8 +478,9 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
     mean/p95/std/max_cycle_ms, J_total, J_terms, mean_plan_cost (the mean cost of the chosen plan
     per cycle, Eq. 7 over the plan's own horizon), min_obstacle_distance (rectangle distance [m],
-    None if never any obstacle), n_fallback, fallback_rate, layers (one letter per cycle, see
-    ``warp_sp.safety.LAYER_CODE``), n_layers, safety_share, planner_failed (the planner itself found
+    None if never any obstacle), collision (``classify_collision`` of the
+    colliding step: type, at_fault, obstacle, speeds; None without one), n_fallback,
+    fallback_rate, layers (one letter per cycle, see ``warp_sp.safety.LAYER_CODE``), n_layers, safety_share, planner_failed (the planner itself found
     nothing feasible in some cycle: the paper's N_fail), first_fail_cycle, goal_reachable,
     mean_n_evaluated, mean_n_validated, mean_n_feasible, stage_ms (mean ms per timing key),
     executed (list of [step, x, y, heading, v, s, d], initial state first), goal_reached,
@@ -532,4 +591,4 @@ def load_records(path: Union[str, os.PathLike]) -> list:
         return [json.loads(line) for line in f if line.strip()]
 
 
-__all__ = ["Episode", "run_scenario", "run_many", "executed_cost", "goal_windows", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "goal_windows", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

@@ -71,4 +71,23 @@ def load_table(run_dir: PathLike) -> dict:
     return json.loads(p.read_text())
 
 
-__all__ = ["SUCCESS_REASONS", "FAILURE_REASONS", "OUTCOMES", "read_records", "record_files", "holds_records", "load_run", "load_manifest", "load_table"]
+def paired_ratio(ref, other, n_boot: int = 10000, seed: int = 0) -> dict:
+    """How ``other``'s mean compares with ``ref``'s over the same scenarios (paired arrays, e.g.
+    each run's J_total on the common-success set): the ratio of the means minus 1, its 95 %
+    percentile-bootstrap interval (scenarios resampled with replacement, ``n_boot`` times, seeded),
+    the median of the per-scenario ratios minus 1, and in how many scenarios ``other`` is lower /
+    higher."""
+    import numpy as np
+
+    a = np.asarray(ref, dtype=np.float64)
+    b = np.asarray(other, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+        raise ValueError(f"paired_ratio: two equal-length 1-D arrays needed, got {a.shape} and {b.shape}")
+    idx = np.random.default_rng(seed).integers(0, len(a), (n_boot, len(a)))
+    boot = b[idx].mean(1) / a[idx].mean(1) - 1.0
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return {"n": int(len(a)), "ratio": float(b.mean() / a.mean() - 1.0), "ci95": (float(lo), float(hi)),
+            "median_ratio": float(np.median(b / a) - 1.0), "lower": int((b < a).sum()), "higher": int((b > a).sum())}
+
+
+__all__ = ["paired_ratio", "SUCCESS_REASONS", "FAILURE_REASONS", "OUTCOMES", "read_records", "record_files", "holds_records", "load_run", "load_manifest", "load_table"]

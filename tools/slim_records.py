@@ -1,0 +1,33 @@
+"""Slim copies of closed-loop records for the repository: the outcome fields only (no executed
+poses, plans or per-cycle times), one JSON line per run.
+
+``python tools/slim_records.py IN.jsonl OUT.slim.jsonl``
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+KEYS = ("scenario_id", "planner", "success", "reason", "goal_reached", "goal_reachable", "planner_failed",
+        "first_fail_cycle", "n_cycles", "n_fallback", "J_total", "mean_plan_cost", "v_target", "goal_timing",
+        "start_off_road", "n_layers", "collision")
+
+
+def main(argv: list) -> int:
+    if len(argv) != 2:
+        print("usage: python tools/slim_records.py IN.jsonl OUT.slim.jsonl", file=sys.stderr)
+        return 2
+    try:
+        with open(argv[0]) as f, open(argv[1], "w") as out:
+            for line in f:
+                if line.strip():
+                    r = json.loads(line)
+                    out.write(json.dumps({k: r.get(k) for k in KEYS}) + "\n")
+    except (OSError, json.JSONDecodeError) as e:
+        print(f"slim_records: {argv[0]}: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
