@@ -10,6 +10,11 @@ so every cycle sees a different obstacle configuration; it is a timing harness, 
 evaluator and on ``BatchEvaluator(graph=True)`` (the evaluation cycle captured as a CUDA graph).
 Warm-up cycles (``--warmup``) are not timed; torch and evaluator threads are set explicitly.
 Writes JSON (device, versions, commit, threads) with median / p95 per stage.
+
+``cvae_sample`` rows time the CVAE sampler alone (``CVAESampler.sample_bev``: the BEV already on
+the host, upload, noise, encode + prior + decode, and the wait for the samples), per N and exec
+path, the quantity of issue 13's "CVAE sample, n = 64" target; the ``cvae`` stage of a cycle adds
+nothing to it but the stage's own timer.
 """
 from __future__ import annotations
 
@@ -49,6 +54,37 @@ def load_problem(path: str):
     ego = EgoState.from_array(d["ego"])
     bs = BevScene.from_arrays(d, prefix="bev_")
     return rp, obs, ego, float(d["v_target"]), int(d["t_start"]), int(d["n_steps"]), d["pose"], bs, str(d["scenario_id"])
+
+
+def cvae_sample_rows(model, args, execs, temperature, rp, obs, ego, vt, t_start, pose, bs) -> list:
+    """The sampler alone: one BEV rendered once, then ``--warmup`` untimed and ``--cycles`` timed
+    ``sample_bev`` calls per (N, exec); median / p95 in ms."""
+    import torch
+
+    from warp_sp.containers import PlanningProblem
+    from warp_sp.planning import PlanContext
+    from warp_sp.sparse import CVAESampler
+
+    rows = []
+    for n, ex in [(int(v), ex) for v in args.n.split(",") for ex in execs]:
+        smp = CVAESampler(model, n, graph=(ex == "graph"), temperature=temperature)
+        ctx = PlanContext(PlanningProblem(rp, obs, ego, vt, t_start), t_start, ego_poses=np.asarray([pose]), scene=bs)
+        smp.render(ctx)
+        ego_row = ctx.problem.ego.as_array()
+        t = []
+        for c in range(args.cycles + args.warmup):
+            t0 = time.perf_counter()
+            smp.sample_bev(ego_row, vt)
+            t.append((time.perf_counter() - t0) * 1e3)
+        a = np.asarray(t[args.warmup:])
+        row = {"N": n, "exec": ex, "amp": str(smp.amp), "median_ms": float(np.median(a)),
+               "p95_ms": float(np.percentile(a, 95))}
+        rows.append(row)
+        print(f"CVAE sample N={n:5d} {ex:<5} (amp {row['amp']}): {row['median_ms']:.3f} ms (p95 {row['p95_ms']:.3f})")
+        del smp
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+    return rows
 
 
 def main(argv=None) -> int:
@@ -142,6 +178,7 @@ def main(argv=None) -> int:
         st = row["stages_ms_median"]
         print(f"SP N={n:5d} {ex:<5} cycle {row['cycle_ms_median']:.2f} ms (p95 {row['cycle_ms_p95']:.2f}): "
               + ", ".join(f"{k} {v:.3f}" for k, v in st.items()))
+    samples = cvae_sample_rows(model, args, execs, temperature, rp, obs, ego, vt, t_start, pose, bs)
     name = torch.cuda.get_device_name(0) if dev.startswith("cuda") else platform.processor() or platform.machine()
     vers = {"python": platform.python_version(), "torch": torch.__version__, "warp": wp.config.version,
             "numpy": np.__version__}
@@ -149,6 +186,7 @@ def main(argv=None) -> int:
            "threads": args.threads, "warmup": args.warmup, "cycles": args.cycles, "warm_start": warm,
            "temperature": temperature,
            "scenario": sid, "cvae_width_mult": cfg.width_mult, "trained_model": trained, "rows": rows,
+           "cvae_sample": samples,
            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,8 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
   Grids use lateral_rows + longitudinal_rows (with per-point obstacle shortlists) +
   combine_rows; arbitrary samples use one fused kernel, direct_rows, which on the CPU scans each
   step's obstacles in an axis-sorted copy and stops early (``obstacles_near``, same results as
-  the full loop).  best_rows is a serial argmin per problem.  Tables are row-major (rows, K).
+  the full loop).  best_rows is a serial argmin per problem (on a GPU: reset_best, note_costs and
+  argmin_cost, in parallel over the candidates).  Tables are row-major (rows, K).
 * **steps** (the GPU shape, for latency): one thread per (step, row) / (step, candidate), the step
   being the slow index so that a warp reads one step of 32 rows: profile_steps (both profiles),
   optionally shortlist_steps (per-point obstacle shortlists, for large grid passes), and
@@ -41,6 +42,11 @@ from __future__ import annotations
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward only: no adjoint code to compile
+
+#: lanes of the feasible count per problem: a candidate adds 1 to lane tid % FEAS_LANES, so the 32
+#: threads of a warp never add to one address (same-address atomics serialise: one counter per
+#: problem took 2.5 ms of a 256 x 19040 batch on an H100)
+FEAS_LANES = wp.constant(32)
 
 # Rejection bits (mirrors warp_sp.containers.REJECT_*).
 SPEED = wp.constant(1)
@@ -188,7 +194,7 @@ class Outputs:
     kprox: wp.array2d(dtype=float)  # (K, P * N) exp(-w_dist min dist) per point  [steps shape]
     best_cost: wp.array(dtype=float)  # (P,)
     best_idx: wp.array(dtype=int)  # (P,) argmin, N if none feasible
-    n_feas: wp.array(dtype=int)  # (P,) feasible candidates
+    n_feas: wp.array2d(dtype=int)  # (P, FEAS_LANES) feasible candidates, in lanes (see note_cost); their sum is the count
     best_info: wp.array2d(dtype=float)  # (P, N_BEST)
     best_traj: wp.array3d(dtype=float)  # (P, K, N_TRAJ)
 
@@ -666,9 +672,10 @@ def add_step_terms(acc: wp.vec4, la: wp.vec4, a: wp.vec4, vt: float) -> wp.vec4:
 
 @wp.func
 def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights, dt: float, s_speed: float,
-                s_acc: float, s_jerk: float, s_prox: float, s_lat: float, e_end: float):
+                s_acc: float, s_jerk: float, s_prox: float, s_lat: float, e_end: float) -> float:
     """Weighted Eq. 7 terms (CostTerm order), raw total (their float32 sum in that order, the
-    same as numpy's ``terms.sum(0)``), total cost (inf unless feasible), bits, points.
+    same as numpy's ``terms.sum(0)``), total cost (inf unless feasible; also returned, so that
+    the caller need not read it back), bits, points.
     e_end = v_target - s_d(T): the speed cost-to-go w_v t_tail e_end^2 joins the speed term."""
     t_speed = w.w_v * (s_speed * dt + w.t_tail * e_end * e_end)
     t_acc = w.w_a * s_acc * dt
@@ -696,6 +703,7 @@ def write_terms(out: Outputs, tid: int, n: int, T: float, flag: int, w: Weights,
     out.cost[tid] = total
     out.reasons[tid] = flag
     out.npts[tid] = n
+    return total
 
 
 # --- rows shape (CPU) ---------------------------------------------------------------------------
@@ -920,7 +928,37 @@ def best_rows(n_per_problem: int, out: Outputs):
             idx = i
     out.best_cost[p] = best
     out.best_idx[p] = idx
-    out.n_feas[p] = cnt
+    out.n_feas[p, 0] = cnt
+    for j in range(1, FEAS_LANES):
+        out.n_feas[p, j] = 0
+
+
+@wp.func
+def note_cost(out: Outputs, p: int, tid: int, c: float):
+    """Count a feasible cost of problem p (in lane tid % FEAS_LANES) and lower out.best_cost[p] to
+    it (32-bit atomics; a plain read first, so most candidates skip the atomic min)."""
+    if c < wp.inf:
+        wp.atomic_add(out.n_feas, p, tid % FEAS_LANES, 1)
+        if c < out.best_cost[p]:
+            wp.atomic_min(out.best_cost, p, c)
+
+
+@wp.kernel
+def reset_best(n_per_problem: int, out: Outputs):
+    """Problem p's argmin before a pass: no cost, index N, no feasible candidate."""
+    p = wp.tid()
+    out.best_cost[p] = wp.inf
+    out.best_idx[p] = n_per_problem
+    for j in range(FEAS_LANES):
+        out.n_feas[p, j] = 0
+
+
+@wp.kernel
+def note_costs(n_per_problem: int, out: Outputs):
+    """One thread per candidate: ``note_cost`` of its cost (the rows shape's parallel argmin on a
+    GPU, with reset_best before and argmin_cost after: the same result as best_rows)."""
+    tid = wp.tid()
+    note_cost(out, tid // n_per_problem, tid, out.cost[tid])
 
 
 # --- steps shape (GPU) --------------------------------------------------------------------------
@@ -944,7 +982,8 @@ def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables,
     if gid < n_problems:
         out.best_cost[gid] = wp.inf
         out.best_idx[gid] = lay.n
-        out.n_feas[gid] = 0
+        for j in range(FEAS_LANES):
+            out.n_feas[gid, j] = 0
     if k >= lim.k_max:
         return
     t = float(k) * lim.dt
@@ -1035,9 +1074,10 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
 @wp.kernel
 def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables, out: Outputs):
     """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost
-    and count of the feasible ones.  Four steps per iteration, their loads issued first (past the
-    last point the index is clamped to it and the step is not added), so the sums are those of
-    the serial loop, bit for bit."""
+    and count of the feasible ones.  Eight steps per iteration, their loads issued first (past
+    the last point the index is clamped to it and the step is not added), so the sums are those
+    of the serial loop, bit for bit: a small pass waits for this thread's chain of loads (N = 1000
+    on an H100: 15.9 us one step at a time, 11.2 us four at a time)."""
     tid = wp.tid()
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
@@ -1055,19 +1095,43 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
         k1 = wp.min(k + 1, last)
         k2 = wp.min(k + 2, last)
         k3 = wp.min(k + 3, last)
+        k4 = wp.min(k + 4, last)
+        k5 = wp.min(k + 5, last)
+        k6 = wp.min(k + 6, last)
+        k7 = wp.min(k + 7, last)
         la0 = tab.lat[k, lr]
         la1 = tab.lat[k1, lr]
         la2 = tab.lat[k2, lr]
         la3 = tab.lat[k3, lr]
+        la4 = tab.lat[k4, lr]
+        la5 = tab.lat[k5, lr]
+        la6 = tab.lat[k6, lr]
+        la7 = tab.lat[k7, lr]
         a0 = tab.lon_a[k, orow]
         a1 = tab.lon_a[k1, orow]
         a2 = tab.lon_a[k2, orow]
         a3 = tab.lon_a[k3, orow]
+        a4 = tab.lon_a[k4, orow]
+        a5 = tab.lon_a[k5, orow]
+        a6 = tab.lon_a[k6, orow]
+        a7 = tab.lon_a[k7, orow]
         x0 = out.kprox[k, tid]
         x1 = out.kprox[k1, tid]
         x2 = out.kprox[k2, tid]
         x3 = out.kprox[k3, tid]
-        flag = flag | out.kflag[k, tid] | out.kflag[k1, tid] | out.kflag[k2, tid] | out.kflag[k3, tid]
+        x4 = out.kprox[k4, tid]
+        x5 = out.kprox[k5, tid]
+        x6 = out.kprox[k6, tid]
+        x7 = out.kprox[k7, tid]
+        f0 = out.kflag[k, tid]
+        f1 = out.kflag[k1, tid]
+        f2 = out.kflag[k2, tid]
+        f3 = out.kflag[k3, tid]
+        f4 = out.kflag[k4, tid]
+        f5 = out.kflag[k5, tid]
+        f6 = out.kflag[k6, tid]
+        f7 = out.kflag[k7, tid]
+        flag = flag | f0 | f1 | f2 | f3 | f4 | f5 | f6 | f7
         acc = add_step_terms(acc, la0, a0, vt)
         prox = prox + x0
         if k + 1 < n:
@@ -1079,14 +1143,22 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
         if k + 3 < n:
             acc = add_step_terms(acc, la3, a3, vt)
             prox = prox + x3
-        k = k + 4
-    write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3],
-                vt - lay.cand[tid, 1])
-    c = out.cost[tid]
-    if c < wp.inf:
-        wp.atomic_add(out.n_feas, p, 1)
-        if c < out.best_cost[p]:  # (a plain read first: most candidates skip the atomic)
-            wp.atomic_min(out.best_cost, p, c)
+        if k + 4 < n:
+            acc = add_step_terms(acc, la4, a4, vt)
+            prox = prox + x4
+        if k + 5 < n:
+            acc = add_step_terms(acc, la5, a5, vt)
+            prox = prox + x5
+        if k + 6 < n:
+            acc = add_step_terms(acc, la6, a6, vt)
+            prox = prox + x6
+        if k + 7 < n:
+            acc = add_step_terms(acc, la7, a7, vt)
+            prox = prox + x7
+        k = k + 8
+    c = write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3],
+                    vt - lay.cand[tid, 1])
+    note_cost(out, p, tid, c)
 
 
 @wp.kernel
@@ -1152,7 +1224,10 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outpu
             for j in range(N_TERMS + 4):
                 out.best_info[p, 1 + j] = 0.0
             out.best_info[p, N_TERMS + 6] = -1.0
-        out.best_info[p, N_TERMS + 5] = float(out.n_feas[p])
+        nf = int(0)
+        for j in range(FEAS_LANES):
+            nf = nf + out.n_feas[p, j]
+        out.best_info[p, N_TERMS + 5] = float(nf)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1249,6 +1324,15 @@ def launch_direct_rows(n_total, lay, st, road, obs, ego, lim, w, out, *, device,
 def launch_best_rows(n_problems, n_per_problem, out, *, device, cache=None):
     """Writes out.best_cost, out.best_idx and out.n_feas (serial argmin and count per problem)."""
     _launch(best_rows, n_problems, [n_per_problem, out], device, cache)
+
+
+def launch_parallel_argmin(n_problems, n_per_problem, out, *, device, cache=None):
+    """Writes out.best_cost, out.best_idx and out.n_feas as launch_best_rows does, in parallel over
+    the candidates (reset_best, note_costs, argmin_cost): for GPUs, where the serial scan of
+    best_rows is one thread per problem."""
+    _launch(reset_best, n_problems, [n_per_problem, out], device, cache)
+    _launch(note_costs, n_problems * n_per_problem, [n_per_problem, out], device, cache)
+    _launch(argmin_cost, n_problems * n_per_problem, [n_per_problem, out], device, cache)
 
 
 def launch_profile_steps(lat_rows, lon_rows, n_problems, lay, st, road, lim, tab, out, *, device, cache=None):

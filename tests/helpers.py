@@ -108,3 +108,44 @@ def shortlist_passes(device: str, list_cap: int, variants) -> tuple:
         out[name]["best"] = ev.best_plan().index
     return probs, grid, out
 
+
+
+def argmin_pair(device: str, ties: bool) -> None:
+    """best_rows (serial per problem) and launch_parallel_argmin (atomics over the candidates) on
+    the same costs of a batch on ``device``: the same best cost, index and feasible count for
+    every problem, with ties of the minimum (the lowest index wins), a problem with nothing
+    feasible and one where everything is; both against numpy."""
+    import warp as wp
+
+    import kernels.frenet as K
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.params import EvalConfig
+
+    rng = np.random.default_rng(5)
+    P, N = 6, 257
+    cost = rng.uniform(1.0, 50.0, (P, N)).astype(np.float32)
+    cost[rng.random((P, N)) < 0.4] = np.inf
+    cost[2] = np.inf  # nothing feasible
+    cost[3] = rng.uniform(1.0, 2.0, N)  # everything feasible
+    if ties:
+        cost[0, [40, 7, 200]] = 0.5  # the minimum three times: index 7 wins
+        cost[4, [N - 1, N - 2]] = 0.25
+    ev = BatchEvaluator(EvalConfig(), device=device, shape="rows")
+    ev.set_problems([random_problem(rng, n_obs=2) for _ in range(P)])
+    ev.evaluate(np.tile(random_candidates(rng, N)[None], (P, 1, 1)), output="numpy")
+    out = ev._main.out
+    got = {}
+    for name, launch in (("serial", K.launch_best_rows), ("parallel", K.launch_parallel_argmin)):
+        wp.copy(out.cost, wp.array(cost.reshape(-1), dtype=wp.float32, device=device), count=P * N)
+        launch(P, N, out, device=ev.device)
+        got[name] = [a.numpy()[:P].copy() for a in (out.best_cost, out.best_idx)]
+        got[name].append(out.n_feas.numpy()[:P].sum(1))  # the lanes of the count
+    for a, b in zip(got["serial"], got["parallel"]):
+        np.testing.assert_array_equal(a, b)
+    best_cost, best_idx, n_feas = got["parallel"]
+    np.testing.assert_array_equal(n_feas, np.isfinite(cost).sum(1))
+    assert best_idx[2] == N and best_cost[2] == np.inf and n_feas[3] == N
+    for p in (0, 1, 3, 4, 5):
+        assert best_idx[p] == int(np.argmin(cost[p])) and best_cost[p] == cost[p].min()
+    if ties:
+        assert best_idx[0] == 7 and best_idx[4] == N - 2

@@ -15,7 +15,7 @@ from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
 from warp_sp.params import EvalConfig, SamplingGrid
 from warp_sp.reference import evaluate_reference
 
-from .helpers import assert_matches, random_candidates, random_problem, shortlist_passes, with_random_corridor
+from .helpers import argmin_pair, assert_matches, random_candidates, random_problem, shortlist_passes, with_random_corridor
 
 init_warp()
 HAS_CUDA = wp.get_cuda_device_count() > 0
@@ -169,6 +169,12 @@ def test_rows_and_steps_agree_on_cuda():
         np.testing.assert_array_equal(np.array(r.reasons), out["steps"][0])
         np.testing.assert_array_equal(np.array(r.cost), out["steps"][1])
         assert g.best_plan().index[0] == out["steps"][2]
+
+
+def test_parallel_argmin_equals_the_serial_one_on_cuda():
+    """The rows shape's parallel argmin (atomics) against best_rows' serial scan on the GPU."""
+    for ties in (False, True):
+        argmin_pair(DEV, ties)
 
 
 def test_steps_shortlists_equal_the_full_loop_on_cuda():

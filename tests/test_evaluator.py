@@ -17,7 +17,7 @@ from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
-from .helpers import assert_matches, crowded_problem, random_candidates, random_problem, shortlist_passes
+from .helpers import argmin_pair, assert_matches, crowded_problem, random_candidates, random_problem, shortlist_passes
 
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -469,3 +469,12 @@ def test_score_equals_evaluate_and_keeps_the_last_results(shape):
     with pytest.raises(ValueError, match="N = 0"):
         ev.set_problem(prob)
         ev.score(pool[:0])
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_parallel_argmin_equals_the_serial_one(ties):
+    """The rows shape's argmin on a GPU (``launch_parallel_argmin``: reset, atomic min and count
+    over the candidates, then the lowest index of the minimum) against best_rows' serial scan
+    (the CPU's), run here on the CPU on the same costs (``helpers.argmin_pair``; the CUDA check
+    runs it on the GPU)."""
+    argmin_pair("cpu", ties)

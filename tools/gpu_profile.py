@@ -177,9 +177,15 @@ def main(argv=None):
             r = _median_ms(lambda e=ev: (e.evaluate(cand, factors=gs.factors), e.best_plan()), sync,
                            max(5, a.repeats // 20), warmup=3)
             label = shape if smin is None else f"{shape}/{'short' if smin == 0 else 'full'}"
-            rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r})
+            nodes = {}
+            for key, hit in list(ev._main.launches._cmds.items()):  # each kernel of the batch pass alone
+                g = _graph_of(ev.device, hit[0].launch, 2)
+                nodes[f"{key[0]}|{key[1]}|dim{hit[2]}"] = _median_ms(g, sync, 5, warmup=1)["median_ms"] / 2
+            rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r, "nodes_ms": nodes})
             print(f"P={a.batch_p} N={gs.factors.n} shape {label}: {r['median_ms']:.3f} ms (p95 {r['p95_ms']:.3f})",
                   flush=True)
+            for k, v in nodes.items():
+                print(f"    {v:9.3f} ms  {k}", flush=True)
             del ev
     res = {"label": a.label, "device": wp.get_device(dev).name, "warp": wp.config.version,
            "python": platform.python_version(), "rows": rows}

@@ -722,7 +722,7 @@ class BatchEvaluator:
             _set(out, "npts", B.get("npts", (n_total,), int))
             _set(out, "best_cost", B.get("best_cost", (P,), float))
             _set(out, "best_idx", B.get("best_idx", (P,), int))
-            _set(out, "n_feas", B.get("n_feas", (P,), int))
+            _set(out, "n_feas", B.get("n_feas", (P, K.FEAS_LANES), int))
             info, traj, _ = B.get_best(P, Kmax)
             _set(out, "best_info", info)
             _set(out, "best_traj", traj)
@@ -776,8 +776,10 @@ class BatchEvaluator:
                 K.launch_combine_rows(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, pool=self._pool,
                                       chunks=chunks, cache=cache)
             argmin = chosen or not dev.is_cpu
-            if argmin:
+            if argmin and dev.is_cpu:
                 K.launch_best_rows(P, N, out, device=dev, cache=cache)
+            elif argmin:  # a serial scan per problem took 2.5 ms of a 256 x 19040 batch on an H100
+                K.launch_parallel_argmin(P, N, out, device=dev, cache=cache)
         else:
             argmin = True
             K.launch_profile_steps(P * n_lat, P * n_lon, P, lay, st, road, lim, tab, out, device=dev, cache=cache)

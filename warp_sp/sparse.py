@@ -218,11 +218,21 @@ class CVAESampler:
         t = time.perf_counter()
         self.render(ctx)
         t1 = time.perf_counter()
+        x = self.sample_bev(ctx.problem.ego.as_array(), ctx.problem.v_target)
+        t2 = time.perf_counter()
+        self.last_timings = {"bev": t1 - t, "cvae": t2 - t1}
+        return x
+
+    @torch.inference_mode()
+    def sample_bev(self, ego_row: np.ndarray, v_target: float) -> torch.Tensor:
+        """The N samples of the BEV last rendered into the host buffer (``render``): upload, noise,
+        encode + prior + decode (the graph on CUDA), then wait for them.  ego_row: the ego's
+        (s, s_d, s_dd, d, d_d, d_dd) for an ego-state model."""
         if self._bev_t is not self._bev_host:
             self._bev_t.copy_(self._bev_host, non_blocking=True)
         cfg = self.model.config
         if cfg.ego_state:
-            self._ego_t.copy_(ego_input(cfg, ctx.problem.ego.as_array(), ctx.problem.v_target), non_blocking=True)
+            self._ego_t.copy_(ego_input(cfg, ego_row, v_target), non_blocking=True)
         if self.graph:
             x = self._run_static()
         else:
@@ -231,8 +241,6 @@ class CVAESampler:
                                   temperature=self.temperature)
         if x.device.type == "cuda":
             torch.cuda.synchronize(x.device)
-        t2 = time.perf_counter()
-        self.last_timings = {"bev": t1 - t, "cvae": t2 - t1}
         return x.contiguous()
 
 
