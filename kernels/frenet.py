@@ -1076,8 +1076,9 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
     """Per candidate: reduce its steps (in step order) to terms, cost and bits; atomic min cost
     and count of the feasible ones.  Eight steps per iteration, their loads issued first (past
     the last point the index is clamped to it and the step is not added), so the sums are those
-    of the serial loop, bit for bit: a small pass waits for this thread's chain of loads (N = 1000
-    on an H100: 15.9 us one step at a time, 11.2 us four at a time)."""
+    of the serial loop, bit for bit: a small pass waits for this thread's chain of loads (N = 1000:
+    15.9 us one step at a time and 11.8 us four at a time on an H200; 11.0 us four and 10.0 us
+    eight at a time on an H100)."""
     tid = wp.tid()
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
@@ -1173,9 +1174,10 @@ def argmin_cost(n_per_problem: int, out: Outputs):
 # --- the chosen plan ------------------------------------------------------------------------------
 
 @wp.kernel
-def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outputs):
-    """One thread per (problem, step): the argmin candidate's trajectory row, recomputed from its
-    end state with the same functions (zeros past its last point or if none is feasible), and
+def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables, out: Outputs, steps: int):
+    """One thread per (problem, step): the argmin candidate's trajectory row (zeros past its last
+    point or if none is feasible): after a steps-shape pass (steps = 1) from the pass's own
+    step-major profile tables, else recomputed from its end state with the same functions; and
     the problem's summary row best_info[p] = (cost, terms, d_f, s_d_f, T, n_steps, feasible count,
     index or -1)."""
     tid = wp.tid()
@@ -1188,21 +1190,32 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, out: Outpu
     if i < lay.n:
         n = candidate_points(lay, ci, lim)
     if k < n:
-        d1 = lay.cand[ci, 0]
-        v1 = lay.cand[ci, 1]
-        T = lay.cand[ci, 2]
-        s0 = st.state[p, 0]
-        sv0 = st.state[p, 1]
-        sa0 = st.state[p, 2]
-        d0 = st.state[p, 3]
-        dv0 = st.state[p, 4]
-        da0 = st.state[p, 5]
         t = float(k) * lim.dt
-        la = quintic_point(d0, dv0, da0, quintic(d0, dv0, da0, d1, T), t)
-        a = quartic_point(s0, sv0, sa0, quartic(sv0, sa0, v1, T), t)
-        u = path_u(road, p, a[0])
-        b = ref_b(road, p, u)
-        c = ref_c(road, p, u)
+        la = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        a = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        b = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        c = wp.vec4(0.0, 0.0, 0.0, 0.0)
+        if steps != 0:  # the tables hold this candidate's points (one chain of loads less to wait for)
+            orow = lon_row_of(lay, ci)
+            la = tab.lat[k, lat_row_of(lay, ci)]
+            a = tab.lon_a[k, orow]
+            b = tab.lon_b[k, orow]
+            c = tab.lon_c[k, orow]
+        else:
+            d1 = lay.cand[ci, 0]
+            v1 = lay.cand[ci, 1]
+            T = lay.cand[ci, 2]
+            s0 = st.state[p, 0]
+            sv0 = st.state[p, 1]
+            sa0 = st.state[p, 2]
+            d0 = st.state[p, 3]
+            dv0 = st.state[p, 4]
+            da0 = st.state[p, 5]
+            la = quintic_point(d0, dv0, da0, quintic(d0, dv0, da0, d1, T), t)
+            a = quartic_point(s0, sv0, sa0, quartic(sv0, sa0, v1, T), t)
+            u = path_u(road, p, a[0])
+            b = ref_b(road, p, u)
+            c = ref_c(road, p, u)
         sl = frenet_slope(la, a, c[1], lim.min_sd)
         mo = cartesian_motion(la, a, c, sl)
         traj_row(out.best_traj, p, k, t, la, a, b, c, sl, mo, cartesian_pose(la, b, mo))
@@ -1365,6 +1378,7 @@ def launch_argmin(n_total, n_per_problem, out, *, device, cache=None):
     _launch(argmin_cost, n_total, [n_per_problem, out], device, cache)
 
 
-def launch_best_trajectory(n_problems, lay, st, road, lim, out, *, device, cache=None):
-    """Writes out.best_traj (P, K, N_TRAJ) and out.best_info (P, N_BEST) from out.best_idx."""
-    _launch(best_trajectory, n_problems * lim.k_max, [lay, st, road, lim, out], device, cache)
+def launch_best_trajectory(n_problems, lay, st, road, lim, tab, out, steps, *, device, cache=None):
+    """Writes out.best_traj (P, K, N_TRAJ) and out.best_info (P, N_BEST) from out.best_idx (steps:
+    the pass was a steps-shape one, whose tables it reads)."""
+    _launch(best_trajectory, n_problems * lim.k_max, [lay, st, road, lim, tab, out, int(steps)], device, cache)

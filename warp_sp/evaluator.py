@@ -789,7 +789,7 @@ class BatchEvaluator:
             K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
             K.launch_argmin(n_total, N, out, device=dev, cache=cache)
         if chosen:
-            K.launch_best_trajectory(P, lay, st, road, lim, out, device=dev, cache=cache)
+            K.launch_best_trajectory(P, lay, st, road, lim, tab, out, shape == "steps", device=dev, cache=cache)
         if readback:
             self._read_best(B, P)
         return argmin
@@ -820,7 +820,7 @@ class BatchEvaluator:
         desc = self._prepare(B, cand, N, factors, want_traj)
         argmin = self._issue(B, desc, want_traj, chosen=False, readback=False)
         self._inflight = self.device.is_cuda
-        B.last = {"P": P, "N": N, "chosen": False, "readback": False, "argmin": argmin}
+        B.last = {"P": P, "N": N, "chosen": False, "readback": False, "argmin": argmin, "steps": desc[7] == "steps"}
         return self._results(B, kind if output is None else output, P, N, want_traj)
 
     def _run_graph(self, candidates, factors, validate, output) -> CandidateResults:
@@ -905,8 +905,8 @@ class BatchEvaluator:
         P = B.last["P"]
         if not B.last["chosen"]:
             self._argmin(B)
-            K.launch_best_trajectory(P, B.lay, self._starts, self._road, self._lim, B.out, device=self.device,
-                                     cache=B.launches)
+            K.launch_best_trajectory(P, B.lay, self._starts, self._road, self._lim, B.tab, B.out,
+                                     B.last["steps"], device=self.device, cache=B.launches)
             B.last["chosen"] = True
         if self.device.is_cpu:
             info = B.view(B.out.best_info)[:P]
