@@ -13,8 +13,10 @@ Writes JSON (device, versions, commit, threads) with median / p95 per stage.
 
 ``cvae_sample`` rows time the CVAE sampler alone (``CVAESampler.sample_bev``: the BEV already on
 the host, upload, noise, encode + prior + decode, and the wait for the samples), per N and exec
-path, the quantity of issue 13's "CVAE sample, n = 64" target; the ``cvae`` stage of a cycle adds
-nothing to it but the stage's own timer.
+path, called back to back: the quantity of issue 13's "CVAE sample, n = 64" target.  The ``cvae``
+stage of a cycle times the same call between the BEV rendering and the evaluation; it has come
+out 0.13 ms longer on an H100 (host caches and the launch queue after the other stages, we
+think; not measured), so both are reported.
 """
 from __future__ import annotations
 

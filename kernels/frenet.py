@@ -30,10 +30,11 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
   being the slow index so that a warp reads one step of 32 rows: profile_steps (both profiles),
   optionally shortlist_steps (per-point obstacle shortlists, for large grid passes), and
   candidate_steps; then candidate_sums reduces each candidate's steps (in step order, so the
-  sums are deterministic) and argmin_cost picks the best with 32-bit atomics.  Tables and the
+  sums are deterministic) and argmin_cost picks the best with 32-bit atomics (the feasible count
+  in FEAS_LANES lanes per problem, so that a warp's atomics never share an address).  Tables and the
   per-step outputs are step-major (K, rows).  The serial chain of one thread (its loads, one
-  after the other) is what a small pass waits for, so candidate_sums issues four steps' loads at
-  a time.
+  after the other) is what a small pass waits for, so candidate_sums issues eight steps' loads
+  at a time, and best_trajectory reads the pass's tables instead of recomputing the points.
 
 best_trajectory writes the argmin candidate's trajectory and a summary row for every problem.
 """
@@ -1339,13 +1340,23 @@ def launch_best_rows(n_problems, n_per_problem, out, *, device, cache=None):
     _launch(best_rows, n_problems, [n_per_problem, out], device, cache)
 
 
+def launch_reset_best(n_problems, n_per_problem, out, *, device, cache=None):
+    """Writes out.best_cost = inf, out.best_idx = N and out.n_feas = 0 for every problem."""
+    _launch(reset_best, n_problems, [n_per_problem, out], device, cache)
+
+
+def launch_note_costs(n_total, n_per_problem, out, *, device, cache=None):
+    """Atomic min of out.cost into out.best_cost and count into out.n_feas (after launch_reset_best)."""
+    _launch(note_costs, n_total, [n_per_problem, out], device, cache)
+
+
 def launch_parallel_argmin(n_problems, n_per_problem, out, *, device, cache=None):
     """Writes out.best_cost, out.best_idx and out.n_feas as launch_best_rows does, in parallel over
-    the candidates (reset_best, note_costs, argmin_cost): for GPUs, where the serial scan of
-    best_rows is one thread per problem."""
-    _launch(reset_best, n_problems, [n_per_problem, out], device, cache)
-    _launch(note_costs, n_problems * n_per_problem, [n_per_problem, out], device, cache)
-    _launch(argmin_cost, n_problems * n_per_problem, [n_per_problem, out], device, cache)
+    the candidates (reset, note, argmin): for GPUs, where the serial scan of best_rows is one
+    thread per problem."""
+    launch_reset_best(n_problems, n_per_problem, out, device=device, cache=cache)
+    launch_note_costs(n_problems * n_per_problem, n_per_problem, out, device=device, cache=cache)
+    launch_argmin(n_problems * n_per_problem, n_per_problem, out, device=device, cache=cache)
 
 
 def launch_profile_steps(lat_rows, lon_rows, n_problems, lay, st, road, lim, tab, out, *, device, cache=None):

@@ -277,14 +277,21 @@ def test_collisions_are_classified_by_who_hit_whom():
         ((-4.5, 0.0, 0.0, 4.8, 2.0, 8.0), 5.0, "active_rear", False),
         ((4.5, 0.0, 0.0, 4.8, 2.0, 2.0), 5.0, "active_front", True),
         ((-0.5, 1.8, 0.0, 3.0, 2.0, 5.0), 5.0, "active_lateral", True),
+        # behind-left: 152 deg off the heading seen from the centre, 130 deg from the rear axle
+        # (1.42 m back), where nuPlan measures: a lateral contact, not a rear one
+        ((-2.5, 1.3, 0.0, 4.8, 2.0, 8.0), 5.0, "active_lateral", True),
     ]
     for box, v, kind, fault in cases:
         c = classify_collision(_moving([box]), 0.0, 0.0, 0.0, v, 5, L, W)
         assert c is not None and c["type"] == kind and c["at_fault"] is fault, (box, c)
         assert c["obstacle"] == 0 and c["ego_speed"] == v
         assert c["obstacle_speed"] == pytest.approx(box[5], abs=1e-9)
-    # 10 cm behind the ego's rear: no contact
-    assert classify_collision(_moving([(-(0.5 * L + 2.4 + 0.1), 0.0, 0.0, 4.8, 2.0, 8.0)]), 0, 0, 0, 5.0, 5, L, W) is None
+    # 10 cm behind the ego's rear: no contact; told there is one (the caller's test rounded
+    # otherwise), the nearest obstacle is classified
+    near = _moving([(-(0.5 * L + 2.4 + 0.1), 0.0, 0.0, 4.8, 2.0, 8.0), (30.0, 0.0, 0.0, 4.8, 2.0, 0.0)])
+    assert classify_collision(near, 0, 0, 0, 5.0, 5, L, W) is None
+    c = classify_collision(near, 0, 0, 0, 5.0, 5, L, W, assume_contact=True)
+    assert c["obstacle"] == 0 and c["type"] == "active_rear"
     # hit from behind and touching the car ahead at once: the ego is at fault
     both = _moving([(-4.5, 0.0, 0.0, 4.8, 2.0, 8.0), (4.5, 0.0, 0.0, 4.8, 2.0, 2.0)])
     c = classify_collision(both, 0.0, 0.0, 0.0, 5.0, 5, L, W)

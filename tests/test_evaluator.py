@@ -478,3 +478,29 @@ def test_parallel_argmin_equals_the_serial_one(ties):
     (the CPU's), run here on the CPU on the same costs (``helpers.argmin_pair``; the CUDA check
     runs it on the GPU)."""
     argmin_pair("cpu", ties)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_chosen_plan_from_the_tables_equals_the_recomputed_one(grid):
+    """After a steps-shape pass the chosen trajectory is read from the pass's own profile tables;
+    after a rows-shape pass it is recomputed from the end state with the same functions.  On the
+    CPU the two are bit for bit the same, for grid (factorised) and arbitrary candidates, with
+    short horizons and invalid rows among them."""
+    rng = np.random.default_rng(31)
+    probs = [random_problem(rng, n_obs=4, t0=int(rng.integers(0, 10))) for _ in range(3)]
+    if grid:
+        g = SamplingGrid.uniform(5).candidates()
+        cand, factors = np.stack([g] * 3), factorize(g)
+    else:
+        cand, factors = np.stack([random_candidates(rng, 60) for _ in probs]), None
+        cand[:, :5, 2] = 0.35  # 4-point plans
+        cand[1, 7] = np.nan
+    plans = {}
+    for shape in ("steps", "rows"):
+        ev = BatchEvaluator(EvalConfig(), device="cpu", shape=shape, cpu_threads=1)
+        ev.set_problems(probs)
+        ev.evaluate(cand, factors=factors, validate=False)
+        plans[shape] = ev.best_plan()
+    np.testing.assert_array_equal(plans["steps"].index, plans["rows"].index)
+    assert (plans["rows"].index >= 0).all()
+    np.testing.assert_array_equal(plans["steps"].traj, plans["rows"].traj)

@@ -47,6 +47,9 @@ def main(argv: list) -> int:
     kind_of = {s.label: k for k, s in _specs().items()}
     common = set.intersection(*[{r["scenario_id"] for r in recs if r["success"] and r.get("J_total") is not None}
                                 for recs in runs.values()])
+    if not common:
+        print("ablation_table: no scenario that every run completes successfully; nothing to compare", file=sys.stderr)
+        return 2
     print(f"common-success set: {len(common)} scenarios\n")
     print("| run | goal | goal, reachable | collisions (at fault) | N_fail | p_B | J̄ (common) | J̄ plan (common) "
           "| J̄ vs the first run (95 % CI; lower / higher) |")

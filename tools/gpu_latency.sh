@@ -3,7 +3,8 @@
 #
 #   here:  rm -rf build/base && mkdir -p build/base && git archive <BASE> warp_sp kernels eval tests tools \
 #              results/sp_timing | tar -x -C build/base
-#   call:  carry .device, build/base, build/scene_cache/bundled;  bash tools/gpu_latency.sh [STAGES]
+#   call:  carry .device, build/base, build/scene_cache/bundled;  BASE_COMMIT=<BASE> bash tools/gpu_latency.sh [STAGES]
+#          (BASE_COMMIT names the baseline in its JSON files, which git would otherwise give this tree's commit)
 #
 # STAGES (default "profile checks bench sp"), each bounded by its own timeout, results in $OUT as soon
 # as each exists:
@@ -44,6 +45,8 @@ else
   SP=(--device cuda --n 64 --cycles 100 --warmup 10 --threads 1 --exec eager,graph)
 fi
 PROBLEM=results/sp_timing/DEU_Flensburg-15_1_T-1.npz
+# the baseline tree lies inside this checkout: without this its JSON would name this tree's commit
+BASE_ENV=(env GIT_DIR=/nonexistent WARP_SP_COMMIT="${BASE_COMMIT:-baseline (build/base)}")
 run() {  # run NAME TIMEOUT_S DIR CMD...: one step, its log in $OUT
   local name=$1 lim=$2 dir=$3; shift 3
   local t0; t0=$(date +%s)
@@ -56,7 +59,7 @@ for stage in ${1:-profile checks bench sp}; do
   case "$stage" in
   profile)
     run profile_new 150 "$ROOT" python3 tools/gpu_profile.py "${PROF[@]}" --label new --out "$OUT/profile_new.json"
-    run profile_base 150 "$ROOT/build/base" python3 "$ROOT/tools/gpu_profile.py" "${PROF[@]}" --label base \
+    run profile_base 150 "$ROOT/build/base" "${BASE_ENV[@]}" python3 "$ROOT/tools/gpu_profile.py" "${PROF[@]}" --label base \
       --out "$OUT/profile_base.json"
     ;;
   checks)
@@ -65,7 +68,7 @@ for stage in ${1:-profile checks bench sp}; do
     ;;
   bench)
     run bench_new 150 "$ROOT" python3 -m eval.bench "${BENCH[@]}" --out "$OUT/bench_new.json"
-    run bench_base 150 "$ROOT/build/base" python3 -m eval.bench "${BENCH[@]}" --out "$OUT/bench_base.json"
+    run bench_base 150 "$ROOT/build/base" "${BASE_ENV[@]}" python3 -m eval.bench "${BENCH[@]}" --out "$OUT/bench_base.json"
     ;;
   sp)
     run sp_new 120 "$ROOT" python3 -m eval.sp_timing --problem "$PROBLEM" "${SP[@]}" --out "$OUT/sp_timing_new.json"
@@ -73,7 +76,7 @@ for stage in ${1:-profile checks bench sp}; do
       --temperature 1 --out "$OUT/sp_timing_new_paper.json"
     run sp_new_w1 120 "$ROOT" python3 -m eval.sp_timing --problem "$PROBLEM" "${SP[@]}" --width-mult 1.0 \
       --out "$OUT/sp_timing_new_w1.json"
-    run sp_base 120 "$ROOT/build/base" python3 -m eval.sp_timing --problem "$PROBLEM" "${SP[@]}" \
+    run sp_base 120 "$ROOT/build/base" "${BASE_ENV[@]}" python3 -m eval.sp_timing --problem "$PROBLEM" "${SP[@]}" \
       --out "$OUT/sp_timing_base.json"
     ;;
   *) echo "gpu_latency.sh: unknown stage $stage" >&2; exit 2;;

@@ -159,21 +159,30 @@ def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_
 
 #: How a collision happened, after nuPlan's ``no_ego_at_fault_collisions`` metric: the ego stands
 #: (speed <= STOPPED_SPEED); the obstacle stands; the obstacle comes from behind (its centre more
-#: than 150 deg off the ego's heading, seen from the ego's centre); the ego's front edge touches
-#: it; any other contact (lateral).  The ego is at fault in the last three but the rear one.
+#: than 150 deg off the ego's heading, seen from the ego's rear axle, as nuPlan measures it); the
+#: ego's front edge touches it; any other contact (lateral).  The ego is at fault for the
+#: stopped-obstacle, front and lateral contacts.
 COLLISION_TYPES = ("stopped_ego", "stopped_obstacle", "active_rear", "active_front", "active_lateral")
 AT_FAULT_TYPES = ("stopped_obstacle", "active_front", "active_lateral")
 STOPPED_SPEED = 0.05  #: [m/s] nuPlan's threshold of a standing vehicle
+#: [m] the ego's rear axle behind its centre: b (centre of gravity to rear axle) of the default
+#: vehicle, commonroad-vehicle-models parameters_vehicle3 (VW Vanagon), the CoG taken at the centre
+REAR_AXLE_OFFSET = 1.4227
 
 
 def classify_collision(scene: Scene, x: float, y: float, heading: float, speed: float, step: int,
-                       ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH) -> Optional[dict]:
+                       ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
+                       rear_axle: float = REAR_AXLE_OFFSET, assume_contact: bool = False) -> Optional[dict]:
     """What the ego rectangle at (x, y, heading) [m, rad], moving at ``speed`` [m/s], hits at
     absolute step ``step``: None without contact, else a dict with ``type`` (COLLISION_TYPES),
     ``at_fault``, the ``obstacle`` column, ``ego_speed`` and ``obstacle_speed`` [m/s] (from its
     positions one step apart).  With several obstacles in contact, one the ego is at fault for
-    wins.  NumPy only.  Lateral contacts count as at fault (nuPlan: only where the ego straddles
-    lanes or leaves the drivable area; we do not check that, so the count is conservative)."""
+    wins.  assume_contact: the caller's own test found a contact (``Episode``: the scene's
+    ``collides``); where this test, rounding differently at touching distance, finds none, the
+    nearest obstacle by centre distance is classified instead of returning None.
+    rear_axle: [m] behind the centre, the point the "behind" angle is measured from.  NumPy only.
+    Lateral contacts count as at fault (nuPlan: only where the ego straddles lanes or leaves the
+    drivable area; we do not check that, so the count is conservative)."""
     ob = scene.obstacles
     if step < 0 or step >= ob.n_steps:
         return None
@@ -182,8 +191,14 @@ def classify_collision(scene: Scene, x: float, y: float, heading: float, speed: 
         return None
     hit = rect_overlap(x, y, heading, ego_length, ego_width, ob.center[step, idx, 0], ob.center[step, idx, 1],
                        ob.heading[step, idx], ob.length[idx], ob.width[idx])
+    if not hit.any():
+        if not assume_contact:
+            return None
+        hit = np.zeros(len(idx), bool)
+        hit[int(np.argmin(np.hypot(ob.center[step, idx, 0] - x, ob.center[step, idx, 1] - y)))] = True
     c, s = math.cos(heading), math.sin(heading)
     front = (x + 0.5 * ego_length * c, y + 0.5 * ego_length * s)  # the front edge: a rectangle of width 0
+    ax, ay = x - rear_axle * c, y - rear_axle * s
     best = None
     for j in idx[hit]:
         j = int(j)
@@ -191,7 +206,7 @@ def classify_collision(scene: Scene, x: float, y: float, heading: float, speed: 
                                                                       and ob.valid[step + 1, j] else None)
         v_obs = (float(np.linalg.norm(ob.center[step, j] - ob.center[other, j])) / (abs(step - other) * scene.dt)
                  if other is not None else 0.0)
-        dx, dy = ob.center[step, j, 0] - x, ob.center[step, j, 1] - y
+        dx, dy = ob.center[step, j, 0] - ax, ob.center[step, j, 1] - ay
         angle = abs(math.atan2(-s * dx + c * dy, c * dx + s * dy))
         if speed <= STOPPED_SPEED:
             kind = "stopped_ego"
@@ -349,7 +364,7 @@ class Episode:
             x, y, th, self.step, el, ew))
         if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
             self.reason = "collision"
-            self.collision = _check(sc, "classify_collision", classify_collision)(x, y, th, v, self.step, el, ew)
+            self.collision = classify_collision(sc, x, y, th, v, self.step, el, ew, assume_contact=True)
         elif self._left_road(x, y, th):
             self.reason = "off_road"
         elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):

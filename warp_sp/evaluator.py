@@ -906,7 +906,7 @@ class BatchEvaluator:
         if not B.last["chosen"]:
             self._argmin(B)
             K.launch_best_trajectory(P, B.lay, self._starts, self._road, self._lim, B.tab, B.out,
-                                     B.last["steps"], device=self.device, cache=B.launches)
+                                     B.last.get("steps", False), device=self.device, cache=B.launches)
             B.last["chosen"] = True
         if self.device.is_cpu:
             info = B.view(B.out.best_info)[:P]
