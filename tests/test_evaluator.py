@@ -294,16 +294,20 @@ def test_stale_results_do_not_redo_a_newer_argmin():
     assert int(ev.best_plan().index[0]) == (expect if expect >= 0 else -1)
 
 
+def _three_problems(rng, grid: bool, n_obs: int, n_random: int) -> tuple:
+    """(problems, (3, N, 3) candidates, their GridFactors or None): three random problems with
+    the 5 x 5 x 5 grid (factorised) or n_random arbitrary candidates each."""
+    probs = [random_problem(rng, n_obs=n_obs, t0=int(rng.integers(0, 10))) for _ in range(3)]
+    if grid:
+        g = SamplingGrid.uniform(5).candidates()
+        return probs, np.stack([g] * 3), factorize(g)
+    return probs, np.stack([random_candidates(rng, n_random) for _ in probs]), None
+
+
 @pytest.mark.parametrize("device,shape", CONFIGS)
 @pytest.mark.parametrize("grid", [False, True])
 def test_best_plan_is_the_argmin_and_its_trajectory(device, shape, grid):
-    rng = np.random.default_rng(21)
-    probs = [random_problem(rng, n_obs=5, t0=int(rng.integers(0, 10))) for _ in range(3)]
-    if grid:
-        g = SamplingGrid.uniform(5).candidates()
-        cand, factors = np.stack([g] * 3), factorize(g)
-    else:
-        cand, factors = np.stack([random_candidates(rng, 80) for _ in probs]), None
+    probs, cand, factors = _three_problems(np.random.default_rng(21), grid, n_obs=5, n_random=80)
     ev = BatchEvaluator(EvalConfig(), device=device, shape=shape)
     ev.set_problems(probs)
     res = ev.evaluate(cand, factors=factors, output="numpy")
@@ -486,13 +490,8 @@ def test_chosen_plan_from_the_tables_equals_the_recomputed_one(grid):
     after a rows-shape pass it is recomputed from the end state with the same functions.  On the
     CPU the two are bit for bit the same, for grid (factorised) and arbitrary candidates, with
     short horizons and invalid rows among them."""
-    rng = np.random.default_rng(31)
-    probs = [random_problem(rng, n_obs=4, t0=int(rng.integers(0, 10))) for _ in range(3)]
-    if grid:
-        g = SamplingGrid.uniform(5).candidates()
-        cand, factors = np.stack([g] * 3), factorize(g)
-    else:
-        cand, factors = np.stack([random_candidates(rng, 60) for _ in probs]), None
+    probs, cand, factors = _three_problems(np.random.default_rng(31), grid, n_obs=4, n_random=60)
+    if not grid:
         cand[:, :5, 2] = 0.35  # 4-point plans
         cand[1, 7] = np.nan
     plans = {}

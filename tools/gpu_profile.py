@@ -59,6 +59,21 @@ def _graph_of(dev, body, reps):
     return lambda: wp.capture_launch(graph)
 
 
+def node_times(ev, reps: int, repeats: int, warmup: int) -> dict:
+    """{name|slot|dim: ms} of each recorded launch of ev's last pass, captured ``reps`` times in a
+    graph of its own (on the buffers the pass left: an atomic min finds its minimum already there
+    and does not run, so a replay can be faster than the node in its pass)."""
+    dev = ev.device
+    import warp as wp
+
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    out = {}
+    for key, hit in list(ev._main.launches._cmds.items()):
+        g = _graph_of(dev, hit[0].launch, reps)
+        out[f"{key[0]}|{key[1]}|dim{hit[2]}"] = _median_ms(g, sync, repeats, warmup=warmup)["median_ms"] / reps
+    return out
+
+
 def profile_case(ev, cand, factors, repeats, reps=50):
     import warp as wp
 
@@ -81,13 +96,7 @@ def profile_case(ev, cand, factors, repeats, reps=50):
         r = _median_ms(piped, sync, max(5, repeats // 10), warmup=2)
         row["replay_pipelined"] = {k: (v / reps if k.endswith("_ms") else v) for k, v in r.items()}
     B = ev._main
-    nodes = {}
-    for key, hit in list(B.launches._cmds.items()):
-        cmd = hit[0]
-        name = f"{key[0]}|{key[1]}|dim{hit[2]}"
-        g = _graph_of(dev, cmd.launch, reps)
-        r = _median_ms(g, sync, max(5, repeats // 10), warmup=2)
-        nodes[name] = r["median_ms"] / reps
+    nodes = node_times(ev, reps, max(5, repeats // 10), warmup=2)
     # the copies of a pass: start states up, the chosen plan down
     st = ev._starts.state
     host = ev._static.get("state_host", st.shape, float, pinned=True)
@@ -177,10 +186,7 @@ def main(argv=None):
             r = _median_ms(lambda e=ev: (e.evaluate(cand, factors=gs.factors), e.best_plan()), sync,
                            max(5, a.repeats // 20), warmup=3)
             label = shape if smin is None else f"{shape}/{'short' if smin == 0 else 'full'}"
-            nodes = {}
-            for key, hit in list(ev._main.launches._cmds.items()):  # each kernel of the batch pass alone
-                g = _graph_of(ev.device, hit[0].launch, 2)
-                nodes[f"{key[0]}|{key[1]}|dim{hit[2]}"] = _median_ms(g, sync, 5, warmup=1)["median_ms"] / 2
+            nodes = node_times(ev, 2, 5, warmup=1)  # each kernel of the batch pass alone
             rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r, "nodes_ms": nodes})
             print(f"P={a.batch_p} N={gs.factors.n} shape {label}: {r['median_ms']:.3f} ms (p95 {r['p95_ms']:.3f})",
                   flush=True)
