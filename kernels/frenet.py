@@ -44,9 +44,9 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})  # forward only: no adjoint code to compile
 
-#: lanes of the feasible count per problem: a candidate adds 1 to lane tid % FEAS_LANES, so the 32
-#: threads of a warp never add to one address (same-address atomics serialise: one counter per
-#: problem took 2.5 ms of a 256 x 19040 batch on an H100)
+#: lanes of the feasible count and of the lowest cost per problem: a candidate notes its cost in lane
+#: tid % FEAS_LANES, so the 32 threads of a warp never share an address (same-address atomics
+#: serialise: one counter per problem took 2.5 ms of a 256 x 19040 batch on an H100)
 FEAS_LANES = wp.constant(32)
 
 # Rejection bits (mirrors warp_sp.containers.REJECT_*).
@@ -157,6 +157,8 @@ class Layout:
     n_lon: int  # longitudinal rows per problem
     lat_src: wp.array2d(dtype=float)  # (P * n_lat, 3) rows [d_f, *, T]
     lon_src: wp.array2d(dtype=float)  # (P * n_lon, 3) rows [*, s_d_f, T]
+    order: wp.array(dtype=int)  # (N,) candidate of thread slot i of a problem, if ordered (grids)
+    ordered: int  # 1: thread slots follow ``order`` (longitudinal-row-major), 0: slot = candidate
 
 
 @wp.struct
@@ -193,7 +195,7 @@ class Outputs:
     traj: wp.array3d(dtype=float)  # (P * N, K, N_TRAJ) if want_traj
     kflag: wp.array2d(dtype=int)  # (K, P * N) rejection bits per point        [steps shape]
     kprox: wp.array2d(dtype=float)  # (K, P * N) exp(-w_dist min dist) per point  [steps shape]
-    best_cost: wp.array(dtype=float)  # (P,)
+    best_cost: wp.array2d(dtype=float)  # (P, FEAS_LANES) lowest feasible cost, in lanes (see note_cost); their min is the minimum
     best_idx: wp.array(dtype=int)  # (P,) argmin, N if none feasible
     n_feas: wp.array2d(dtype=int)  # (P, FEAS_LANES) feasible candidates, in lanes (see note_cost); their sum is the count
     best_info: wp.array2d(dtype=float)  # (P, N_BEST)
@@ -483,10 +485,9 @@ def obstacles_listed(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoD
         acc = obstacles_at(obs, p, step, pose, ego, test)
     elif cnt > 0 and step < obs.steps:
         row = p * obs.steps + step
-        for jj in range(cnt):
+        for jj in range(cnt):  # a shortlist lists only obstacles present at this step
             j = near[i0, i1 + jj]
-            if obs.valid[row, j] != 0:
-                acc = obstacle_term(obs.pose[row, j], obs.geom[p, j], pose, ego, test, acc)
+            acc = obstacle_term(obs.pose[row, j], obs.geom[p, j], pose, ego, test, acc)
     return acc
 
 
@@ -614,6 +615,19 @@ def traj_row(traj: wp.array3d(dtype=float), r: int, k: int, t: float, la: wp.vec
     traj[r, k, 12] = la[2]
     traj[r, k, 13] = a[3]
     traj[r, k, 14] = la[3]
+
+
+@wp.func
+def candidate_of(lay: Layout, slot: int) -> int:
+    """The candidate that thread slot ``slot`` (of P * N) evaluates.  Ordered, the slots of a
+    problem run through its candidates longitudinal row by longitudinal row, so the 32 threads
+    of a warp share one row's tables, obstacle shortlist and loop count (broadcast loads, no
+    divergence in the obstacle scan) instead of reading 32 rows.  Results do not depend on it."""
+    c = slot
+    if lay.ordered != 0:
+        p = slot // lay.n
+        c = p * lay.n + lay.order[slot - p * lay.n]
+    return c
 
 
 @wp.func
@@ -805,7 +819,7 @@ def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Li
     tid_offset: first candidate of this launch (CPU launches split across threads).  The
     shortlist scan stays inline: written with ``obstacles_listed`` this kernel took 30 ms instead
     of 21 ms for 256 x 19040 candidates on an H200 (2026-12-21)."""
-    tid = wp.tid() + tid_offset
+    tid = candidate_of(lay, wp.tid() + tid_offset)
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
     orow = lon_row_of(lay, tid)
@@ -837,9 +851,9 @@ def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Li
                 n_loop = m_obs
             for jj in range(n_loop):
                 j = jj
-                if cnt > 0:
+                if cnt > 0:  # a shortlist lists only obstacles present at this step
                     j = tab.near[orow, k * cap + jj]
-                if obs.valid[row, j] != 0:
+                if cnt > 0 or obs.valid[row, j] != 0:
                     op = obs.pose[row, j]
                     ex = op[0] - pose[0]
                     ey = op[1] - pose[1]
@@ -927,30 +941,71 @@ def best_rows(n_per_problem: int, out: Outputs):
         if c < best:
             best = c
             idx = i
-    out.best_cost[p] = best
+    out.best_cost[p, 0] = best
     out.best_idx[p] = idx
     out.n_feas[p, 0] = cnt
     for j in range(1, FEAS_LANES):
+        out.best_cost[p, j] = wp.inf
         out.n_feas[p, j] = 0
 
 
 @wp.func
 def note_cost(out: Outputs, p: int, tid: int, c: float):
-    """Count a feasible cost of problem p (in lane tid % FEAS_LANES) and lower out.best_cost[p] to
-    it (32-bit atomics; a plain read first, so most candidates skip the atomic min)."""
+    """Count a feasible cost of problem p and lower the problem's lowest cost to it, both in lane
+    tid % FEAS_LANES (32-bit atomics; a plain read first, so most candidates skip the atomic min).
+    Atomics on one address run one after the other: one counter per problem cost 2.5 ms of a
+    256 x 19040 batch on an H100, and one minimum per problem meets 19 040 atomic mins at once
+    right after the reset; in lanes, the 32 threads of a warp never share an address."""
     if c < wp.inf:
-        wp.atomic_add(out.n_feas, p, tid % FEAS_LANES, 1)
-        if c < out.best_cost[p]:
-            wp.atomic_min(out.best_cost, p, c)
+        lane = tid % FEAS_LANES
+        wp.atomic_add(out.n_feas, p, lane, 1)
+        if c < out.best_cost[p, lane]:
+            wp.atomic_min(out.best_cost, p, lane, c)
+
+
+@wp.func
+def lowest_cost(out: Outputs, p: int) -> float:
+    """Problem p's lowest feasible cost: the minimum over its lanes (inf if none).  Eight lanes'
+    loads per iteration (a fixed loop of 4, unrolled), so one thread does not wait for 32 loads
+    one after the other."""
+    best = float(wp.inf)
+    for j in range(0, FEAS_LANES, 8):
+        c0 = out.best_cost[p, j]
+        c1 = out.best_cost[p, j + 1]
+        c2 = out.best_cost[p, j + 2]
+        c3 = out.best_cost[p, j + 3]
+        c4 = out.best_cost[p, j + 4]
+        c5 = out.best_cost[p, j + 5]
+        c6 = out.best_cost[p, j + 6]
+        c7 = out.best_cost[p, j + 7]
+        best = wp.min(best, wp.min(wp.min(wp.min(c0, c1), wp.min(c2, c3)), wp.min(wp.min(c4, c5), wp.min(c6, c7))))
+    return best
+
+
+@wp.func
+def feasible_count(out: Outputs, p: int) -> int:
+    """Problem p's feasible candidates: the sum of its lanes, loaded as in ``lowest_cost``."""
+    n = int(0)
+    for j in range(0, FEAS_LANES, 8):
+        n0 = out.n_feas[p, j]
+        n1 = out.n_feas[p, j + 1]
+        n2 = out.n_feas[p, j + 2]
+        n3 = out.n_feas[p, j + 3]
+        n4 = out.n_feas[p, j + 4]
+        n5 = out.n_feas[p, j + 5]
+        n6 = out.n_feas[p, j + 6]
+        n7 = out.n_feas[p, j + 7]
+        n = n + n0 + n1 + n2 + n3 + n4 + n5 + n6 + n7
+    return n
 
 
 @wp.kernel
 def reset_best(n_per_problem: int, out: Outputs):
     """Problem p's argmin before a pass: no cost, index N, no feasible candidate."""
     p = wp.tid()
-    out.best_cost[p] = wp.inf
     out.best_idx[p] = n_per_problem
     for j in range(FEAS_LANES):
+        out.best_cost[p, j] = wp.inf
         out.n_feas[p, j] = 0
 
 
@@ -981,9 +1036,9 @@ def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables,
     k = gid // R
     r = gid - k * R
     if gid < n_problems:
-        out.best_cost[gid] = wp.inf
         out.best_idx[gid] = lay.n
         for j in range(FEAS_LANES):
+            out.best_cost[gid, j] = wp.inf
             out.n_feas[gid, j] = 0
     if k >= lim.k_max:
         return
@@ -1041,7 +1096,8 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
     """One thread per (step, candidate): Cartesian point, per-point bits, collision and proximity."""
     gid = wp.tid()
     k = gid // n_total
-    tid = gid - k * n_total
+    j = gid - k * n_total  # thread slot: kflag / kprox are (K, slots)
+    tid = candidate_of(lay, j)
     n = candidate_points(lay, tid, lim)
     if k < n:
         p = tid // lay.n
@@ -1066,8 +1122,8 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
         prox = float(0.0)
         if oc[0] < NO_OBSTACLE:
             prox = wp.exp(-w.w_dist * wp.sqrt(oc[0]))
-        out.kflag[k, tid] = flag
-        out.kprox[k, tid] = prox
+        out.kflag[k, j] = flag
+        out.kprox[k, j] = prox
         if out.want_traj != 0:
             traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
 
@@ -1080,7 +1136,8 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
     of the serial loop, bit for bit: a small pass waits for this thread's chain of loads (N = 1000:
     15.9 us one step at a time and 11.8 us four at a time on an H200; 11.0 us four and 10.0 us
     eight at a time on an H100)."""
-    tid = wp.tid()
+    j = wp.tid()  # thread slot, as in candidate_steps
+    tid = candidate_of(lay, j)
     p = tid // lay.n
     lr = lat_row_of(lay, tid)
     orow = lon_row_of(lay, tid)
@@ -1117,22 +1174,22 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
         a5 = tab.lon_a[k5, orow]
         a6 = tab.lon_a[k6, orow]
         a7 = tab.lon_a[k7, orow]
-        x0 = out.kprox[k, tid]
-        x1 = out.kprox[k1, tid]
-        x2 = out.kprox[k2, tid]
-        x3 = out.kprox[k3, tid]
-        x4 = out.kprox[k4, tid]
-        x5 = out.kprox[k5, tid]
-        x6 = out.kprox[k6, tid]
-        x7 = out.kprox[k7, tid]
-        f0 = out.kflag[k, tid]
-        f1 = out.kflag[k1, tid]
-        f2 = out.kflag[k2, tid]
-        f3 = out.kflag[k3, tid]
-        f4 = out.kflag[k4, tid]
-        f5 = out.kflag[k5, tid]
-        f6 = out.kflag[k6, tid]
-        f7 = out.kflag[k7, tid]
+        x0 = out.kprox[k, j]
+        x1 = out.kprox[k1, j]
+        x2 = out.kprox[k2, j]
+        x3 = out.kprox[k3, j]
+        x4 = out.kprox[k4, j]
+        x5 = out.kprox[k5, j]
+        x6 = out.kprox[k6, j]
+        x7 = out.kprox[k7, j]
+        f0 = out.kflag[k, j]
+        f1 = out.kflag[k1, j]
+        f2 = out.kflag[k2, j]
+        f3 = out.kflag[k3, j]
+        f4 = out.kflag[k4, j]
+        f5 = out.kflag[k5, j]
+        f6 = out.kflag[k6, j]
+        f7 = out.kflag[k7, j]
         flag = flag | f0 | f1 | f2 | f3 | f4 | f5 | f6 | f7
         acc = add_step_terms(acc, la0, a0, vt)
         prox = prox + x0
@@ -1164,12 +1221,84 @@ def candidate_sums(lay: Layout, st: Starts, lim: Limits, w: Weights, tab: Tables
 
 
 @wp.kernel
+def candidate_walk(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
+                   out: Outputs):
+    """The walk shape: one thread per candidate (slot, ``candidate_of``) walks its steps over the
+    steps shape's step-major tables (profile_steps, shortlist_steps), doing per step what
+    candidate_steps does and summing as candidate_sums does, in step order: the steps shape's
+    results bit for bit, without the (K, N) per-point arrays between two kernels.  For large
+    passes (many problems), where one thread per (step, candidate) scans 32 different shortlists
+    per warp; in longitudinal-row-major slots a warp shares one row's tables and shortlist.
+    The disc tests stop at the first collision (the bits and distances stay the same).  The
+    shortlist scan is inline, as in combine_rows."""
+    tid = candidate_of(lay, wp.tid())
+    p = tid // lay.n
+    lr = lat_row_of(lay, tid)
+    orow = lon_row_of(lay, tid)
+    n = candidate_points(lay, tid, lim)
+    flag = int(0)
+    if n == 0:
+        flag = INVALID
+    vt = st.state[p, 6]
+    tstart = int(st.state[p, 7])
+    m_obs = obs.count[p]
+    cap = tab.near_cap
+    acc = wp.vec4(0.0, 0.0, 0.0, 0.0)  # add_step_terms
+    prox = float(0.0)
+    for k in range(n):
+        la = tab.lat[k, lr]
+        a = tab.lon_a[k, orow]
+        b = tab.lon_b[k, orow]
+        c = tab.lon_c[k, orow]
+        sl = frenet_slope(la, a, c[1], lim.min_sd)
+        mo = cartesian_motion(la, a, c, sl)
+        pose = cartesian_pose(la, b, mo)
+        flag = flag | point_flags(sl, mo, lim) | tab.lon_kflag[k, orow] | road_flags(la[0], mo, c[1],
+                                                                                      tab.lon_d[k, orow], ego, lim)
+        step = tstart + k
+        cnt = int(-1)
+        if tab.shortlist != 0:
+            cnt = tab.near_n[k, orow]
+        x = float(0.0)
+        if step < obs.steps and cnt != 0:
+            row = p * obs.steps + step
+            best = float(NO_OBSTACLE)
+            n_loop = cnt
+            if cnt < 0:
+                n_loop = m_obs
+            for jj in range(n_loop):
+                j = jj
+                if cnt > 0:  # a shortlist lists only obstacles present at this step
+                    j = tab.near[k, orow * cap + jj]
+                if cnt > 0 or obs.valid[row, j] != 0:
+                    op = obs.pose[row, j]
+                    ex = op[0] - pose[0]
+                    ey = op[1] - pose[1]
+                    d2 = ex * ex + ey * ey
+                    best = wp.min(best, d2)
+                    if (flag & COLLISION) == 0:
+                        flag = flag | ego_hits_obstacle(pose, op, obs.geom[p, j], d2, ego)
+            if best < NO_OBSTACLE:
+                x = wp.exp(-w.w_dist * wp.sqrt(best))
+        acc = add_step_terms(acc, la, a, vt)
+        prox = prox + x
+        if out.want_traj != 0:
+            traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
+    cost = write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3],
+                       vt - lay.cand[tid, 1])
+    note_cost(out, p, tid, cost)
+
+
+@wp.kernel
 def argmin_cost(n_per_problem: int, out: Outputs):
+    """The lowest index of problem p's minimum cost.  A candidate at the minimum holds its own
+    lane's lowest cost, so only those (about one per lane) read all the lanes."""
     tid = wp.tid()
     p = tid // n_per_problem
     c = out.cost[tid]
-    if c < wp.inf and c == out.best_cost[p]:
-        wp.atomic_min(out.best_idx, p, tid - p * n_per_problem)
+    if c < wp.inf and c == out.best_cost[p, tid % FEAS_LANES]:
+        if c == lowest_cost(out, p):
+            wp.atomic_min(out.best_idx, p, tid - p * n_per_problem)
 
 
 # --- the chosen plan ------------------------------------------------------------------------------
@@ -1238,10 +1367,7 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Table
             for j in range(N_TERMS + 4):
                 out.best_info[p, 1 + j] = 0.0
             out.best_info[p, N_TERMS + 6] = -1.0
-        nf = int(0)
-        for j in range(FEAS_LANES):
-            nf = nf + out.n_feas[p, j]
-        out.best_info[p, N_TERMS + 5] = float(nf)
+        out.best_info[p, N_TERMS + 5] = float(feasible_count(out, p))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1265,15 +1391,15 @@ class LaunchCache:
     def __init__(self):
         self._cmds: dict = {}
 
-    def launch(self, kernel, dim: int, args: list, device, slot=0) -> None:
-        self.prepare(kernel, dim, args, device, slot).launch()
+    def launch(self, kernel, dim: int, args: list, device, slot=0, block_dim: int = 256) -> None:
+        self.prepare(kernel, dim, args, device, slot, block_dim).launch()
 
-    def prepare(self, kernel, dim: int, args: list, device, slot=0):
+    def prepare(self, kernel, dim: int, args: list, device, slot=0, block_dim: int = 256):
         """The recorded launch for (kernel, slot) with these arguments, not yet run."""
-        key = (kernel.key, slot, dim if dim <= self.SMALL_DIM else 0)
+        key = (kernel.key, slot, dim if dim <= self.SMALL_DIM else 0, block_dim)
         hit = self._cmds.get(key)
         if hit is None:
-            cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True)
+            cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True, block_dim=block_dim)
             self._cmds[key] = [cmd, list(args), dim]
             return cmd
         cmd, old, odim = hit
@@ -1290,13 +1416,13 @@ class LaunchCache:
         return cmd
 
 
-def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0) -> None:
+def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0, block_dim: int = 256) -> None:
     if dim <= 0:
         return
     if cache is None:
-        wp.launch(kernel, dim=dim, inputs=args, device=device)
+        wp.launch(kernel, dim=dim, inputs=args, device=device, block_dim=block_dim)
     else:
-        cache.launch(kernel, dim, args, device, slot)
+        cache.launch(kernel, dim, args, device, slot, block_dim)
 
 
 def _chunked(kernel, n_total, args, device, pool, chunks, cache) -> None:
@@ -1312,6 +1438,11 @@ def _chunked(kernel, n_total, args, device, pool, chunks, cache) -> None:
     futs = [pool.submit(cmd.launch) for cmd in cmds]
     for f in futs:
         f.result()
+
+
+#: threads per block of candidate_walk (Warp's default is 256).  256 x 19040 on an H100
+#: (2026-12-22, results/2026-12-22_gpu_h100_s7/call4_*): 64: 9.70 ms, 128: 10.00, 256: 10.96, 512: 12.06
+WALK_BLOCK_DIM = 64
 
 
 def launch_lateral_rows(n_rows, lay, st, lim, tab, *, device, cache=None):
@@ -1375,13 +1506,21 @@ def launch_shortlist_steps(lon_rows, lay, st, obs, ego, lim, tab, *, device, cac
 
 
 def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
-    """Writes out.kflag, out.kprox ((K, n_total) each; and traj) for n_total candidates x K steps."""
+    """Writes out.kflag, out.kprox ((K, n_total) each, by thread slot: ``candidate_of``; and traj) for n_total
+    candidates x K steps."""
     _launch(candidate_steps, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out, n_total], device, cache)
 
 
 def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
     """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost, atomic count into out.n_feas."""
     _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache)
+
+
+def launch_candidate_walk(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
+    """Writes out.cost / total / reasons / terms / npts (and traj) of n_total candidates and notes
+    their costs for argmin_cost (after profile_steps and, with tab.shortlist set, shortlist_steps).
+    Threads per block: ``WALK_BLOCK_DIM``, read at each launch."""
+    _launch(candidate_walk, n_total, [lay, st, obs, ego, lim, w, tab, out], device, cache, block_dim=WALK_BLOCK_DIM)
 
 
 def launch_argmin(n_total, n_per_problem, out, *, device, cache=None):

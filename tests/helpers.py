@@ -103,7 +103,7 @@ def shortlist_passes(device: str, list_cap: int, variants) -> tuple:
         ev.steps_shortlist_min = smin
         ev.set_problems(probs)
         r = ev.evaluate(cand, factors=factors, output="numpy")
-        assert ev._main.tab.shortlist == int(shape == "steps" and smin == 0)
+        assert ev._main.tab.shortlist == int(shape in ("steps", "walk") and smin == 0)
         out[name] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
         out[name]["best"] = ev.best_plan().index
     return probs, grid, out
@@ -138,7 +138,7 @@ def argmin_pair(device: str, ties: bool) -> None:
     for name, launch in (("serial", K.launch_best_rows), ("parallel", K.launch_parallel_argmin)):
         wp.copy(out.cost, wp.array(cost.reshape(-1), dtype=wp.float32, device=device), count=P * N)
         launch(P, N, out, device=ev.device)
-        got[name] = [a.numpy()[:P].copy() for a in (out.best_cost, out.best_idx)]
+        got[name] = [out.best_cost.numpy()[:P].min(1), out.best_idx.numpy()[:P].copy()]  # the lanes' minimum
         got[name].append(out.n_feas.numpy()[:P].sum(1))  # the lanes of the count
     for a, b in zip(got["serial"], got["parallel"]):
         np.testing.assert_array_equal(a, b)
@@ -149,3 +149,40 @@ def argmin_pair(device: str, ties: bool) -> None:
         assert best_idx[p] == int(np.argmin(cost[p])) and best_cost[p] == cost[p].min()
     if ties:
         assert best_idx[0] == 7 and best_idx[4] == N - 2
+
+
+def order_pair(device: str) -> None:
+    """A grid pass over a batch of crowded problems in both thread orders (``BatchEvaluator``'s
+    ``order``: "natural" and "lon", the longitudinal-row-major slots of ``candidate_of``), for
+    the rows, steps and walk shapes with and without shortlists, with per-candidate
+    trajectories: the same results bit for bit (each candidate's arithmetic is its own; only
+    which thread does it changes), and the order really was in force; and the walk shape's
+    results are the steps shape's, bit for bit."""
+    from warp_sp.evaluator import BatchEvaluator, factorize
+    from warp_sp.params import EvalConfig, SamplingGrid
+
+    rng = np.random.default_rng(78)
+    probs = [crowded_problem(rng, along_y, t0) for along_y, t0 in ((False, 0), (True, 7), (False, 33))]
+    grid = SamplingGrid(5, 6, 4).candidates()  # 120 candidates, 24 longitudinal rows of 5
+    factors = factorize(grid)
+    assert not np.array_equal(np.argsort(factors.lon_idx, kind="stable"), np.arange(len(grid)))
+    cand = np.broadcast_to(grid, (len(probs), len(grid), 3)).copy()
+    passes = {}
+    for shape, smin in (("rows", 0), ("steps", 0), ("steps", 10 ** 9), ("walk", 0), ("walk", 10 ** 9)):
+        got = passes[shape, smin] = {}
+        for order in ("natural", "lon"):
+            ev = BatchEvaluator(EvalConfig(), device=device, shape=shape, order=order, cpu_threads=1)
+            ev.steps_shortlist_min = smin
+            ev.set_problems(probs)
+            r = ev.evaluate(cand, factors=factors, traj=True, output="numpy")
+            assert ev._main.lay.ordered == int(order == "lon")
+            bp = ev.best_plan()
+            got[order] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps", "traj")}
+            got[order].update(best=bp.index, best_traj=bp.traj, n_feasible=bp.n_feasible)
+        assert (got["lon"]["best"] >= 0).all() and (got["lon"]["reasons"] != 0).any()
+        for k, v in got["natural"].items():
+            np.testing.assert_array_equal(got["lon"][k], v, err_msg=f"{shape}/{smin}: {k}")
+    # the walk shape is the steps shape's arithmetic in one thread per candidate: bit for bit
+    for smin in (0, 10 ** 9):
+        for k, v in passes["steps", smin]["natural"].items():
+            np.testing.assert_array_equal(passes["walk", smin]["lon"][k], v, err_msg=f"walk vs steps /{smin}: {k}")

@@ -15,7 +15,8 @@ from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
 from warp_sp.params import EvalConfig, SamplingGrid
 from warp_sp.reference import evaluate_reference
 
-from .helpers import argmin_pair, assert_matches, random_candidates, random_problem, shortlist_passes, with_random_corridor
+from .helpers import (argmin_pair, assert_matches, order_pair, random_candidates, random_problem, shortlist_passes,
+                      with_random_corridor)
 
 init_warp()
 HAS_CUDA = wp.get_cuda_device_count() > 0
@@ -33,8 +34,8 @@ def _host(x):
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
 
-def test_oracle_on_cuda_both_shapes():
-    for shape in ("steps", "rows"):
+def test_oracle_on_cuda_every_shape():
+    for shape in ("steps", "rows", "walk"):
         for seed in (0, 1, 2):
             rng = np.random.default_rng(seed)
             prob = random_problem(rng, t0=int(rng.integers(0, 20)))
@@ -177,14 +178,26 @@ def test_parallel_argmin_equals_the_serial_one_on_cuda():
         argmin_pair(DEV, ties)
 
 
+def test_thread_order_does_not_change_results_on_cuda():
+    """Longitudinal-row-major thread slots (the rows and walk shapes' default on CUDA) against the
+    natural order, bit for bit, trajectories included; the walk shape against the steps shape."""
+    order_pair(DEV)
+    ev = BatchEvaluator(EvalConfig(), device=DEV)
+    assert ev.order_for("rows", False) == "lon" and ev.order_for("walk", True) == "lon"
+    assert ev.order_for("steps", True) == "natural"
+    assert ev.shape_for(256 * 19040) == "walk" and ev.shape_for(19040) == "steps"
+
+
 def test_steps_shortlists_equal_the_full_loop_on_cuda():
     """The steps shape's obstacle shortlists (large grid passes) against its loop over every
     obstacle, bit for bit, for a batch of crowded problems (also with overflowing shortlists),
     and against the float64 oracle."""
     for cap in (8, 1):
-        probs, grid, out = shortlist_passes(DEV, cap, (("short", "steps", 0), ("full", "steps", 10 ** 9)))
+        probs, grid, out = shortlist_passes(DEV, cap, (("short", "steps", 0), ("full", "steps", 10 ** 9),
+                                                       ("walk", "walk", 0)))
         for k in out["full"]:
             np.testing.assert_array_equal(out["short"][k], out["full"][k], err_msg=k)
+            np.testing.assert_array_equal(out["walk"][k], out["full"][k], err_msg=k)
     factors = factorize(grid)
     ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps")
     ev.steps_shortlist_min = 0

@@ -17,12 +17,13 @@ from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
 from warp_sp.reference import evaluate_reference
 from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
 
-from .helpers import argmin_pair, assert_matches, crowded_problem, random_candidates, random_problem, shortlist_passes
+from .helpers import (argmin_pair, assert_matches, crowded_problem, order_pair, random_candidates, random_problem,
+                      shortlist_passes)
 
 init_warp()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 # (device, launch shape): both shapes on the CPU, the GPU's default shape on CUDA
-CONFIGS = [("cpu", "rows"), ("cpu", "steps")] + ([("cuda:0", "steps")] if wp.get_cuda_device_count() > 0 else [])
+CONFIGS = [("cpu", "rows"), ("cpu", "steps"), ("cpu", "walk")] + ([("cuda:0", "steps")] if wp.get_cuda_device_count() > 0 else [])
 
 
 @pytest.mark.parametrize("device,shape", CONFIGS)
@@ -415,9 +416,10 @@ def test_steps_shortlists_equal_the_full_obstacle_loop(list_cap):
     a shortlist overflows its capacity (list_cap = 1: the point scans every obstacle), for a batch
     of crowded problems; and the same as the rows shape to float32 summation order."""
     _, _, out = shortlist_passes("cpu", list_cap, (("short", "steps", 0), ("full", "steps", 10 ** 9),
-                                                   ("rows", "rows", 0)))
+                                                   ("rows", "rows", 0), ("walk", "walk", 0)))
     for k in out["full"]:
         np.testing.assert_array_equal(out["short"][k], out["full"][k], err_msg=k)
+        np.testing.assert_array_equal(out["walk"][k], out["full"][k], err_msg=k)
         if k in ("reasons", "n_steps", "best"):
             np.testing.assert_array_equal(out["rows"][k], out["full"][k], err_msg=k)
         else:
@@ -428,7 +430,7 @@ def test_steps_shortlists_equal_the_full_obstacle_loop(list_cap):
     assert (out["full"]["terms"][3][reasons == 0] > 0).all()  # proximity terms of feasible candidates
 
 
-@pytest.mark.parametrize("shape", ["rows", "steps"])
+@pytest.mark.parametrize("shape", ["rows", "steps", "walk"])
 def test_score_equals_evaluate_and_keeps_the_last_results(shape):
     """``score`` (FISS+'s small calls): the raw totals and rejection bits of ``evaluate(...,
     validate=False)`` bit for bit (the kernel's float32 sum of the terms = numpy's terms.sum(0)),
@@ -503,3 +505,17 @@ def test_chosen_plan_from_the_tables_equals_the_recomputed_one(grid):
     np.testing.assert_array_equal(plans["steps"].index, plans["rows"].index)
     assert (plans["rows"].index >= 0).all()
     np.testing.assert_array_equal(plans["steps"].traj, plans["rows"].traj)
+
+
+def test_thread_order_does_not_change_results():
+    """Grid passes in longitudinal-row-major thread order (CUDA's default for the rows shape and
+    shortlisted steps passes, ``BatchEvaluator.order_for``) give the natural order's results bit
+    for bit, on the CPU (``helpers.order_pair``; the CUDA check runs the same on the GPU)."""
+    order_pair("cpu")
+
+
+def test_order_is_validated_and_auto_is_natural_on_the_cpu():
+    with pytest.raises(ValueError, match="order must be one of"):
+        BatchEvaluator(EvalConfig(), device="cpu", order="sorted")
+    ev = BatchEvaluator(EvalConfig(), device="cpu")
+    assert ev.order_for("rows", False) == "natural" and ev.order_for("steps", True) == "natural"

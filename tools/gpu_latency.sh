@@ -9,6 +9,7 @@
 # STAGES (default "profile checks bench sp"), each bounded by its own timeout, results in $OUT as soon
 # as each exists:
 #   profile  tools/gpu_profile.py for this tree and the baseline -> profile_{new,base}.{json,log}
+#   walk     tools/walk_ablation.py (parts of the walk kernel)   -> walk_ablation.{json,log}
 #   checks   python -m tests.test_cuda (this tree)               -> test_cuda.log
 #   bench    python -m eval.bench, this tree then the baseline   -> bench_{new,base}.json
 #   sp       python -m eval.sp_timing, this tree (the default SP, then the paper's: no warm start, temperature 1,
@@ -16,6 +17,8 @@
 #            -> sp_timing_{new,new_paper,new_w1,base}.json
 # Everything but gpu_latency.log is appended to $OUT/latency.tar after each stage (a call brings back
 # at most 8 files).
+# PROFILE_ORDERS="natural lon": the profile stage also runs this tree in those thread orders;
+# PROFILE_ARGS: more arguments for this tree's first profile (e.g. --walk-block-dims 128,512).
 # DEVICE=cpu: a dry run of every stage on the CPU with tiny sizes (no payload needed).
 set -uo pipefail
 : "${OUT:?OUT must name the folder whose files come back}"
@@ -58,9 +61,18 @@ run() {  # run NAME TIMEOUT_S DIR CMD...: one step, its log in $OUT
 for stage in ${1:-profile checks bench sp}; do
   case "$stage" in
   profile)
-    run profile_new 150 "$ROOT" python3 tools/gpu_profile.py "${PROF[@]}" --label new --out "$OUT/profile_new.json"
+    run profile_new 150 "$ROOT" python3 tools/gpu_profile.py "${PROF[@]}" ${PROFILE_ARGS:-} --label new \
+      --out "$OUT/profile_new.json"
+    for o in ${PROFILE_ORDERS:-}; do  # this tree again in other thread orders (BatchEvaluator order=...)
+      run "profile_new_$o" 150 "$ROOT" python3 tools/gpu_profile.py "${PROF[@]}" --order "$o" --label "new/$o" \
+        --out "$OUT/profile_new_$o.json"
+    done
     run profile_base 150 "$ROOT/build/base" "${BASE_ENV[@]}" python3 "$ROOT/tools/gpu_profile.py" "${PROF[@]}" --label base \
       --out "$OUT/profile_base.json"
+    ;;
+  walk)
+    [ "$DEVICE" = cpu ] && { echo "== walk: CUDA only, skipped"; continue; }
+    run walk_ablation 150 "$ROOT" python3 tools/walk_ablation.py --out "$OUT/walk_ablation.json"
     ;;
   checks)
     [ "$DEVICE" = cpu ] && { echo "== checks: CUDA only, skipped"; continue; }

@@ -46,6 +46,13 @@ def _median_ms(fn, sync, repeats, warmup=5):
     return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "repeats": repeats}
 
 
+def _shapes(cls) -> tuple:
+    """The launch shapes the evaluator of this tree knows (older trees: rows and steps)."""
+    import warp_sp.evaluator as E
+
+    return tuple(getattr(E, "SHAPES", ("auto", "rows", "steps")))
+
+
 def _graph_of(dev, body, reps):
     """A replay of ``reps`` calls of body(): a captured graph on CUDA, the calls on the CPU."""
     import warp as wp
@@ -128,6 +135,8 @@ def main(argv=None):
     ap.add_argument("--label", default="")
     ap.add_argument("--out", default="")
     ap.add_argument("--device", default="cuda:0", help="cuda:0 (cpu: a dry run of the script, no graphs)")
+    ap.add_argument("--walk-block-dims", default="", help="also time the walk batch with these threads per block")
+    ap.add_argument("--order", default="", help="BatchEvaluator thread order (auto, natural, lon); default: its own")
     a = ap.parse_args(argv)
     import warp as wp
     from eval.bench import is_grid_n, make_scene, random_candidates
@@ -137,15 +146,20 @@ def main(argv=None):
 
     init_warp()
     dev = a.device
+    okw = {"order": a.order} if a.order else {}  # older trees have no ``order``: leave it out there
     sc = make_scene(a.obstacles)
     rows = []
     cases = [(int(x), True) for x in a.n.split(",") if x] + [(int(x), False) for x in a.random_n.split(",") if x]
-    variants = [("auto", None)]
+    shapes = _shapes(BatchEvaluator)
+    variants = [("auto", None, "auto")]
     if hasattr(BatchEvaluator, "steps_shortlist_min"):  # the steps shape with and without shortlists
-        variants += [("short", 0), ("full", 10 ** 9)]
+        variants += [("short", 0, "auto"), ("full", 10 ** 9, "auto")]
+    if "walk" in shapes:
+        variants += [("walk", None, "walk")]
     cases = [(n, grid, v) for n, grid in cases for v in (variants if grid else variants[:1])]
-    for n, grid, (variant, smin) in cases:
-        ev = BatchEvaluator(EvalConfig(), device=dev, graph=wp.get_device(dev).is_cuda)
+    for n, grid, (variant, smin, shape) in cases:
+        skw = {"shape": shape} if shape != "auto" else {}
+        ev = BatchEvaluator(EvalConfig(), device=dev, graph=wp.get_device(dev).is_cuda, **okw, **skw)
         if smin is not None:
             ev.steps_shortlist_min = smin
         ev.set_problem(sc.problem)
@@ -173,8 +187,17 @@ def main(argv=None):
         gs = GridSampler(SamplingGrid.for_n(19040 if wp.get_device(dev).is_cuda else 125))
         tdev = "cpu" if "cpu" in dev else dev
         cand = torch.from_numpy(np.tile(gs.candidates[None], (a.batch_p, 1, 1))).to(tdev)
-        for shape, smin in (("rows", None), ("steps", 0), ("steps", 10 ** 9)):
-            ev = BatchEvaluator(EvalConfig(), device=dev, shape=shape)
+        import kernels.frenet as KF
+
+        bdims = [int(x) for x in a.walk_block_dims.split(",") if x]
+        walk_bd = getattr(KF, "WALK_BLOCK_DIM", 256)
+        for shape, smin, bdim in ([("rows", None, 0), ("steps", 0, 0), ("steps", 10 ** 9, 0), ("walk", 0, 0)]
+                                  + [("walk", 0, b) for b in bdims]):
+            if shape not in shapes:
+                continue
+            if bdim:
+                KF.WALK_BLOCK_DIM = bdim
+            ev = BatchEvaluator(EvalConfig(), device=dev, shape=shape, **okw)
             if smin is not None:
                 if not hasattr(ev, "steps_shortlist_min"):
                     if smin == 0:
@@ -185,7 +208,9 @@ def main(argv=None):
             sync = lambda e=ev: wp.synchronize_device(e.device)  # noqa: E731
             r = _median_ms(lambda e=ev: (e.evaluate(cand, factors=gs.factors), e.best_plan()), sync,
                            max(5, a.repeats // 20), warmup=3)
-            label = shape if smin is None else f"{shape}/{'short' if smin == 0 else 'full'}"
+            label = shape if (smin is None or shape == "walk") else f"{shape}/{'short' if smin == 0 else 'full'}"
+            if bdim:
+                label = f"{label}/block{bdim}"
             nodes = node_times(ev, 2, 5, warmup=1)  # each kernel of the batch pass alone
             rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r, "nodes_ms": nodes})
             print(f"P={a.batch_p} N={gs.factors.n} shape {label}: {r['median_ms']:.3f} ms (p95 {r['p95_ms']:.3f})",
@@ -193,7 +218,8 @@ def main(argv=None):
             for k, v in nodes.items():
                 print(f"    {v:9.3f} ms  {k}", flush=True)
             del ev
-    res = {"label": a.label, "device": wp.get_device(dev).name, "warp": wp.config.version,
+            KF.WALK_BLOCK_DIM = walk_bd
+    res = {"label": a.label, "order": a.order or "default", "device": wp.get_device(dev).name, "warp": wp.config.version,
            "python": platform.python_version(), "rows": rows}
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

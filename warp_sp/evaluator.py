@@ -26,7 +26,9 @@ Launch shapes (``shape``): "rows" walks the time steps of a candidate in one thr
 default: cheapest there, with obstacle shortlists for grids and one fused kernel for arbitrary
 samples); "steps" runs one thread per (time step, candidate) and reduces afterwards (the CUDA
 default up to ``AUTO_STEPS_MAX`` candidates: latency), with obstacle shortlists for grid passes
-of at least ``steps_shortlist_min`` candidates.  Both give the same results (tested against the
+of at least ``steps_shortlist_min`` candidates; "walk" builds the steps shape's step-major tables
+and shortlists, then walks the steps of a candidate in one thread (large CUDA passes: many
+problems; the steps shape's results bit for bit).  All give the same results (tested against the
 float64 oracle; the shortlists and the full scan bit for bit).
 """
 from __future__ import annotations
@@ -53,7 +55,8 @@ except ImportError:  # pragma: no cover
 
 _initialised = False
 _SMALL = 4096  # CPU numpy candidates up to this many rows are copied into an owned buffer
-SHAPES = ("auto", "rows", "steps")
+SHAPES = ("auto", "rows", "steps", "walk")
+ORDERS = ("auto", "natural", "lon")  # thread order of grid passes: ``BatchEvaluator.order_for``
 
 
 def init_warp(quiet: bool = True) -> None:
@@ -112,7 +115,7 @@ class _Buffers:
         self.lay = K.Layout()
         self.tab = K.Tables()
         self.out = K.Outputs()
-        self.layout = ((None,) * 5, None)  # (arrays, counts) last written into ``lay`` (see BatchEvaluator._prepare)
+        self.layout = ((None,) * 6, None)  # (arrays, counts) last written into ``lay`` (see BatchEvaluator._prepare)
         self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
         self.wired_small = None  # the layout ``score`` wired (see BatchEvaluator._score_cpu)
@@ -215,15 +218,19 @@ class BatchEvaluator:
     cpu_threads: CPU threads that split large launches (default min(cpu_count, 8)).
     list_cap: obstacle shortlist capacity per point (rows shape, grids).
     graph: capture one evaluation cycle as a CUDA graph and replay it (CUDA only; ignored on the CPU).
-    shape: "auto" (rows on the CPU, steps on CUDA), "rows" or "steps" (see the module docstring).
+    shape: "auto" (``shape_for``), "rows", "steps" or "walk" (see the module docstring).
+    order: thread order of grid passes, "auto", "natural" or "lon" (``order_for``; same results).
     """
 
     def __init__(self, config: EvalConfig = EvalConfig(), device: str = "cpu", v_reverse: float = 0.1,
-                 cpu_threads: Optional[int] = None, list_cap: int = 8, graph: bool = False, shape: str = "auto"):
+                 cpu_threads: Optional[int] = None, list_cap: int = 8, graph: bool = False, shape: str = "auto",
+                 order: str = "auto"):
         if not isinstance(config, EvalConfig):
             raise TypeError(f"config must be an EvalConfig, got {type(config).__name__}")
         if shape not in SHAPES:
             raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
         if list_cap < 1:
             raise ValueError("list_cap must be >= 1")
         init_warp()
@@ -236,6 +243,7 @@ class BatchEvaluator:
             cpu_threads = min(os.cpu_count() or 1, 8)
         self.cpu_threads = max(int(cpu_threads), 1)
         self.shape = shape  # "auto": chosen per pass by ``shape_for``
+        self.order = order  # "auto": chosen per pass by ``order_for``
         self.graph = bool(graph) and self.device.is_cuda
         self._pool = ThreadPoolExecutor(self.cpu_threads) if (self.device.is_cpu and self.cpu_threads > 1) else None
         self._ego = self._ego_discs(config)
@@ -305,8 +313,10 @@ class BatchEvaluator:
         i1 = S.get("dummy_i1", (1,), int)
         i2 = S.get("dummy_i2", (1, 1), int)
         v2 = S.get("dummy_v2", (1, 1), wp.vec4)
-        for name, a in (("cand", f2), ("lat_idx", i1), ("lon_idx", i1), ("lat_src", f2), ("lon_src", f2)):
+        for name, a in (("cand", f2), ("lat_idx", i1), ("lon_idx", i1), ("lat_src", f2), ("lon_src", f2),
+                        ("order", i1)):
             setattr(B.lay, name, a)
+        B.lay.ordered = 0
         B.tab.lon_d = S.get("dummy_w2", (1, 1), wp.vec2)
         for name, a in (("lat", v2), ("lat_sum", S.get("dummy_v3", (1,), wp.vec3)),
                         ("lat_dmax", S.get("dummy_f1", (1,), float)), ("lon_a", v2), ("lon_b", v2), ("lon_c", v2),
@@ -620,7 +630,7 @@ class BatchEvaluator:
         same buffers."""
         B = self._small
         c = candidates
-        if (self.device.is_cpu and self.shape != "steps" and type(c) is np.ndarray and c.ndim == 2
+        if (self.device.is_cpu and self.shape in ("auto", "rows") and type(c) is np.ndarray and c.ndim == 2
                 and c.shape[1] == 3 and self._problems is not None and len(self._problems) == 1):
             k = c.shape[0]
             if k == 0:
@@ -660,25 +670,29 @@ class BatchEvaluator:
                 raise TypeError(f"factors must be GridFactors, got {type(factors).__name__}")
             if factors.n != N:
                 raise ValueError(f"factors describe {factors.n} candidates, got N = {N}")
-            lat_src, lon_src, lat_idx, lon_idx = self._factor_arrays(factors, P)
+        factorised = factors is not None
+        shape = self.shape_for(n_total, factorised)
+        direct = shape == "rows" and not factorised
+        step_major = shape in ("steps", "walk")
+        shortlist = step_major and factorised and n_total >= self.steps_shortlist_min
+        ordered = factorised and self.order_for(shape, shortlist) == "lon"
+        if factorised:
+            lat_src, lon_src, lat_idx, lon_idx, order = self._factor_arrays(factors, P, ordered)
             n_lat, n_lon = factors.lat_src.shape[0], factors.lon_src.shape[0]
         else:
             lat_src = lon_src = cand
-            lat_idx = lon_idx = B.lay.lat_idx
+            lat_idx = lon_idx = order = B.lay.lat_idx
             n_lat = n_lon = N
-        factorised = factors is not None
-        shape = self.shape_for(n_total)
-        direct = shape == "rows" and not factorised
-        shortlist = shape == "steps" and factorised and n_total >= self.steps_shortlist_min
         lay, tab, out = B.lay, B.tab, B.out
         # skip the field writes where the layout is the last pass's (arrays by identity)
-        arrays, counts = (cand, lat_idx, lon_idx, lat_src, lon_src), (N, n_lat, n_lon, 0 if factorised else 1)
+        arrays = (cand, lat_idx, lon_idx, lat_src, lon_src, order)
+        counts = (N, n_lat, n_lon, 0 if factorised else 1, int(ordered))
         last_arrays, last_counts = B.layout
         if not _same_objects(arrays, last_arrays):
-            for name, a in zip(("cand", "lat_idx", "lon_idx", "lat_src", "lon_src"), arrays):
+            for name, a in zip(("cand", "lat_idx", "lon_idx", "lat_src", "lon_src", "order"), arrays):
                 _set(lay, name, a)
         if counts != last_counts:
-            for name, v in zip(("n", "n_lat", "n_lon", "identity"), counts):
+            for name, v in zip(("n", "n_lat", "n_lon", "identity", "ordered"), counts):
                 _set(lay, name, v)
         B.layout = (arrays, counts)
         # The buffers only grow, so a pass of the same mode that needs no more rows than the
@@ -701,15 +715,16 @@ class BatchEvaluator:
                 _set(tab, "lon_flag", B.get("lon_flag", (P * n_lon,), int))
                 _set(tab, "near", B.get("near", (P * n_lon, Kmax * self.list_cap), int))
                 _set(tab, "near_n", B.get("near_n", (P * n_lon, Kmax), int))
-            if shape == "steps":  # step-major (K, rows): a warp reads one step of 32 rows
+            if step_major:  # step-major (K, rows): a warp reads one step of 32 rows
                 _set(tab, "lat", B.get("lat_k", (Kmax, P * n_lat), wp.vec4, grow_axis=1))
                 _set(tab, "lon_a", B.get("lon_a_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
                 _set(tab, "lon_b", B.get("lon_b_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
                 _set(tab, "lon_c", B.get("lon_c_k", (Kmax, P * n_lon), wp.vec4, grow_axis=1))
                 _set(tab, "lon_d", B.get("lon_d_k", (Kmax, P * n_lon), wp.vec2, grow_axis=1))
                 _set(tab, "lon_kflag", B.get("lon_kflag", (Kmax, P * n_lon), int, grow_axis=1))
-                _set(out, "kflag", B.get("kflag", (Kmax, n_total), int, grow_axis=1))
-                _set(out, "kprox", B.get("kprox", (Kmax, n_total), float, grow_axis=1))
+                if shape == "steps":  # the per-point results between candidate_steps and candidate_sums
+                    _set(out, "kflag", B.get("kflag", (Kmax, n_total), int, grow_axis=1))
+                    _set(out, "kprox", B.get("kprox", (Kmax, n_total), float, grow_axis=1))
                 if shortlist:
                     _set(tab, "near", B.get("near_k", (Kmax, P * n_lon * self.list_cap), int, grow_axis=1))
                     _set(tab, "near_n", B.get("near_n_k", (Kmax, P * n_lon), int, grow_axis=1))
@@ -720,7 +735,7 @@ class BatchEvaluator:
             _set(out, "reasons", B.get("reasons", (n_total,), int))
             _set(out, "terms", B.get("terms", (nT, n_total), float, grow_axis=1))
             _set(out, "npts", B.get("npts", (n_total,), int))
-            _set(out, "best_cost", B.get("best_cost", (P,), float))
+            _set(out, "best_cost", B.get("best_cost", (P, K.FEAS_LANES), float))
             _set(out, "best_idx", B.get("best_idx", (P,), int))
             _set(out, "n_feas", B.get("n_feas", (P, K.FEAS_LANES), int))
             info, traj, _ = B.get_best(P, Kmax)
@@ -742,13 +757,29 @@ class BatchEvaluator:
     #: N = 1000 0.064-0.073 ms without, 0.082 ms with (results/2026-12-21_gpu_latency/).
     steps_shortlist_min = 4096
 
-    def shape_for(self, n_total: int) -> str:
-        """The launch shape of a pass over n_total candidates (see ``shape``)."""
+    def shape_for(self, n_total: int, factorised: bool = True) -> str:
+        """The launch shape of a pass over n_total candidates (see ``shape``).  "auto": rows on the
+        CPU; on CUDA steps up to ``AUTO_STEPS_MAX`` candidates, above it walk for grids (256 x 19040
+        on an H100: walk 13.4 ms, rows 16.5 ms, steps 21.8 ms; 2026-12-22, results/2026-12-22_gpu_h100_s7/)
+        and rows for arbitrary samples (one fused kernel, no profile tables)."""
         if self.shape != "auto":
             return self.shape
         if self.device.is_cpu:
             return "rows"
-        return "steps" if n_total <= self.AUTO_STEPS_MAX else "rows"
+        if n_total <= self.AUTO_STEPS_MAX:
+            return "steps"
+        return "walk" if factorised else "rows"
+
+    def order_for(self, shape: str, shortlist: bool) -> str:
+        """The thread order of a grid pass (see ``order``): "lon" runs the candidates longitudinal
+        row by longitudinal row (``kernels.frenet.candidate_of``), "natural" in index order.  "auto":
+        "lon" on CUDA for the shapes whose thread walks a candidate's steps (rows, walk), where a
+        warp's threads would otherwise scan 32 different obstacle shortlists; "natural" elsewhere
+        (for the steps shape with shortlists "lon" was slower on an H100: its lateral loads scatter).  Results are the
+        same bit for bit either way; only the speed differs."""
+        if self.order != "auto":
+            return self.order
+        return "lon" if self.device.is_cuda and shape in ("rows", "walk") else "natural"
 
     def _issue(self, B: _Buffers, desc, want_traj: bool, chosen: bool, readback: bool) -> bool:
         """Issue one pass on the device (no host synchronisation).  Returns whether the argmin
@@ -785,11 +816,14 @@ class BatchEvaluator:
             K.launch_profile_steps(P * n_lat, P * n_lon, P, lay, st, road, lim, tab, out, device=dev, cache=cache)
             if shortlist:
                 K.launch_shortlist_steps(P * n_lon, lay, st, obs, ego, lim, tab, device=dev, cache=cache)
-            K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
-            K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
+            if shape == "walk":
+                K.launch_candidate_walk(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
+            else:
+                K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
+                K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
             K.launch_argmin(n_total, N, out, device=dev, cache=cache)
         if chosen:
-            K.launch_best_trajectory(P, lay, st, road, lim, tab, out, shape == "steps", device=dev, cache=cache)
+            K.launch_best_trajectory(P, lay, st, road, lim, tab, out, shape != "rows", device=dev, cache=cache)
         if readback:
             self._read_best(B, P)
         return argmin
@@ -820,7 +854,7 @@ class BatchEvaluator:
         desc = self._prepare(B, cand, N, factors, want_traj)
         argmin = self._issue(B, desc, want_traj, chosen=False, readback=False)
         self._inflight = self.device.is_cuda
-        B.last = {"P": P, "N": N, "chosen": False, "readback": False, "argmin": argmin, "steps": desc[7] == "steps"}
+        B.last = {"P": P, "N": N, "chosen": False, "readback": False, "argmin": argmin, "steps": desc[7] != "rows"}
         return self._results(B, kind if output is None else output, P, N, want_traj)
 
     def _run_graph(self, candidates, factors, validate, output) -> CandidateResults:
@@ -925,14 +959,27 @@ class BatchEvaluator:
                         n_steps=info[:, 4 + nT].astype(np.int64), n_feasible=info[:, 5 + nT].astype(np.int64),
                         traj=traj.astype(np.float64))
 
-    def _factor_arrays(self, f: GridFactors, P: int):
-        key = (id(f), P)
+    def _factor_arrays(self, f: GridFactors, P: int, ordered: bool):
+        """The factors on the device, tiled over P problems: (lat_src, lon_src, lat_idx, lon_idx,
+        order).  Ordered (longitudinal-row-major thread slots, ``order_for``), ``order`` lists the
+        candidates by longitudinal row (stable), and the lateral rows are stored by (T, d_f): the
+        threads of a warp, one longitudinal row's candidates in index order, then read consecutive
+        lateral rows of the step-major tables.  Each row's profile is the same either way."""
+        key = (id(f), P, ordered)
         hit = self._factors_cache.get(key)
         if hit is None or hit[0] is not f:
             d = self.device
-            hit = (f, wp.array(np.tile(f.lat_src, (P, 1)), dtype=float, device=d),
+            lat_src, lat_idx = f.lat_src, f.lat_idx
+            order = np.arange(f.n, dtype=np.int32)
+            if ordered:
+                perm = np.lexsort((lat_src[:, 0], lat_src[:, 2]))  # by T, then d_f
+                lat_src = lat_src[perm]
+                lat_idx = np.argsort(perm).astype(np.int32)[lat_idx]
+                order = np.argsort(f.lon_idx, kind="stable").astype(np.int32)
+            hit = (f, wp.array(np.tile(lat_src, (P, 1)), dtype=float, device=d),
                    wp.array(np.tile(f.lon_src, (P, 1)), dtype=float, device=d),
-                   wp.array(f.lat_idx, dtype=int, device=d), wp.array(f.lon_idx, dtype=int, device=d))
+                   wp.array(lat_idx, dtype=int, device=d), wp.array(f.lon_idx, dtype=int, device=d),
+                   wp.array(order, dtype=int, device=d))
             if len(self._factors_cache) > 8:
                 self._factors_cache.clear()
             self._factors_cache[key] = hit
