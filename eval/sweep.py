@@ -68,7 +68,7 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
                           warm_start=opts.get("warm_start", "on") == "on",
                           sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)),
-                          sp_refine=int(opts.get("sp_refine", 0)))
+                          sp_refine=int(opts.get("sp_refine", 0)), fallback_n=int(opts.get("sp_fallback_n", 125)))
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -401,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-refine", type=int, default=0, metavar="R",
                     help="SP evaluates the chosen end state's 6 neighbours up to R times and keeps a cheaper "
                          "feasible one (ours; default 0: the paper's SP)")
+    ap.add_argument("--sp-fallback-n", type=int, default=125, metavar="N",
+                    help="SP's fallback grid where no sample is feasible: a cube k**3 (default 125 = 5 x 5 x 5: the "
+                         "paper's FOP-125) or 0 for none")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -440,9 +443,13 @@ def _main(argv=None) -> int:
         ap.error(f"argument --sp-temperature: expected a number > 0, got {args.sp_temperature!r}")
     if args.sp_refine < 0:
         ap.error(f"argument --sp-refine: expected an int >= 0, got {args.sp_refine}")
+    k_fb = round(max(args.sp_fallback_n, 0) ** (1.0 / 3.0))
+    if args.sp_fallback_n != 0 and not (args.sp_fallback_n > 0 and k_fb ** 3 == args.sp_fallback_n):
+        ap.error(f"argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got {args.sp_fallback_n}")
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
-               "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine}
+               "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine,
+               "sp_fallback_n": args.sp_fallback_n}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:

@@ -90,6 +90,8 @@ def test_sweep_bad_n(value, message, capsys):
     (["--sp-refine", "-1"], "argument --sp-refine: expected an int >= 0, got -1"),
     (["--sp-refine", "x"], "argument --sp-refine: invalid int value: 'x'"),
     (["--sp-temperature", "0"], "argument --sp-temperature: expected a number > 0, got 0.0"),
+    (["--sp-fallback-n", "130"], "argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got 130"),
+    (["--sp-fallback-n", "-8"], "argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got -8"),
 ])
 def test_sweep_bad_sp_options(args, message, capsys):
     with pytest.raises(SystemExit) as e:
@@ -574,3 +576,19 @@ def test_sweep_refuses_a_stale_scene_cache_in_one_line(tmp_path, capsys):
                "--out", str(tmp_path / "out"), "--no-figures"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and str(tmp_path) in err[0] and "Traceback" not in err[0]
+
+
+def test_sweep_sp_fallback_n_reaches_the_planner():
+    """--sp-fallback-n sets SP's fallback grid (PlannerOptions.fallback_n; 0: none)."""
+    from eval.sweep import planner_options
+    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.registry import make_planner
+
+    ev = BatchEvaluator(device="cpu", cpu_threads=1)
+    for n_fb in (216, 0):
+        opts = planner_options({"sp_fallback_n": n_fb}, None)
+        assert opts.fallback_n == n_fb
+        inner = make_planner("sp", 8, ev, opts).inner  # the safety layer wraps one planner per box
+        fb = inner._planner(opts.box).fallback
+        assert (fb is None) if n_fb == 0 else (len(fb.candidates) == n_fb)
+    assert planner_options({}, None).fallback_n == 125  # the paper's FOP-125

@@ -111,7 +111,9 @@ def profile_case(ev, cand, factors, repeats, reps=50):
     nodes["copy|state_h2d"] = _median_ms(g, sync, 10, warmup=2)["median_ms"] / reps
     if dev.is_cpu:
         return row | {"nodes_ms": nodes, "nodes_sum_ms": float(sum(nodes.values()))}
-    if hasattr(ev, "_read_best"):  # one copy of the summary and the plan
+    if getattr(ev, "_mapped_best", lambda: False)():  # written into host memory by best_trajectory
+        pass
+    elif hasattr(ev, "_read_best"):  # one copy of the summary and the plan
         g = _graph_of(dev, lambda: ev._read_best(B, 1), reps)
         nodes["copy|best_d2h"] = _median_ms(g, sync, 10, warmup=2)["median_ms"] / reps
     else:
@@ -156,12 +158,16 @@ def main(argv=None):
         variants += [("short", 0, "auto"), ("full", 10 ** 9, "auto")]
     if "walk" in shapes:
         variants += [("walk", None, "walk")]
+    if hasattr(BatchEvaluator, "best_readback"):  # the chosen plan copied back instead of written to host memory
+        variants += [("copy", None, "auto")]
     cases = [(n, grid, v) for n, grid in cases for v in (variants if grid else variants[:1])]
     for n, grid, (variant, smin, shape) in cases:
         skw = {"shape": shape} if shape != "auto" else {}
         ev = BatchEvaluator(EvalConfig(), device=dev, graph=wp.get_device(dev).is_cuda, **okw, **skw)
         if smin is not None:
             ev.steps_shortlist_min = smin
+        if variant == "copy":
+            ev.best_readback = "copy"
         ev.set_problem(sc.problem)
         if grid and is_grid_n(n):
             gs = GridSampler(SamplingGrid.for_n(n))

@@ -141,6 +141,23 @@ class _Buffers:
         self.generation += 1
         return a
 
+    def get_best_mapped(self, P: int, k_max: int) -> tuple:
+        """``get_best``'s (best_info, best_traj) of the pinned host buffer, typed as arrays of this
+        (CUDA) device: the kernel that writes the chosen plans writes them straight into host
+        memory (page-locked memory is mapped into the device's address space), so that no copy
+        follows it.  The host reads them after the stream is synchronised."""
+        flat = self.get("best_host", (P, K.N_BEST + k_max * len(TRAJ_FIELDS)), float, pinned=True)
+        hit = self._split.get("best_mapped")
+        if hit is None or hit[0] is not flat:
+            F = len(TRAJ_FIELDS)
+            row, cap = flat.strides[0], flat.shape[0]
+            info = wp.array(ptr=flat.ptr, dtype=float, shape=(cap, K.N_BEST), strides=(row, 4),
+                            capacity=flat.capacity, device=self.device)
+            traj = wp.array(ptr=flat.ptr + 4 * K.N_BEST, dtype=float, shape=(cap, k_max, F),
+                            strides=(row, 4 * F, 4), capacity=flat.capacity - 4 * K.N_BEST, device=self.device)
+            hit = self._split["best_mapped"] = (flat, info, traj)
+        return hit[1], hit[2], hit[0]
+
     def get_best(self, P: int, k_max: int, pinned: bool = False) -> tuple:
         """(best_info (P, N_BEST), best_traj (P, k_max, len(TRAJ_FIELDS)), flat (P, W)): strided Warp
         views of one float32 allocation whose row p is problem p's summary then its trajectory, so
@@ -738,7 +755,10 @@ class BatchEvaluator:
             _set(out, "best_cost", B.get("best_cost", (P, K.FEAS_LANES), float))
             _set(out, "best_idx", B.get("best_idx", (P,), int))
             _set(out, "n_feas", B.get("n_feas", (P, K.FEAS_LANES), int))
-            info, traj, _ = B.get_best(P, Kmax)
+            if self._mapped_best():
+                info, traj, _ = B.get_best_mapped(P, Kmax)
+            else:
+                info, traj, _ = B.get_best(P, Kmax)
             _set(out, "best_info", info)
             _set(out, "best_traj", traj)
             if want_traj:
@@ -840,8 +860,21 @@ class BatchEvaluator:
         """The pinned host copies (best_info, best_traj, flat) of the chosen plans (CUDA)."""
         return B.get_best(P, self.k_max, pinned=True)
 
+    #: CUDA: how the chosen plans reach the host.  "mapped" (default): best_trajectory writes them
+    #: into the pinned host buffer itself (``_Buffers.get_best_mapped``); "copy": into device
+    #: memory, then one device -> host copy.  Set before the first evaluation.
+    best_readback = "mapped"
+
+    def _mapped_best(self) -> bool:
+        if self.best_readback not in ("mapped", "copy"):
+            raise ValueError(f"best_readback must be 'mapped' or 'copy', got {self.best_readback!r}")
+        return self.device.is_cuda and self.best_readback == "mapped"
+
     def _read_best(self, B: _Buffers, P: int) -> None:
-        """Issue the one device -> host copy of the first P problems' summaries and plans."""
+        """Issue the one device -> host copy of the first P problems' summaries and plans (none
+        where best_trajectory writes them into host memory itself)."""
+        if self._mapped_best():
+            return
         flat_h = self._host_best(B, P)[2]
         flat_d = B.get_best(P, self.k_max)[2]
         wp.copy(flat_h, flat_d, count=P * flat_d.shape[1])
