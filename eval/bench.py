@@ -224,7 +224,7 @@ def _to_int(x) -> int:
 
 def cpu_name() -> str:
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
             if line.lower().startswith("model name"):
                 return line.split(":", 1)[1].strip()
     except OSError:
@@ -234,7 +234,7 @@ def cpu_name() -> str:
 
 def loadavg() -> Optional[list]:
     try:
-        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+        return [float(x) for x in Path("/proc/loadavg").read_text(encoding="utf-8").split()[:3]]
     except OSError:
         try:
             return list(os.getloadavg())
@@ -698,7 +698,7 @@ def run_fiss_isolated(b: Bench, a, dev: str) -> None:
             tail = (r.stderr or "").strip().splitlines()[-6:]
             b.notes.append(f"our FISS+ rows on {dev}: child process failed rc={r.returncode}: " + " | ".join(tail))
             return
-        got = json.loads(out.read_text())
+        got = json.loads(out.read_text(encoding="utf-8"))
     for row in got["rows"]:
         b.add(row)
     b.notes.extend(got["notes"])
@@ -717,7 +717,7 @@ def main(argv=None) -> dict:
     if a.section == "fiss":  # child process of run_fiss_isolated: only our FISS+ rows
         for d in devices:
             b.run_fiss(d, BatchEvaluator(EvalConfig(), device=d, cpu_threads=a.cpu_threads))
-        Path(a.out).write_text(json.dumps({"rows": b.rows, "notes": b.notes}, default=_json_default))
+        Path(a.out).write_text(json.dumps({"rows": b.rows, "notes": b.notes}, default=_json_default), encoding="utf-8")
         return {"rows": b.rows, "notes": b.notes}
     for d in devices:
         evs = make_evaluators(d, a)
@@ -765,7 +765,7 @@ def main(argv=None) -> dict:
     if out.suffix != ".json":
         out = out / f"bench_{started.strftime('%Y%m%d_%H%M%S')}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1, default=_json_default))
+    out.write_text(json.dumps(result, indent=1, default=_json_default), encoding="utf-8")
     result["out"] = str(out)
     print_report(result)
     print(f"\nwrote {out}")

@@ -116,7 +116,7 @@ def _main(argv=None) -> int:
                 "config": config_to_dict(cfg), "max_cycles": args.max_cycles,
                 "recording_candidates": recording, **run_metadata(device, counts)}
     if args.resume and man_path.exists():
-        old = json.loads(man_path.read_text())
+        old = json.loads(man_path.read_text(encoding="utf-8"))
         if old.get("planner") not in (None, label):
             raise CliError(f"--resume: {run_dir} holds a {old.get('planner')} run, not {label}")
         manifest["scenarios"] = merge_scenarios(old.get("scenarios", []), manifest["scenarios"])
@@ -127,7 +127,7 @@ def _main(argv=None) -> int:
     done = set()
     if args.resume:  # keep the complete records (a line cut by a kill is dropped and redone)
         kept = read_records(rec_path)
-        rec_path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        rec_path.write_text("".join(json.dumps(r) + "\n" for r in kept), encoding="utf-8")
         done = {r["scenario_id"] for r in kept if "scenario_id" in r}
     todo = [f for f in files if scenario_id_of(f) not in done]
 

@@ -192,7 +192,7 @@ def main(argv=None) -> int:
            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+    path.write_text(json.dumps(out, indent=2), encoding="utf-8")
     print(f"wrote {path}")
     return 0
 

@@ -333,9 +333,9 @@ def write_outputs(run_dir: Path) -> dict:
     run = load_run(run_dir)
     summary = summarize(run)
     md = markdown_table(summary)
-    (run_dir / "table.md").write_text(md)
-    (run_dir / "table.json").write_text(json.dumps(summary, indent=2))
-    with open(run_dir / "table.csv", "w", newline="") as f:
+    (run_dir / "table.md").write_text(md, encoding="utf-8")
+    (run_dir / "table.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    with open(run_dir / "table.csv", "w", newline="", encoding="utf-8") as f:
         keys = ["planner", "N", "n_scenarios", "J_bar", "J_plan_bar", "n_common", "t_mean_ms", "t_p95_ms",
                 "t_std_ms", "p_B", "N_fail", "goal_rate", "goal_rate_reachable", "success_rate", "safety_share",
                 "mean_n_evaluated"]
@@ -345,7 +345,7 @@ def write_outputs(run_dir: Path) -> dict:
             w.writerow(r)
     slim = [{k: v for k, v in r.items() if k not in ("executed", "cycle_times_ms")} | {"planner_kind": k_[0], "N": k_[1]}
             for k_, recs in run.items() for r in recs]
-    (run_dir / "records.json").write_text(json.dumps(slim))
+    (run_dir / "records.json").write_text(json.dumps(slim), encoding="utf-8")
     return summary
 
 
@@ -499,7 +499,7 @@ def _main(argv=None) -> int:
                 "config": config_to_dict(cfg), "planner_options": planner_options(options, ckpt, cfg.box).as_dict(),
                 **run_metadata(device)}
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
-        old = json.loads(man_path.read_text())
+        old = json.loads(man_path.read_text(encoding="utf-8"))
         old_cfg = {k: v for k, v in (old.get("config") or {}).items() if k != "source"}
         new_cfg = json.loads(json.dumps({k: v for k, v in manifest["config"].items() if k != "source"}))
         if old_cfg and old_cfg != new_cfg:

@@ -118,3 +118,21 @@ def test_paired_ratio_hand_cases():
     assert paired_ratio(a, b, n_boot=4000, seed=3) == r  # seeded
     with pytest.raises(ValueError):
         paired_ratio(a, b[:3])
+
+
+def test_sweep_under_an_ascii_locale(tmp_path):
+    """A plain "C" locale without Python's coercion makes text files and redirected output ASCII
+    by default; the sweep writes its tables (J̄, µ) as UTF-8 anyway and finishes (the device
+    machine's second run of 2026-12-22 died in table.md with UnicodeEncodeError)."""
+    out = tmp_path / "run"
+    env = dict(os.environ, LC_ALL="C", LANG="C", PYTHONCOERCECLOCALE="0", PYTHONUTF8="0", PYTHONIOENCODING="")
+    probe = subprocess.run([sys.executable, "-c", "import locale; print(locale.getpreferredencoding(False))"],
+                           env=env, capture_output=True, text=True)
+    if "utf" in probe.stdout.lower():
+        pytest.skip("this Python coerces the C locale to UTF-8 anyway")
+    rc = subprocess.run([sys.executable, "-m", "eval.sweep", "--scenarios", str(REPO / "data" / "scenarios"),
+                         "--limit", "1", "--planners", "fop", "--n", "125", "--workers", "1", "--out", str(out),
+                         "--no-figures"], cwd=REPO, env=env, capture_output=True, timeout=600)
+    assert rc.returncode == 0, rc.stderr.decode("utf-8", "replace")[-2000:]
+    assert "J̄" in (out / "table.md").read_text(encoding="utf-8")
+    assert "J̄".encode() in rc.stdout  # the table printed as UTF-8

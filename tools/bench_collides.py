@@ -77,7 +77,7 @@ def main(argv=None) -> int:
            "versions": {"python": platform.python_version(), "numpy": np.__version__, "shapely": shapely.__version__},
            "commit": git_commit()}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(doc, indent=2) + "\n")
+    Path(a.out).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     print(json.dumps({k: doc[k] for k in ("calls", "disagreements", "results", "speedup_median")}, indent=2))
     return 1 if disagree else 0
 

@@ -143,7 +143,7 @@ def recorder(files: list, max_cycles: int, repeats: int, lockstep: int) -> dict:
                 t = time.perf_counter()
                 record(["--files", *files, "--grid", "19040", "--max-cycles", str(max_cycles), "--out", d, *extra])
                 walls[mode].append(time.perf_counter() - t)
-                rates[mode].append(json.loads((Path(d) / "manifest.json").read_text())["cycles_per_s_this_run"])
+                rates[mode].append(json.loads((Path(d) / "manifest.json").read_text(encoding="utf-8"))["cycles_per_s_this_run"])
     return {"grid": 19040, "n_scenarios": len(files), "max_cycles": max_cycles,
             "modes": {k: {"wall_s": _stats(walls[k]), "cycles_per_s": _stats(rates[k])} for k in walls},
             "note": "cycles_per_s as the recorder reports it (scene building included in both modes)"}
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
         res["cases"]["recorder"] = recorder(sel, args.recorder_cycles, args.repeats, len(sel))
     res["load_avg_end"] = os.getloadavg()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=2))
+    Path(args.out).write_text(json.dumps(res, indent=2), encoding="utf-8")
     print(json.dumps(res, indent=1))
     return 0
 

@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     print("| reason | nearest obstacle | its motion | runs |\n|---|---|---|---|")
     for (reason, where, motion), n in cnt.most_common():
         print(f"| {reason} | {where} | {motion} | {n} |")
-    (args.run_dir / "failures.json").write_text(json.dumps(out, indent=1))
+    (args.run_dir / "failures.json").write_text(json.dumps(out, indent=1), encoding="utf-8")
     print(f"{len(out)} runs classified; details in {args.run_dir / 'failures.json'}")
     return 0
 

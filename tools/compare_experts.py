@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     text = json.dumps(res, indent=2)
     print(text)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        Path(args.out).write_text(text + "\n", encoding="utf-8")
     return 0
 
 

@@ -229,7 +229,7 @@ def main(argv=None):
            "python": platform.python_version(), "rows": rows}
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1))
+        Path(a.out).write_text(json.dumps(res, indent=1), encoding="utf-8")
     return res
 
 

@@ -152,7 +152,7 @@ def main() -> None:
         lines.append(f'| {c["file"]} | {c["family"]} | {c["n_steps"]} | {c["dt"]:g} | {c["v0"]:.1f} | {c["n_obst"]} | '
                      f'{c["lead_gap"] if c["lead_gap"] is not None else "-"} | {"yes" if c["dbd"] else "no"} | '
                      f'{m["source_repo"]} | `{m["source_commit"]}` | `{m["source_path"]}` | {m["source_license"]} |')
-    (dst / "SOURCES.md").write_text("\n".join(lines) + "\n")
+    (dst / "SOURCES.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"copied {len(chosen)} files, {total / 1e6:.2f} MB")
 
 

@@ -148,7 +148,7 @@ def main(argv=None):
     res = {"device": dev.name, "warp": wp.config.version, "python": platform.python_version(), "p": a.p,
            "n": gs.factors.n, "rows": rows}
     if a.out:
-        Path(a.out).write_text(json.dumps(res, indent=1))
+        Path(a.out).write_text(json.dumps(res, indent=1), encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -219,7 +219,7 @@ def statistics(out_dir: Path, grid) -> dict:
              "label_std": lab.std(0).tolist() if len(lab) else None,
              "n_scenarios_skipped": sum(1 for r in rec if r.get("skipped")),
              "n_expert_failures": sum(1 for r in rec if not r.get("skipped") and not r.get("success"))}
-    (out_dir / "stats.json").write_text(json.dumps(stats, indent=2))
+    (out_dir / "stats.json").write_text(json.dumps(stats, indent=2), encoding="utf-8")
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -396,7 +396,7 @@ def _main(argv=None) -> int:
     workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
     threads = thread_plan(args.threads, workers)
     man_path = out / "manifest.json"
-    old = json.loads(man_path.read_text()) if (args.resume and man_path.exists()) else {}
+    old = json.loads(man_path.read_text(encoding="utf-8")) if (args.resume and man_path.exists()) else {}
     manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(),
                 "command": ["training.record"] + list(argv if argv is not None else sys.argv[1:]),
                 "grid": asdict(grid), "grid_size": grid.size,
@@ -557,7 +557,7 @@ def record_lockstep(args) -> int:
                 "scene_cache": None if cache is None else {"folder": str(cache.folder), "entries": len(cache),
                                                            "code_key": cache.index.get("code_key"),
                                                            "precision": cache.index.get("precision")}}
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     if items:  # warm-up: kernels compiled and buffers allocated before the timed run
         Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)
     rows: dict = {}
@@ -603,7 +603,7 @@ def record_lockstep(args) -> int:
     st = statistics(out, grid)
     manifest.update(counts=counts, wall_s_this_run=elapsed, cycles_this_run=n_cycles[0],
                     cycles_per_s_this_run=n_cycles[0] / max(elapsed, 1e-9), workers=1, lockstep=stats)
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2), encoding="utf-8")
     size = sum(p.stat().st_size for p in out.rglob("*.npz") if "parts" not in p.parts)
     print(json.dumps({"counts": counts, "cycles_per_s": manifest["cycles_per_s_this_run"],
                       "batch_ms": stats["batch_ms"], "dataset_MiB": size / 2 ** 20,

@@ -400,7 +400,7 @@ def write_json(path, obj) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default))
+    tmp.write_text(json.dumps(obj, indent=2, default=_json_default), encoding="utf-8")
     os.replace(tmp, path)
 
 
@@ -484,6 +484,16 @@ def add_common_args(ap: argparse.ArgumentParser, timing: bool = True, device: bo
                     help="show Warp's start-up banner, module loads and CUDA driver warnings")
 
 
+def utf8_streams() -> None:
+    """Write stdout and stderr as UTF-8 where the locale says otherwise (an ASCII "C" locale
+    without Python's coercion, e.g. ``LC_ALL=C PYTHONCOERCECLOCALE=0``): the tables print J̄ and µ.
+    Files are written with an explicit encoding everywhere."""
+    for stream in (sys.stdout, sys.stderr):
+        enc = (getattr(stream, "encoding", None) or "").lower().replace("-", "")
+        if enc != "utf8" and hasattr(stream, "reconfigure"):
+            stream.reconfigure(encoding="utf-8", errors="backslashreplace")
+
+
 def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, prog: Optional[str] = None) -> int:
     """Call ``fn(argv)``; a ``CliError`` (or a bad ``--config`` or scene cache) is printed as one line and
     returns 2, Ctrl-C returns 130.  Any other exception is a bug and keeps its traceback."""
@@ -491,6 +501,7 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
     from .scene_cache import CacheError
 
     prog = prog or Path(sys.argv[0]).name
+    utf8_streams()
     try:
         return int(fn(argv) or 0)
     except (CliError, ConfigError, CacheError) as e:

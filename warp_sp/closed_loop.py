@@ -531,7 +531,7 @@ def prepare_records(out_jsonl: Path, resume: bool) -> set:
     if resume:
         _repair_tail(out)
         return done_ids(out)
-    out.write_text("")
+    out.write_text("", encoding="utf-8")
     return set()
 
 

@@ -60,7 +60,7 @@ def load_run(run_dir: PathLike) -> dict:
 def load_manifest(run_dir: PathLike) -> dict:
     """The run's manifest.json ({} if there is none)."""
     p = Path(run_dir) / "manifest.json"
-    return json.loads(p.read_text()) if p.exists() else {}
+    return json.loads(p.read_text(encoding="utf-8")) if p.exists() else {}
 
 
 def load_table(run_dir: PathLike) -> dict:
@@ -68,7 +68,7 @@ def load_table(run_dir: PathLike) -> dict:
     p = Path(run_dir) / "table.json"
     if not p.exists():
         raise FileNotFoundError(f"{p}: no table; run `python -m eval.sweep --out {run_dir} --resume` to write it")
-    return json.loads(p.read_text())
+    return json.loads(p.read_text(encoding="utf-8"))
 
 
 def paired_ratio(ref, other, n_boot: int = 10000, seed: int = 0) -> dict:

@@ -903,7 +903,7 @@ class SceneCache:
         if not ip.is_file():
             raise CacheError(f"{self.folder}: no {INDEX} (not a scene cache folder)")
         try:
-            self.index = json.loads(ip.read_text())
+            self.index = json.loads(ip.read_text(encoding="utf-8"))
         except json.JSONDecodeError as e:
             raise CacheError(f"{ip}: invalid JSON ({e})") from None
         if self.index.get("format") != FORMAT_VERSION:
@@ -944,7 +944,7 @@ def _write_index(folder: Path, entries: dict, precision: str) -> None:
     idx = {"format": FORMAT_VERSION, "code_key": code_key(), "precision": precision, "libraries": library_versions(),
            "updated": time.strftime("%Y-%m-%dT%H:%M:%S"), "entries": dict(sorted(entries.items()))}
     tmp = folder / (INDEX + ".tmp")
-    tmp.write_text(json.dumps(idx, indent=1))
+    tmp.write_text(json.dumps(idx, indent=1), encoding="utf-8")
     os.replace(tmp, folder / INDEX)
 
 
@@ -993,7 +993,7 @@ def build_cache(files: Sequence[PathLike], folder: PathLike, config: CacheConfig
     old = {}
     if (folder / INDEX).is_file():
         try:
-            old = json.loads((folder / INDEX).read_text()).get("entries", {})
+            old = json.loads((folder / INDEX).read_text(encoding="utf-8")).get("entries", {})
         except json.JSONDecodeError:
             old = {}
     entries = dict(old)
