@@ -68,7 +68,8 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           adaptive_speed=opts.get("speed_box", "adaptive") == "adaptive",
                           warm_start=opts.get("warm_start", "on") == "on",
                           sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)),
-                          sp_refine=int(opts.get("sp_refine", 0)), fallback_n=int(opts.get("sp_fallback_n", 125)))
+                          sp_refine=int(opts.get("sp_refine", 0)), fallback_n=int(opts.get("sp_fallback_n", 125)),
+                          sp_refine_when=opts.get("sp_refine_when", "always"))
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
@@ -401,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-refine", type=int, default=0, metavar="R",
                     help="SP evaluates the chosen end state's 6 neighbours up to R times and keeps a cheaper "
                          "feasible one (ours; default 0: the paper's SP)")
+    ap.add_argument("--sp-refine-when", choices=("always", "fallback"), default="always",
+                    help="with --sp-refine: refine every cycle (default) or only the cycles SP's fallback grid planned")
     ap.add_argument("--sp-fallback-n", type=int, default=125, metavar="N",
                     help="SP's fallback grid where no sample is feasible: a cube k**3 (default 125 = 5 x 5 x 5: the "
                          "paper's FOP-125) or 0 for none")
@@ -449,7 +452,7 @@ def _main(argv=None) -> int:
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
                "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine,
-               "sp_fallback_n": args.sp_fallback_n}
+               "sp_fallback_n": args.sp_fallback_n, "sp_refine_when": args.sp_refine_when}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:

@@ -164,6 +164,27 @@ def test_sp_refine_lockstep_equals_per_scenario_and_lowers_plan_costs(scenes, ev
     assert any(plain[k]["executed"] != ref[k]["executed"] for k in ref)
 
 
+def test_sp_refine_in_fallback_cycles_only(scenes, ev):
+    """PlannerOptions(sp_refine_when="fallback"): lockstep equals the per-scenario loop; a cycle
+    that the CVAE samples planned evaluates no stencil (9 candidates), a fallback cycle 9 + 125 and
+    at least one stencil of 6; an invalid choice is refused with one line."""
+    from warp_sp.planners import SamplingPlanner
+    pl = make_planner("sp", 8, ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
+    sub = scenes[:3]
+    seen: list = []
+    ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25, on_cycle=lambda c, r: seen.append(r)) for s in sub}
+    got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
+    _assert_same(ref, got)
+    planned = [r for r in seen if r.success and getattr(r, "layer", "planner") in (None, "planner")]
+    assert any(not r.fallback for r in planned) and all(r.n_evaluated == 9 for r in planned if not r.fallback)
+    assert any(r.fallback for r in planned) and all(r.n_evaluated >= 9 + 125 + 6 for r in planned if r.fallback)
+    with pytest.raises(ValueError, match="refine_when"):
+        SamplingPlanner(pl.inner._planner(PlannerOptions().box).sampler, ev, refine=1,
+                        refine_box=PlannerOptions().box, refine_when="sometimes")
+    with pytest.raises(ValueError, match="sp_refine_when"):
+        PlannerOptions(sp_refine_when="sometimes")
+
+
 def test_refine_stencil_and_one_refined_plan(scenes, ev):
     from warp_sp.params import SamplingGrid
     from warp_sp.planners import REFINE_STEP, GridSampler, SamplingPlanner, refine_stencil

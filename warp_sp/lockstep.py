@@ -304,6 +304,8 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
         tick("fallback", t)
     ok = ch.best >= 0
     active = ok.copy()  # 6. refinement (SamplingPlanner.refine): the problems still improving
+    if getattr(planner, "refine_when", "always") == "fallback":
+        active &= fallback
     for _ in range(getattr(planner, "refine", 0)):
         if not active.any():
             break

@@ -55,6 +55,10 @@ def refine_stencil(ends, box: Optional[SamplingGrid] = None, step=REFINE_STEP) -
     return out.astype(np.float32)
 
 
+#: when SamplingPlanner refines: every cycle, or only the cycles its fallback planned
+REFINE_WHEN = ("always", "fallback")
+
+
 class SamplingPlanner:
     """Evaluate the sampler's candidates in one batch and take the cheapest feasible one;
     if none is feasible and a fallback sampler is given, evaluate the fallback's candidates.
@@ -68,7 +72,8 @@ class SamplingPlanner:
       5. fallback sampler if nothing is feasible (2-4 again) -> timings["fallback"]
       6. refine (``refine`` > 0, ours): evaluate the chosen end state's 6 neighbours within
          ``refine_box`` (``refine_stencil``) and keep a cheaper feasible one, up to ``refine``
-         times -> timings["refine"]
+         times; every cycle (``refine_when="always"``) or only where the fallback planned
+         ("fallback": its coarse grid's choice) -> timings["refine"]
 
     warm_start (ours, for learned samplers): stage 2 adds one candidate, the end state that the
     planner chose last cycle (``PlanContext.previous_end``, same d_f, s_d_f and T: the same end
@@ -77,9 +82,12 @@ class SamplingPlanner:
 
     def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
                  name: Optional[str] = None, warm_start: bool = False, refine: int = 0,
-                 refine_box: Optional[SamplingGrid] = None):
+                 refine_box: Optional[SamplingGrid] = None, refine_when: str = "always"):
         if not (isinstance(refine, int) and refine >= 0):
             raise ValueError(f"refine must be an int >= 0, got {refine!r}")
+        if refine_when not in REFINE_WHEN:
+            raise ValueError(f"refine_when must be one of {REFINE_WHEN}, got {refine_when!r}")
+        self.refine_when = refine_when
         if refine and not isinstance(refine_box, SamplingGrid):
             raise ValueError("refine needs refine_box, the SamplingGrid whose ranges the stencil stays in")
         self.refine_box = refine_box
@@ -155,7 +163,7 @@ class SamplingPlanner:
             n_feas += n_fb_feas
             timings["fallback"] = time.perf_counter() - t
         # 6. refinement around the chosen end state
-        if self.refine and best.index[0] >= 0:
+        if self.refine and best.index[0] >= 0 and (fallback or self.refine_when == "always"):
             t = time.perf_counter()
             for _ in range(self.refine):
                 self.evaluator.evaluate(refine_stencil(best.end_state[0], self.refine_box)[0], validate=False)

@@ -41,7 +41,8 @@ class PlannerOptions:
     sp_temperature: scale of the CVAE prior's standard deviation when SP samples (ours, default
       ``SP_TEMPERATURE`` = 2; 1 = the paper's sampler).
     sp_refine: SP's refinement steps around the chosen end state (ours, ``SamplingPlanner.refine``;
-      0 = none, the paper's SP)."""
+      0 = none, the paper's SP).
+    sp_refine_when: "always" (every cycle) or "fallback" (only cycles the fallback planned)."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -53,6 +54,7 @@ class PlannerOptions:
     warm_start: bool = True
     sp_temperature: float = SP_TEMPERATURE
     sp_refine: int = 0
+    sp_refine_when: str = "always"
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
@@ -63,6 +65,8 @@ class PlannerOptions:
                and self.sp_temperature > 0, "PlannerOptions.sp_temperature must be a number > 0")
         _check(isinstance(self.sp_refine, int) and not isinstance(self.sp_refine, bool) and self.sp_refine >= 0,
                "PlannerOptions.sp_refine must be an int >= 0")
+        from .planners import REFINE_WHEN
+        _check(self.sp_refine_when in REFINE_WHEN, f"PlannerOptions.sp_refine_when must be one of {REFINE_WHEN}")
         _check(math.isfinite(self.speed_cap) and self.speed_cap >= self.box.v_range[1],
                "PlannerOptions.speed_cap must be >= the box's top speed")
 
@@ -90,7 +94,8 @@ class PlannerOptions:
                 "t_range": list(self.box.t_range), "safety": asdict(self.safety), "checkpoint": self.checkpoint,
                 "fallback_n": self.fallback_n, "adaptive_speed": self.adaptive_speed,
                 "speed_margin": self.speed_margin, "speed_cap": self.speed_cap, "warm_start": self.warm_start,
-                "sp_temperature": self.sp_temperature, "sp_refine": self.sp_refine}
+                "sp_temperature": self.sp_temperature, "sp_refine": self.sp_refine,
+                "sp_refine_when": self.sp_refine_when}
 
 
 @dataclass(frozen=True)
@@ -228,7 +233,8 @@ def _sp(n, evaluator, options):
         _MODELS[key] = load_checkpoint(key[0], device=key[1])[0]
     return make_sparse_planner(n, evaluator, model=_MODELS[key], fallback_n=options.fallback_n,
                                fallback_box=options.box, warm_start=options.warm_start,
-                               temperature=float(options.sp_temperature), refine=options.sp_refine)
+                               temperature=float(options.sp_temperature), refine=options.sp_refine,
+                               refine_when=options.sp_refine_when)
 
 
 def _ensure_builtins() -> None:

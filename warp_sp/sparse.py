@@ -248,7 +248,7 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
                         include_mean: bool = False, model: Optional[CVAE] = None,
                         bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
                         fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False,
-                        temperature: float = 1.0, refine: int = 0) -> SamplingPlanner:
+                        temperature: float = 1.0, refine: int = 0, refine_when: str = "always") -> SamplingPlanner:
     """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
     ``fallback_box`` (default: the paper's box).
 
@@ -270,7 +270,7 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
                           temperature=temperature)
     fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
     return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start,
-                           refine=refine, refine_box=fallback_box or SAMPLING_BOX)
+                           refine=refine, refine_box=fallback_box or SAMPLING_BOX, refine_when=refine_when)
 
 
 def _torch_device(evaluator: BatchEvaluator) -> str:
