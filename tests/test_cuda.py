@@ -188,6 +188,32 @@ def test_thread_order_does_not_change_results_on_cuda():
     assert ev.shape_for(256 * 19040) == "walk" and ev.shape_for(19040) == "steps"
 
 
+def test_mapped_and_copied_readback_give_the_same_plan_on_cuda():
+    """best_readback "mapped" (best_trajectory writes into pinned host memory) and "copy" (device
+    buffer, then a copy), switched back and forth on one evaluator, eager and captured: the same
+    chosen plans, summaries and feasible counts, bit for bit."""
+    rng = np.random.default_rng(31)
+    probs = [random_problem(rng, n_obs=6, t0=t0) for t0 in (0, 9)]
+    grid = SamplingGrid.uniform(10).candidates()
+    f = factorize(grid)
+    for graph in (False, True):
+        ev = BatchEvaluator(EvalConfig(), device=DEV, graph=graph)
+        ev.set_problems(probs)
+        cand = np.broadcast_to(grid, (2, len(grid), 3)).copy()
+        got = []
+        for mode in ("mapped", "copy", "mapped", "copy"):
+            ev.best_readback = mode
+            for _ in range(2):  # (captures, then replays)
+                ev.evaluate(cand, factors=f, output="numpy")
+                bp = ev.best_plan()
+                got.append((mode, bp))
+        ref = got[0][1]
+        assert (ref.index >= 0).all()
+        for mode, bp in got[1:]:
+            for k in ("index", "cost", "terms", "end_state", "n_steps", "n_feasible", "traj"):
+                np.testing.assert_array_equal(getattr(bp, k), getattr(ref, k), err_msg=f"{mode} graph={graph}: {k}")
+
+
 def test_steps_shortlists_equal_the_full_loop_on_cuda():
     """The steps shape's obstacle shortlists (large grid passes) against its loop over every
     obstacle, bit for bit, for a batch of crowded problems (also with overflowing shortlists),

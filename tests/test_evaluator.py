@@ -514,6 +514,15 @@ def test_thread_order_does_not_change_results():
     order_pair("cpu")
 
 
+def test_best_readback_is_validated():
+    ev = BatchEvaluator(EvalConfig(), device="cpu")
+    assert ev.best_readback == "mapped" and not ev._mapped_best()  # the CPU reads its own buffers
+    ev.best_readback = "copy"
+    assert ev.best_readback == "copy"
+    with pytest.raises(ValueError, match="best_readback must be"):
+        ev.best_readback = "pinned"
+
+
 def test_order_is_validated_and_auto_is_natural_on_the_cpu():
     with pytest.raises(ValueError, match="order must be one of"):
         BatchEvaluator(EvalConfig(), device="cpu", order="sorted")

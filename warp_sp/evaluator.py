@@ -714,7 +714,7 @@ class BatchEvaluator:
         B.layout = (arrays, counts)
         # The buffers only grow, so a pass of the same mode that needs no more rows than the
         # last wiring finds the structs wired already (no buffer look-ups on the hot path).
-        mode = (want_traj, direct, factorised, shape, shortlist)
+        mode = (want_traj, direct, factorised, shape, shortlist, self._mapped_best())
         sizes = (P, P * n_lat, P * n_lon, n_total)
         wired = B.wired
         if wired is None or wired[0] != mode or not _fits(wired[1], sizes):
@@ -860,15 +860,29 @@ class BatchEvaluator:
         """The pinned host copies (best_info, best_traj, flat) of the chosen plans (CUDA)."""
         return B.get_best(P, self.k_max, pinned=True)
 
-    #: CUDA: how the chosen plans reach the host.  "mapped" (default): best_trajectory writes them
-    #: into the pinned host buffer itself (``_Buffers.get_best_mapped``); "copy": into device
-    #: memory, then one device -> host copy.  Set before the first evaluation.
-    best_readback = "mapped"
+    _best_readback = "mapped"
+
+    @property
+    def best_readback(self) -> str:
+        """CUDA: how the chosen plans reach the host.  "mapped" (default): best_trajectory writes
+        them into the pinned host buffer itself (``_Buffers.get_best_mapped``); "copy": into device
+        memory, then one device -> host copy.  Setting it drops the captured graphs and rewires
+        the next pass."""
+        return self._best_readback
+
+    @best_readback.setter
+    def best_readback(self, value: str) -> None:
+        if value not in ("mapped", "copy"):
+            raise ValueError(f"best_readback must be 'mapped' or 'copy', got {value!r}")
+        if value != self._best_readback:
+            self._best_readback = value
+            self._graphs.clear()
+            self._graph_fast.clear()
+            for B in (self._main, self._aux, self._small):
+                B.wired = None
 
     def _mapped_best(self) -> bool:
-        if self.best_readback not in ("mapped", "copy"):
-            raise ValueError(f"best_readback must be 'mapped' or 'copy', got {self.best_readback!r}")
-        return self.device.is_cuda and self.best_readback == "mapped"
+        return self.device.is_cuda and self._best_readback == "mapped"
 
     def _read_best(self, B: _Buffers, P: int) -> None:
         """Issue the one device -> host copy of the first P problems' summaries and plans (none
