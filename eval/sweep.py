@@ -405,8 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-refine-when", choices=("always", "fallback"), default="always",
                     help="with --sp-refine: refine every cycle (default) or only the cycles SP's fallback grid planned")
     ap.add_argument("--sp-fallback-n", type=int, default=125, metavar="N",
-                    help="SP's fallback grid where no sample is feasible: a cube k**3 (default 125 = 5 x 5 x 5: the "
-                         "paper's FOP-125) or 0 for none")
+                    help="SP's fallback grid where no sample is feasible: a FOP grid size, a cube k**3 or 19040 "
+                         "(default 125 = 5 x 5 x 5: the paper's FOP-125), or 0 for none")
     from warp_sp.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -446,9 +446,12 @@ def _main(argv=None) -> int:
         ap.error(f"argument --sp-temperature: expected a number > 0, got {args.sp_temperature!r}")
     if args.sp_refine < 0:
         ap.error(f"argument --sp-refine: expected an int >= 0, got {args.sp_refine}")
-    k_fb = round(max(args.sp_fallback_n, 0) ** (1.0 / 3.0))
-    if args.sp_fallback_n != 0 and not (args.sp_fallback_n > 0 and k_fb ** 3 == args.sp_fallback_n):
-        ap.error(f"argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got {args.sp_fallback_n}")
+    if args.sp_fallback_n != 0:  # the fallback is a FOP grid: FOP's N rule (0: no fallback)
+        from warp_sp.cli import check_n
+        try:
+            check_n("fop", args.sp_fallback_n)
+        except ValueError as e:
+            ap.error(f"argument --sp-fallback-n: {e} (0: no fallback)")
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
                "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine,

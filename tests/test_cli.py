@@ -90,8 +90,9 @@ def test_sweep_bad_n(value, message, capsys):
     (["--sp-refine", "-1"], "argument --sp-refine: expected an int >= 0, got -1"),
     (["--sp-refine", "x"], "argument --sp-refine: invalid int value: 'x'"),
     (["--sp-temperature", "0"], "argument --sp-temperature: expected a number > 0, got 0.0"),
-    (["--sp-fallback-n", "130"], "argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got 130"),
-    (["--sp-fallback-n", "-8"], "argument --sp-fallback-n: expected a cube k**3 (125, 216, 343, ...) or 0, got -8"),
+    (["--sp-fallback-n", "130"], "argument --sp-fallback-n: 130 is not a grid size of fop; allowed: a cube k**3 "
+                                 "(125, 216, 343, 512, 729, 1000, ...) or 19040 (0: no fallback)"),
+    (["--sp-fallback-n", "-8"], "argument --sp-fallback-n: -8 is out of range 1..1000000 (0: no fallback)"),
 ])
 def test_sweep_bad_sp_options(args, message, capsys):
     with pytest.raises(SystemExit) as e:

@@ -183,8 +183,8 @@ def test_thread_order_does_not_change_results_on_cuda():
     natural order, bit for bit, trajectories included; the walk shape against the steps shape."""
     order_pair(DEV)
     ev = BatchEvaluator(EvalConfig(), device=DEV)
-    assert ev.order_for("rows", False) == "lon" and ev.order_for("walk", True) == "lon"
-    assert ev.order_for("steps", True) == "natural"
+    assert ev.order_for("rows") == "lon" and ev.order_for("walk") == "lon"
+    assert ev.order_for("steps") == "natural"
     assert ev.shape_for(256 * 19040) == "walk" and ev.shape_for(19040) == "steps"
 
 

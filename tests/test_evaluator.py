@@ -527,4 +527,4 @@ def test_order_is_validated_and_auto_is_natural_on_the_cpu():
     with pytest.raises(ValueError, match="order must be one of"):
         BatchEvaluator(EvalConfig(), device="cpu", order="sorted")
     ev = BatchEvaluator(EvalConfig(), device="cpu")
-    assert ev.order_for("rows", False) == "natural" and ev.order_for("steps", True) == "natural"
+    assert ev.order_for("rows") == "natural" and ev.order_for("steps") == "natural"

@@ -141,41 +141,31 @@ class _Buffers:
         self.generation += 1
         return a
 
-    def get_best_mapped(self, P: int, k_max: int) -> tuple:
-        """``get_best``'s (best_info, best_traj) of the pinned host buffer, typed as arrays of this
-        (CUDA) device: the kernel that writes the chosen plans writes them straight into host
-        memory (page-locked memory is mapped into the device's address space), so that no copy
-        follows it.  The host reads them after the stream is synchronised."""
-        flat = self.get("best_host", (P, K.N_BEST + k_max * len(TRAJ_FIELDS)), float, pinned=True)
-        hit = self._split.get("best_mapped")
-        if hit is None or hit[0] is not flat:
-            F = len(TRAJ_FIELDS)
-            row, cap = flat.strides[0], flat.shape[0]
-            info = wp.array(ptr=flat.ptr, dtype=float, shape=(cap, K.N_BEST), strides=(row, 4),
-                            capacity=flat.capacity, device=self.device)
-            traj = wp.array(ptr=flat.ptr + 4 * K.N_BEST, dtype=float, shape=(cap, k_max, F),
-                            strides=(row, 4 * F, 4), capacity=flat.capacity - 4 * K.N_BEST, device=self.device)
-            hit = self._split["best_mapped"] = (flat, info, traj)
-        return hit[1], hit[2], hit[0]
-
-    def get_best(self, P: int, k_max: int, pinned: bool = False) -> tuple:
+    def get_best(self, P: int, k_max: int, pinned: bool = False, mapped: bool = False) -> tuple:
         """(best_info (P, N_BEST), best_traj (P, k_max, len(TRAJ_FIELDS)), flat (P, W)): strided Warp
         views of one float32 allocation whose row p is problem p's summary then its trajectory, so
-        that the chosen plans of the first P problems come back in one contiguous copy."""
+        that the chosen plans of the first P problems come back in one contiguous copy.
+
+        pinned (CUDA): the page-locked host buffer, viewed as host arrays.  mapped (CUDA): the same
+        buffer viewed as arrays of this device: a kernel writing them writes straight into host
+        memory (page-locked memory is mapped into the device's address space), so that no copy
+        follows; the host reads them after the stream is synchronised."""
         F = len(TRAJ_FIELDS)
-        name = "best_host" if pinned else "best"
-        flat = self.get(name, (P, K.N_BEST + k_max * F), float, pinned=pinned)
-        hit = self._split.get(name)
+        host = pinned or mapped
+        name = "best_host" if host else "best"
+        flat = self.get(name, (P, K.N_BEST + k_max * F), float, pinned=host)
+        key = "best_mapped" if mapped else name
+        hit = self._split.get(key)
         if hit is None or hit[0] is not flat:
             row = flat.strides[0]
-            dev = "cpu" if (pinned and self.device.is_cuda) else self.device
-            pin = pinned and self.device.is_cuda
+            pin = host and self.device.is_cuda and not mapped
+            dev = "cpu" if pin else self.device
             cap = flat.shape[0]
             info = wp.array(ptr=flat.ptr, dtype=float, shape=(cap, K.N_BEST), strides=(row, 4),
                             capacity=flat.capacity, device=dev, pinned=pin)
             traj = wp.array(ptr=flat.ptr + 4 * K.N_BEST, dtype=float, shape=(cap, k_max, F),
                             strides=(row, 4 * F, 4), capacity=flat.capacity - 4 * K.N_BEST, device=dev, pinned=pin)
-            hit = self._split[name] = (flat, info, traj)
+            hit = self._split[key] = (flat, info, traj)
         return hit[1], hit[2], hit[0]
 
     def view(self, a: wp.array) -> np.ndarray:
@@ -692,7 +682,7 @@ class BatchEvaluator:
         direct = shape == "rows" and not factorised
         step_major = shape in ("steps", "walk")
         shortlist = step_major and factorised and n_total >= self.steps_shortlist_min
-        ordered = factorised and self.order_for(shape, shortlist) == "lon"
+        ordered = factorised and self.order_for(shape) == "lon"
         if factorised:
             lat_src, lon_src, lat_idx, lon_idx, order = self._factor_arrays(factors, P, ordered)
             n_lat, n_lon = factors.lat_src.shape[0], factors.lon_src.shape[0]
@@ -755,10 +745,7 @@ class BatchEvaluator:
             _set(out, "best_cost", B.get("best_cost", (P, K.FEAS_LANES), float))
             _set(out, "best_idx", B.get("best_idx", (P,), int))
             _set(out, "n_feas", B.get("n_feas", (P, K.FEAS_LANES), int))
-            if self._mapped_best():
-                info, traj, _ = B.get_best_mapped(P, Kmax)
-            else:
-                info, traj, _ = B.get_best(P, Kmax)
+            info, traj, _ = B.get_best(P, Kmax, mapped=self._mapped_best())
             _set(out, "best_info", info)
             _set(out, "best_traj", traj)
             if want_traj:
@@ -790,7 +777,7 @@ class BatchEvaluator:
             return "steps"
         return "walk" if factorised else "rows"
 
-    def order_for(self, shape: str, shortlist: bool) -> str:
+    def order_for(self, shape: str) -> str:
         """The thread order of a grid pass (see ``order``): "lon" runs the candidates longitudinal
         row by longitudinal row (``kernels.frenet.candidate_of``), "natural" in index order.  "auto":
         "lon" on CUDA for the shapes whose thread walks a candidate's steps (rows, walk), where a
@@ -865,7 +852,7 @@ class BatchEvaluator:
     @property
     def best_readback(self) -> str:
         """CUDA: how the chosen plans reach the host.  "mapped" (default): best_trajectory writes
-        them into the pinned host buffer itself (``_Buffers.get_best_mapped``); "copy": into device
+        them into the pinned host buffer itself (``_Buffers.get_best(..., mapped=True)``); "copy": into device
         memory, then one device -> host copy.  Setting it drops the captured graphs and rewires
         the next pass."""
         return self._best_readback
