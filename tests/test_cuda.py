@@ -214,6 +214,55 @@ def test_mapped_and_copied_readback_give_the_same_plan_on_cuda():
                 np.testing.assert_array_equal(getattr(bp, k), getattr(ref, k), err_msg=f"{mode} graph={graph}: {k}")
 
 
+def test_graph_inputs_survive_passes_of_other_shapes_on_cuda():
+    """graph=True against eager evaluation, bit for bit, for an interleaving of the graph fast
+    paths (a grid with its factors, replayed without copying its candidates in; a reused CUDA
+    tensor, copied in inside its graph) with each other and with numpy passes of other shapes,
+    while the start states change.  (Until 2026-12-22 the graphs shared one input buffer, so a
+    pass of another shape overwrote the grid's first rows before its next replay: SP's samples
+    overwrote its FOP-125 fallback's candidates.)"""
+    import torch
+
+    rng = np.random.default_rng(37)
+    base = [random_problem(rng, n_obs=6, t0=t0) for t0 in (0, 9)]
+    grid = SamplingGrid.uniform(5).candidates()
+    f = factorize(grid)
+    cand = np.broadcast_to(grid, (2, len(grid), 3)).copy()
+    samples = torch.from_numpy(random_candidates(rng, 2 * 64).reshape(2, 64, 3)).to(DEV)
+
+    def moved(k):  # the same roads and predictions, other start states
+        out = []
+        for p in base:
+            e = p.ego
+            ego = type(e)(s=e.s + 0.7 * k, s_d=e.s_d + 0.3 * k, s_dd=e.s_dd, d=e.d - 0.05 * k, d_d=e.d_d, d_dd=e.d_dd)
+            out.append(PlanningProblem(p.path, p.obstacles, ego, p.v_target, p.t0 + k))
+        return out
+
+    steps = [("grid", 0), ("rows", 0), ("grid", 1), ("torch", 1), ("grid", 1), ("torch", 2), ("grid", 2),
+             ("grid", 3), ("rows", 3), ("torch", 3), ("grid", 3)]
+    runs = {}
+    for graph in (False, True):
+        ev = BatchEvaluator(EvalConfig(), device=DEV, graph=graph)
+        got, k_set = [], None
+        for what, k in steps:
+            if k != k_set:
+                ev.set_problems(moved(k))
+                k_set = k
+            if what == "grid":
+                res = ev.evaluate(cand, factors=f, output="numpy")
+            elif what == "rows":
+                res = ev.evaluate(np.ascontiguousarray(cand[:, :4]), output="numpy")
+            else:
+                res = ev.evaluate(samples, validate=False, output="numpy")
+            bp = ev.best_plan()
+            got.append((res.cost.copy(), res.reasons.copy(), bp.index.copy(), bp.traj.copy()))
+        runs[graph] = got
+    assert any((g[2] >= 0).all() for g in runs[False])
+    for i, (a, b) in enumerate(zip(runs[True], runs[False])):
+        for x, y, what in zip(a, b, ("cost", "reasons", "index", "traj")):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {i} {steps[i]}: {what}")
+
+
 def test_steps_shortlists_equal_the_full_loop_on_cuda():
     """The steps shape's obstacle shortlists (large grid passes) against its loop over every
     obstacle, bit for bit, for a batch of crowded problems (also with overflowing shortlists),

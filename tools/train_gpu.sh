@@ -7,9 +7,11 @@
 #   --data DIR          dataset folder: manifest.json, samples.npz, scenes/ (problems/ only for
 #                       --offline-val)                                                  [required]
 #   --minutes M         wall budget of the whole call, smoke and packing included (default 9)
-#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego|egov|-[:FREE_NATS]], trained in this order of
+#   --models "SPECS"    space-separated NAME:ABLATION:WIDTH[:ego|egov|-[:FREE_NATS[:ARGS]]], trained in this order of
 #                       priority (ego: --ego-state; egov: --ego-state --ego-v-target; FREE_NATS:
-#                       --kl-free-nats of that model; ours, default 0, the paper's ELBO)
+#                       --kl-free-nats of that model; ours, default 0, the paper's ELBO; ARGS: more
+#                       training.train arguments of that model alone, comma-separated --key=value,
+#                       e.g. --seed=1,--dropout=0.3; they come after --extra's)
 #                       (default "full:full:1.0 no_gen:no_gen:1.0"; the second call of the paper's set:
 #                       "std_prior:std_prior:1.0 ego:full:1.0:ego").  At width 1.0 a model's fp16
 #                       weights are 22 MiB, so $OUT brings back two per call, and its resume state
@@ -78,10 +80,13 @@ PACK_LIMITS="--max-files $(( 8 - ${OUT_RESERVE_FILES:-0} )) --max-total-mib $(( 
 PY=${PYTHON:-python}
 NAMES=""
 for spec in $MODELS; do
-  IFS=: read -r name ab width ego fn <<<"$spec"
-  [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]])"
+  IFS=: read -r name ab width ego fn margs <<<"$spec"
+  [ -n "$name" ] && [ -n "$ab" ] && [ -n "$width" ] || die "--models: bad spec '$spec' (NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS[:ARGS]]])"
   case "${ego:-}" in ""|ego|egov|-) ;; *) die "--models: '$spec': the 4th field is 'ego', 'egov' or '-', got '$ego'";; esac
   awk -v f="${fn:-0}" 'BEGIN { exit !(f ~ /^[0-9]+(\.[0-9]+)?$/) }' || die "--models: '$spec': FREE_NATS must be a number >= 0, got '$fn'"
+  for a in ${margs//,/ }; do
+    [[ "$a" =~ ^--[a-z][a-z0-9-]*=[^=]+$ ]] || die "--models: '$spec': ARGS are comma-separated --key=value, got '$a'"
+  done
   NAMES="${NAMES:+$NAMES,}$name"
 done
 
@@ -175,8 +180,8 @@ fi
 ( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS --quiet; done ) &
 PACKER=$!
 RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin before the call's limit
-train_one() {  # name ablation width ego free_nats minutes
-  local name=$1 ab=$2 width=$3 ego=$4 fn=$5 minutes=$6 egoflag="" ov=""
+train_one() {  # name ablation width ego free_nats minutes model_args
+  local name=$1 ab=$2 width=$3 ego=$4 fn=$5 minutes=$6 margs=${7:-} egoflag="" ov=""
   [ "$ego" = ego ] && egoflag=" --ego-state"
   [ "$ego" = egov ] && egoflag=" --ego-state --ego-v-target"
   [ -n "$fn" ] && egoflag="$egoflag --kl-free-nats $fn"
@@ -185,22 +190,22 @@ train_one() {  # name ablation width ego free_nats minutes
   echo "== $name: --ablation $ab --width-mult $width$egoflag for at most $minutes min"
   $PY -m training.train --data "$DATA" --out "$RUNS/$name" --ablation "$ab" --width-mult "$width" $egoflag \
     --epochs "$EPOCHS" --batch-size "$BATCH" --device "$DEVICE" $AMP --workers "$WORKERS" --max-minutes "$minutes" \
-    --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $STORE_ARG $EXTRA 2>&1 \
+    --resume --no-progress --log-every-s 30 --save-every-min 2 --seed 0 $ov $STORE_ARG $EXTRA ${margs//,/ } 2>&1 \
     | tee -a "$RUNS/$name/train.log" | sed -u "s/^/[$name] /"
 }
 PIDS=""
 i=0
 for spec in $MODELS; do
-  IFS=: read -r name ab width ego fn <<<"$spec"
+  IFS=: read -r name ab width ego fn margs <<<"$spec"
   LEFT=$(( $(left_s) - RESERVE_S ))
   if [ "$PARALLEL" = yes ]; then SHARE=$LEFT; else SHARE=$(( LEFT / (N_MODELS - i) )); fi
   if [ "$SHARE" -lt 20 ]; then echo "== $name: no time left (${SHARE} s), skipped"; i=$((i + 1)); continue; fi
   MIN=$($PY -c "print(round($SHARE / 60, 2))")
   if [ "$PARALLEL" = yes ]; then
-    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN" & PIDS="$PIDS $!"
+    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN" "$margs" & PIDS="$PIDS $!"
     sleep 2
   else
-    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN"
+    train_one "$name" "$ab" "$width" "$ego" "$fn" "$MIN" "$margs"
   fi
   i=$((i + 1))
 done

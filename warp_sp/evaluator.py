@@ -141,6 +141,12 @@ class _Buffers:
         self.generation += 1
         return a
 
+    def drop(self, prefix: str, keep=None) -> None:
+        """Forget the arrays whose names start with prefix (but ``keep``)."""
+        for name in [n for n, a in self._arrays.items() if n.startswith(prefix) and a is not keep]:
+            del self._arrays[name]
+        self._views.clear()
+
     def get_best(self, P: int, k_max: int, pinned: bool = False, mapped: bool = False) -> tuple:
         """(best_info (P, N_BEST), best_traj (P, k_max, len(TRAJ_FIELDS)), flat (P, W)): strided Warp
         views of one float32 allocation whose row p is problem p's summary then its trajectory, so
@@ -917,11 +923,16 @@ class BatchEvaluator:
                 return self._replayed(B, hit[1], "torch", P, hit[2], output)
         src, N, kind = self._as_warp(candidates, P, validate, B)
         n_total = P * N
-        own = B.get("cand_graph", (n_total, 3), float)
+        # The fast paths above replay without copying the candidates in (the grid's graph) or copy
+        # them in inside the graph (the tensor's), so each owns its input buffer: sharing one, a
+        # later pass of another shape overwrote the grid's candidates before its next replay.
+        name = ("cand_graph" if factors is None and tkey is None
+                else f"cand_graph/grid{id(factors)}" if factors is not None else f"cand_graph/t{tkey[2]}")
+        own = B.get(name, (n_total, 3), float)
         desc = self._prepare(B, own, N, factors, False)
         if src.ptr != own.ptr:
             wp.copy(own, src, count=n_total * 3)
-        key = (desc, B.generation, self._static_gen, id(factors))
+        key = (desc, B.generation, self._static_gen, id(factors), name)
         replay = self._graphs.get(key)
         if replay is not None:
             if tkey is not None:
@@ -933,7 +944,8 @@ class BatchEvaluator:
         if len(self._graphs) >= 4:
             self._graphs.clear()
             self._graph_fast.clear()
-        self._graphs[(desc, B.generation, self._static_gen, id(factors))] = replay  # buffers may have grown
+            B.drop("cand_graph/", keep=own)  # the input buffers of the dropped graphs
+        self._graphs[(desc, B.generation, self._static_gen, id(factors), name)] = replay  # buffers may have grown
         if factors is not None:
             self._graph_fast[(P, N, id(factors), B.generation, self._static_gen)] = (candidates, replay, kind)
         if tkey is not None:
