@@ -6,6 +6,7 @@ machine: ``python -m tests.test_cuda`` (prints PASS / FAIL per check, exit code 
 """
 import sys
 import traceback
+from dataclasses import replace
 
 import numpy as np
 import warp as wp
@@ -219,8 +220,8 @@ def test_graph_inputs_survive_passes_of_other_shapes_on_cuda():
     paths (a grid with its factors, replayed without copying its candidates in; a reused CUDA
     tensor, copied in inside its graph) with each other and with numpy passes of other shapes,
     while the start states change.  (Until 2026-12-22 the graphs shared one input buffer, so a
-    pass of another shape overwrote the grid's first rows before its next replay: SP's samples
-    overwrote its FOP-125 fallback's candidates.)"""
+    pass of another shape overwrote the grid's first rows before its next replay: in
+    eval.sp_timing's graph cycle SP's samples overwrote its FOP-125 fallback's candidates.)"""
     import torch
 
     rng = np.random.default_rng(37)
@@ -231,12 +232,8 @@ def test_graph_inputs_survive_passes_of_other_shapes_on_cuda():
     samples = torch.from_numpy(random_candidates(rng, 2 * 64).reshape(2, 64, 3)).to(DEV)
 
     def moved(k):  # the same roads and predictions, other start states
-        out = []
-        for p in base:
-            e = p.ego
-            ego = type(e)(s=e.s + 0.7 * k, s_d=e.s_d + 0.3 * k, s_dd=e.s_dd, d=e.d - 0.05 * k, d_d=e.d_d, d_dd=e.d_dd)
-            out.append(PlanningProblem(p.path, p.obstacles, ego, p.v_target, p.t0 + k))
-        return out
+        return [replace(p, ego=replace(p.ego, s=p.ego.s + 0.7 * k, s_d=p.ego.s_d + 0.3 * k, d=p.ego.d - 0.05 * k),
+                        t0=p.t0 + k) for p in base]
 
     steps = [("grid", 0), ("rows", 0), ("grid", 1), ("torch", 1), ("grid", 1), ("torch", 2), ("grid", 2),
              ("grid", 3), ("rows", 3), ("torch", 3), ("grid", 3)]

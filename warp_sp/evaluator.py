@@ -926,8 +926,11 @@ class BatchEvaluator:
         # The fast paths above replay without copying the candidates in (the grid's graph) or copy
         # them in inside the graph (the tensor's), so each owns its input buffer: sharing one, a
         # later pass of another shape overwrote the grid's candidates before its next replay.
-        name = ("cand_graph" if factors is None and tkey is None
-                else f"cand_graph/grid{id(factors)}" if factors is not None else f"cand_graph/t{tkey[2]}")
+        name = "cand_graph"  # the general path copies its candidates in before every replay
+        if factors is not None:
+            name = f"cand_graph/grid{id(factors)}"
+        elif tkey is not None:
+            name = f"cand_graph/t{tkey[2]}"
         own = B.get(name, (n_total, 3), float)
         desc = self._prepare(B, own, N, factors, False)
         if src.ptr != own.ptr:
