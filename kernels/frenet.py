@@ -6,7 +6,8 @@ grouped in ``@wp.struct`` s (road, obstacles, start states, ego discs, limits, c
 candidate layout, profile tables, outputs) and the sub-steps are ``@wp.func`` s shared by all
 kernels (polynomials, reference-path lookup, Frenet -> Cartesian, disc collision, trajectory
 row).  Only the Warp API shared by Warp 1.5 (GPU machine) and the newest Warp (CI, CPU) is used:
-plain ``wp.array`` annotations, 32-bit atomics (add / min / max), no tiles.
+plain ``wp.array`` annotations, 32-bit atomics (add / min / max), no tiles; CUDA launch bounds go
+through ``set_launch_bounds`` (the newest Warp's kernel option, or a code-generator wrapper on 1.5).
 
 Data layout for a batch of P problems with N candidates each (candidate t = p * N + i):
 
@@ -29,7 +30,9 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
 * **steps** (the GPU shape, for latency): one thread per (step, row) / (step, candidate), the step
   being the slow index so that a warp reads one step of 32 rows: profile_steps (both profiles),
   optionally shortlist_steps (per-point obstacle shortlists, for large grid passes), and
-  candidate_steps; then candidate_sums reduces each candidate's steps (in step order, so the
+  candidate_steps (for large passes on a GPU its twin under launch bounds,
+  candidate_steps_bounded; the trajectory rows, where asked for, from candidate_traj); then
+  candidate_sums reduces each candidate's steps (in step order, so the
   sums are deterministic) and argmin_cost picks the best with 32-bit atomics (the feasible count
   in FEAS_LANES lanes per problem, so that a warp's atomics never share an address).  Tables and the
   per-step outputs are step-major (K, rows).  The serial chain of one thread (its loads, one
@@ -39,6 +42,9 @@ Two launch shapes compute the same quantities with the same ``wp.func`` s:
 best_trajectory writes the argmin candidate's trajectory and a summary row for every problem.
 """
 from __future__ import annotations
+
+import inspect
+import sys
 
 import warp as wp
 
@@ -58,6 +64,10 @@ COLLISION = wp.constant(16)
 INVALID = wp.constant(32)
 OFFROAD = wp.constant(64)
 
+#: lanes of the steps shape's largest |d| per (problem, step), tab.lat_dk: lateral row r takes the max in
+#: lane r % DK_LANES.  In one address per step the 19 040-candidate pass's 680 rows met at once: 34 000
+#: atomic max on 50 addresses took profile_steps from 6 to 24 us in the pass (H200, 2026-12-23).
+DK_LANES = wp.constant(32)
 N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
 N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
 #: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, feasible candidates
@@ -181,7 +191,7 @@ class Tables:
     near_n: wp.array2d(dtype=int)  # shortlist length, -1 = all obstacles
     near_cap: int
     shortlist: int  # steps shape: candidate_steps scans the shortlists (else every obstacle)
-    lat_dk: wp.array2d(dtype=float)  # (P, K) max |d| over the lateral rows at step k  [steps shape, shortlist]
+    lat_dk: wp.array2d(dtype=float)  # (P, K * DK_LANES) max |d| over the lateral rows at step k, in lanes  [steps, shortlist]
 
 
 @wp.struct
@@ -479,7 +489,10 @@ def obstacles_listed(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoD
                      near: wp.array2d(dtype=int), i0: int, i1: int, cnt: int) -> wp.vec2:
     """``obstacles_at`` over a point's shortlist near[i0, i1 + jj], jj < cnt (cnt < 0: every
     obstacle, 0: none); the same result wherever the shortlist holds every obstacle that can be
-    the nearest or within collision reach (``point_shortlist``)."""
+    the nearest or within collision reach (``point_shortlist``).  (Distances first and the disc
+    tests in a second loop, only where an obstacle is within reach, took candidate_steps from
+    116 to 104 registers on sm_90 but made one thread's chain longer: a 1000-candidate pass took
+    3 us more on an H200, and candidate_walk's batch 0.4 ms more on an H100, 2026-12-23.)"""
     acc = wp.vec2(NO_OBSTACLE, 0.0)
     if cnt < 0:
         acc = obstacles_at(obs, p, step, pose, ego, test)
@@ -1055,7 +1068,7 @@ def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables,
             la = quintic_point(d0, v0, a0, quintic(d0, v0, a0, d1, T), t)
             tab.lat[k, r] = la
             if tab.shortlist != 0:
-                wp.atomic_max(tab.lat_dk, p, k, wp.abs(la[0]))
+                wp.atomic_max(tab.lat_dk, p, k * DK_LANES + r % DK_LANES, wp.abs(la[0]))
     else:
         ro = r - lat_rows
         p = ro // lay.n_lon
@@ -1074,6 +1087,25 @@ def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables,
             tab.lon_d[k, ro] = ref_d(road, p, u)
 
 
+@wp.func
+def lateral_reach(tab: Tables, p: int, k: int) -> float:
+    """The largest |d| of problem p's lateral rows at step k: the max over its DK_LANES lanes
+    (eight lanes' loads per iteration, as in ``lowest_cost``)."""
+    m = float(0.0)
+    j0 = k * DK_LANES
+    for j in range(0, DK_LANES, 8):
+        c0 = tab.lat_dk[p, j0 + j]
+        c1 = tab.lat_dk[p, j0 + j + 1]
+        c2 = tab.lat_dk[p, j0 + j + 2]
+        c3 = tab.lat_dk[p, j0 + j + 3]
+        c4 = tab.lat_dk[p, j0 + j + 4]
+        c5 = tab.lat_dk[p, j0 + j + 5]
+        c6 = tab.lat_dk[p, j0 + j + 6]
+        c7 = tab.lat_dk[p, j0 + j + 7]
+        m = wp.max(m, wp.max(wp.max(wp.max(c0, c1), wp.max(c2, c3)), wp.max(wp.max(c4, c5), wp.max(c6, c7))))
+    return m
+
+
 @wp.kernel
 def shortlist_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, tab: Tables, lon_rows: int):
     """One thread per (longitudinal row, step): the obstacle shortlist of the point (after
@@ -1085,16 +1117,18 @@ def shortlist_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
     n = n_points(lay.lon_src[r, 2], lim.dt, lim.k_max)
     if k < n:
         cap = tab.near_cap
-        D = tab.lat_dk[p, k] + 1.0e-3
+        D = lateral_reach(tab, p, k) + 1.0e-3
         tab.near_n[k, r] = point_shortlist(obs, p, int(st.state[p, 7]) + k, tab.lon_b[k, r], D, ego, tab.near, k,
                                            r * cap, cap)
 
 
-@wp.kernel
-def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
-                    out: Outputs, n_total: int):
-    """One thread per (step, candidate): Cartesian point, per-point bits, collision and proximity."""
-    gid = wp.tid()
+@wp.func
+def candidate_step(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
+                   out: Outputs, n_total: int, gid: int):
+    """The work of thread gid = k * n_total + slot of the steps shape: Cartesian point, per-point
+    bits, collision and proximity of step k of the slot's candidate (``candidate_steps`` and
+    ``candidate_steps_bounded``).  The trajectory rows, where wanted, come from candidate_traj:
+    writing them here kept 22 more registers per thread live in every pass."""
     k = gid // n_total
     j = gid - k * n_total  # thread slot: kflag / kprox are (K, slots)
     tid = candidate_of(lay, j)
@@ -1124,8 +1158,44 @@ def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim:
             prox = wp.exp(-w.w_dist * wp.sqrt(oc[0]))
         out.kflag[k, j] = flag
         out.kprox[k, j] = prox
-        if out.want_traj != 0:
-            traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
+
+
+@wp.kernel
+def candidate_steps(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights, tab: Tables,
+                    out: Outputs, n_total: int):
+    """One thread per (step, candidate): ``candidate_step``, with as many registers as nvcc likes
+    (for passes that fit the GPU in one wave, where one thread's chain of loads is the time)."""
+    candidate_step(lay, st, obs, ego, lim, w, tab, out, n_total, wp.tid())
+
+
+@wp.kernel
+def candidate_steps_bounded(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights,
+                            tab: Tables, out: Outputs, n_total: int):
+    """``candidate_steps`` compiled under launch bounds (``LAUNCH_BOUNDS``): fewer registers, more
+    threads per SM, for passes of many waves, where hiding latency is the time."""
+    candidate_step(lay, st, obs, ego, lim, w, tab, out, n_total, wp.tid())
+
+
+@wp.kernel
+def candidate_traj(lay: Layout, lim: Limits, tab: Tables, out: Outputs, n_total: int):
+    """One thread per (step, candidate): trajectory row out.traj[tid, k] from the step-major
+    profile tables, with the functions and inputs candidate_steps uses for the point (so the
+    same values bit for bit); rows past a candidate's last point are left as they are (zeroed
+    before the pass)."""
+    gid = wp.tid()
+    k = gid // n_total
+    tid = gid - k * n_total
+    n = candidate_points(lay, tid, lim)
+    if k < n:
+        lr = lat_row_of(lay, tid)
+        orow = lon_row_of(lay, tid)
+        la = tab.lat[k, lr]
+        a = tab.lon_a[k, orow]
+        b = tab.lon_b[k, orow]
+        c = tab.lon_c[k, orow]
+        sl = frenet_slope(la, a, c[1], lim.min_sd)
+        mo = cartesian_motion(la, a, c, sl)
+        traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, cartesian_pose(la, b, mo))
 
 
 @wp.kernel
@@ -1282,8 +1352,6 @@ def candidate_walk(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: 
                 x = wp.exp(-w.w_dist * wp.sqrt(best))
         acc = add_step_terms(acc, la, a, vt)
         prox = prox + x
-        if out.want_traj != 0:
-            traj_row(out.traj, tid, k, float(k) * lim.dt, la, a, b, c, sl, mo, pose)
     cost = write_terms(out, tid, n, lay.cand[tid, 2], flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3],
                        vt - lay.cand[tid, 1])
     note_cost(out, p, tid, cost)
@@ -1379,6 +1447,61 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Table
 # same instance is seen by the next launch without re-packing; a different instance is
 # re-packed here.  A captured CUDA graph, however, keeps the values it was captured with.
 
+def set_launch_bounds(kernel, threads: int, blocks: int) -> None:
+    """Compile ``kernel`` for CUDA with ``__launch_bounds__(threads, blocks)``: at most ``threads``
+    threads per block, and registers few enough for ``blocks`` such blocks per SM (on sm_90,
+    65536 / (threads * blocks) per thread).  Without it nvcc gives a kernel as many registers as
+    it likes: candidate_steps took 116 on sm_90, so 2 blocks of 256 threads (16 of 64 warps) fit
+    on an SM, too few to hide the latency of its chains of loads.  No effect on the CPU.  Call it
+    before the module's first launch; every launch of the kernel must use <= ``threads`` threads
+    per block.
+
+    Newer Warp has the option itself (``launch_bounds`` of ``wp.kernel``, kept per kernel and
+    hashed); Warp 1.5 (the GPU machine's payload) has not, so there the kernel's CUDA source gets
+    the attribute through a wrapper of Warp's code generator, and the bounds also go into the
+    module options, whose values Warp hashes (a changed bound is then a new module, not a stale
+    cached one)."""
+    if threads > 0:
+        kernel.options["launch_bounds"] = (int(threads), int(blocks))
+    else:  # threads <= 0: no bounds
+        kernel.options.pop("launch_bounds", None)
+    if "launch_bounds" not in inspect.signature(wp.kernel).parameters:
+        _bounds_in_codegen()
+        ks = kernel.module.kernels
+        ks = ks.values() if isinstance(ks, dict) else ks
+        tags = {k.key: k.options["launch_bounds"] for k in ks if "launch_bounds" in k.options}
+        wp.set_module_options({"wp_sp_launch_bounds": repr(sorted(tags.items()))}, module=sys.modules[__name__])
+
+
+def _bounds_in_codegen() -> None:
+    """Warp without a ``launch_bounds`` option: wrap ``warp.codegen.codegen_kernel`` (once) so that
+    a CUDA kernel with ``options["launch_bounds"]`` is declared ``__launch_bounds__(t, b)``."""
+    import warp.codegen as cg
+
+    if getattr(cg.codegen_kernel, "wp_sp_bounds", False):
+        return
+    plain = cg.codegen_kernel
+
+    def codegen_kernel(kernel, device, options):
+        src = plain(kernel, device, options)
+        b = kernel.options.get("launch_bounds")
+        if device == "cuda" and b:
+            src = bounded_source(src, b, kernel.key)
+        return src
+
+    codegen_kernel.wp_sp_bounds = True
+    cg.codegen_kernel = codegen_kernel
+
+
+def bounded_source(src: str, bounds: tuple, name: str = "kernel") -> str:
+    """A kernel's CUDA source (Warp 1.5's template: ``extern "C" __global__ void <name>_cuda_kernel_forward(``,
+    the forward kernel first) with ``__launch_bounds__(threads, blocks)`` on its forward kernel."""
+    head = 'extern "C" __global__ void '
+    if head not in src:
+        raise RuntimeError(f"set_launch_bounds: unexpected CUDA source for {name} in Warp {wp.config.version}")
+    return src.replace(head, f"{head}__launch_bounds__({bounds[0]}, {bounds[1]}) ", 1)
+
+
 class LaunchCache:
     """Recorded launches keyed by (kernel, slot); only changed arguments are re-packed.
 
@@ -1439,6 +1562,12 @@ def _chunked(kernel, n_total, args, device, pool, chunks, cache) -> None:
     for f in futs:
         f.result()
 
+
+#: CUDA launch bounds (threads per block, blocks per SM) of the kernels whose registers limited how
+#: many threads an SM holds: ``set_launch_bounds``.  Every launch of these uses <= 256 threads.
+LAUNCH_BOUNDS = {"candidate_steps_bounded": (256, 4), "candidate_walk": (256, 4)}
+for _name, _bounds in LAUNCH_BOUNDS.items():
+    set_launch_bounds(globals()[_name], *_bounds)
 
 #: threads per block of candidate_walk (Warp's default is 256).  256 x 19040 on an H100
 #: (2026-12-22, results/2026-12-22_gpu_h100_s7/call4_*): 64: 9.70 ms, 128: 10.00, 256: 10.96, 512: 12.06
@@ -1505,19 +1634,49 @@ def launch_shortlist_steps(lon_rows, lay, st, obs, ego, lim, tab, *, device, cac
     _launch(shortlist_steps, lon_rows * lim.k_max, [lay, st, obs, ego, lim, tab, lon_rows], device, cache)
 
 
+#: passes of at least this many candidates are "large" on a GPU: candidate_steps_bounded (64 registers)
+#: with 256 threads per block; smaller ones run candidate_steps (94 registers, one wave: one thread's
+#: chain is the time) with SMALL_STEPS_BLOCK_DIM and candidate_sums with SMALL_SUMS_BLOCK_DIM threads per
+#: block, so that their few blocks spread over more SMs.  Measured (results/2026-12-23_gpu_s9/): at 64
+#: registers an early version took 18.2 us for 1 000 candidates against 15.7 unbounded (H200), and
+#: 42.4 us for 19 040 against 57.7 (H100); the small blocks took a 1 000-candidate pass from 50.6 to
+#: 48.6 us (H100, three rounds each).
+STEPS_BOUNDED_MIN = 4096
+SMALL_STEPS_BLOCK_DIM = 128
+SMALL_SUMS_BLOCK_DIM = 64
+
+
+def _large_pass(n_total, device) -> bool:
+    return n_total >= STEPS_BOUNDED_MIN or not device.is_cuda
+
+
 def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
-    """Writes out.kflag, out.kprox ((K, n_total) each, by thread slot: ``candidate_of``; and traj) for n_total
-    candidates x K steps."""
-    _launch(candidate_steps, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out, n_total], device, cache)
+    """Writes out.kflag, out.kprox ((K, n_total) each, by thread slot: ``candidate_of``) for n_total
+    candidates x K steps: ``candidate_steps``, or for STEPS_BOUNDED_MIN candidates and more on a
+    GPU the same work under launch bounds (``candidate_steps_bounded``).  Block sizes: see
+    STEPS_BOUNDED_MIN (the CPU keeps Warp's default)."""
+    args = [lay, st, obs, ego, lim, w, tab, out, n_total]
+    if not device.is_cuda:
+        _launch(candidate_steps, n_total * lim.k_max, args, device, cache)
+    elif _large_pass(n_total, device):
+        _launch(candidate_steps_bounded, n_total * lim.k_max, args, device, cache)
+    else:
+        _launch(candidate_steps, n_total * lim.k_max, args, device, cache, block_dim=SMALL_STEPS_BLOCK_DIM)
+
+
+def launch_candidate_traj(n_total, lay, lim, tab, out, *, device, cache=None):
+    """Writes out.traj (n_total candidates x K steps, from the step-major tables; zeroed before)."""
+    _launch(candidate_traj, n_total * lim.k_max, [lay, lim, tab, out, n_total], device, cache)
 
 
 def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
     """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost, atomic count into out.n_feas."""
-    _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache)
+    bd = 256 if _large_pass(n_total, device) else SMALL_SUMS_BLOCK_DIM
+    _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache, block_dim=bd)
 
 
 def launch_candidate_walk(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
-    """Writes out.cost / total / reasons / terms / npts (and traj) of n_total candidates and notes
+    """Writes out.cost / total / reasons / terms / npts of n_total candidates and notes
     their costs for argmin_cost (after profile_steps and, with tab.shortlist set, shortlist_steps).
     Threads per block: ``WALK_BLOCK_DIM``, read at each launch."""
     _launch(candidate_walk, n_total, [lay, st, obs, ego, lim, w, tab, out], device, cache, block_dim=WALK_BLOCK_DIM)

@@ -277,6 +277,38 @@ def test_steps_shortlists_equal_the_full_loop_on_cuda():
     assert_matches(ev.evaluate(grid, factors=factors, output="numpy"), evaluate_reference(probs[1], grid))
 
 
+def test_bounded_steps_kernel_equals_the_unbounded_one_on_cuda():
+    """candidate_steps_bounded (launch bounds, for large passes) and candidate_steps (the same
+    ``candidate_step``, as many registers as nvcc likes) give the same pass bit for bit, with and
+    without shortlists and with trajectories, for the dense grid and a 19 040-candidate grid."""
+    import kernels.frenet as KF
+
+    rng = np.random.default_rng(11)
+    prob = random_problem(rng, n_obs=20)
+    for n in (SamplingGrid.dense_expert().size, 19040):
+        grid = SamplingGrid.for_n(n).candidates()
+        f = factorize(grid)
+        for smin in (0, 10 ** 9):
+            out = {}
+            for label, bounded_min in (("bounded", 0), ("plain", 10 ** 9)):
+                saved = KF.STEPS_BOUNDED_MIN
+                KF.STEPS_BOUNDED_MIN = bounded_min
+                try:
+                    ev = BatchEvaluator(EvalConfig(), device=DEV, shape="steps")
+                    ev.steps_shortlist_min = smin
+                    ev.set_problem(prob)
+                    r = ev.evaluate(grid, factors=f, traj=(n < 5000), output="numpy")
+                    out[label] = {k: np.array(getattr(r, k)) for k in ("cost", "reasons", "terms", "n_steps")}
+                    if n < 5000:
+                        out[label]["traj"] = np.array(r.traj)
+                    kern = {key[0] for key in ev._main.launches._cmds}
+                    assert (KF.candidate_steps_bounded.key in kern) == (label == "bounded"), kern
+                finally:
+                    KF.STEPS_BOUNDED_MIN = saved
+            for k, v in out["plain"].items():
+                np.testing.assert_array_equal(out["bounded"][k], v, err_msg=f"N={n} shortlist_min={smin}: {k}")
+
+
 def _bundled_scenes():
     """The bundled scenarios: from the scene cache ``WARP_SP_BUNDLED_CACHE`` (default
     build/scene_cache/bundled, built with ``python -m warp_sp.scene_cache build --files

@@ -9,6 +9,8 @@
 # STAGES (default "profile checks bench sp"), each bounded by its own timeout, results in $OUT as soon
 # as each exists:
 #   profile  tools/gpu_profile.py for this tree and the baseline -> profile_{new,base}.{json,log}
+#   bounds   this tree's profile with other CUDA launch bounds (BOUNDS_VARIANTS) -> profile_bounds{1,2,..}.*
+#   ncu      Nsight Compute sections of candidate_steps / _walk / _sums (where ncu exists) -> ncu.log
 #   walk     tools/walk_ablation.py (parts of the walk kernel)   -> walk_ablation.{json,log}
 #   checks   python -m tests.test_cuda (this tree)               -> test_cuda.log
 #   bench    python -m eval.bench, this tree then the baseline   -> bench_{new,base}.json
@@ -18,6 +20,7 @@
 # Everything but gpu_latency.log is appended to $OUT/latency.tar after each stage (a call brings back
 # at most 8 files).
 # PROFILE_ORDERS="natural lon": the profile stage also runs this tree in those thread orders;
+# ALT_TREES="build/alt1 ...": the profile stage also runs these copies of the tree (with ALT_ARGS);
 # PROFILE_ARGS: more arguments for this tree's first profile (e.g. --walk-block-dims 128,512).
 # DEVICE=cpu: a dry run of every stage on the CPU with tiny sizes (no payload needed).
 set -uo pipefail
@@ -69,6 +72,27 @@ for stage in ${1:-profile checks bench sp}; do
     done
     run profile_base 150 "$ROOT/build/base" "${BASE_ENV[@]}" python3 "$ROOT/tools/gpu_profile.py" "${PROF[@]}" --label base \
       --out "$OUT/profile_base.json"
+    for t in ${ALT_TREES:-}; do  # other variants of this tree, unpacked under build/ (ALT_ARGS: more profile arguments)
+      run "profile_$(basename "$t")" 150 "$ROOT/$t" env GIT_DIR=/nonexistent python3 "$ROOT/tools/gpu_profile.py" \
+        "${PROF[@]}" ${ALT_ARGS:-} --label "$t ${ALT_ARGS:-}" --out "$OUT/profile_$(basename "$t").json"
+    done
+    ;;
+  bounds)  # this tree's profile again with other launch bounds: BOUNDS_VARIANTS="k=t,b;k=t,b|..." (t = 0: none)
+    IFS='|' read -ra VARS <<< "${BOUNDS_VARIANTS:-candidate_steps=0,0;candidate_walk=0,0}"
+    i=0
+    for v in "${VARS[@]}"; do
+      i=$((i + 1))
+      run "profile_bounds$i" 150 "$ROOT" python3 tools/gpu_profile.py "${PROF[@]}" --launch-bounds "$v" \
+        --label "new, bounds $v" --out "$OUT/profile_bounds$i.json"
+    done
+    ;;
+  ncu)  # Nsight Compute's occupancy and stall sections of the big kernels (where the machine has ncu)
+    [ "$DEVICE" = cpu ] && { echo "== ncu: CUDA only, skipped"; continue; }
+    NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
+    run ncu "${NCU_S:-180}" "$ROOT" "$NCU" --kernel-name "regex:candidate_(steps|walk|sums)" --launch-count 3 \
+      --section LaunchStats --section Occupancy --section WarpStateStats --section SchedulerStats \
+      --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
+      python3 tools/gpu_profile.py --n 19040 --random-n "" --repeats 3 --batch-p 256
     ;;
   walk)
     [ "$DEVICE" = cpu ] && { echo "== walk: CUDA only, skipped"; continue; }

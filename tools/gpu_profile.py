@@ -81,6 +81,47 @@ def node_times(ev, reps: int, repeats: int, warmup: int) -> dict:
     return out
 
 
+def prefix_times(ev, reps: int, repeats: int) -> dict:
+    """{node: ms} of each step of ev's last pass in its context: the pass's first k steps (the
+    start-state copy, the shortlist maximum's memset where the pass has one, then the recorded
+    launches in issue order) captured ``reps`` times in one graph, per replay, minus the same for
+    k - 1.  Unlike ``node_times`` a node here runs after the ones before it, on what they just
+    wrote (the atomic min after the argmin's reset included), with the gaps between nodes."""
+    import warp as wp
+
+    dev = ev.device
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    B = ev._main
+    st = ev._starts.state
+    host = ev._static.get("state_host", st.shape, float, pinned=True)
+    steps = [("copy|state_h2d", lambda: wp.copy(st, host, count=8))]
+    if getattr(B.tab, "shortlist", 0):
+        steps.append(("memset|lat_dk", lambda: B.tab.lat_dk.zero_()))
+    steps += [(f"{key[0]}|{key[1]}|dim{hit[2]}", hit[0].launch) for key, hit in B.launches._cmds.items()]
+    out, before = {}, 0.0
+    for k in range(1, len(steps) + 1):
+        body = [fn for _, fn in steps[:k]]
+        g = _graph_of(dev, lambda b=body: [fn() for fn in b], reps)
+        t = _median_ms(g, sync, repeats, warmup=2)["median_ms"] / reps
+        out[steps[k - 1][0]] = t - before
+        before = t
+    return out
+
+
+def apply_launch_bounds(spec: str) -> dict:
+    """--launch-bounds "kernel=threads,blocks;...": kernels.frenet.set_launch_bounds for each,
+    before the module's first launch (this tree must have it)."""
+    import kernels.frenet as KF
+
+    done = {}
+    for item in filter(None, (x.strip() for x in spec.split(";"))):
+        name, _, b = item.partition("=")
+        t, m = (int(x) for x in b.split(","))
+        KF.set_launch_bounds(getattr(KF, name), t, m)
+        done[name] = [t, m]
+    return done
+
+
 def profile_case(ev, cand, factors, repeats, reps=50):
     import warp as wp
 
@@ -110,7 +151,9 @@ def profile_case(ev, cand, factors, repeats, reps=50):
     g = _graph_of(dev, lambda: wp.copy(st, host, count=8), reps)
     nodes["copy|state_h2d"] = _median_ms(g, sync, 10, warmup=2)["median_ms"] / reps
     if dev.is_cpu:
-        return row | {"nodes_ms": nodes, "nodes_sum_ms": float(sum(nodes.values()))}
+        pre = prefix_times(ev, reps, max(5, repeats // 10))
+        return row | {"nodes_ms": nodes, "nodes_sum_ms": float(sum(nodes.values())), "in_pass_ms": pre,
+                      "in_pass_sum_ms": float(sum(pre.values()))}
     if getattr(ev, "_mapped_best", lambda: False)():  # written into host memory by best_trajectory
         pass
     elif hasattr(ev, "_read_best"):  # one copy of the summary and the plan
@@ -124,6 +167,9 @@ def profile_case(ev, cand, factors, repeats, reps=50):
         nodes["copy|traj_d2h"] = _median_ms(g, sync, 10, warmup=2)["median_ms"] / reps
     row["nodes_ms"] = nodes
     row["nodes_sum_ms"] = float(sum(nodes.values()))
+    pre = prefix_times(ev, reps, max(5, repeats // 10))
+    row["in_pass_ms"] = pre
+    row["in_pass_sum_ms"] = float(sum(pre.values()))
     return row
 
 
@@ -137,10 +183,14 @@ def main(argv=None):
     ap.add_argument("--label", default="")
     ap.add_argument("--out", default="")
     ap.add_argument("--device", default="cuda:0", help="cuda:0 (cpu: a dry run of the script, no graphs)")
-    ap.add_argument("--walk-block-dims", default="", help="also time the walk batch with these threads per block")
+    ap.add_argument("--walk-block-dims", default="",
+                    help="also time the walk batch with these threads per block (<= 256: its launch bounds)")
     ap.add_argument("--order", default="", help="BatchEvaluator thread order (auto, natural, lon); default: its own")
+    ap.add_argument("--launch-bounds", default="",
+                    help='CUDA launch bounds, "kernel=threads,blocks;..." (kernels.frenet.set_launch_bounds)')
     a = ap.parse_args(argv)
     import warp as wp
+    bounds = apply_launch_bounds(a.launch_bounds) if a.launch_bounds else {}
     from eval.bench import is_grid_n, make_scene, random_candidates
     from warp_sp.evaluator import BatchEvaluator, init_warp
     from warp_sp.params import EvalConfig, SamplingGrid
@@ -187,6 +237,9 @@ def main(argv=None):
               flush=True)
         for k, v in r["nodes_ms"].items():
             print(f"    {v * 1e3:8.2f} us  {k}", flush=True)
+        if "in_pass_ms" in r:
+            print(f"  in the pass (prefix graphs), sum {r['in_pass_sum_ms'] * 1e3:.2f} us: "
+                  + ", ".join(f"{k.split('|')[0]} {v * 1e3:.2f}" for k, v in r["in_pass_ms"].items()), flush=True)
     if a.batch_p:
         import torch
         from eval.bench import batch_problems
@@ -218,14 +271,16 @@ def main(argv=None):
             if bdim:
                 label = f"{label}/block{bdim}"
             nodes = node_times(ev, 2, 5, warmup=1)  # each kernel of the batch pass alone
-            rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r, "nodes_ms": nodes})
+            pre = prefix_times(ev, 2, 5)  # and in the pass
+            rows.append({"batch_p": a.batch_p, "n": gs.factors.n, "shape": label, "call": r, "nodes_ms": nodes,
+                         "in_pass_ms": pre})
             print(f"P={a.batch_p} N={gs.factors.n} shape {label}: {r['median_ms']:.3f} ms (p95 {r['p95_ms']:.3f})",
                   flush=True)
             for k, v in nodes.items():
-                print(f"    {v:9.3f} ms  {k}", flush=True)
+                print(f"    {v:9.3f} ms  {k}  (in the pass {pre.get(k, float('nan')):.3f})", flush=True)
             del ev
             KF.WALK_BLOCK_DIM = walk_bd
-    res = {"label": a.label, "order": a.order or "default", "device": wp.get_device(dev).name, "warp": wp.config.version,
+    res = {"label": a.label, "order": a.order or "default", "launch_bounds": bounds, "device": wp.get_device(dev).name, "warp": wp.config.version,
            "python": platform.python_version(), "rows": rows}
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

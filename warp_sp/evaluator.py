@@ -741,7 +741,7 @@ class BatchEvaluator:
                 if shortlist:
                     _set(tab, "near", B.get("near_k", (Kmax, P * n_lon * self.list_cap), int, grow_axis=1))
                     _set(tab, "near_n", B.get("near_n_k", (Kmax, P * n_lon), int, grow_axis=1))
-                    _set(tab, "lat_dk", B.get("lat_dk", (P, Kmax), float))
+                    _set(tab, "lat_dk", B.get("lat_dk", (P, Kmax * K.DK_LANES), float))
             _set(tab, "shortlist", int(shortlist))
             _set(out, "cost", B.get("cost", (n_total,), float))
             _set(out, "total", B.get("total", (n_total,), float))
@@ -834,6 +834,8 @@ class BatchEvaluator:
             else:
                 K.launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, device=dev, cache=cache)
                 K.launch_candidate_sums(n_total, lay, st, lim, w, tab, out, device=dev, cache=cache)
+            if want_traj:
+                K.launch_candidate_traj(n_total, lay, lim, tab, out, device=dev, cache=cache)
             K.launch_argmin(n_total, N, out, device=dev, cache=cache)
         if chosen:
             K.launch_best_trajectory(P, lay, st, road, lim, tab, out, shape != "rows", device=dev, cache=cache)
