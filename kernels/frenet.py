@@ -44,7 +44,6 @@ best_trajectory writes the argmin candidate's trajectory and a summary row for e
 from __future__ import annotations
 
 import inspect
-import sys
 
 import warp as wp
 
@@ -68,6 +67,7 @@ OFFROAD = wp.constant(64)
 #: lane r % DK_LANES.  In one address per step the 19 040-candidate pass's 680 rows met at once: 34 000
 #: atomic max on 50 addresses took profile_steps from 6 to 24 us in the pass (H200, 2026-12-23).
 DK_LANES = wp.constant(32)
+assert DK_LANES % 8 == 0  # lateral_reach reads eight lanes per iteration
 N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
 N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
 #: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, feasible candidates
@@ -1460,17 +1460,23 @@ def set_launch_bounds(kernel, threads: int, blocks: int) -> None:
     hashed); Warp 1.5 (the GPU machine's payload) has not, so there the kernel's CUDA source gets
     the attribute through a wrapper of Warp's code generator, and the bounds also go into the
     module options, whose values Warp hashes (a changed bound is then a new module, not a stale
-    cached one)."""
+    cached one).  The wrapper is what the GPU machine runs: there the bounds showed as 80
+    registers per thread in Nsight Compute for (256, 3), and as the timings of
+    results/2026-12-23_gpu_s9/; on the CPU ``bounded_source`` is tested.  A launch of a bounded
+    kernel with more threads per block than its bound is refused when it is first recorded
+    (``LaunchCache.prepare``): CUDA would not run it, and Warp 1.5 only prints the error."""
     if threads > 0:
         kernel.options["launch_bounds"] = (int(threads), int(blocks))
     else:  # threads <= 0: no bounds
         kernel.options.pop("launch_bounds", None)
+    module = kernel.module
     if "launch_bounds" not in inspect.signature(wp.kernel).parameters:
         _bounds_in_codegen()
-        ks = kernel.module.kernels
+        ks = module.kernels
         ks = ks.values() if isinstance(ks, dict) else ks
         tags = {k.key: k.options["launch_bounds"] for k in ks if "launch_bounds" in k.options}
-        wp.set_module_options({"wp_sp_launch_bounds": repr(sorted(tags.items()))}, module=sys.modules[__name__])
+        module.options["wp_sp_launch_bounds"] = repr(sorted(tags.items()))
+    module.mark_modified()  # rehash (and so rebuild) at the next load, also after an earlier one
 
 
 def _bounds_in_codegen() -> None:
@@ -1522,6 +1528,9 @@ class LaunchCache:
         key = (kernel.key, slot, dim if dim <= self.SMALL_DIM else 0, block_dim)
         hit = self._cmds.get(key)
         if hit is None:
+            bound = kernel.options.get("launch_bounds")
+            if bound and block_dim > bound[0] and (getattr(device, "is_cuda", None) or wp.get_device(device).is_cuda):
+                raise ValueError(f"{kernel.key}: {block_dim} threads per block exceed its launch bounds {bound}")
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True, block_dim=block_dim)
             self._cmds[key] = [cmd, list(args), dim]
             return cmd
@@ -1641,12 +1650,16 @@ def launch_shortlist_steps(lon_rows, lay, st, obs, ego, lim, tab, *, device, cac
 #: registers an early version took 18.2 us for 1 000 candidates against 15.7 unbounded (H200), and
 #: 42.4 us for 19 040 against 57.7 (H100); the small blocks took a 1 000-candidate pass from 50.6 to
 #: 48.6 us (H100, three rounds each).
+#: (Warp 1.5 rebuilds or reloads a module whenever a launch's block size differs from its last one, so
+#: a small pass's first launches, at 256, 128 and 64 threads, load kernels.frenet three times, and a
+#: new kernel cache builds it three times; the recorded launches then keep their own builds.)
 STEPS_BOUNDED_MIN = 4096
 SMALL_STEPS_BLOCK_DIM = 128
 SMALL_SUMS_BLOCK_DIM = 64
 
 
-def _large_pass(n_total, device) -> bool:
+def _default_blocks(n_total, device) -> bool:
+    """True where a steps-shape pass keeps Warp's 256 threads per block: large passes, and the CPU."""
     return n_total >= STEPS_BOUNDED_MIN or not device.is_cuda
 
 
@@ -1658,7 +1671,7 @@ def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, devi
     args = [lay, st, obs, ego, lim, w, tab, out, n_total]
     if not device.is_cuda:
         _launch(candidate_steps, n_total * lim.k_max, args, device, cache)
-    elif _large_pass(n_total, device):
+    elif _default_blocks(n_total, device):
         _launch(candidate_steps_bounded, n_total * lim.k_max, args, device, cache)
     else:
         _launch(candidate_steps, n_total * lim.k_max, args, device, cache, block_dim=SMALL_STEPS_BLOCK_DIM)
@@ -1671,7 +1684,7 @@ def launch_candidate_traj(n_total, lay, lim, tab, out, *, device, cache=None):
 
 def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
     """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost, atomic count into out.n_feas."""
-    bd = 256 if _large_pass(n_total, device) else SMALL_SUMS_BLOCK_DIM
+    bd = 256 if _default_blocks(n_total, device) else SMALL_SUMS_BLOCK_DIM
     _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache, block_dim=bd)
 
 

@@ -1,7 +1,9 @@
-"""CUDA launch bounds (``kernels.frenet.set_launch_bounds``): they reach the generated CUDA source,
-with this Warp's own option or, on Warp 1.5, through the code-generator wrapper.  (That the bounded
-kernel gives the unbounded one's results bit for bit is a CUDA check: tests/test_cuda.py.)"""
+"""CUDA launch bounds (``kernels.frenet.set_launch_bounds``): they reach the generated CUDA source
+with this Warp's own option (newer Warp: CI).  Warp 1.5's code-generator wrapper runs only on the GPU
+machine; here its string edit (``bounded_source``) is tested.  That the bounded kernel gives the
+unbounded one's results bit for bit is a CUDA check (tests/test_cuda.py)."""
 import re
+from types import SimpleNamespace
 
 import pytest
 import warp as wp
@@ -47,3 +49,12 @@ def test_launch_bounds_reach_the_cuda_source(tmp_path):
     for name, (threads, blocks) in KF.LAUNCH_BOUNDS.items():
         assert declared(name) == [(str(threads), str(blocks))], name
     assert declared("candidate_steps") == []
+
+
+def test_a_launch_beyond_the_bounds_is_refused_before_it_is_recorded():
+    cache = KF.LaunchCache()
+    gpu = SimpleNamespace(is_cuda=True)  # refused before anything reaches Warp
+    threads = KF.LAUNCH_BOUNDS["candidate_walk"][0]
+    with pytest.raises(ValueError, match="exceed its launch bounds"):
+        cache.prepare(KF.candidate_walk, 10, [], gpu, block_dim=2 * threads)
+    assert not cache._cmds

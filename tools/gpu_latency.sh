@@ -10,7 +10,7 @@
 # as each exists:
 #   profile  tools/gpu_profile.py for this tree and the baseline -> profile_{new,base}.{json,log}
 #   bounds   this tree's profile with other CUDA launch bounds (BOUNDS_VARIANTS) -> profile_bounds{1,2,..}.*
-#   ncu      Nsight Compute sections of candidate_steps / _walk / _sums (where ncu exists) -> ncu.log
+#   ncu      Nsight Compute sections of candidate_steps / _sums (where ncu exists) -> ncu.log
 #   walk     tools/walk_ablation.py (parts of the walk kernel)   -> walk_ablation.{json,log}
 #   checks   python -m tests.test_cuda (this tree)               -> test_cuda.log
 #   bench    python -m eval.bench, this tree then the baseline   -> bench_{new,base}.json
@@ -21,7 +21,7 @@
 # at most 8 files).
 # PROFILE_ORDERS="natural lon": the profile stage also runs this tree in those thread orders;
 # ALT_TREES="build/alt1 ...": the profile stage also runs these copies of the tree (with ALT_ARGS);
-# PROFILE_ARGS: more arguments for this tree's first profile (e.g. --walk-block-dims 128,512).
+# PROFILE_ARGS: more arguments for this tree's first profile (e.g. --walk-block-dims 128; at most 256, the walk's launch bounds).
 # DEVICE=cpu: a dry run of every stage on the CPU with tiny sizes (no payload needed).
 set -uo pipefail
 : "${OUT:?OUT must name the folder whose files come back}"
@@ -78,7 +78,7 @@ for stage in ${1:-profile checks bench sp}; do
     done
     ;;
   bounds)  # this tree's profile again with other launch bounds: BOUNDS_VARIANTS="k=t,b;k=t,b|..." (t = 0: none)
-    IFS='|' read -ra VARS <<< "${BOUNDS_VARIANTS:-candidate_steps=0,0;candidate_walk=0,0}"
+    IFS='|' read -ra VARS <<< "${BOUNDS_VARIANTS:-candidate_steps_bounded=0,0;candidate_walk=0,0}"
     i=0
     for v in "${VARS[@]}"; do
       i=$((i + 1))
@@ -86,10 +86,11 @@ for stage in ${1:-profile checks bench sp}; do
         --label "new, bounds $v" --out "$OUT/profile_bounds$i.json"
     done
     ;;
-  ncu)  # Nsight Compute's occupancy and stall sections of the big kernels (where the machine has ncu)
+  ncu)  # Nsight Compute's occupancy and stall sections of the first three launches of candidate_steps(_bounded) /
+        # candidate_sums at N = 19040 (the walk kernel is not reached within them), where the machine has ncu
     [ "$DEVICE" = cpu ] && { echo "== ncu: CUDA only, skipped"; continue; }
     NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
-    run ncu "${NCU_S:-180}" "$ROOT" "$NCU" --kernel-name "regex:candidate_(steps|walk|sums)" --launch-count 3 \
+    run ncu "${NCU_S:-180}" "$ROOT" "$NCU" --kernel-name "regex:candidate_(steps|sums)" --launch-count 3 \
       --section LaunchStats --section Occupancy --section WarpStateStats --section SchedulerStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
       python3 tools/gpu_profile.py --n 19040 --random-n "" --repeats 3 --batch-p 256

@@ -13,7 +13,15 @@ warm-up (nothing timed includes a compile or a first allocation):
 * ``replay_pipelined``: 50 replays back to back, one synchronisation, per replay (the GPU's own
   time per pass, with the host's launch overhead hidden);
 * ``nodes``: each recorded kernel launch of the pass (and the host <-> device copies), captured
-  50 times in a graph of its own, per launch.
+  50 times in a graph of its own, per launch;
+* ``in_pass``: each node in its pass (``prefix_times``): the pass's first k nodes captured
+  together, minus the first k - 1.  Differences of two medians, so a node of a few µs can come
+  out negative by the spread of the replays; a memset other than the shortlists' (the rows
+  shape's ``lat_dmax``) is not among the nodes.
+
+``--launch-bounds "kernel=threads,blocks;..."`` recompiles kernels with other CUDA launch bounds
+(``kernels.frenet.set_launch_bounds``; threads 0: none); the JSON's ``launch_bounds`` gives the
+bounds in effect.
 
 Only the evaluator's recorded launches (``_Buffers.launches``) are used, so the script runs
 against any version of the evaluator that records them.  CUDA only.
@@ -249,6 +257,9 @@ def main(argv=None):
         import kernels.frenet as KF
 
         bdims = [int(x) for x in a.walk_block_dims.split(",") if x]
+        wb = getattr(KF, "candidate_walk").options.get("launch_bounds") if hasattr(KF, "candidate_walk") else None
+        if wb and any(b > wb[0] for b in bdims):
+            raise SystemExit(f"--walk-block-dims: at most {wb[0]} threads per block (candidate_walk's launch bounds)")
         walk_bd = getattr(KF, "WALK_BLOCK_DIM", 256)
         for shape, smin, bdim in ([("rows", None, 0), ("steps", 0, 0), ("steps", 10 ** 9, 0), ("walk", 0, 0)]
                                   + [("walk", 0, b) for b in bdims]):
@@ -280,7 +291,12 @@ def main(argv=None):
                 print(f"    {v:9.3f} ms  {k}  (in the pass {pre.get(k, float('nan')):.3f})", flush=True)
             del ev
             KF.WALK_BLOCK_DIM = walk_bd
-    res = {"label": a.label, "order": a.order or "default", "launch_bounds": bounds, "device": wp.get_device(dev).name, "warp": wp.config.version,
+    try:  # the bounds in effect: this tree's defaults (kernels.frenet.LAUNCH_BOUNDS) with the overrides
+        import kernels.frenet as KF
+        effective = {n: list(b) for n, b in getattr(KF, "LAUNCH_BOUNDS", {}).items()} | bounds
+    except Exception:  # noqa: BLE001 - older trees
+        effective = bounds
+    res = {"label": a.label, "order": a.order or "default", "launch_bounds": effective, "launch_bounds_args": bounds, "device": wp.get_device(dev).name, "warp": wp.config.version,
            "python": platform.python_version(), "rows": rows}
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -118,6 +118,9 @@ def main(argv=None):
     from warp_sp.planners import GridSampler
 
     init_warp()
+    import kernels.frenet as KF
+    if hasattr(KF, "set_launch_bounds") and "candidate_walk" in getattr(KF, "LAUNCH_BOUNDS", {}):
+        KF.set_launch_bounds(walk_parts, *KF.LAUNCH_BOUNDS["candidate_walk"])  # compiled as the kernel it copies
     dev = wp.get_device(a.device)
     sync = lambda: wp.synchronize_device(dev)  # noqa: E731
     gs = GridSampler(SamplingGrid.for_n(19040 if dev.is_cuda else 125))
