@@ -1529,7 +1529,7 @@ class LaunchCache:
         hit = self._cmds.get(key)
         if hit is None:
             bound = kernel.options.get("launch_bounds")
-            if bound and block_dim > bound[0] and (getattr(device, "is_cuda", None) or wp.get_device(device).is_cuda):
+            if bound and block_dim > bound[0]:  # the kernel's declared contract, on every device
                 raise ValueError(f"{kernel.key}: {block_dim} threads per block exceed its launch bounds {bound}")
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True, block_dim=block_dim)
             self._cmds[key] = [cmd, list(args), dim]
@@ -1658,9 +1658,10 @@ SMALL_STEPS_BLOCK_DIM = 128
 SMALL_SUMS_BLOCK_DIM = 64
 
 
-def _default_blocks(n_total, device) -> bool:
-    """True where a steps-shape pass keeps Warp's 256 threads per block: large passes, and the CPU."""
-    return n_total >= STEPS_BOUNDED_MIN or not device.is_cuda
+def _small_gpu_pass(n_total, device) -> bool:
+    """A steps-shape pass of fewer than STEPS_BOUNDED_MIN candidates on a GPU: candidate_steps and
+    candidate_sums with the small block sizes (elsewhere Warp's 256 threads per block)."""
+    return device.is_cuda and n_total < STEPS_BOUNDED_MIN
 
 
 def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):
@@ -1668,13 +1669,10 @@ def launch_candidate_steps(n_total, lay, st, obs, ego, lim, w, tab, out, *, devi
     candidates x K steps: ``candidate_steps``, or for STEPS_BOUNDED_MIN candidates and more on a
     GPU the same work under launch bounds (``candidate_steps_bounded``).  Block sizes: see
     STEPS_BOUNDED_MIN (the CPU keeps Warp's default)."""
-    args = [lay, st, obs, ego, lim, w, tab, out, n_total]
-    if not device.is_cuda:
-        _launch(candidate_steps, n_total * lim.k_max, args, device, cache)
-    elif _default_blocks(n_total, device):
-        _launch(candidate_steps_bounded, n_total * lim.k_max, args, device, cache)
-    else:
-        _launch(candidate_steps, n_total * lim.k_max, args, device, cache, block_dim=SMALL_STEPS_BLOCK_DIM)
+    small = _small_gpu_pass(n_total, device)
+    kern = candidate_steps_bounded if (device.is_cuda and not small) else candidate_steps
+    _launch(kern, n_total * lim.k_max, [lay, st, obs, ego, lim, w, tab, out, n_total], device, cache,
+            block_dim=SMALL_STEPS_BLOCK_DIM if small else 256)
 
 
 def launch_candidate_traj(n_total, lay, lim, tab, out, *, device, cache=None):
@@ -1684,8 +1682,8 @@ def launch_candidate_traj(n_total, lay, lim, tab, out, *, device, cache=None):
 
 def launch_candidate_sums(n_total, lay, st, lim, w, tab, out, *, device, cache=None):
     """Writes out.cost, reasons, terms, npts; atomic min into out.best_cost, atomic count into out.n_feas."""
-    bd = 256 if _default_blocks(n_total, device) else SMALL_SUMS_BLOCK_DIM
-    _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache, block_dim=bd)
+    _launch(candidate_sums, n_total, [lay, st, lim, w, tab, out], device, cache,
+            block_dim=SMALL_SUMS_BLOCK_DIM if _small_gpu_pass(n_total, device) else 256)
 
 
 def launch_candidate_walk(n_total, lay, st, obs, ego, lim, w, tab, out, *, device, cache=None):

@@ -3,7 +3,6 @@ with this Warp's own option (newer Warp: CI).  Warp 1.5's code-generator wrapper
 machine; here its string edit (``bounded_source``) is tested.  That the bounded kernel gives the
 unbounded one's results bit for bit is a CUDA check (tests/test_cuda.py)."""
 import re
-from types import SimpleNamespace
 
 import pytest
 import warp as wp
@@ -53,8 +52,7 @@ def test_launch_bounds_reach_the_cuda_source(tmp_path):
 
 def test_a_launch_beyond_the_bounds_is_refused_before_it_is_recorded():
     cache = KF.LaunchCache()
-    gpu = SimpleNamespace(is_cuda=True)  # refused before anything reaches Warp
     threads = KF.LAUNCH_BOUNDS["candidate_walk"][0]
-    with pytest.raises(ValueError, match="exceed its launch bounds"):
-        cache.prepare(KF.candidate_walk, 10, [], gpu, block_dim=2 * threads)
+    with pytest.raises(ValueError, match="exceed its launch bounds"):  # refused before anything reaches Warp
+        cache.prepare(KF.candidate_walk, 10, [], "cpu", block_dim=2 * threads)
     assert not cache._cmds
