@@ -43,7 +43,9 @@ best_trajectory writes the argmin candidate's trajectory and a summary row for e
 """
 from __future__ import annotations
 
+import ctypes
 import inspect
+import operator
 
 import warp as wp
 
@@ -884,12 +886,12 @@ def combine_rows(lay: Layout, st: Starts, obs: Obstacles, ego: EgoDiscs, lim: Li
                 st.state[p, 6] - lay.cand[tid, 1])
 
 
-@wp.kernel
-def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights,
-                out: Outputs, tid_offset: int):
-    """Per arbitrary candidate, everything in one pass (no profile tables): both polynomials,
-    the reference-path lookup, the Cartesian transform, limits, collision and cost terms."""
-    tid = wp.tid() + tid_offset
+@wp.func
+def direct_row(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights,
+               out: Outputs, tid: int) -> float:
+    """Candidate tid (row tid of lay.cand) in one go: both polynomials, the reference-path lookup,
+    the Cartesian transform, limits, collision and cost terms, written to row tid of ``out``;
+    returns its cost (inf unless feasible)."""
     p = tid // lay.n
     d1 = lay.cand[tid, 0]
     v1 = lay.cand[tid, 1]
@@ -936,7 +938,14 @@ def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDis
             acc = add_step_terms(acc, la, a, vt)
             if out.want_traj != 0:
                 traj_row(out.traj, tid, k, t, la, a, b, c, sl, mo, pose)
-    write_terms(out, tid, n, T, flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3], vt - v1)
+    return write_terms(out, tid, n, T, flag, w, lim.dt, acc[0], acc[1], acc[2], prox, acc[3], vt - v1)
+
+
+@wp.kernel
+def direct_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDiscs, lim: Limits, w: Weights,
+                out: Outputs, tid_offset: int):
+    """Per arbitrary candidate, everything in one pass (no profile tables): ``direct_row``."""
+    direct_row(lay, st, road, obs, ego, lim, w, out, wp.tid() + tid_offset)
 
 
 @wp.kernel
@@ -1513,18 +1522,33 @@ class LaunchCache:
 
     Launches of up to ``SMALL_DIM`` threads keep one recorded launch per dim: small searches
     such as FISS+ alternate between a few sizes, and ``set_dim`` costs about as much as a
-    one-row CPU kernel (~2.5 us).  Larger ones share one per (kernel, slot) and are resized."""
+    one-row CPU kernel (~2.5 us).  Larger ones share one per (kernel, slot) and are resized.
+
+    On the CPU, a recorded launch that has run once is run again by ``_cpu_call``: the call of
+    Warp's own CPU ``invoke`` without its per-launch bookkeeping (2.2 us of 7.7 for a one-row
+    direct_rows), where ``cpu_call_supported`` finds that call in the installed Warp."""
 
     SMALL_DIM = 64
 
     def __init__(self):
-        self._cmds: dict = {}
+        self._cmds: dict = {}  # key -> [recorded launch, its arguments, dim, CPU call (None: not built yet, False: none)]
 
     def launch(self, kernel, dim: int, args: list, device, slot=0, block_dim: int = 256) -> None:
-        self.prepare(kernel, dim, args, device, slot, block_dim).launch()
+        hit = self._entry(kernel, dim, args, device, slot, block_dim)
+        call = hit[3]
+        if call:
+            fwd, args_type, params = call
+            fwd(_byref(params[0]), _byref(args_type(*params[1:])))
+            return
+        hit[0].launch()
+        if call is None:
+            hit[3] = _cpu_call(hit[0]) or False  # False: Warp's own launch every time (CUDA)
 
     def prepare(self, kernel, dim: int, args: list, device, slot=0, block_dim: int = 256):
         """The recorded launch for (kernel, slot) with these arguments, not yet run."""
+        return self._entry(kernel, dim, args, device, slot, block_dim)[0]
+
+    def _entry(self, kernel, dim: int, args: list, device, slot, block_dim: int) -> list:
         key = (kernel.key, slot, dim if dim <= self.SMALL_DIM else 0, block_dim)
         hit = self._cmds.get(key)
         if hit is None:
@@ -1532,9 +1556,11 @@ class LaunchCache:
             if bound and block_dim > bound[0]:  # the kernel's declared contract, on every device
                 raise ValueError(f"{kernel.key}: {block_dim} threads per block exceed its launch bounds {bound}")
             cmd = wp.launch(kernel, dim=dim, inputs=args, device=device, record_cmd=True, block_dim=block_dim)
-            self._cmds[key] = [cmd, list(args), dim]
-            return cmd
-        cmd, old, odim = hit
+            hit = self._cmds[key] = [cmd, list(args), dim, None]
+            return hit
+        cmd, old, odim = hit[:3]
+        if dim == odim and all(map(operator.is_, args, old)):  # the common case: nothing changed
+            return hit
         for i, (new, prev) in enumerate(zip(args, old)):
             if new is prev:
                 continue
@@ -1542,10 +1568,57 @@ class LaunchCache:
                 continue  # equal scalars (arrays and struct instances are compared by identity)
             cmd.set_param_at_index(i, new)
             old[i] = new
+            if hit[3]:
+                hit[3] = None  # (the next launch goes through Warp, then the CPU call is rebuilt)
         if dim != odim:
             cmd.set_dim(dim)
             hit[2] = dim
-        return cmd
+            if hit[3]:
+                hit[3] = None
+        return hit
+
+
+_byref = ctypes.byref
+_CPU_CALL: list = []  # [bool]: cpu_call_supported's answer, found once
+
+
+def cpu_call_supported() -> bool:
+    """Whether the installed Warp runs a recorded CPU launch as ``_cpu_call`` replays it: Launch.launch
+    calls ``invoke(self.kernel, self.hooks, self.params, self.adjoint)``, which packs the parameters
+    after the launch bounds into the kernel's cached ``ArgsStruct`` and calls
+    ``hooks.forward(ctypes.byref(params[0]), ctypes.byref(args))`` (Warp 1.20; found in the source
+    text, so any other Warp falls back to ``Launch.launch``).  Struct parameters are copied into the
+    argument struct at every call, as Warp does, so a changed field of the same struct instance is
+    seen.  CPU graph capture, which that path would bypass, is not used here (the evaluator captures
+    only on CUDA)."""
+    if not _CPU_CALL:
+        ok = False
+        try:
+            from warp._src import context as ctx
+
+            inv, launch = inspect.getsource(ctx.invoke), inspect.getsource(ctx.Launch.launch)
+            ok = ("hooks.forward(ctypes.byref(params[0]), ctypes.byref(args))" in inv
+                  and "args = ArgsStruct()" in inv and "setattr(args, field[0], params[1 + i])" in inv
+                  and "invoke(self.kernel, self.hooks, self.params, self.adjoint)" in launch)
+        except (ImportError, AttributeError, OSError, TypeError):
+            ok = False
+        _CPU_CALL.append(ok)
+    return _CPU_CALL[0]
+
+
+def _cpu_call(cmd):
+    """(forward hook, argument struct type, parameter list) of a recorded CPU launch that has run
+    through Warp once (so that Warp has built and cached its argument struct type), or None."""
+    if not (cmd.device.is_cpu and cpu_call_supported()) or cmd.adjoint or cmd.block_dim > 1:
+        return None
+    params = cmd.params
+    cached = getattr(cmd.kernel, "_invoke_cache", {}).get((tuple(type(p) for p in params[1:]), False))
+    if cached is None or len(cached) != 2:
+        return None
+    args_type, fields = cached
+    if len(fields) != len(params) - 1:
+        return None
+    return cmd.hooks.forward, args_type, params
 
 
 def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0, block_dim: int = 256) -> None:

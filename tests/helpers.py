@@ -186,3 +186,25 @@ def order_pair(device: str) -> None:
     for smin in (0, 10 ** 9):
         for k, v in passes["steps", smin]["natural"].items():
             np.testing.assert_array_equal(passes["walk", smin]["lon"][k], v, err_msg=f"walk vs steps /{smin}: {k}")
+
+
+# -- FISS+'s two search forms (warp_sp.fiss.SEARCHES), read out for comparison ------------------
+
+def python_search(p, ev) -> dict:
+    """The search of FISS+ planner p as ``search="steps"`` runs it (one ``score`` call per step) on
+    ev's problem set, with the cells it generated and their raw totals."""
+    best, n_calls, n_gen, n_valid, n_outer, n_feas, _ = p._search_steps()
+    cost = dict(p._last_costs)
+    return {"best": best, "n_calls": n_calls, "n_gen": n_gen, "n_valid": n_valid, "n_outer": n_outer,
+            "n_feas": n_feas, "generated": sorted(cost), "cost": cost}
+
+
+def kernel_search(p, ev) -> dict:
+    """The kernel's search alone (plan()'s stage 2) on ev's problem set."""
+    import kernels.fiss as KS
+    KS.launch_fiss_search(p.n, *ev.rows_pass(p.candidates), p._search, device=ev.device, cache=p._launches)
+    best, n_calls, n_gen, n_valid, n_outer, n_feas = p._search.stats.numpy().tolist()
+    gen = np.flatnonzero(p._search.gen.numpy()).tolist()
+    key = p._search.key.numpy()
+    return {"best": best, "n_calls": n_calls, "n_gen": n_gen, "n_valid": n_valid, "n_outer": n_outer,
+            "n_feas": n_feas, "generated": gen, "cost": {i: float(key[i]) for i in gen}}

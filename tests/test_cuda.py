@@ -373,6 +373,34 @@ def test_sp_lockstep_equals_per_scenario_on_cuda():
     _lockstep_vs_per_scenario("sp", 64, sub=4, batch=3, max_cycles=40, exact_encode=True)
 
 
+def test_fiss_search_kernel_equals_python_search_on_cuda():
+    """FISS+'s two search forms on CUDA: the search kernel (kernels.fiss) against the steps form
+    (one ``score`` call per step, the default on CUDA) on the same device, in the rows shape (both
+    evaluate a cell with kernels.frenet.direct_row): the same cells, steps and result; the costs
+    equal to float32 precision."""
+    from warp_sp.fiss import make_fiss
+    from warp_sp.planning import PlanContext
+
+    from .helpers import kernel_search, python_search
+    same = 0
+    for n in (125, 1000):
+        ev = BatchEvaluator(EvalConfig(), device=DEV, shape="rows")
+        p = make_fiss(n, ev, search="kernel")  # (on CUDA "auto" is "steps")
+        rng = np.random.default_rng(n)
+        for k in range(8):
+            prob = random_problem(rng, n_obs=int(rng.integers(0, 13)), t0=int(rng.integers(0, 5)))
+            ev.set_problem(prob)
+            want, got = python_search(p, ev), kernel_search(p, ev)
+            wc, gc = want.pop("cost"), got.pop("cost")
+            assert got == want, (n, k, got, want)
+            np.testing.assert_allclose([gc[i] for i in sorted(gc)], [wc[i] for i in sorted(wc)], rtol=1e-6)
+            same += gc == wc
+            if want["best"] >= 0:
+                r = p.plan(PlanContext(prob, step=0))
+                assert r.success and r.info["coarse_cell"] == want["best"]
+    print(f"  FISS+ search kernel = Python search on {DEV}: 16 problems, costs bit-identical in {same}", flush=True)
+
+
 def main() -> int:
     if not HAS_CUDA:
         print("no CUDA device: skipped")

@@ -240,13 +240,15 @@ def test_refinement_never_worse_than_coarse(ev, road):
 
 @pytest.mark.parametrize("final", [True, False])
 def test_plan_trajectory_is_the_roll_out_of_its_end_state(ev, road, final):
-    """With refine_final_point the last refinement point is scored by a roll-out, which plan()
-    reuses when that point is the one chosen (one evaluator call less); either way the returned
-    trajectory, terms and cost are exactly a fresh roll-out of the returned end state."""
+    """With refine_final_point the last refinement point is scored by a roll-out of two rows, the
+    last point and the one other plan that can still win, and plan() takes the chosen plan's row
+    from it (no roll-out call of its own); without, plan() rolls the plan out.  Either way the
+    returned trajectory, terms and cost are exactly a fresh roll-out of the returned end state."""
     rng = np.random.default_rng(5)
     p = make_fiss(216, ev, refine_final_point=final)
     fresh = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
-    reused = separate = 0
+    rows_used = set()
+    separate = 0
     for k in range(30):
         ctx = _random_case(road, rng, k)
         with Spy(ev) as spy:
@@ -260,14 +262,19 @@ def test_plan_trajectory_is_the_roll_out_of_its_end_state(ev, road, final):
         np.testing.assert_array_equal(r.terms, roll.terms[:, 0].astype(np.float64))
         assert r.cost == float(roll.terms[:, 0].sum()) and int(roll.reasons[0]) == 0
         rolls = [c for c, kind in zip(spy.calls, spy.kinds) if kind == "rollout"]
-        assert len(spy.calls) == r.info["n_calls"]
-        if final and r.info["refined"] and len(rolls) == 1:
-            reused += 1  # the final point's roll-out is the plan
-            assert rolls[0].tobytes() == r.end_state.astype(np.float32).tobytes()
+        assert len(spy.calls) == r.info["n_calls"] - 1  # (and the search kernel's launch)
+        want = r.end_state.astype(np.float32).tobytes()
+        if final:  # one roll-out: the final refinement call, whose rows are (last point, other)
+            assert len(rolls) == 1 and len(rolls[0]) == 2 and spy.kinds[-1] == "rollout"
+            row = [x.tobytes() for x in rolls[0]].index(want)
+            rows_used.add((row, bool(r.info["refined"])))
         else:
             separate += 1
-            assert rolls[-1].tobytes() == r.end_state.astype(np.float32).tobytes()
-    assert separate > 0 and (reused > 0 or not final)
+            assert rolls[-1].tobytes() == want
+    if final:  # the final point, an earlier point and the coarse plan each won some cycle
+        assert rows_used == {(0, True), (1, True), (1, False)}
+    else:
+        assert separate > 0
 
 
 def test_refinement_bound_is_enforced(ev, road):
@@ -292,14 +299,14 @@ def _refine_numpy(p: FissPlusPlanner, x0: np.ndarray, coarse_cost: float):
     n_pts = n_calls = n_feas = 0
     dims = np.arange(3)
 
-    def run(rows):
+    def run(rows, extra=None):
         nonlocal n_pts, n_calls, n_feas
         rows = rows.astype(np.float32)
-        res = ev.evaluate(rows)
+        res = ev.evaluate(rows if extra is None else np.concatenate([rows, extra[None].astype(np.float32)]))
         n_calls += 1
         n_pts += len(rows)
-        tot = res.terms.sum(0).tolist()
-        for j, rs in enumerate(res.reasons.tolist()):
+        tot = res.terms[:, :len(rows)].sum(0).tolist()
+        for j, rs in enumerate(res.reasons[:len(rows)].tolist()):
             cj = tot[j] if tot[j] == tot[j] else float("inf")
             refined.append((cj, len(points)))
             points.append((rows[j].astype(np.float64), rs))
@@ -326,7 +333,10 @@ def _refine_numpy(p: FissPlusPlanner, x0: np.ndarray, coarse_cost: float):
             x = np.clip(x - r * g / gn, lo, hi)
     else:
         if p.refine_final_point and p.refine_iters > 0:
-            run(x[None])
+            # the second row: the first feasible point so far within the bound, else x0
+            other = next((points[seq][0] for c, seq in sorted(refined) if c <= coarse_cost and points[seq][1] == 0),
+                         x0)
+            run(x[None], extra=other)
     n_valid = 0
     for c, seq in sorted(refined):
         if c > coarse_cost:
@@ -392,8 +402,8 @@ def test_fails_cleanly_when_nothing_is_feasible(ev, road, case):
     with Spy(ev) as spy, deadline(30):
         r = p.plan(ctx)
     assert not r.success and r.trajectory is None
-    rows = np.concatenate(spy.calls)
-    assert len(rows) == 125 and len(np.unique(rows, axis=0)) == 125  # every cell exactly once
+    assert spy.calls == []  # the search kernel alone, no refinement or roll-out
+    assert p._search.gen.numpy().all()  # every cell generated (once: n_evaluated counts them)
     assert r.n_evaluated == 125 and r.n_validated == 125 and r.n_feasible == 0
     assert p.prev_cell is None  # a failed cycle leaves no history
 

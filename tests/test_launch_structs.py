@@ -2,8 +2,10 @@
 arguments: a changed field of the same instance and a new instance both reach the kernel.
 
 Warp 1.5.1 (GPU machine) and 1.20 (CI) share the mechanism this relies on: ``pack_arg`` returns
-the struct instance's own ctypes object, which ``setattr`` updates in place (only 1.20 runs here)."""
+the struct instance's own ctypes object, which ``setattr`` updates in place (only 1.20 runs here).
+On the CPU, repeated launches run through LaunchCache's CPU call (``kernels.frenet.cpu_call_supported``)."""
 import numpy as np
+import pytest
 import warp as wp
 
 from kernels.frenet import LaunchCache
@@ -72,3 +74,63 @@ def test_large_launches_share_one_recorded_launch():
     expect[n:] = 0
     np.testing.assert_array_equal(out.numpy(), expect)
     assert len(cache._cmds) == 1
+
+
+def test_cpu_call_replays_the_recorded_launch():
+    """From its second launch on, a recorded CPU launch runs through LaunchCache's CPU call (the
+    call of Warp's invoke without its bookkeeping) where the installed Warp has that call; a
+    changed argument sends the next launch through Warp again.  Results as above."""
+    import kernels.frenet as KF
+    if not KF.cpu_call_supported():
+        pytest.skip(f"Warp {wp.config.version}: its CPU invoke is not the one LaunchCache replays")
+    cache = LaunchCache()
+    out = wp.zeros(3, dtype=float, device="cpu")
+    s = Scaled()
+    s.scale = 2.0
+    s.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
+    (hit,) = cache._cmds.values()
+    assert hit[3]  # built after the first launch through Warp
+    s.scale = 4.0  # same instance: seen by the CPU call, which copies the struct at every call
+    cache.launch(scale_kernel, 3, [s, 2, out], "cpu")  # a changed scalar: through Warp once more
+    np.testing.assert_array_equal(out.numpy(), [6, 10, 14])
+    assert hit[3]
+    out.zero_()
+    cache.launch(scale_kernel, 3, [s, 2, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [6, 10, 14])
+
+
+def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):
+    """The same sequence of problems and small calls (FISS+'s score, roll-outs, evaluate) on two
+    evaluators, one with the CPU call and one without: bit-identical results."""
+    import kernels.frenet as KF
+    from warp_sp.params import EvalConfig
+    from warp_sp.evaluator import BatchEvaluator
+
+    from .helpers import random_candidates, random_problem
+
+    rng = np.random.default_rng(4)
+    problems = [random_problem(rng, n_obs=5, t0=t) for t in (0, 2, 5)]
+    pool = random_candidates(rng, 60)
+
+    def run(enabled: bool) -> list:
+        monkeypatch.setattr(KF, "_CPU_CALL", [enabled])
+        ev = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+        got = []
+        for prob in problems + problems[:1]:  # (a problem set twice: its structs are refilled in place)
+            ev.set_problem(prob)
+            for k in (1, 7, 3, 7):
+                got.append(ev.score(pool[:k]))
+            r = ev.rollout(pool[10:12])
+            got.append((r.traj.tolist(), r.terms.tolist()))
+            e = ev.evaluate(pool[20:60])
+            got.append((e.cost.tolist(), e.reasons.tolist(), e.best))
+        hits = [h for h in ev._small.launches._cmds.values() if h[3]]
+        return got, len(hits)
+
+    if not KF.cpu_call_supported():
+        pytest.skip(f"Warp {wp.config.version}: its CPU invoke is not the one LaunchCache replays")
+    with_call, n_with = run(True)
+    without, n_without = run(False)
+    assert n_with > 0 and n_without == 0
+    assert with_call == without

@@ -119,6 +119,8 @@ class _Buffers:
         self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
         self.wired_small = None  # the layout ``score`` wired (see BatchEvaluator._score_cpu)
+        self.rows_src = None  # (id, device pointer) of the rows ``rows_pass`` copied in last
+        self.rows_obj = None  # those rows (so that their id is not reused)
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
@@ -266,8 +268,9 @@ class BatchEvaluator:
         self._main = _Buffers(self.device)
         self._aux = _Buffers(self.device)
         self._small = _Buffers(self.device)  # ``score`` (small searches), see _score_cpu
+        self._rows = _Buffers(self.device)  # ``rows_pass`` (a caller's kernel over its rows)
         self._static = _Buffers(self.device)
-        for B in (self._main, self._aux, self._small):
+        for B in (self._main, self._aux, self._small, self._rows):
             self._wire_dummies(B)
         self._road = K.Road()
         self._obs = K.Obstacles()
@@ -652,6 +655,37 @@ class BatchEvaluator:
         res = self._run(B, c, None, False, False, "numpy")
         return res.total.reshape(-1).tolist(), res.reasons.reshape(-1).tolist()
 
+    def rows_pass(self, cells: np.ndarray) -> tuple:
+        """The kernel arguments (lay, st, road, obs, ego, lim, w, out) of a pass over the rows of
+        ``cells`` ((N, 3) float32 [d_f, s_d_f, T], rows inside the box the caller has checked with
+        ``check_candidates``) for the one problem set, on buffers of their own, for a kernel of the
+        caller's that evaluates rows with ``kernels.frenet.direct_row`` (FISS+'s search kernel):
+        row i of ``out`` is then row i's result, with the same values as ``score``.  The rows are
+        copied in when ``cells`` is another array object than last time; on CUDA the start states
+        are copied here, so launch the kernel on this device's stream right after."""
+        if self._problems is None:
+            raise RuntimeError("rows_pass: call set_problem(s) first")
+        if len(self._problems) != 1:
+            raise ValueError(f"rows_pass: one problem at a time, got {len(self._problems)}")
+        if not (isinstance(cells, np.ndarray) and cells.dtype == np.float32 and cells.ndim == 2
+                and cells.shape[1] == 3 and cells.shape[0] > 0):
+            raise ValueError("rows_pass: cells must be a non-empty (N, 3) float32 numpy array")
+        B = self._rows
+        N = cells.shape[0]
+        arr = B.get("cand", (N, 3), float)
+        if B.rows_src != (id(cells), arr.ptr):  # (the caller's rows are kept alive by ``rows_obj``)
+            if self.device.is_cuda:
+                wp.copy(arr, wp.array(cells, dtype=float, device="cpu"), count=3 * N)
+            else:
+                B.view(arr)[:N] = cells
+            B.rows_src, B.rows_obj = (id(cells), arr.ptr), cells
+        self._prepare(B, arr, N, None, False)
+        if self.device.is_cuda:  # the start states (32 bytes), from pinned memory
+            st = self._starts
+            wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=8)
+            self._inflight = True
+        return B.lay, self._starts, self._road, self._obs, self._ego, self._lim, self._w, B.out
+
     def _score_cpu(self, B: _Buffers, c: np.ndarray, k: int) -> tuple:
         """``score`` on the CPU: B's layout is wired for ``cap`` rows of its own candidate buffer
         (n = cap, so every row is problem 0's) and stays so until a larger call or a general pass
@@ -873,7 +907,7 @@ class BatchEvaluator:
             self._best_readback = value
             self._graphs.clear()
             self._graph_fast.clear()
-            for B in (self._main, self._aux, self._small):
+            for B in (self._main, self._aux, self._small, self._rows):
                 B.wired = None
 
     def _mapped_best(self) -> bool:
