@@ -6,9 +6,10 @@ axis neighbours, step to the cheapest frontier cell not dearer than its centre, 
 cheapest generated cell, restart from the cheapest estimate where nothing is left.  "Generating" a
 cell is ``kernels.frenet.direct_row`` on row ``cell`` of the evaluator's pass, so each cell's
 results (cost terms, raw total, rejection bits) land in row ``cell`` of ``Outputs``, with the same
-values as a ``BatchEvaluator.score`` of that row.  The heaps order (key, cell) pairs
-lexicographically, as Python's ``heapq`` orders (cost, cell) tuples, so the search visits the
-cells in the same order as the Python form the tests keep (``tests/test_fiss_kernel.py``).
+values as a ``BatchEvaluator.score`` of that row where ``score`` runs direct_row too (the CPU; on
+CUDA the rows shape).  The heaps order (key, cell) pairs lexicographically, as Python's
+``heapq`` orders (cost, cell) tuples, so the search visits the cells in the same order as the
+steps form, ``warp_sp.fiss.FissPlusPlanner._search_steps`` (``tests/test_fiss_kernel.py``).
 
 In one launch a search needs no host round trip per step: on the CPU the Python form spent ~7 us
 of launch and bookkeeping per search step (17 steps in a first FISS+-1000 cycle on the benchmark
@@ -20,6 +21,8 @@ import warp as wp
 
 from .frenet import EgoDiscs, Layout, Limits, Obstacles, Outputs, Road, Starts, Weights, _launch, direct_row
 
+wp.set_module_options({"enable_backward": False})  # forward only (module options are per module)
+
 #: stats written by fiss_search: best cell (-1: none feasible), evaluator-call equivalents (search
 #: steps that generated cells), cells generated, cells validated, outer iterations, feasible cells
 N_STATS = 6
@@ -30,7 +33,7 @@ N_NEIGHBOURS = 6
 class Search:
     """The search of one problem over N grid cells (buffers allocated once, per planner)."""
 
-    nbrs: wp.array2d(dtype=int)  # (N, 6) axis neighbours in the order (-d, +d, -v, +v, -T, +T), -1 where none
+    nbrs: wp.array2d(dtype=int)  # (N, 6) the cell's axis neighbours (those inside the grid first), then -1
     est: wp.array(dtype=wp.float64)  # (N,) estimated cost (with the history term) of the cycle
     gen: wp.array(dtype=int)  # (N,) 1: generated this cycle (cleared by the kernel)
     key: wp.array(dtype=float)  # (N,) raw total of a generated cell, NaN -> inf (the heaps' key)

@@ -1536,8 +1536,8 @@ class LaunchCache:
     def launch(self, kernel, dim: int, args: list, device, slot=0, block_dim: int = 256) -> None:
         hit = self._entry(kernel, dim, args, device, slot, block_dim)
         call = hit[3]
-        if call:
-            fwd, args_type, params = call
+        if call and call[3]._apic_capture is None:  # (under a CPU graph capture Warp records instead)
+            fwd, args_type, params = call[:3]
             fwd(_byref(params[0]), _byref(args_type(*params[1:])))
             return
         hit[0].launch()
@@ -1587,27 +1587,31 @@ def cpu_call_supported() -> bool:
     calls ``invoke(self.kernel, self.hooks, self.params, self.adjoint)``, which packs the parameters
     after the launch bounds into the kernel's cached ``ArgsStruct`` and calls
     ``hooks.forward(ctypes.byref(params[0]), ctypes.byref(args))`` (Warp 1.20; found in the source
-    text, so any other Warp falls back to ``Launch.launch``).  Struct parameters are copied into the
-    argument struct at every call, as Warp does, so a changed field of the same struct instance is
-    seen.  CPU graph capture, which that path would bypass, is not used here (the evaluator captures
-    only on CUDA)."""
+    text, so any other Warp falls back to ``Launch.launch``), where the only other step of its CPU
+    branch is the CPU graph capture (APIC): while one is active (``runtime._apic_capture``), the
+    launch goes through Warp.  Struct parameters are copied into the argument struct at every call,
+    as Warp does, so a changed field of the same struct instance is seen."""
     if not _CPU_CALL:
         ok = False
         try:
             from warp._src import context as ctx
 
             inv, launch = inspect.getsource(ctx.invoke), inspect.getsource(ctx.Launch.launch)
+            cpu = launch[launch.index("if self.device.is_cpu:"):launch.index("\n        else:\n")]  # its CPU branch
             ok = ("hooks.forward(ctypes.byref(params[0]), ctypes.byref(args))" in inv
                   and "args = ArgsStruct()" in inv and "setattr(args, field[0], params[1 + i])" in inv
-                  and "invoke(self.kernel, self.hooks, self.params, self.adjoint)" in launch)
-        except (ImportError, AttributeError, OSError, TypeError):
+                  and "apic_capture = _get_apic_capture_for_device(self.device)" in launch
+                  and cpu.count("invoke(") == 2  # invoke_cpu_blocks (block_dim > 1) and invoke
+                  and "invoke(self.kernel, self.hooks, self.params, self.adjoint)" in cpu
+                  and hasattr(ctx.runtime, "_apic_capture"))
+        except (ImportError, AttributeError, OSError, TypeError, ValueError):
             ok = False
         _CPU_CALL.append(ok)
     return _CPU_CALL[0]
 
 
 def _cpu_call(cmd):
-    """(forward hook, argument struct type, parameter list) of a recorded CPU launch that has run
+    """(forward hook, argument struct type, parameter list, Warp's runtime) of a recorded CPU launch that has run
     through Warp once (so that Warp has built and cached its argument struct type), or None."""
     if not (cmd.device.is_cpu and cpu_call_supported()) or cmd.adjoint or cmd.block_dim > 1:
         return None
@@ -1618,7 +1622,8 @@ def _cpu_call(cmd):
     args_type, fields = cached
     if len(fields) != len(params) - 1:
         return None
-    return cmd.hooks.forward, args_type, params
+    from warp._src import context as ctx
+    return cmd.hooks.forward, args_type, params, ctx.runtime
 
 
 def _launch(kernel, dim, args, device, cache: LaunchCache | None, slot=0, block_dim: int = 256) -> None:

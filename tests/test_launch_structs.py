@@ -91,13 +91,16 @@ def test_cpu_call_replays_the_recorded_launch():
     cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
     (hit,) = cache._cmds.values()
     assert hit[3]  # built after the first launch through Warp
-    s.scale = 4.0  # same instance: seen by the CPU call, which copies the struct at every call
+    s.scale = 4.0  # same instance, field changed: seen by the CPU call, which copies the struct every call
+    cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
+    np.testing.assert_array_equal(out.numpy(), [4, 8, 12])
     cache.launch(scale_kernel, 3, [s, 2, out], "cpu")  # a changed scalar: through Warp once more
     np.testing.assert_array_equal(out.numpy(), [6, 10, 14])
-    assert hit[3]
+    assert hit[3]  # (rebuilt)
     out.zero_()
+    s.data = wp.array([0.0, 1.0, 2.0], dtype=float, device="cpu")  # array field replaced in place
     cache.launch(scale_kernel, 3, [s, 2, out], "cpu")
-    np.testing.assert_array_equal(out.numpy(), [6, 10, 14])
+    np.testing.assert_array_equal(out.numpy(), [2, 6, 10])
 
 
 def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):

@@ -48,7 +48,8 @@ from .planning import PlanContext, PlanResult
 
 _INF = float("inf")
 
-#: the two forms of the coarse search (the same cells, steps and result; tests/test_fiss_kernel.py)
+#: the two forms of the coarse search: the same cells, steps and result where ``score`` evaluates a
+#: row as the kernel does (on the CPU; on CUDA with ``shape="rows"``), tests/test_fiss_kernel.py
 SEARCHES = {
     "auto": "kernel on the CPU, steps on CUDA",
     "kernel": "one launch of kernels.fiss.fiss_search: one thread runs the whole search (on the CPU no "
@@ -253,11 +254,12 @@ class FissPlusPlanner:
         args = ev.rows_pass(self.candidates)  # grid cells, checked once in __init__
         KS.launch_fiss_search(self.n, *args, self._search, device=ev.device, cache=self._launches)
         if self._stats_host is not None:
-            stats, key = self._stats_host, self._key_host
+            best, n_steps, n_gen, n_valid, n_outer, n_feas = self._stats_host.tolist()
+            key = float(self._key_host[best]) if best >= 0 else _INF
         else:  # (copies; .numpy() waits for the kernel)
-            stats, key = self._search.stats.numpy(), self._search.key.numpy()
-        best, n_steps, n_gen, n_valid, n_outer, n_feas = stats.tolist()
-        return best, n_steps, n_gen, n_valid, n_outer, n_feas, (float(key[best]) if best >= 0 else _INF)
+            best, n_steps, n_gen, n_valid, n_outer, n_feas = self._search.stats.numpy().tolist()
+            key = float(self._search.key[best:best + 1].numpy()[0]) if best >= 0 else _INF
+        return best, n_steps, n_gen, n_valid, n_outer, n_feas, key
 
     def _search_steps(self) -> tuple:
         """The same search with one ``score`` call per step (the six axis neighbours of a centre,
