@@ -29,6 +29,11 @@ CPU launches are split over ``--cpu-threads`` threads (recorded in the JSON's co
          call, outside the timed region); ``generated`` = PlanResult.n_evaluated.
   peer   one ``Planner.plan`` call of the C++ peer (``eval.peer``); ``generated`` =
          PlanStats.num_generated.
+  pair   ``--fiss-pair``: our FISS+ plan call and the C++ ``fiss_plus`` one, interleaved call by
+         call in one loop (the order alternates), so both see the same machine: on a shared VM
+         whose speed drifts by 1.5x for seconds at a time, rows measured one after the other can
+         land in different phases.  ``median_ms`` is ours, ``peer_median_ms`` the C++'s, and
+         ``ratio_median`` the median of the per-pair ratios ours / C++.
 
 Timing: >= 3 warm-up calls (kernel compilation excluded), then R repeats; after every call
 ``wp.synchronize_device``; ``time.perf_counter`` around call + synchronisation.  A case whose
@@ -467,6 +472,56 @@ class Bench:
                               "generated_min": int(min(gen_t)), "generated_max": int(max(gen_t)),
                               "n_feasible": int(res.n_feasible), "success": bool(res.success)})
 
+    # our FISS+ and the C++ fiss_plus, interleaved call by call (``--fiss-pair``)
+    def run_fiss_pair(self, dev: str, ev: BatchEvaluator):
+        a = self.args
+        from warp_sp.fiss import make_fiss
+        if not peer_mod.peer_available():
+            self.notes.append("fiss pair rows skipped: fiss_planner is not installed")
+            return
+        for m in a.obstacles:
+            sc = self.scene(m)
+            ctx = PlanContext(problem=sc.problem, step=sc.t0)
+            for n in a.peer_n:
+                for variant in ("warm", "cold"):
+                    ours = make_fiss(n, ev)
+                    pp = peer_mod.make_peer("fiss_plus", n, sc, threads=1)
+                    pp.reset_each_call = False
+                    cold = variant == "cold"
+                    t_ours, t_peer, gen = [], [], []
+
+                    def call_ours():
+                        if cold:
+                            ours.reset()
+                        t = time.perf_counter()
+                        r = ours.plan(ctx)
+                        t_ours.append(time.perf_counter() - t)
+                        gen.append(int(r.n_evaluated))
+                        return r
+
+                    def call_peer():
+                        if cold:
+                            pp.planner.reset()
+                        t_peer.append(peer_mod.peer_plan(pp)[0])
+
+                    for i in range(a.warmup + a.repeats):
+                        if i % 2 == 0:
+                            res = call_ours()
+                            call_peer()
+                        else:
+                            call_peer()
+                            res = call_ours()
+                    t_ours, t_peer = t_ours[a.warmup:], t_peer[a.warmup:]
+                    ratios = np.asarray(t_ours) / np.asarray(t_peer)
+                    peer_st = summarize(t_peer)
+                    self.add({"kind": "pair", "device": dev, "planner": f"FISS+-{n}", "variant": variant,
+                              "mode": "grid", "input": "numpy", "n": n, "problems": 1, "obstacles": m,
+                              **summarize(t_ours), "peer": "fiss_plus", "peer_threads": 1,
+                              "peer_median_ms": peer_st["median_ms"], "peer_p95_ms": peer_st["p95_ms"],
+                              "ratio_median": float(np.median(ratios)),
+                              "ours_faster_share": float(np.mean(ratios < 1.0)),
+                              "generated": float(np.median(gen[a.warmup:])), "success": bool(res.success)})
+
     # the C++ peer
     def run_peer(self):
         a = self.args
@@ -578,6 +633,12 @@ def print_report(result: dict) -> None:
         print(f"  {t['name']:<22} <= {t['limit_ms']} ms: {'MET' if t['met'] else 'NOT met'} "
               f"median {t['median_ms']:.4f} ms [{t['input']}/{t['exec']}, {t['device_name']}]{peer}{ref}"
               + (f"  ({t['note']})" if t.get("note") else ""))
+    for r in result["rows"]:
+        if r["kind"] == "pair":  # the FISS+ target: ours no slower than the C++ one, interleaved
+            print(f"  cpu_fiss_{r['n']}_{r['variant']:<12} <= C++ fiss_plus: "
+                  f"{'MET' if r['median_ms'] <= r['peer_median_ms'] else 'NOT met'} median {r['median_ms']:.3f} "
+                  f"against {r['peer_median_ms']:.3f} ms, per-pair ratio {r['ratio_median']:.2f}, "
+                  f"ours faster in {100 * r['ours_faster_share']:.0f} % of pairs")
     for n in result["notes"]:
         print("note:", n)
 
@@ -615,6 +676,8 @@ def parse_args(argv=None):
     p.add_argument("--fiss-timeout-s", type=float, default=900.0, help="limit of the FISS+ child process")
     p.add_argument("--section", choices=["all", "fiss"], default="all", help=argparse.SUPPRESS)
     p.add_argument("--no-peer", action="store_true", help="skip the fiss_planner peer rows")
+    p.add_argument("--fiss-pair", action="store_true",
+                   help="also our FISS+ and the C++ fiss_plus interleaved call by call (CPU, --peer-n grids)")
     p.add_argument("--peer-n", type=_ints, default=None, help=f"peer grids (default {','.join(map(str, PEER_N))})")
     p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"])
     p.add_argument("--peer-threads", type=_ints, default=[1])
@@ -730,6 +793,8 @@ def main(argv=None) -> dict:
         del evs
         if not a.no_plan and not a.no_fiss:
             run_fiss_isolated(b, a, d)
+        if a.fiss_pair and wp.get_device(d).is_cpu:
+            b.run_fiss_pair(d, BatchEvaluator(EvalConfig(), device=d, cpu_threads=a.cpu_threads))
         if not a.no_batch:
             evb = make_evaluators(d, a)
             b.run_batch(d, evb)

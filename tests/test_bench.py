@@ -82,3 +82,21 @@ def test_lean_and_cycle_rows(result):
     assert all(r["plan_steps"] >= 30 and r["best"] >= 0 for r in cycle)  # the chosen plan came back
     assert js["timing"]["cpu_threads"] >= 1
     assert {r.get("exec") for r in js["rows"] if r["kind"] in ("eval", "batch")} == {"eager"}  # no graph on CPU
+
+
+def test_fiss_pair_rows(tmp_path):
+    """--fiss-pair: our FISS+ and the C++ fiss_plus interleaved, one row per grid and variant, with
+    both medians and the per-pair ratio (where the peer is installed, as in CI)."""
+    from eval import peer
+    if not peer.peer_available():
+        pytest.skip("fiss_planner is not installed")
+    res = bench.main(["--devices", "cpu", "--n", "1", "--obstacles", "5", "--modes", "grid", "--inputs", "numpy",
+                      "--repeats", "4", "--no-batch", "--no-plan", "--no-cycle", "--lean-n", "1", "--peer-n", "125",
+                      "--peer-kinds", "fiss_plus", "--cpu-threads", "1", "--fiss-pair", "--out", str(tmp_path / "b")])
+    pairs = [r for r in res["rows"] if r["kind"] == "pair"]
+    assert [(r["n"], r["variant"]) for r in pairs] == [(125, "warm"), (125, "cold")]
+    for r in pairs:
+        assert r["repeats"] == 4 and r["median_ms"] > 0 and r["peer_median_ms"] > 0 and r["success"]
+        assert r["ratio_median"] > 0 and 0.0 <= r["ours_faster_share"] <= 1.0
+    # cold: every call starts without history, so it generates at least as many cells as warm
+    assert pairs[1]["generated"] >= pairs[0]["generated"]
