@@ -200,10 +200,9 @@ def python_search(p, ev) -> dict:
 
 
 def kernel_search(p, ev) -> dict:
-    """The kernel's search alone (plan()'s stage 2) on ev's problem set."""
-    import kernels.fiss as KS
-    KS.launch_fiss_search(p.n, *ev.rows_pass(p.candidates), p._search, device=ev.device, cache=p._launches)
-    best, n_calls, n_gen, n_valid, n_outer, n_feas = p._search.stats.numpy().tolist()
+    """The search of FISS+ planner p as ``search="kernel"`` runs it on ev's problem set, with the
+    cells it generated and their raw totals (read from the kernel's buffers)."""
+    best, n_calls, n_gen, n_valid, n_outer, n_feas, _ = p._search_kernel()
     gen = np.flatnonzero(p._search.gen.numpy()).tolist()
     key = p._search.key.numpy()
     return {"best": best, "n_calls": n_calls, "n_gen": n_gen, "n_valid": n_valid, "n_outer": n_outer,

@@ -26,12 +26,17 @@ def scale_kernel(s: Scaled, offset: int, out: wp.array(dtype=float)):
     out[i] = s.scale * s.data[i] + float(offset)
 
 
+def _scaled(scale: float, data) -> Scaled:
+    s = Scaled()
+    s.scale = scale
+    s.data = wp.array(data, dtype=float, device="cpu")
+    return s
+
+
 def test_recorded_launch_sees_struct_changes():
     cache = LaunchCache()
     out = wp.zeros(3, dtype=float, device="cpu")
-    s = Scaled()
-    s.scale = 2.0
-    s.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    s = _scaled(2.0, [1.0, 2.0, 3.0])
     cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [2, 4, 6])
     s.scale = 3.0  # same instance, scalar field changed
@@ -40,9 +45,7 @@ def test_recorded_launch_sees_struct_changes():
     s.data = wp.array([1.0, 1.0, 1.0], dtype=float, device="cpu")  # same instance, array field replaced
     cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [3, 3, 3])
-    t = Scaled()  # a new instance is re-packed
-    t.scale = -1.0
-    t.data = wp.array([4.0, 5.0, 6.0], dtype=float, device="cpu")
+    t = _scaled(-1.0, [4.0, 5.0, 6.0])  # a new instance is re-packed
     cache.launch(scale_kernel, 3, [t, 1, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [-3, -4, -5])
     out.zero_()
@@ -52,9 +55,7 @@ def test_recorded_launch_sees_struct_changes():
     t.scale = -2.0  # seen by the dim-3 launch recorded before (same instance) ...
     cache.launch(scale_kernel, 3, [t, 1, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [-7, -9, -11])
-    u = Scaled()  # ... and a new instance is re-packed into it as well
-    u.scale = 1.0
-    u.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    u = _scaled(1.0, [1.0, 2.0, 3.0])  # ... and a new instance is re-packed into it as well
     cache.launch(scale_kernel, 3, [u, 0, out], "cpu")
     np.testing.assert_array_equal(out.numpy(), [1, 2, 3])
     assert len(cache._cmds) == 2  # one recorded launch per small dim served every call
@@ -63,9 +64,7 @@ def test_recorded_launch_sees_struct_changes():
 def test_large_launches_share_one_recorded_launch():
     cache = LaunchCache()
     n = LaunchCache.SMALL_DIM + 10
-    s = Scaled()
-    s.scale = 1.0
-    s.data = wp.array(np.arange(n + 5, dtype=np.float32), dtype=float, device="cpu")
+    s = _scaled(1.0, np.arange(n + 5, dtype=np.float32))
     out = wp.zeros(n + 5, dtype=float, device="cpu")
     cache.launch(scale_kernel, n + 5, [s, 0, out], "cpu")
     out.zero_()
@@ -85,9 +84,7 @@ def test_cpu_call_replays_the_recorded_launch():
         pytest.skip(f"Warp {wp.config.version}: its CPU invoke is not the one LaunchCache replays")
     cache = LaunchCache()
     out = wp.zeros(3, dtype=float, device="cpu")
-    s = Scaled()
-    s.scale = 2.0
-    s.data = wp.array([1.0, 2.0, 3.0], dtype=float, device="cpu")
+    s = _scaled(2.0, [1.0, 2.0, 3.0])
     cache.launch(scale_kernel, 3, [s, 0, out], "cpu")
     (hit,) = cache._cmds.values()
     assert hit[3]  # built after the first launch through Warp

@@ -119,8 +119,7 @@ class _Buffers:
         self.wired = None  # (mode, sizes) the structs were last wired for (see BatchEvaluator._prepare)
         self.last = None  # what the last pass computed (see BatchEvaluator._run)
         self.wired_small = None  # the layout ``score`` wired (see BatchEvaluator._score_cpu)
-        self.rows_src = None  # (id, device pointer) of the rows ``rows_pass`` copied in last
-        self.rows_obj = None  # those rows (so that their id is not reused)
+        self.rows_in = None  # (the rows ``rows_pass`` copied in last, the buffer's pointer then)
 
     def get(self, name: str, shape: tuple, dtype, grow_axis: int = 0, pinned: bool = False):
         """An array of at least ``shape``; reallocated (1.5x along grow_axis) only when too small."""
@@ -673,18 +672,24 @@ class BatchEvaluator:
         B = self._rows
         N = cells.shape[0]
         arr = B.get("cand", (N, 3), float)
-        if B.rows_src != (id(cells), arr.ptr):  # (the caller's rows are kept alive by ``rows_obj``)
+        src = B.rows_in
+        if src is None or src[0] is not cells or src[1] != arr.ptr:
             if self.device.is_cuda:
                 wp.copy(arr, wp.array(cells, dtype=float, device="cpu"), count=3 * N)
             else:
                 B.view(arr)[:N] = cells
-            B.rows_src, B.rows_obj = (id(cells), arr.ptr), cells
+            B.rows_in = (cells, arr.ptr)
         self._prepare(B, arr, N, None, False)
-        if self.device.is_cuda:  # the start states (32 bytes), from pinned memory
-            st = self._starts
-            wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=8)
+        if self.device.is_cuda:
+            self._copy_states(1)
             self._inflight = True
         return B.lay, self._starts, self._road, self._obs, self._ego, self._lim, self._w, B.out
+
+    def _copy_states(self, P: int) -> None:
+        """CUDA: the first P problems' start states (32 bytes each), from the pinned staging buffer
+        set_problems wrote, into the device array the kernels read (in stream order)."""
+        st = self._starts
+        wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
 
     def _score_cpu(self, B: _Buffers, c: np.ndarray, k: int) -> tuple:
         """``score`` on the CPU: B's layout is wired for ``cap`` rows of its own candidate buffer
@@ -836,8 +841,8 @@ class BatchEvaluator:
         dev, cache = self.device, B.launches
         lay, tab, out = B.lay, B.tab, B.out
         st, road, obs, ego, lim, w = self._starts, self._road, self._obs, self._ego, self._lim, self._w
-        if self.device.is_cuda:  # the start states (32 bytes per problem), from pinned memory
-            wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
+        if self.device.is_cuda:
+            self._copy_states(P)
         if want_traj:
             if dev.is_cpu:  # the rows read back (rows >= n_steps of a candidate stay 0)
                 B.view(out.traj)[:n_total] = 0.0
