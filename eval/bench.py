@@ -25,7 +25,7 @@ Rows (``kind``):
 ``exec`` of eval / batch / cycle rows: "eager" (launches per call) or "graph" (CUDA only:
 ``BatchEvaluator(graph=True)``, one captured cycle replayed per call), measured in the same run.
 CPU launches are split over ``--cpu-threads`` threads (recorded in the JSON's config).
-  fiss   one ``warp_sp.fiss`` FISS+ cycle (warm: history kept; cold: ``reset()`` before each
+  fiss   one ``warp_sp.planners.fiss`` FISS+ cycle (warm: history kept; cold: ``reset()`` before each
          call, outside the timed region); ``generated`` = PlanResult.n_evaluated.
   peer   one ``Planner.plan`` call of the C++ peer (``eval.peer``); ``generated`` =
          PlanStats.num_generated.
@@ -62,13 +62,13 @@ os.environ.setdefault("WARP_CACHE_PATH", str(_REPO / ".warp_cache"))
 
 import warp as wp  # noqa: E402
 
-from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath  # noqa: E402
-from warp_sp.evaluator import BatchEvaluator, init_warp  # noqa: E402
-from warp_sp.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
-from warp_sp.planners import GridSampler, make_fop  # noqa: E402
-from warp_sp.planning import PlanContext  # noqa: E402
-from warp_sp.provenance import git_info  # noqa: E402
-from warp_sp.refpath import straight_path  # noqa: E402
+from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath  # noqa: E402
+from warp_sp.core.evaluator import BatchEvaluator, init_warp  # noqa: E402
+from warp_sp.core.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
+from warp_sp.planners.sampling import GridSampler, make_fop  # noqa: E402
+from warp_sp.planners.base import PlanContext  # noqa: E402
+from warp_sp.app.provenance import git_info  # noqa: E402
+from warp_sp.core.refpath import straight_path  # noqa: E402
 
 from . import peer as peer_mod  # noqa: E402
 
@@ -430,13 +430,13 @@ class Bench:
                           "n": n, "problems": 1, "obstacles": m, **st, "generated": int(res.n_evaluated),
                           "n_feasible": int(res.n_feasible), "success": bool(res.success)})
 
-    # our FISS+ planning cycle (warp_sp.fiss, written in parallel; optional)
+    # our FISS+ planning cycle (warp_sp.planners.fiss, written in parallel; optional)
     def run_fiss(self, dev: str, ev: BatchEvaluator):
         a = self.args
         try:
-            from warp_sp.fiss import make_fiss
+            from warp_sp.planners.fiss import make_fiss
         except Exception as e:  # noqa: BLE001
-            self.notes.append(f"our FISS+ rows skipped: warp_sp.fiss.make_fiss unavailable ({type(e).__name__}: {e})")
+            self.notes.append(f"our FISS+ rows skipped: warp_sp.planners.fiss.make_fiss unavailable ({type(e).__name__}: {e})")
             return
         sync = lambda: wp.synchronize_device(ev.device)  # noqa: E731
         for m in a.obstacles:
@@ -475,7 +475,7 @@ class Bench:
     # our FISS+ and the C++ fiss_plus, interleaved call by call (``--fiss-pair``)
     def run_fiss_pair(self, dev: str, ev: BatchEvaluator):
         a = self.args
-        from warp_sp.fiss import make_fiss
+        from warp_sp.planners.fiss import make_fiss
         if not peer_mod.peer_available():
             self.notes.append("fiss pair rows skipped: fiss_planner is not installed")
             return

@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_sp.cli import add_common_args, n_value, planner_labels, positive_int
+    from warp_sp.app.cli import add_common_args, n_value, planner_labels, positive_int
 
     ap = argparse.ArgumentParser(prog="eval.closed_loop", description=__doc__.split("\n")[0].strip("`"),
                                  epilog="Split names (train, val, test, <split>-inbox) are looked up in "
@@ -63,22 +63,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from warp_sp.cli import run_main
+    from warp_sp.app.cli import run_main
     return run_main(_main, argv, prog="eval.closed_loop")
 
 
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, planner_labels, build_planner, check_checkpoint,
+    from warp_sp.app.cli import (EXIT_NOTHING_RAN, CliError, planner_labels, build_planner, check_checkpoint,
                              check_device, check_n, thread_plan, fresh_run_dir, init_warp_quietly,
                              merge_scenarios, now, scenario_files, apply_threads, skip_reason, warm_up,
                              write_json, repo_relative, file_sha256)
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.config import config_to_dict, load_config
-    from warp_sp.meta import run_metadata
-    from warp_sp.results import read_records
-    from warp_sp.scenario import build_scene, scenario_id_of
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.core.config import config_to_dict, load_config
+    from warp_sp.app.meta import run_metadata
+    from warp_sp.app.results import read_records
+    from warp_sp.scenes.scenario import build_scene, scenario_id_of
 
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -90,7 +90,7 @@ def _main(argv=None) -> int:
     device = check_device(args.device, args.verbose, need_torch=args.planner == "sp")
     ckpt = None
     if args.planner == "sp":
-        from warp_sp.sparse import DEFAULT_CHECKPOINT
+        from warp_sp.planners.sparse import DEFAULT_CHECKPOINT
         ckpt = check_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
     if args.animate == "mp4":
         from matplotlib import animation
@@ -131,11 +131,11 @@ def _main(argv=None) -> int:
         done = {r["scenario_id"] for r in kept if "scenario_id" in r}
     todo = [f for f in files if scenario_id_of(f) not in done]
 
-    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.core.evaluator import BatchEvaluator
     evaluator = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
     tap = None
     if recording:
-        from warp_sp.viz import CycleRecorder, EvaluatorTap
+        from warp_sp.app.viz import CycleRecorder, EvaluatorTap
         tap = EvaluatorTap(evaluator)
     try:
         inner = build_planner(args.planner, args.n, tap or evaluator, checkpoint=ckpt, box=cfg.box)
@@ -199,7 +199,7 @@ def _outputs(args, run_dir: Path, planner, evaluator, scene, rec: dict, cfg) -> 
     """--plot / --animate / --export-solution of one scenario (outside every timed region)."""
     sid = rec["scenario_id"]
     if args.plot or args.animate:
-        from warp_sp.viz import animate_run, plot_run
+        from warp_sp.app.viz import animate_run, plot_run
         if args.plot:
             p = plot_run(planner.trace, scene, rec, run_dir / "plots" / f"{sid}.png", evaluator=evaluator,
                          vehicle=cfg.vehicle, cycle=args.plot_cycle)
@@ -209,7 +209,7 @@ def _outputs(args, run_dir: Path, planner, evaluator, scene, rec: dict, cfg) -> 
                             fmt=args.animate)
             print(f"animation: {p}", file=sys.stderr)
     if args.export_solution:
-        from warp_sp.export import write_solution
+        from warp_sp.app.export import write_solution
         p = write_solution(rec, scene, args.export_solution,
                            computation_time=float(np.sum(rec.get("cycle_times_ms") or [0.0])) / 1e3)
         print(f"solution: {p}", file=sys.stderr)

@@ -214,7 +214,7 @@ def _pick_qualitative(run: dict, manifest: dict) -> list:
 
 
 def _scenario_source(sid: str, manifest: dict, scenario_dir: Path | None) -> Path | None:
-    from warp_sp.cli import BUNDLED_SCENARIOS, scenario_root
+    from warp_sp.app.cli import BUNDLED_SCENARIOS, scenario_root
     names = {Path(f).name.split(".xml")[0]: f for f in manifest.get("scenarios", [])}
     src = manifest.get("scenario_source")
     roots = [scenario_dir, Path(src) if src and Path(src).is_dir() else None,
@@ -250,7 +250,7 @@ def qualitative(run: dict, manifest: dict, summary: dict, out: Path, prefix: str
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from warp_sp.viz import OBSTACLE_COLOR, draw_obstacles, draw_road
+    from warp_sp.app.viz import OBSTACLE_COLOR, draw_obstacles, draw_road
     ids = _pick_qualitative(run, manifest)
     labels = planner_labels(summary)
     kinds = [k for k in labels if any(k == kk for kk, _ in run)]
@@ -266,7 +266,7 @@ def qualitative(run: dict, manifest: dict, summary: dict, out: Path, prefix: str
         scene = None
         if src is not None:
             try:
-                from warp_sp.scenario import build_scene
+                from warp_sp.scenes.scenario import build_scene
                 scene = build_scene(src)
             except Exception as e:  # noqa: BLE001  the paths are still drawn
                 print(f"qualitative: {sid}: map not drawn ({type(e).__name__}: {e})", file=sys.stderr)
@@ -313,7 +313,7 @@ def qualitative(run: dict, manifest: dict, summary: dict, out: Path, prefix: str
 def outcomes(summary: dict, out: Path, prefix: str):
     """How each run ended (stacked bars per planner and N) and the safety layer's share of the
     executed steps (paper-style failure reasons plus ours)."""
-    from warp_sp.results import OUTCOMES
+    from warp_sp.app.results import OUTCOMES
     plt = _plt()
     rows = summary["rows"]
     if not rows:
@@ -351,7 +351,7 @@ def outcomes(summary: dict, out: Path, prefix: str):
 def make_figures(run_dir, out=None, prefix=None, summary=None) -> list:
     """Draw every figure of a run folder into ``out`` (default ``<run_dir>/figures``); returns the
     written paths.  ``summary`` is the sweep's table (default: the run's ``table.json``)."""
-    from warp_sp.results import load_manifest, load_run, load_table
+    from warp_sp.app.results import load_manifest, load_run, load_table
     run_dir = Path(run_dir)
     out = Path(out) if out else run_dir / "figures"
     if prefix is None:  # inside the run folder no prefix; elsewhere (e.g. figures/) the run's name
@@ -383,12 +383,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from warp_sp.cli import run_main
+    from warp_sp.app.cli import run_main
     return run_main(_main, argv, prog="eval.figures")
 
 
 def _main(argv=None) -> int:
-    from warp_sp.cli import CliError
+    from warp_sp.app.cli import CliError
     args = build_parser().parse_args(argv)
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():

@@ -14,7 +14,7 @@ The dense expert grid (34 x 28 x 20) is half-open in ``warp_sp`` and inclusive i
 same counts, spacing differs by one cell.  Checks are matched where the peer allows it:
 road-bound and lateral-acceleration checks and the safety envelope are off (``warp_sp``
 checks speed, |s_dd|, curvature, off-path and collision); vehicle = VW Vanagon of
-``warp_sp.params.VehicleParams``.  The peer's own cost (with proximity terms) is kept.
+``warp_sp.core.params.VehicleParams``.  The peer's own cost (with proximity terms) is kept.
 
 Usage::
 
@@ -73,7 +73,7 @@ class PeerPlanner:
 
 
 def _vehicle(scene):
-    from warp_sp.params import VehicleParams
+    from warp_sp.core.params import VehicleParams
 
     ours = getattr(scene, "vehicle", None) or VehicleParams()
     v = _fp.VehicleParams()

@@ -30,8 +30,8 @@ import numpy as np
 
 
 def export(scenario_file: str, out: str) -> None:
-    from warp_sp.scenario import build_scene
-    from warp_sp.sparse import bev_scene_of
+    from warp_sp.scenes.scenario import build_scene
+    from warp_sp.planners.sparse import bev_scene_of
     scene = build_scene(scenario_file)
     bs = bev_scene_of(scene)
     p, o = scene.path, scene.obstacles
@@ -48,8 +48,8 @@ def export(scenario_file: str, out: str) -> None:
 
 
 def load_problem(path: str):
-    from warp_sp.bev import BevScene
-    from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
+    from warp_sp.scenes.bev import BevScene
+    from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
     d = dict(np.load(path, allow_pickle=False))
     rp = ReferencePath(*(d[f"path_{k}"] for k in ("s", "x", "y", "theta", "kappa", "dkappa")), ds=float(d["path_ds"]))
     obs = ObstaclePrediction(d["obs_center"], d["obs_heading"], d["obs_valid"], d["obs_length"], d["obs_width"])
@@ -63,9 +63,9 @@ def cvae_sample_rows(model, args, execs, temperature, rp, obs, ego, vt, t_start,
     ``sample_bev`` calls per (N, exec); median / p95 in ms."""
     import torch
 
-    from warp_sp.containers import PlanningProblem
-    from warp_sp.planning import PlanContext
-    from warp_sp.sparse import CVAESampler
+    from warp_sp.core.containers import PlanningProblem
+    from warp_sp.planners.base import PlanContext
+    from warp_sp.planners.sparse import CVAESampler
 
     rows = []
     for n, ex in [(int(v), ex) for v in args.n.split(",") for ex in execs]:
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
                     help="time an untrained model of the checkpoint's config at this ResNet18 width instead "
                          "(latency only: the samples, and so the fallback rate, are not the trained model's)")
     ap.add_argument("--temperature", type=float, default=None,
-                    help="prior sampling temperature (default: the registry's, warp_sp.registry.SP_TEMPERATURE)")
+                    help="prior sampling temperature (default: the registry's, warp_sp.planners.registry.SP_TEMPERATURE)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.export:
@@ -119,14 +119,14 @@ def main(argv=None) -> int:
     import torch
     import warp as wp
 
-    from warp_sp.containers import PlanningProblem
-    from warp_sp.provenance import git_commit
-    from warp_sp.cvae import load_checkpoint
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
-    from warp_sp.planning import PlanContext
-    from warp_sp.registry import PlannerOptions
-    from warp_sp.sparse import DEFAULT_CHECKPOINT, make_sparse_planner
+    from warp_sp.core.containers import PlanningProblem
+    from warp_sp.app.provenance import git_commit
+    from warp_sp.planners.cvae import load_checkpoint
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig
+    from warp_sp.planners.base import PlanContext
+    from warp_sp.planners.registry import PlannerOptions
+    from warp_sp.planners.sparse import DEFAULT_CHECKPOINT, make_sparse_planner
 
     if args.warmup < 1 or args.threads < 1:
         ap.error("--warmup and --threads must be >= 1")
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     if not trained:
         from dataclasses import replace as _replace
 
-        from warp_sp.cvae import CVAE
+        from warp_sp.planners.cvae import CVAE
         torch.manual_seed(0)
         cfg = _replace(cfg, width_mult=float(args.width_mult))
         model = CVAE(cfg).to(dev).eval()

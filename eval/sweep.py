@@ -33,21 +33,21 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_sp.meta import device_name, git_commit, versions  # noqa: F401  (eval.sp_timing imports them from here)
-from warp_sp.results import load_run
+from warp_sp.app.meta import device_name, git_commit, versions  # noqa: F401  (eval.sp_timing imports them from here)
+from warp_sp.app.results import load_run
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
 
 
 def _specs() -> dict:
-    """{kind: PlannerSpec} of the planner registry (``warp_sp.registry``), in table order."""
-    from warp_sp.registry import planner_specs
+    """{kind: PlannerSpec} of the planner registry (``warp_sp.planners.registry``), in table order."""
+    from warp_sp.planners.registry import planner_specs
     return {s.kind: s for s in planner_specs()}
 
 
 def _label(kind: str) -> str:
-    from warp_sp.registry import label_of
+    from warp_sp.planners.registry import label_of
     return label_of(kind)
 
 
@@ -58,9 +58,9 @@ _W: dict = {}
 def planner_options(opts: dict, checkpoint: str | None, box=None):
     """``PlannerOptions`` from the sweep's plain-dict options (picklable across worker processes);
     ``box`` is the config file's sampling box (its T range is replaced by ``opts["t_range"]``)."""
-    from warp_sp.params import SAMPLING_BOX, sampling_box
-    from warp_sp.registry import SP_TEMPERATURE, PlannerOptions
-    from warp_sp.safety import SafetyConfig
+    from warp_sp.core.params import SAMPLING_BOX, sampling_box
+    from warp_sp.planners.registry import SP_TEMPERATURE, PlannerOptions
+    from warp_sp.planners.safety import SafetyConfig
     b = box or SAMPLING_BOX
     t_range = tuple(opts.get("t_range") or b.t_range)
     return PlannerOptions(box=sampling_box(t_range=t_range, d_range=b.d_range, v_range=b.v_range),
@@ -74,8 +74,8 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
           options: dict | None = None) -> None:
-    from warp_sp.cli import apply_threads, init_warp_quietly
-    from warp_sp.config import RunConfig
+    from warp_sp.app.cli import apply_threads, init_warp_quietly
+    from warp_sp.core.config import RunConfig
 
     init_warp_quietly(verbose)
     counts = apply_threads(threads)
@@ -89,9 +89,9 @@ def _planner(kind: str, n: int, scene):
     key = (kind, n)
     if key in _W["planners"]:
         return _W["planners"][key], None
-    from warp_sp.cli import CliError, warm_up
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.registry import make_planner
+    from warp_sp.app.cli import CliError, warm_up
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.planners.registry import make_planner
 
     cfg = _W["config"]
     try:
@@ -106,7 +106,7 @@ def _planner(kind: str, n: int, scene):
 
 
 def _scene(path: str, data: bytes | None = None):
-    from warp_sp.runner import task_scene
+    from warp_sp.sim.runner import task_scene
     sc = _W["scenes"]
     if path not in sc:
         if len(sc) > 4:
@@ -117,15 +117,15 @@ def _scene(path: str, data: bytes | None = None):
 
 def _job(args, data: bytes | None = None):
     """One (planner, N, scenario) closed-loop run; ``data``: the scenario file's bytes when the
-    Ray backend ships them (``warp_sp.runner``)."""
+    Ray backend ships them (``warp_sp.sim.runner``)."""
     kind, n, path = args
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.scenario import scenario_id_of
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.scenes.scenario import scenario_id_of
     sid = scenario_id_of(path)
     try:
         scene = _scene(path, data)
     except Exception as e:  # noqa: BLE001  a scenario that fails to load is skipped, never fatal
-        from warp_sp.cli import skip_reason
+        from warp_sp.app.cli import skip_reason
         return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}, None
     planner, warm = _planner(kind, n, scene)
     veh = _W["config"].vehicle
@@ -136,12 +136,12 @@ def _job(args, data: bytes | None = None):
 
 def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, threads: dict, config, verbose: bool,
                       options: dict, batch: int, scene_cache: str | None) -> tuple:
-    """``--lockstep P``: the jobs of every batchable planner (FOP, SP) run with ``warp_sp.lockstep``,
+    """``--lockstep P``: the jobs of every batchable planner (FOP, SP) run with ``warp_sp.sim.lockstep``,
     P scenarios per evaluator call, records streamed to the same ``records/<kind>-<N>.jsonl``
     (lockstep records carry ``"timing": "lockstep"`` and no per-problem cycle times).  Returns the
     jobs left for the per-scenario loop (FISS+: its sequential search has no batched form) and the
     lockstep statistics (batch time per cycle, problem-cycles per second) per planner and N."""
-    from warp_sp.lockstep import Lockstep, open_scene_cache, run_lockstep, scene_items
+    from warp_sp.sim.lockstep import Lockstep, open_scene_cache, run_lockstep, scene_items
 
     cache = open_scene_cache(scene_cache)
     _init(device, checkpoint, threads, config, verbose, options)
@@ -165,7 +165,7 @@ def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, t
 
 
 # --- table --------------------------------------------------------------------------------------
-from warp_sp.results import OUTCOMES  # noqa: E402  how a run can end, successes first
+from warp_sp.app.results import OUTCOMES  # noqa: E402  how a run can end, successes first
 
 
 def _planner_failed(r: dict) -> bool:
@@ -176,7 +176,7 @@ def _planner_failed(r: dict) -> bool:
 
 
 def _row(kind: str, n: int, recs: list, ids: set) -> dict:
-    from warp_sp.safety import LAYERS
+    from warp_sp.planners.safety import LAYERS
     spec = _specs().get(kind)
     label = spec.label if spec else kind
     times = np.concatenate([np.asarray(r.get("cycle_times_ms", []), float) for r in recs]) if recs else np.zeros(0)
@@ -210,7 +210,7 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
         "goal_rate_reachable": (sum(1 for r in reach if r.get("reason") == "goal_reached") / len(reach))
         if reach else None,
         "outcomes": {k: sum(1 for r in recs if r.get("reason") == k) for k in OUTCOMES},
-        # collisions the ego is at fault for (warp_sp.closed_loop.classify_collision; records
+        # collisions the ego is at fault for (warp_sp.sim.closed_loop.classify_collision; records
         # written before the classification count as at fault)
         "collisions_at_fault": sum(1 for r in recs if r.get("reason") == "collision"
                                    and (r.get("collision") or {}).get("at_fault", True)),
@@ -351,13 +351,13 @@ def write_outputs(run_dir: Path) -> dict:
 
 
 def scenario_files(arg: str | None, limit: int | None) -> list:
-    """The files of ``--scenarios`` (see ``warp_sp.cli.scenario_files``)."""
-    from warp_sp.cli import scenario_files as _files
+    """The files of ``--scenarios`` (see ``warp_sp.app.cli.scenario_files``)."""
+    from warp_sp.app.cli import scenario_files as _files
     return _files(arg, limit)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_sp.cli import add_common_args, planner_list, positive_int
+    from warp_sp.app.cli import add_common_args, planner_list, positive_int
 
     ap = argparse.ArgumentParser(
         prog="eval.sweep", description="Closed-loop N-table of FOP, FISS+ and SP on a set of CommonRoad scenarios.",
@@ -395,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warm-start", choices=("on", "off"), default="on",
                     help="SP adds last cycle's chosen end state to its CVAE samples (on, default: ours; "
                          "off: the paper's SP)")
-    from warp_sp.registry import SP_TEMPERATURE
+    from warp_sp.planners.registry import SP_TEMPERATURE
     ap.add_argument("--sp-temperature", type=float, default=SP_TEMPERATURE, metavar="TAU",
                     help=f"SP samples z = mu + TAU sigma eps from the CVAE prior (default {SP_TEMPERATURE:g}: ours; "
                          "1: the paper's SP, with --warm-start off)")
@@ -407,32 +407,32 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-fallback-n", type=int, default=125, metavar="N",
                     help="SP's fallback grid where no sample is feasible: a FOP grid size, a cube k**3 or 19040 "
                          "(default 125 = 5 x 5 x 5: the paper's FOP-125), or 0 for none")
-    from warp_sp.lockstep import add_lockstep_args
+    from warp_sp.sim.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
-    from warp_sp.runner import add_runner_arguments
+    from warp_sp.sim.runner import add_runner_arguments
     add_runner_arguments(ap)
     return ap
 
 
 def main(argv=None) -> int:
-    from warp_sp.cli import run_main
+    from warp_sp.app.cli import run_main
     return run_main(_main, argv, prog="eval.sweep")
 
 
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, thread_plan,
+    from warp_sp.app.cli import (EXIT_NOTHING_RAN, CliError, check_checkpoint, check_device, thread_plan,
                              file_sha256, fresh_run_dir, merge_scenarios, now, parse_n_spec,
                              repo_relative, write_json)
-    from warp_sp.config import config_to_dict, load_config
-    from warp_sp.meta import run_metadata
-    from warp_sp.results import holds_records
+    from warp_sp.core.config import config_to_dict, load_config
+    from warp_sp.app.meta import run_metadata
+    from warp_sp.app.results import holds_records
 
     ap = build_parser()
     args = ap.parse_args(argv)
-    from warp_sp.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
+    from warp_sp.sim.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
     check_runner_args(ap, args)
     kinds = args.planners
     specs = _specs()
@@ -447,7 +447,7 @@ def _main(argv=None) -> int:
     if args.sp_refine < 0:
         ap.error(f"argument --sp-refine: expected an int >= 0, got {args.sp_refine}")
     if args.sp_fallback_n != 0:  # the fallback is a FOP grid: FOP's N rule (0: no fallback)
-        from warp_sp.cli import check_n
+        from warp_sp.app.cli import check_n
         try:
             check_n("fop", args.sp_fallback_n)
         except ValueError as e:
@@ -471,7 +471,7 @@ def _main(argv=None) -> int:
         ap.error(f"argument --n: no N given for {', '.join(missing)}")
     cfg = load_config(args.config, cost=args.cost)
     device = check_device(args.device, args.verbose, need_torch="sp" in kinds)
-    from warp_sp.sparse import DEFAULT_CHECKPOINT
+    from warp_sp.planners.sparse import DEFAULT_CHECKPOINT
     ckpt = str(args.checkpoint or DEFAULT_CHECKPOINT)
     if "sp" in kinds:
         check_checkpoint(ckpt)
@@ -482,9 +482,9 @@ def _main(argv=None) -> int:
             raise
         # the collection is not on this machine (a GPU call carries only the scene cache): the
         # split's file names (data/usable.csv) that the cache holds
-        from warp_sp.lockstep import open_scene_cache
-        from warp_sp.scenario import scenario_id_of
-        from warp_sp.splits import population_files
+        from warp_sp.sim.lockstep import open_scene_cache
+        from warp_sp.scenes.scenario import scenario_id_of
+        from warp_sp.scenes.splits import population_files
         cache = open_scene_cache(args.scene_cache)
         files = [str(Path("scenarios") / n) for n in population_files(args.scenarios) if scenario_id_of(n) in cache]
         files = files[: args.limit] if args.limit else files
@@ -523,8 +523,8 @@ def _main(argv=None) -> int:
         manifest["skipped"] = old.get("skipped", [])
     write_json(man_path, manifest)
 
-    from warp_sp.closed_loop import done_ids
-    from warp_sp.scenario import scenario_id_of
+    from warp_sp.sim.closed_loop import done_ids
+    from warp_sp.scenes.scenario import scenario_id_of
     jobs = []
     for k in kinds:
         for n in nmap[k]:

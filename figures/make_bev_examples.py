@@ -1,4 +1,4 @@
-"""Render a few real-scenario BEV stacks into figures/bev_examples.png (visual check of warp_sp.bev).
+"""Render a few real-scenario BEV stacks into figures/bev_examples.png (visual check of warp_sp.scenes.bev).
 
 Each row: the three channels (steps t-2, t-1, t, all in the ego frame at t), an RGB composite
 (R = t-2, G = t-1, B = t, so moving objects show as coloured fringes) and a north-up world view
@@ -23,9 +23,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 
-from warp_sp.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_stack, load_commonroad  # noqa: E402
+from warp_sp.scenes.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_stack, load_commonroad  # noqa: E402
 
-from warp_sp.splits import SHARED_SCENARIOS as SCEN_DIR  # noqa: E402
+from warp_sp.scenes.splits import SHARED_SCENARIOS as SCEN_DIR  # noqa: E402
 # (scenario, step t)
 EXAMPLES = [("DEU_Flensburg-1_1_T-1", 30), ("DEU_Lohmar-15_1_T-1", 40), ("DEU_Muc-17_1_T-1", 25),
             ("CHN_SIND-7281_1_T-75", 30)]

@@ -1,7 +1,7 @@
-"""The FISS+ grid search as one Warp kernel (``warp_sp.fiss``), and its host launcher.
+"""The FISS+ grid search as one Warp kernel (``warp_sp.planners.fiss``), and its host launcher.
 
 One thread runs the whole best-first local search of one problem over the N cells of a
-(d_f, s_d_f, T) grid, as ``warp_sp.fiss.FissPlusPlanner`` describes it: generate the centre's new
+(d_f, s_d_f, T) grid, as ``warp_sp.planners.fiss.FissPlusPlanner`` describes it: generate the centre's new
 axis neighbours, step to the cheapest frontier cell not dearer than its centre, validate the
 cheapest generated cell, restart from the cheapest estimate where nothing is left.  "Generating" a
 cell is ``kernels.frenet.direct_row`` on row ``cell`` of the evaluator's pass, so each cell's
@@ -9,7 +9,7 @@ results (cost terms, raw total, rejection bits) land in row ``cell`` of ``Output
 values as a ``BatchEvaluator.score`` of that row where ``score`` runs direct_row too (the CPU; on
 CUDA the rows shape).  The heaps order (key, cell) pairs lexicographically, as Python's
 ``heapq`` orders (cost, cell) tuples, so the search visits the cells in the same order as the
-steps form, ``warp_sp.fiss.FissPlusPlanner._search_steps`` (``tests/test_fiss_kernel.py``).
+steps form, ``warp_sp.planners.fiss.FissPlusPlanner._search_steps`` (``tests/test_fiss_kernel.py``).
 
 In one launch a search needs no host round trip per step: on the CPU the Python form spent ~7 us
 of launch and bookkeeping per search step (17 steps in a first FISS+-1000 cycle on the benchmark

@@ -56,7 +56,7 @@ wp.set_module_options({"enable_backward": False})  # forward only: no adjoint co
 #: serialise: one counter per problem took 2.5 ms of a 256 x 19040 batch on an H100)
 FEAS_LANES = wp.constant(32)
 
-# Rejection bits (mirrors warp_sp.containers.REJECT_*).
+# Rejection bits (mirrors warp_sp.core.containers.REJECT_*).
 SPEED = wp.constant(1)
 ACCEL = wp.constant(2)
 CURV = wp.constant(4)
@@ -70,8 +70,8 @@ OFFROAD = wp.constant(64)
 #: atomic max on 50 addresses took profile_steps from 6 to 24 us in the pass (H200, 2026-12-23).
 DK_LANES = wp.constant(32)
 assert DK_LANES % 8 == 0  # lateral_reach reads eight lanes per iteration
-N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.params.CostTerm order
-N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.containers.TRAJ_FIELDS
+N_TERMS = wp.constant(6)  # rows of the (term, N) cost array, warp_sp.core.params.CostTerm order
+N_TRAJ = wp.constant(15)  # trajectory fields, see warp_sp.core.containers.TRAJ_FIELDS
 #: Columns of Outputs.best_info: cost, the N_TERMS terms, d_f, s_d_f, T, n_steps, feasible candidates
 #: of the problem, index (-1: none).
 N_BEST = wp.constant(13)
@@ -144,7 +144,7 @@ class Limits:
 
 @wp.struct
 class Weights:
-    """CostWeights (warp_sp.params), Eq. 7."""
+    """CostWeights (warp_sp.core.params), Eq. 7."""
 
     w_v: float
     w_a: float
@@ -605,7 +605,7 @@ def obstacles_near(obs: Obstacles, p: int, step: int, pose: wp.vec4, ego: EgoDis
 @wp.func
 def traj_row(traj: wp.array3d(dtype=float), r: int, k: int, t: float, la: wp.vec4, a: wp.vec4, b: wp.vec4,
              c: wp.vec4, sl: wp.vec4, mo: wp.vec4, pose: wp.vec4):
-    """Write trajectory row traj[r, k, :] (warp_sp.containers.TRAJ_FIELDS)."""
+    """Write trajectory row traj[r, k, :] (warp_sp.core.containers.TRAJ_FIELDS)."""
     d = la[0]
     sd = a[1]
     q = sl[0]

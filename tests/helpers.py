@@ -3,8 +3,8 @@ import math
 
 import numpy as np
 
-from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.refpath import frenet_to_cartesian_xy, interpolate, reference_path_from_polyline
+from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.core.refpath import frenet_to_cartesian_xy, interpolate, reference_path_from_polyline
 
 
 def random_problem(rng, n_obs=6, steps=80, t0=0):
@@ -89,8 +89,8 @@ def shortlist_passes(device: str, list_cap: int, variants) -> tuple:
     """(problems, grid, {name: cost, reasons, terms, n_steps, best}) of one grid pass over a batch
     of three crowded problems per variant (name, shape, steps_shortlist_min); asserts that the
     steps shape scanned shortlists exactly where steps_shortlist_min = 0."""
-    from warp_sp.evaluator import BatchEvaluator, factorize
-    from warp_sp.params import EvalConfig, SamplingGrid
+    from warp_sp.core.evaluator import BatchEvaluator, factorize
+    from warp_sp.core.params import EvalConfig, SamplingGrid
 
     rng = np.random.default_rng(77)
     probs = [crowded_problem(rng, False, t0) for t0 in (0, 5, 40)]
@@ -118,8 +118,8 @@ def argmin_pair(device: str, ties: bool) -> None:
     import warp as wp
 
     import kernels.frenet as K
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig
 
     rng = np.random.default_rng(5)
     P, N = 6, 257
@@ -158,8 +158,8 @@ def order_pair(device: str) -> None:
     trajectories: the same results bit for bit (each candidate's arithmetic is its own; only
     which thread does it changes), and the order really was in force; and the walk shape's
     results are the steps shape's, bit for bit."""
-    from warp_sp.evaluator import BatchEvaluator, factorize
-    from warp_sp.params import EvalConfig, SamplingGrid
+    from warp_sp.core.evaluator import BatchEvaluator, factorize
+    from warp_sp.core.params import EvalConfig, SamplingGrid
 
     rng = np.random.default_rng(78)
     probs = [crowded_problem(rng, along_y, t0) for along_y, t0 in ((False, 0), (True, 7), (False, 33))]
@@ -188,7 +188,7 @@ def order_pair(device: str) -> None:
             np.testing.assert_array_equal(passes["walk", smin]["lon"][k], v, err_msg=f"walk vs steps /{smin}: {k}")
 
 
-# -- FISS+'s two search forms (warp_sp.fiss.SEARCHES), read out for comparison ------------------
+# -- FISS+'s two search forms (warp_sp.planners.fiss.SEARCHES), read out for comparison ------------------
 
 def python_search(p, ev) -> dict:
     """The search of FISS+ planner p as ``search="steps"`` runs it (one ``score`` call per step) on

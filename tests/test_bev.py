@@ -1,4 +1,4 @@
-"""Tests of the BEV rasteriser (warp_sp.bev)."""
+"""Tests of the BEV rasteriser (warp_sp.scenes.bev)."""
 from __future__ import annotations
 
 import math
@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_stack, load_commonroad
+from warp_sp.scenes.bev import BevConfig, BevRenderer, BevScene, box_corners, ego_pose_stack, load_commonroad
 
 CFG = BevConfig()
 RES = CFG.res  # 0.390625 m/px
 C = CFG.center_px  # 128
-from warp_sp.splits import SHARED_SCENARIOS as SCEN_DIR
+from warp_sp.scenes.splits import SHARED_SCENARIOS as SCEN_DIR
 
 
 def straight_scene(boxes_per_step, heading=0.0):
@@ -194,7 +194,7 @@ def test_origin_precision_utm():
     ego = (o[0] + 3.3, o[1] - 2.1, 0.7)
     ox, oy = pose_ahead(ego, 20.0)
     pred_boxes = np.array([[ox, oy, 0.7, 4.0, 2.0]] * 3)
-    from warp_sp.containers import ObstaclePrediction
+    from warp_sp.core.containers import ObstaclePrediction
     pred = ObstaclePrediction(pred_boxes[:, None, :2], pred_boxes[:, None, 2], np.ones((3, 1), bool),
                               np.array([4.0]), np.array([2.0]))
     poly = np.array([[-50, -2], [50, -2], [50, 2], [-50, 2]], float) + o
@@ -369,7 +369,7 @@ def test_from_commonroad_with_prediction():
     s0 = pp.initial_state
     ids = sc.lanelet_network.find_lanelet_by_position([np.asarray(s0.position)])[0]
     lan = sc.lanelet_network.find_lanelet_by_id(ids[0])
-    from warp_sp.containers import ObstaclePrediction
+    from warp_sp.core.containers import ObstaclePrediction
     ox, oy = pose_ahead((s0.position[0], s0.position[1], s0.orientation), 20.0)
     pred = ObstaclePrediction.static(np.array([[ox, oy, s0.orientation, 4.0, 2.0]]), 7)
     scene = BevScene.from_commonroad(sc, ids, lan.center_vertices, prediction=pred)
@@ -386,7 +386,7 @@ def test_from_commonroad_with_prediction():
 
 # --------------------------------------------------------------------------------------------
 def test_bev_config_dict_roundtrip_versions_and_contract_fields():
-    from warp_sp.bev import BEV_CONFIG_VERSION
+    from warp_sp.scenes.bev import BEV_CONFIG_VERSION
     c = BevConfig(size_px=64, extent_m=80.0, v_route=90)
     d = c.to_dict()
     assert d["version"] == BEV_CONFIG_VERSION and d["size_px"] == 64 and d["v_route"] == 90

@@ -22,7 +22,7 @@ def _threads():
 
 @pytest.fixture(scope="module")
 def real_bev_data(tmp_path_factory):
-    """Real warp_sp.bev scenes (synthetic roads and traffic, rendered by BevRenderer)."""
+    """Real warp_sp.scenes.bev scenes (synthetic roads and traffic, rendered by BevRenderer)."""
     return make_synthetic_dataset(tmp_path_factory.mktemp("bs") / "ds", n_scenes=3, n_samples=20, seed=4,
                                   image_size=64, use_bev=True)
 

@@ -19,9 +19,9 @@ from eval.closed_loop import main as closed_loop_main
 from eval.sweep import build_parser as sweep_parser
 from eval.sweep import main as sweep_main
 from training.record import build_parser as record_parser
-from warp_sp.cli import (CliError, check_n, fresh_run_dir, is_grid_n, merge_scenarios, parse_n_spec, scenario_files,
+from warp_sp.app.cli import (CliError, check_n, fresh_run_dir, is_grid_n, merge_scenarios, parse_n_spec, scenario_files,
                          scenario_root, split_names, thread_plan)
-from warp_sp.config import ConfigError, RunConfig, config_from_dict, config_to_dict, config_to_toml, grid_for, load_config
+from warp_sp.core.config import ConfigError, RunConfig, config_from_dict, config_to_dict, config_to_toml, grid_for, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "scenarios"
@@ -187,7 +187,7 @@ def test_sweep_goes_on_after_bad_files(bad_folder, tmp_path, capsys):
 def test_device_errors(capsys):
     import warp as wp
 
-    from warp_sp.cli import init_warp_quietly
+    from warp_sp.app.cli import init_warp_quietly
     init_warp_quietly()
     assert closed_loop_main(["--device", "gpu0"]) == 2
     assert _err_line(capsys) == "eval.closed_loop: error: --device: expected cpu, cuda or cuda:<index>, got 'gpu0'"
@@ -306,7 +306,7 @@ def test_figures_cli_errors(tmp_path, capsys):
 def test_manifest_versions_are_real():
     from importlib import metadata
 
-    from warp_sp.meta import RESULT_DEPENDENCIES, versions
+    from warp_sp.app.meta import RESULT_DEPENDENCIES, versions
     v = versions()
     for dist, module in RESULT_DEPENDENCIES:
         if dist == "opencv-python-headless" and v[dist] is not None:
@@ -333,7 +333,7 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
               "fop=125;fiss=125;sp=8", "--workers", "1", "--out", str(out), "--no-figures"],
              env={"WARP_CACHE_PATH": str(tmp_path / "cold_kernel_cache")})
     assert r.returncode == 0, r.stderr[-2000:]
-    from warp_sp.results import load_run
+    from warp_sp.app.results import load_run
     run = load_run(out)
     assert set(run) == {("fop", 125), ("fiss", 125), ("sp", 8)}
     for key, recs in run.items():
@@ -420,8 +420,8 @@ def test_config_reaches_planner_executed_cost_and_manifest(tmp_path, capsys):
 
 
 def test_build_planner_uses_the_box():
-    from warp_sp.cli import build_planner
-    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.app.cli import build_planner
+    from warp_sp.core.evaluator import BatchEvaluator
     cfg = config_from_dict({"sampling": {"d_range": [-0.5, 0.5], "v_range": [2.0, 10.0]}})
     ev = BatchEvaluator(cfg.evaluator, device="cpu", cpu_threads=1)
     def sampling(p, v0=0.0):  # through the safety layer and the per-scene box
@@ -439,11 +439,11 @@ def test_build_planner_uses_the_box():
 # --plot, --animate, --export-solution
 # ------------------------------------------------------------------------------------------------
 def test_recorder_keeps_each_cycles_candidates():
-    from warp_sp.cli import build_planner
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.scenario import build_scene
-    from warp_sp.viz import CycleRecorder, EvaluatorTap, candidate_paths, reason_name
+    from warp_sp.app.cli import build_planner
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.scenes.scenario import build_scene
+    from warp_sp.app.viz import CycleRecorder, EvaluatorTap, candidate_paths, reason_name
 
     scene = build_scene(QUICK)
     ev = BatchEvaluator(device="cpu", cpu_threads=1)
@@ -469,8 +469,8 @@ def test_plot_animate_export(tmp_path, capsys):
     import matplotlib.image as mpimg
     from PIL import Image
 
-    from warp_sp.export import read_solution
-    from warp_sp.scenario import build_scene
+    from warp_sp.app.export import read_solution
+    from warp_sp.scenes.scenario import build_scene
 
     out, sol_dir = tmp_path / "run", tmp_path / "solutions"
     rc = closed_loop_main(["--scenarios", str(DT01), "--out", str(out), "--max-cycles", "6", "--plot", "--animate",
@@ -504,7 +504,7 @@ def test_solution_states_resample_to_the_file_step():
     """A scene recorded at 0.5 s: solution states every 5 executed steps (hand-computed)."""
     from types import SimpleNamespace
 
-    from warp_sp.export import solution_states
+    from warp_sp.app.export import solution_states
     init = SimpleNamespace(time_step=0)
     scene = SimpleNamespace(dt=0.1, dt_source=0.5, planning_problem=SimpleNamespace(initial_state=init))
     ex = [[k, 2.0 * k, 1.0, 0.0, 5.0, 0, 0] for k in range(12)]  # x = 2 k, heading 0, v = 5
@@ -536,7 +536,7 @@ def test_every_flag_has_help_and_the_shared_flags_exist(parser):
 def test_console_scripts_point_at_mains(tmp_path):
     import tomllib
 
-    from warp_sp import cli
+    from warp_sp.app import cli
     proj = tomllib.loads((REPO / "pyproject.toml").read_text())
     scripts = proj["project"]["scripts"]
     assert set(scripts) == set(cli.PROGRAMS)
@@ -547,15 +547,15 @@ def test_console_scripts_point_at_mains(tmp_path):
     # generic program folders are not installed packages
     assert proj["tool"]["setuptools"]["packages"]["find"]["include"] == ["warp_sp*", "kernels*"]
     # a console script runs the checkout's program from any folder
-    code = "import sys; from warp_sp.cli import sweep_entry; sys.argv = ['warp-sp-sweep', '--help']; sweep_entry()"
+    code = "import sys; from warp_sp.app.cli import sweep_entry; sys.argv = ['warp-sp-sweep', '--help']; sweep_entry()"
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert r.returncode == 0 and r.stdout.startswith("usage: eval.sweep"), r.stderr[-500:]
 
 
 def test_cost_presets_and_overrides(tmp_path):
-    from warp_sp.config import ConfigError, RunConfig, load_config
-    from warp_sp.params import PAPER_WEIGHTS, PLANNING_WEIGHTS, CostWeights
+    from warp_sp.core.config import ConfigError, RunConfig, load_config
+    from warp_sp.core.params import PAPER_WEIGHTS, PLANNING_WEIGHTS, CostWeights
     assert RunConfig().weights == PLANNING_WEIGHTS == load_config(None).weights
     assert load_config(None, cost="paper").weights == PAPER_WEIGHTS == CostWeights()
     assert PLANNING_WEIGHTS.w_v == 1.0 and PLANNING_WEIGHTS.t_tail == 5.0 and PAPER_WEIGHTS.t_tail == 0.0
@@ -582,8 +582,8 @@ def test_sweep_refuses_a_stale_scene_cache_in_one_line(tmp_path, capsys):
 def test_sweep_sp_fallback_n_reaches_the_planner():
     """--sp-fallback-n sets SP's fallback grid (PlannerOptions.fallback_n; 0: none)."""
     from eval.sweep import planner_options
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.registry import make_planner
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.planners.registry import make_planner
 
     ev = BatchEvaluator(device="cpu", cpu_threads=1)
     for n_fb in (216, 0):

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.closed_loop import executed_cost, load_records, run_many, run_scenario
-from warp_sp.containers import TRAJ, TRAJ_FIELDS, ObstaclePrediction
-from warp_sp.params import CostWeights
-from warp_sp.planning import PlanResult
-from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
-from warp_sp.scenario import build_scene
+from warp_sp.sim.closed_loop import executed_cost, load_records, run_many, run_scenario
+from warp_sp.core.containers import TRAJ, TRAJ_FIELDS, ObstaclePrediction
+from warp_sp.core.params import CostWeights
+from warp_sp.planners.base import PlanResult
+from warp_sp.core.refpath import frenet_to_cartesian_xy, interpolate
+from warp_sp.scenes.scenario import build_scene
 
 DATA = Path(__file__).resolve().parent.parent / "data" / "scenarios"
 FILES = sorted(DATA.glob("*.xml.gz"))
@@ -186,7 +186,7 @@ def test_run_many_resume(tmp_path):
 
 
 def test_timed_v_target_hand_computed():
-    from warp_sp.closed_loop import timed_v_target
+    from warp_sp.sim.closed_loop import timed_v_target
     timing = (100.0, 110.0, 50, 60)  # goal range 100-110 m along the path, open at steps 50-60
     # 105 m to go by step 55 from step 5: 5 s -> 21 m/s, capped at the nominal 14
     assert timed_v_target(14.0, 0.0, 5, timing, 0.1) == 14.0
@@ -203,7 +203,7 @@ def test_timed_v_target_hand_computed():
 def test_timed_v_target_with_the_ego_speed_hand_computed():
     """With the ego's speed the target is the cruise speed reached at 1 m/s^2 that still arrives:
     e = v_c t - (v_c - v) |v_c - v| / (2 a)."""
-    from warp_sp.closed_loop import GOAL_SCHEDULE_ACCEL, timed_v_target
+    from warp_sp.sim.closed_loop import GOAL_SCHEDULE_ACCEL, timed_v_target
     assert GOAL_SCHEDULE_ACCEL == 1.0
     timing = (30.0, 45.0, 100, 100)  # the middle, 37.5 m, at step 100: 10 s from step 0
     # standing: 5 s to 5 m/s (12.5 m), then 5 s at 5 m/s (25 m); the average would be 3.75
@@ -232,8 +232,8 @@ def test_timed_v_target_with_the_ego_speed_hand_computed():
 def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
     """For every bundled scene whose goal opens later, the probed range meets the goal at the
     window's first step and the ego's first target speed does not exceed the nominal one."""
-    from warp_sp.closed_loop import Episode, goal_windows, timed_goal
-    from warp_sp.scenario import is_goal_reached
+    from warp_sp.sim.closed_loop import Episode, goal_windows, timed_goal
+    from warp_sp.scenes.scenario import is_goal_reached
     seen = 0
     for sc in [build_scene(f) for f in FILES]:
         t = timed_goal(sc)
@@ -269,7 +269,7 @@ def test_collisions_are_classified_by_who_hit_whom():
     """nuPlan's at-fault rule on hand-placed rectangles (ego 4.569 x 1.844 at the origin, heading
     0): a standing ego hit from behind and a faster car from behind are not the ego's fault; a
     standing car ahead, a car the ego's front touches and a side contact are."""
-    from warp_sp.closed_loop import classify_collision
+    from warp_sp.sim.closed_loop import classify_collision
     L, W = 4.569, 1.844
     cases = [  # (obstacle x, y, heading, length, width, v), ego speed, type, at fault
         ((-4.5, 0.0, 0.0, 4.8, 2.0, 2.0), 0.0, "stopped_ego", False),

@@ -1,4 +1,4 @@
-"""The drivable corridor (warp_sp.corridor) and the evaluator's road check (REJECT_OFF_ROAD).
+"""The drivable corridor (warp_sp.scenes.corridor) and the evaluator's road check (REJECT_OFF_ROAD).
 
 * corridor_bounds: hand-built roads (straight, island, separate strips, annulus, oblique map end,
   reference point outside) and a per-sample shapely intersection on a bundled scenario;
@@ -19,13 +19,13 @@ import pytest
 import shapely
 import warp as wp
 
-from warp_sp.containers import (REJECT_NAMES, REJECT_OFF_ROAD, ROAD_COLUMNS, EgoState, ObstaclePrediction,
+from warp_sp.core.containers import (REJECT_NAMES, REJECT_OFF_ROAD, ROAD_COLUMNS, EgoState, ObstaclePrediction,
                                 PlanningProblem, ReferencePath)
-from warp_sp.corridor import corridor_bounds, map_open_ends
-from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
-from warp_sp.params import EvalConfig, SamplingGrid
-from warp_sp.reference import evaluate_reference, footprint_lateral_extent
-from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
+from warp_sp.scenes.corridor import corridor_bounds, map_open_ends
+from warp_sp.core.evaluator import BatchEvaluator, factorize, init_warp
+from warp_sp.core.params import EvalConfig, SamplingGrid
+from warp_sp.core.reference import evaluate_reference, footprint_lateral_extent
+from warp_sp.core.refpath import circle_path, reference_path_from_polyline, straight_path
 
 from .helpers import assert_matches, random_candidates, random_problem, with_random_corridor
 
@@ -133,7 +133,7 @@ def _slow_bounds(path, road, i, reach):
 
 @pytest.mark.skipif(not (DATA / "DEU_Flensburg-15_1_T-1.xml.gz").exists(), reason="bundled scenarios missing")
 def test_scene_corridor_matches_per_sample_shapely():
-    from warp_sp.scenario import build_scene, drivable_area
+    from warp_sp.scenes.scenario import build_scene, drivable_area
 
     sc = build_scene(DATA / "DEU_Flensburg-15_1_T-1.xml.gz")
     assert sc.path.has_corridor
@@ -341,9 +341,9 @@ def test_exact_footprints_inside_are_kept_and_outside_are_rejected():
 @pytest.mark.skipif(not (DATA / "DEU_Lohmar-56_1_T-1.xml.gz").exists(), reason="bundled scenarios missing")
 def test_closed_loop_stays_on_the_road():
     # FOP-1000 left the road here (cycle 87) before the evaluator knew the corridor.
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.registry import make_planner
-    from warp_sp.scenario import build_scene
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.planners.registry import make_planner
+    from warp_sp.scenes.scenario import build_scene
 
     sc = build_scene(DATA / "DEU_Lohmar-56_1_T-1.xml.gz")
     reasons = {}

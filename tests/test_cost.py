@@ -1,12 +1,12 @@
-"""Eq. 7 in one place: CostTerm (names, order, weight fields) and warp_sp.cost.cost_terms."""
+"""Eq. 7 in one place: CostTerm (names, order, weight fields) and warp_sp.core.cost.cost_terms."""
 import math
 from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 
-from warp_sp.cost import cost_terms, terms_dict
-from warp_sp.params import COST_TERMS, CostTerm, CostWeights
+from warp_sp.core.cost import cost_terms, terms_dict
+from warp_sp.core.params import COST_TERMS, CostTerm, CostWeights
 
 
 def test_cost_term_table():
@@ -52,7 +52,7 @@ def test_bad_input():
 
 def test_executed_cost_of_the_closed_loop_agrees():
     # the closed loop's executed-run cost must price a run exactly as cost_terms does
-    closed_loop = pytest.importorskip("warp_sp.closed_loop")
+    closed_loop = pytest.importorskip("warp_sp.sim.closed_loop")
     rng = np.random.default_rng(4)
     a = [rng.normal(size=30) for _ in range(6)] + [np.where(rng.random(30) < 0.2, np.inf, rng.uniform(1, 40, 30))]
     w = CostWeights(w_v=0.3, w_d=50.0)

@@ -11,10 +11,10 @@ from dataclasses import replace
 import numpy as np
 import warp as wp
 
-from warp_sp.containers import PlanningProblem
-from warp_sp.evaluator import BatchEvaluator, factorize, init_warp
-from warp_sp.params import EvalConfig, SamplingGrid
-from warp_sp.reference import evaluate_reference
+from warp_sp.core.containers import PlanningProblem
+from warp_sp.core.evaluator import BatchEvaluator, factorize, init_warp
+from warp_sp.core.params import EvalConfig, SamplingGrid
+from warp_sp.core.reference import evaluate_reference
 
 from .helpers import (argmin_pair, assert_matches, order_pair, random_candidates, random_problem, shortlist_passes,
                       with_random_corridor)
@@ -311,7 +311,7 @@ def test_bounded_steps_kernel_equals_the_unbounded_one_on_cuda():
 
 def _bundled_scenes():
     """The bundled scenarios: from the scene cache ``WARP_SP_BUNDLED_CACHE`` (default
-    build/scene_cache/bundled, built with ``python -m warp_sp.scene_cache build --files
+    build/scene_cache/bundled, built with ``python -m warp_sp.scenes.scene_cache build --files
     data/scenarios/*.xml.gz --out build/scene_cache/bundled``) where it exists, else built from the
     files (needs CommonRoad, which the GPU machine lacks).  Both loops below run on the same scene
     objects, so the cache's precision does not enter the comparison."""
@@ -322,11 +322,11 @@ def _bundled_scenes():
     folder = Path(os.environ.get("WARP_SP_BUNDLED_CACHE", repo / "build" / "scene_cache" / "bundled"))
     files = sorted((repo / "data" / "scenarios").glob("*.xml.gz"))
     if (folder / "index.json").is_file():
-        from warp_sp.scene_cache import SceneCache
+        from warp_sp.scenes.scene_cache import SceneCache
 
         cache = SceneCache(folder)
         return [cache.load(sid) for sid in cache.ids if cache.entries[sid].get("status") == "ok"]
-    from warp_sp.scenario import build_scene
+    from warp_sp.scenes.scenario import build_scene
 
     return [build_scene(f) for f in files]
 
@@ -334,9 +334,9 @@ def _bundled_scenes():
 def _lockstep_vs_per_scenario(kind: str, n: int, sub: int, batch: int, max_cycles=None, **lock_kw):
     """Lockstep on CUDA against the per-scenario loop on CUDA (same planner, N, scenes): the records
     identical except timing fields, J within 1e-6 relative (issue 17's criterion)."""
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.lockstep import TIMING_KEYS, Lockstep, SceneItem
-    from warp_sp.registry import PlannerOptions, make_planner
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem
+    from warp_sp.planners.registry import PlannerOptions, make_planner
 
     scenes = _bundled_scenes()[:sub]
     assert scenes, "no bundled scenes"
@@ -378,8 +378,8 @@ def test_fiss_search_kernel_equals_python_search_on_cuda():
     (one ``score`` call per step, the default on CUDA) on the same device, in the rows shape (both
     evaluate a cell with kernels.frenet.direct_row): the same cells, steps and result; the costs
     equal to float32 precision."""
-    from warp_sp.fiss import make_fiss
-    from warp_sp.planning import PlanContext
+    from warp_sp.planners.fiss import make_fiss
+    from warp_sp.planners.base import PlanContext
 
     from .helpers import kernel_search, python_search
     same = 0

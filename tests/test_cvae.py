@@ -1,4 +1,4 @@
-"""Tests of warp_sp.cvae: shapes, loss, overfitting, checkpoints, prior conditioning."""
+"""Tests of warp_sp.planners.cvae: shapes, loss, overfitting, checkpoints, prior conditioning."""
 from __future__ import annotations
 
 import os
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from warp_sp.cvae import (CHECKPOINT_VERSION, CVAE, CVAEConfig, CheckpointError, ResNet18, count_parameters,
+from warp_sp.planners.cvae import (CHECKPOINT_VERSION, CVAE, CVAEConfig, CheckpointError, ResNet18, count_parameters,
                           denormalize_x, gaussian_kl, load_checkpoint, load_resnet18_weights, normalize_x,
                           save_checkpoint)
-from warp_sp.params import SAMPLING_BOX
+from warp_sp.core.params import SAMPLING_BOX
 
 SMALL = dict(width_mult=0.125, image_size=64, n_bev_tokens=4)
 
@@ -338,7 +338,7 @@ def test_load_resnet18_weights(tmp_path):
 
 
 def test_ego_state_token_changes_prior_and_round_trips(tmp_path):
-    from warp_sp.cvae import CVAE, CVAEConfig, ego_features, load_checkpoint, save_checkpoint
+    from warp_sp.planners.cvae import CVAE, CVAEConfig, ego_features, load_checkpoint, save_checkpoint
     torch.manual_seed(0)
     cfg = CVAEConfig(width_mult=0.125, image_size=64, n_bev_tokens=4, ego_state=True)
     m = CVAE(cfg).eval()
@@ -362,7 +362,7 @@ def test_ego_state_token_changes_prior_and_round_trips(tmp_path):
 
 
 def test_v_target_feature_conditions_the_prior_and_is_validated(tmp_path):
-    from warp_sp.cvae import V_TARGET_SCALE, ego_features, ego_input
+    from warp_sp.planners.cvae import V_TARGET_SCALE, ego_features, ego_input
     fr = [[0.0, 8.0, 0.5, 0.3, 0.1, 0.0]]
     base = ego_features(fr)
     e5 = ego_features(fr, 28.0)

@@ -1,4 +1,4 @@
-"""The disc cover of footprints (``warp_sp.params.disc_cover`` / ``disc_count``) against the exact
+"""The disc cover of footprints (``warp_sp.core.params.disc_cover`` / ``disc_count``) against the exact
 rectangle test of shapely: the cover is conservative (no missed collision) and the per-footprint
 count ceil(l / w) + 1 is less conservative than the former fixed 3 discs.  The Warp kernel must
 report the same collisions as the float64 oracle for mixed vehicle sizes (trucks next to the ego)."""
@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from warp_sp.containers import REJECT_COLLISION, EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.params import MAX_DISCS, EvalConfig, VehicleParams, disc_count, disc_cover
-from warp_sp.reference import covers_overlap, evaluate_reference
-from warp_sp.refpath import straight_path
+from warp_sp.core.containers import REJECT_COLLISION, EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.core.params import MAX_DISCS, EvalConfig, VehicleParams, disc_count, disc_cover
+from warp_sp.core.reference import covers_overlap, evaluate_reference
+from warp_sp.core.refpath import straight_path
 
 # (length, width) classes [m]: truck, bus, car, bike, pedestrian-sized box
 SIZES = ((12.0, 2.7), (12.0, 2.5), (18.0, 2.55), (4.5, 1.8), (4.569, 1.844), (2.0, 0.8), (0.6, 0.6))

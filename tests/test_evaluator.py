@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_sp.containers import (REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_SPEED, TRAJ, EgoState,
+from warp_sp.core.containers import (REJECT_COLLISION, REJECT_CURVATURE, REJECT_INVALID, REJECT_SPEED, TRAJ, EgoState,
                                 ObstaclePrediction, PlanningProblem)
-from warp_sp.evaluator import BatchEvaluator, GridFactors, factorize, init_warp
-from warp_sp.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
-from warp_sp.reference import evaluate_reference
-from warp_sp.refpath import circle_path, reference_path_from_polyline, straight_path
+from warp_sp.core.evaluator import BatchEvaluator, GridFactors, factorize, init_warp
+from warp_sp.core.params import CostWeights, EvalConfig, SamplingGrid, VehicleParams
+from warp_sp.core.reference import evaluate_reference
+from warp_sp.core.refpath import circle_path, reference_path_from_polyline, straight_path
 
 from .helpers import (argmin_pair, assert_matches, crowded_problem, order_pair, random_candidates, random_problem,
                       shortlist_passes)

@@ -1,4 +1,4 @@
-"""FISS+ (warp_sp.fiss) on a straight road: agreement with exhaustive FOP, history heuristic,
+"""FISS+ (warp_sp.planners.fiss) on a straight road: agreement with exhaustive FOP, history heuristic,
 refinement bound, clean failure, sparsity."""
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import signal
 import numpy as np
 import pytest
 
-from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.fiss import FissPlusPlanner, make_fiss
-from warp_sp.params import EvalConfig, SamplingGrid
-from warp_sp.planners import make_fop
-from warp_sp.planning import PlanContext, Planner
-from warp_sp.refpath import straight_path
+from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.planners.fiss import FissPlusPlanner, make_fiss
+from warp_sp.core.params import EvalConfig, SamplingGrid
+from warp_sp.planners.sampling import make_fop
+from warp_sp.planners.base import PlanContext, Planner
+from warp_sp.core.refpath import straight_path
 
 STEPS = 200
 
@@ -196,7 +196,7 @@ def test_history_reduces_generated_cells(ev, road):
         p.reset()
         r1 = p.plan(ctx)
         row = r1.trajectory[1]
-        from warp_sp.containers import TRAJ
+        from warp_sp.core.containers import TRAJ
         e2 = EgoState(*(float(row[TRAJ[k]]) for k in ("s", "s_d", "s_dd", "d", "d_d", "d_dd")))
         advanced.append(p.plan(ctx_for(road, obs, e2, t0=1)).info["n_cells_generated"])
     assert no_hist == first

@@ -1,6 +1,6 @@
-"""FISS+'s two search forms (warp_sp.fiss.SEARCHES): the search kernel (kernels.fiss.fiss_search,
+"""FISS+'s two search forms (warp_sp.planners.fiss.SEARCHES): the search kernel (kernels.fiss.fiss_search,
 the CPU default) against the search written in Python over ``BatchEvaluator.score`` (one call per
-step, the CUDA default, and the form warp_sp.fiss had before the kernel): the same cells
+step, the CUDA default, and the form warp_sp.planners.fiss had before the kernel): the same cells
 generated, in the same search steps, the same restarts, validations and result, on random
 problems with obstacles, with and without history, with many equal costs, and where nothing is
 feasible; and the kernel's heaps against heapq."""
@@ -14,12 +14,12 @@ import warp as wp
 
 import kernels.fiss as KS
 
-from warp_sp.containers import EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.evaluator import BatchEvaluator, init_warp
-from warp_sp.fiss import make_fiss
-from warp_sp.params import CostWeights, EvalConfig, PLANNING_WEIGHTS
-from warp_sp.planning import PlanContext
-from warp_sp.refpath import straight_path
+from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.core.evaluator import BatchEvaluator, init_warp
+from warp_sp.planners.fiss import make_fiss
+from warp_sp.core.params import CostWeights, EvalConfig, PLANNING_WEIGHTS
+from warp_sp.planners.base import PlanContext
+from warp_sp.core.refpath import straight_path
 
 from .helpers import kernel_search, python_search, random_problem
 

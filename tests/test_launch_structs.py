@@ -9,7 +9,7 @@ import pytest
 import warp as wp
 
 from kernels.frenet import LaunchCache
-from warp_sp.evaluator import init_warp
+from warp_sp.core.evaluator import init_warp
 
 init_warp()
 
@@ -104,8 +104,8 @@ def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):
     """The same sequence of problems and small calls (FISS+'s score, roll-outs, evaluate) on two
     evaluators, one with the CPU call and one without: bit-identical results."""
     import kernels.frenet as KF
-    from warp_sp.params import EvalConfig
-    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig
+    from warp_sp.core.evaluator import BatchEvaluator
 
     from .helpers import random_candidates, random_problem
 

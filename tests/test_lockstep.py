@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.closed_loop import load_records, run_scenario
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.lockstep import TIMING_KEYS, Lockstep, SceneItem, run_lockstep, scene_items
-from warp_sp.params import EvalConfig, SamplingGrid
-from warp_sp.planners import GridSampler, SamplingPlanner
-from warp_sp.registry import PlannerOptions, make_planner
-from warp_sp.scenario import build_scene
+from warp_sp.sim.closed_loop import load_records, run_scenario
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem, run_lockstep, scene_items
+from warp_sp.core.params import EvalConfig, SamplingGrid
+from warp_sp.planners.sampling import GridSampler, SamplingPlanner
+from warp_sp.planners.registry import PlannerOptions, make_planner
+from warp_sp.scenes.scenario import build_scene
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = sorted((REPO / "data" / "scenarios").glob("*.xml.gz"))
@@ -168,7 +168,7 @@ def test_sp_refine_in_fallback_cycles_only(scenes, ev):
     """PlannerOptions(sp_refine_when="fallback"): lockstep equals the per-scenario loop; a cycle
     that the CVAE samples planned evaluates no stencil (9 candidates), a fallback cycle 9 + 125 and
     at least one stencil of 6; an invalid choice is refused with one line."""
-    from warp_sp.planners import SamplingPlanner
+    from warp_sp.planners.sampling import SamplingPlanner
     pl = make_planner("sp", 8, ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
     sub = scenes[:3]
     seen: list = []
@@ -186,9 +186,9 @@ def test_sp_refine_in_fallback_cycles_only(scenes, ev):
 
 
 def test_refine_stencil_and_one_refined_plan(scenes, ev):
-    from warp_sp.params import SamplingGrid
-    from warp_sp.planners import REFINE_STEP, GridSampler, SamplingPlanner, refine_stencil
-    from warp_sp.planning import PlanContext
+    from warp_sp.core.params import SamplingGrid
+    from warp_sp.planners.sampling import REFINE_STEP, GridSampler, SamplingPlanner, refine_stencil
+    from warp_sp.planners.base import PlanContext
     st = refine_stencil(np.array([[0.5, 10.0, 4.0]]))
     assert st.shape == (1, 6, 3)
     want = [[0.5 - REFINE_STEP[0], 10, 4], [0.5 + REFINE_STEP[0], 10, 4], [0.5, 10 - REFINE_STEP[1], 4],
@@ -216,8 +216,8 @@ def test_refine_stencil_and_one_refined_plan(scenes, ev):
 
 
 def test_with_previous_end_shapes_and_missing_rows():
-    from warp_sp.planners import with_previous_end
-    from warp_sp.planning import PlanContext
+    from warp_sp.planners.sampling import with_previous_end
+    from warp_sp.planners.base import PlanContext
     c = np.arange(12, dtype=np.float32).reshape(4, 3)
     a = PlanContext(problem=None, step=0, previous_end=np.array([0.5, 7.0, 4.0]))
     b = PlanContext(problem=None, step=0)
@@ -229,7 +229,7 @@ def test_with_previous_end_shapes_and_missing_rows():
     t = with_previous_end(torch.as_tensor(np.stack([c, c])), [b, a])
     assert tuple(t.shape) == (2, 5, 3) and torch.equal(t[0, -1], torch.as_tensor(c[0]))
     # the planner's buffered torch path (one (N + 1, 3) buffer reused every cycle) gives the same rows
-    from warp_sp.planners import SamplingPlanner
+    from warp_sp.planners.sampling import SamplingPlanner
     pl = SamplingPlanner(sampler=None, evaluator=None, name="sp", warm_start=True)
     for ctx, shift in ((a, 0.0), (b, 1.0), (a, 2.0)):
         tc = torch.as_tensor(c + shift)
@@ -287,7 +287,7 @@ def test_stream_resume_and_skipped(scenes, ev, tmp_path):
 
 
 def test_scene_items_prefer_the_cache(tmp_path, scenes):
-    from warp_sp.scene_cache import CacheConfig, SceneCache, build_cache
+    from warp_sp.scenes.scene_cache import CacheConfig, SceneCache, build_cache
 
     files = [str(p) for p in BUNDLED[:2]]
     build_cache(files[:1], tmp_path / "c", CacheConfig(precision="exact"), progress=False)
@@ -309,7 +309,7 @@ def _read_dataset(d: Path) -> dict:
 
 def test_recorder_lockstep_and_cache_equal_per_scenario_recorder(tmp_path):
     from training.record import main as record
-    from warp_sp.scene_cache import CacheConfig, build_cache
+    from warp_sp.scenes.scene_cache import CacheConfig, build_cache
 
     files = [str(REPO / "data" / "scenarios" / n) for n in ("DEU_Flensburg-2_1_T-1.xml.gz",
                                                             "CHN_SIND-861_2406_T-2417.xml.gz")]
@@ -343,7 +343,7 @@ def test_problems_rebuilt_from_the_cache_equal_the_recorders(tmp_path):
     """A GPU call returns only the parts: problems/ (offline validation) is rebuilt at the merge from
     the scene cache (``--merge-only --problems-from``), array for array what the recorder wrote."""
     from training.record import export_problems, main as record
-    from warp_sp.scene_cache import build_cache
+    from warp_sp.scenes.scene_cache import build_cache
 
     files = [str(REPO / "data" / "scenarios" / "DEU_Flensburg-2_1_T-1.xml.gz")]
     build_cache(files, tmp_path / "cache", progress=False)

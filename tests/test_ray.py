@@ -1,4 +1,4 @@
-"""The Ray backend of ``eval.sweep`` and ``training.record`` (warp_sp.runner) against the local one.
+"""The Ray backend of ``eval.sweep`` and ``training.record`` (warp_sp.sim.runner) against the local one.
 
 * A private local Ray cluster with 2 CPUs runs the sweep on 2 bundled scenarios and writes the
   same records as the local backend (2 worker processes): every field except timings.
@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 
 from eval.sweep import load_run, main as sweep_main
-from warp_sp.runner import RunnerConfig, TaskRunner, WorkerSpec, task_scene
-from warp_sp.scenario import ScenarioError
+from warp_sp.sim.runner import RunnerConfig, TaskRunner, WorkerSpec, task_scene
+from warp_sp.scenes.scenario import ScenarioError
 
 if os.environ.get("CI"):
     import ray  # noqa: F401  CI installs the ray extra: a missing Ray fails there, never skips

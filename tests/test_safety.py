@@ -8,16 +8,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warp_sp.closed_loop import Episode
-from warp_sp.containers import REJECT_COLLISION, TRAJ, EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.params import EvalConfig
-from warp_sp.planners import make_fop
-from warp_sp.planning import PlanContext, PlanResult
-from warp_sp.reference import evaluate_reference
-from warp_sp.refpath import straight_path
-from warp_sp.registry import PlannerOptions, PlannerSpec, get_spec, make_planner, planner_specs, register, unregister
-from warp_sp.safety import LAYER_CODE, SafePlanner, SafetyConfig
+from warp_sp.sim.closed_loop import Episode
+from warp_sp.core.containers import REJECT_COLLISION, TRAJ, EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.core.params import EvalConfig
+from warp_sp.planners.sampling import make_fop
+from warp_sp.planners.base import PlanContext, PlanResult
+from warp_sp.core.reference import evaluate_reference
+from warp_sp.core.refpath import straight_path
+from warp_sp.planners.registry import PlannerOptions, PlannerSpec, get_spec, make_planner, planner_specs, register, unregister
+from warp_sp.planners.safety import LAYER_CODE, SafePlanner, SafetyConfig
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +149,7 @@ class _FakeScene:
 
 
 def test_episode_records_layers_and_the_papers_failure(ev, monkeypatch):
-    import warp_sp.closed_loop as cl
+    import warp_sp.sim.closed_loop as cl
     monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
     monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
     monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
@@ -177,8 +177,8 @@ def test_a_start_outside_the_drivable_area_arms_the_off_road_check_later(ev, mon
     """An ego placed at the very end of the map (its rear overhangs the road's start, as in
     DEU_test_overtaking_right_broad_lane_marking) has not left the road: the check is armed at the
     first executed pose inside the area, and leaving after that still ends the run "off_road"."""
-    import warp_sp.closed_loop as cl
-    from warp_sp.scenario import EGO_LENGTH
+    import warp_sp.sim.closed_loop as cl
+    from warp_sp.scenes.scenario import EGO_LENGTH
     monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
     monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
     monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
@@ -206,7 +206,7 @@ def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev, mon
     """Where the route ends inside the arc range of a goal whose window opens later (as in
     DEU_Flensburg-64_1_T-1), reaching the route end does not end the run before the goal can be
     met; once the ego is past the range it does."""
-    import warp_sp.closed_loop as cl
+    import warp_sp.sim.closed_loop as cl
     monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
     monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
     monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
@@ -238,8 +238,8 @@ def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(mo
     front of the footprint can cross the map's open end.  Only the part past the route's end being
     off the map is not "off_road"; a footprint that also leaves the road sideways is, and so is one
     whose route end does not end the run (a goal still to come)."""
-    import warp_sp.closed_loop as cl
-    from warp_sp.scenario import EGO_LENGTH, EGO_WIDTH, PATH_END_TOL
+    import warp_sp.sim.closed_loop as cl
+    from warp_sp.scenes.scenario import EGO_LENGTH, EGO_WIDTH, PATH_END_TOL
     road_end, half_width = 30.0, 1.75  # the map: x in [0, 30], |y| <= 1.75 (the path is the x axis)
     monkeypatch.setattr(cl, "off_road", lambda sc, x, y, th, el=EGO_LENGTH, ew=EGO_WIDTH: not (
         x + 0.5 * el <= road_end + 1e-9 and x - 0.5 * el >= 0.0 and abs(y) + 0.5 * ew <= half_width + 1e-9))
@@ -264,7 +264,7 @@ def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(mo
 
 
 def test_registry_builds_every_planner_with_the_horizon_box(ev):
-    from warp_sp.params import sampling_box
+    from warp_sp.core.params import sampling_box
     opts = PlannerOptions(box=sampling_box(t_range=(1.0, 5.0)), adaptive_speed=False)
     fop = make_planner("fop", 125, ev, opts)
     assert isinstance(fop, SafePlanner)
@@ -310,8 +310,8 @@ def test_a_registered_planner_is_built_by_name(ev):
 
 def test_the_planners_weights_price_the_executed_run(monkeypatch):
     """run_scenario prices the executed run with the planner's own EvalConfig weights."""
-    import warp_sp.closed_loop as cl
-    from warp_sp.params import CostWeights
+    import warp_sp.sim.closed_loop as cl
+    from warp_sp.core.params import CostWeights
     for name in ("collides", "is_goal_reached", "off_road"):
         monkeypatch.setattr(cl, name, lambda *a, **k: False)
     monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))

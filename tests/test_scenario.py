@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.containers import ObstaclePrediction
-from warp_sp.refpath import frenet_to_cartesian_xy, interpolate, project, reference_path_from_polyline
-from warp_sp.scenario import (ScenarioError, build_scene, collides, is_goal_reached, load_scenario,
+from warp_sp.core.containers import ObstaclePrediction
+from warp_sp.core.refpath import frenet_to_cartesian_xy, interpolate, project, reference_path_from_polyline
+from warp_sp.scenes.scenario import (ScenarioError, build_scene, collides, is_goal_reached, load_scenario,
                               min_obstacle_distance, obstacle_boxes, reached_path_end)
-from warp_sp.splits import SHARED_SCENARIOS
+from warp_sp.scenes.splits import SHARED_SCENARIOS
 
 DATA = Path(__file__).resolve().parent.parent / "data" / "scenarios"
 FILES = sorted(DATA.glob("*.xml.gz"))
@@ -259,7 +259,7 @@ def test_collision_is_exact_rectangles(scenes):
 def test_splits_by_map():
     import csv
 
-    from warp_sp.splits import DEFAULT_MANIFEST, SPLITS_CSV, load_split, make_splits
+    from warp_sp.scenes.splits import DEFAULT_MANIFEST, SPLITS_CSV, load_split, make_splits
 
     rows = list(csv.DictReader(open(SPLITS_CSV)))
     assert {r["split"] for r in rows} == {"train", "val", "test"}
@@ -285,7 +285,7 @@ def test_usable_csv_covers_bundle(scenes):
     scene code: its time step, start speed and route length agree with build_scene."""
     import csv
 
-    from warp_sp.splits import USABLE_CSV
+    from warp_sp.scenes.splits import USABLE_CSV
 
     rows = {r["file"]: r for r in csv.DictReader(open(USABLE_CSV))}
     for f in FILES:
@@ -302,7 +302,7 @@ def test_usable_csv_covers_bundle(scenes):
 
 
 def test_population_names():
-    from warp_sp.splits import load_split, population_files, scenario_paths
+    from warp_sp.scenes.splits import load_split, population_files, scenario_paths
 
     usable = load_split("test", usable_only=True)
     assert population_files("test") == usable == population_files("test-usable")
@@ -318,7 +318,7 @@ def test_population_names():
 def test_population_counts(tmp_path):
     import csv
 
-    from warp_sp.splits import population_counts, reason_category
+    from warp_sp.scenes.splits import population_counts, reason_category
 
     assert reason_category("route end only 12.5 m ahead of the ego (< 20 m: trivial)") == "route end only # m ahead of the ego"
     splits = tmp_path / "splits.csv"
@@ -383,7 +383,7 @@ def test_obstacle_speeds_match_recorded_velocity(scenes):
 
 
 def test_effective_dt_header_fix():
-    from warp_sp.scenario import effective_dt
+    from warp_sp.scenes.scenario import effective_dt
 
     for f in FILES:
         scenario, _ = load_scenario(f)
@@ -511,7 +511,7 @@ def _road_file(tmp_path, name="road.xml", n_lanes=2, length=300.0, v0=10.0, star
 def test_dt_repaired_when_data_move_in_0p2_s_steps(tmp_path):
     """Header 0.1 s, trajectories sampled every 0.2 s (highD-like): repaired to 0.2 s, the
     obstacles are resampled to 0.1 s and the goal window is rescaled."""
-    from warp_sp.scenario import estimate_dt
+    from warp_sp.scenes.scenario import estimate_dt
 
     obs = [_moving(10 + i, 60.0 + 25 * i, i % 2, v, 0.2) for i, v in enumerate((8.0, 10.0, 12.0, 14.0))]
     est = estimate_dt(_scenario(_straight_lanes(2, 300.0), obs))
@@ -532,7 +532,7 @@ def test_dt_kept_for_sumo_like_slow_vehicles_with_inconsistent_velocities():
     """Header 0.1 s and data at 0.1 s, but the slow vehicles' velocity attributes are too small by
     the factors 1.1 - 1.47 seen in SUMO files: the median ratio 1.17 would give 0.117 s, which is no
     recording step, so the header is kept (the old heuristic set 0.117 s)."""
-    from warp_sp.scenario import effective_dt, estimate_dt
+    from warp_sp.scenes.scenario import effective_dt, estimate_dt
 
     ratios = (1.10, 1.14, 1.17, 1.25, 1.47)
     speeds = (3.5, 4.0, 4.5, 5.0, 6.0)
@@ -549,7 +549,7 @@ def test_dt_kept_for_sumo_like_slow_vehicles_with_inconsistent_velocities():
 
 
 def test_dt_kept_when_vehicles_disagree_or_evidence_is_thin():
-    from warp_sp.scenario import estimate_dt
+    from warp_sp.scenes.scenario import estimate_dt
 
     lanes = _straight_lanes(2, 300.0)
     # 3 vehicles move in 0.2 s steps, 2 in 0.1 s steps: median 2.0 snaps to 0.2 s, but only 60 % agree
@@ -568,7 +568,7 @@ def test_dt_kept_when_vehicles_disagree_or_evidence_is_thin():
 def test_dt_real_files():
     """DEU_Flensburg-36_1_T-1 (SUMO, 0.1 s): its vehicles split between ratios 1.0 and 0.85, the
     median gives 0.085 s: kept at 0.1 s.  The bundled SinD file (header 0.1 s, data 0.5 s): repaired."""
-    from warp_sp.scenario import estimate_dt
+    from warp_sp.scenes.scenario import estimate_dt
 
     scenario, _ = load_scenario(_shared("DEU_Flensburg-36_1_T-1.xml.gz"))
     est = estimate_dt(scenario)
@@ -582,9 +582,9 @@ def test_dt_real_files():
 # --- 2. reference path extension ------------------------------------------------------------
 
 def test_extension_needed_formula():
-    from warp_sp.scenario import EXTENSION_M, extension_needed
+    from warp_sp.scenes.scenario import EXTENSION_M, extension_needed
 
-    from warp_sp.params import adaptive_top_speed
+    from warp_sp.core.params import adaptive_top_speed
 
     # the last plan dominates: max(v0, top speed of the scene's box) * 5 + 20
     assert extension_needed(10.0, 5.0, 20.0, route_ahead_m=200.0) == pytest.approx(14.0 * 5 + 20)
@@ -599,7 +599,7 @@ def test_short_route_fast_ego_is_usable(tmp_path):
     """A 90 m road, ego at x = 20 with v0 = 20 m/s: 70 m of route ahead, v0 * 5 s + 20 m = 120 m
     needed.  The old fixed 30 m extension gave 100 m ("reference path too short"); now the path
     reaches v0 * 5 + 20 m ahead of the ego and the longest plan beyond the route end, straight."""
-    from warp_sp.scenario import extension_needed
+    from warp_sp.scenes.scenario import extension_needed
 
     f = _road_file(tmp_path, n_lanes=1, length=90.0, v0=20.0, goals=[_goal(t=(30, 40))])
     sc = build_scene(f)
@@ -616,7 +616,7 @@ def test_short_route_fast_ego_is_usable(tmp_path):
 # --- 3. planning problems, goal speeds ------------------------------------------------------
 
 def test_several_planning_problems(tmp_path):
-    from warp_sp.scenario import planning_problem_ids
+    from warp_sp.scenes.scenario import planning_problem_ids
 
     other = _problem(7, (40.0, LANE_W), 0.0, 6.0, [_goal()])
     f = _road_file(tmp_path, extra_problems=[other])
@@ -635,7 +635,7 @@ def test_several_planning_problems(tmp_path):
 def test_goal_speed_above_the_box(tmp_path):
     """Goal speed interval [20, 30] m/s: v_target is clipped to the box's 14 m/s (unclipped value
     kept in v_target_goal; v_target_max=None keeps it), and the goal counts as unreachable."""
-    from warp_sp.scenario import V_BOX_MAX
+    from warp_sp.scenes.scenario import V_BOX_MAX
 
     f = _road_file(tmp_path, goals=[_goal(t=(40, 60), rect=(10.0, 3.0, (100.0, 0.0)), velocity=(20.0, 30.0))])
     sc = build_scene(f)
@@ -689,8 +689,8 @@ def test_esp_ceuta_reference_path_follows_the_ego():
     """ESP_Ceuta-11_1_T-1: three lanelets overlap at the start; the route used to begin on 71070
     (1.04 rad, the ego heads 2.49 rad), so the ego's Frenet speed was s_d = -0.8, d_d = 8.5 m/s
     and all 1000 FOP candidates broke the speed and curvature limits at cycle 0."""
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig, SamplingGrid
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig, SamplingGrid
 
     sc = build_scene(_shared("ESP_Ceuta-11_1_T-1.xml.gz"))
     assert sc.route_lanelet_ids[0] == 69620 and 71070 not in sc.route_lanelet_ids
@@ -715,8 +715,8 @@ def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
     region 0.1-0.3 rad off the lane (outside the goal's orientation interval; up to 0.09 1/m on a
     straight freeway).  Now the lane change spans the section: on the path, some point of the goal
     region has the goal's heading, and the path stays almost straight."""
-    from warp_sp.scenario import GOAL_POSE_MIN_M, goal_pose_length
-    from warp_sp.scene_cache import GoalArrays
+    from warp_sp.scenes.scenario import GOAL_POSE_MIN_M, goal_pose_length
+    from warp_sp.scenes.scene_cache import GoalArrays
 
     sc = build_scene(_shared(sid + ".xml.gz"))
     g = GoalArrays.from_commonroad(sc.goal)
@@ -742,7 +742,7 @@ def test_goal_pose_length_hand_computed(tmp_path):
     from commonroad.planning.goal import GoalRegion
     from commonroad.scenario.state import CustomState
 
-    from warp_sp.scenario import goal_pose_length
+    from warp_sp.scenes.scenario import goal_pose_length
 
     poly = np.array([[0.0, 0.0], [20.0, 0.0]])
     rect = Rectangle(4.0, 2.0, center=np.array([10.0, 0.0]))
@@ -759,7 +759,7 @@ def test_goal_pose_length_hand_computed(tmp_path):
 # --- 5. road boundary -----------------------------------------------------------------------
 
 def test_off_road_synthetic(tmp_path):
-    from warp_sp.scenario import EGO_WIDTH, drivable_area, off_road, off_road_distance
+    from warp_sp.scenes.scenario import EGO_WIDTH, drivable_area, off_road, off_road_distance
 
     sc = build_scene(_road_file(tmp_path, n_lanes=2, length=300.0))
     top = LANE_W * 1 + 0.5 * LANE_W  # left edge of the outermost lane, y = 5.25
@@ -788,8 +788,8 @@ def test_off_road_synthetic(tmp_path):
 def test_initial_pose_of_every_bundled_file_is_on_road():
     """The initial pose of every bundled scenario lies on the lanelet network; 60 m beside the
     path (to the left or right, whichever is outside the network) it does not."""
-    from warp_sp.refpath import frenet_to_cartesian_xy, interpolate
-    from warp_sp.scenario import off_road
+    from warp_sp.core.refpath import frenet_to_cartesian_xy, interpolate
+    from warp_sp.scenes.scenario import off_road
 
     for f in FILES:
         sc = build_scene(f)
@@ -806,7 +806,7 @@ def test_initial_pose_of_every_bundled_file_is_on_road():
 def test_rect_overlap_agrees_with_shapely():
     import shapely
 
-    from warp_sp.scenario import _rect_coords, rect_overlap
+    from warp_sp.scenes.scenario import _rect_coords, rect_overlap
 
     rng = np.random.default_rng(7)
     n = 20000
@@ -848,7 +848,7 @@ def test_rect_overlap_agrees_with_shapely():
 
 
 def test_collides_agrees_with_shapely_on_a_real_scene(scenes):
-    from warp_sp.scenario import collides_shapely
+    from warp_sp.scenes.scenario import collides_shapely
 
     sc = max(scenes, key=lambda q: q.n_obstacles)
     rng = np.random.default_rng(3)
@@ -875,7 +875,7 @@ def test_goal_reachable_distance_rule(tmp_path):
     """v0 = 10 m/s, goal window ends 8 s after the start: at most 10 t1 + 1.5 t1^2 + 14 (8 - t1)
     = 109.3 m (t1 = 4/3 s) can be covered.  A goal rectangle entered 95 m ahead is reachable,
     one entered 115 m ahead is not."""
-    from warp_sp.scenario import goal_reachable
+    from warp_sp.scenes.scenario import goal_reachable
 
     reach = _far(10.0, 3.0, 14.0, 8.0)
     assert reach == pytest.approx(109.33, abs=0.01)
@@ -894,7 +894,7 @@ def test_goal_reachable_distance_rule(tmp_path):
 
 
 def test_goal_reachable_braking_time_and_orientation(tmp_path):
-    from warp_sp.scenario import goal_reachable
+    from warp_sp.scenes.scenario import goal_reachable
 
     # region 5 .. 12 m ahead, window opens at 9 s: braking at 3 m/s^2 from 10 m/s needs 16.7 m, so
     # the ego is past the region when the window opens ...

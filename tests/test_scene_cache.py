@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp import scenario as scenario_mod
-from warp_sp.closed_loop import run_scenario
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.lockstep import TIMING_KEYS
-from warp_sp.params import EvalConfig
-from warp_sp.planners import make_fop
-from warp_sp.scenario import EGO_LENGTH, EGO_WIDTH, build_scene, collides, is_goal_reached, min_obstacle_distance
-from warp_sp.scene_cache import (_QUANTA, OFFROAD_TOL_M, CacheConfig, CacheError, GoalArrays, SceneCache, _corners, build_cache,
+from warp_sp.scenes import scenario as scenario_mod
+from warp_sp.sim.closed_loop import run_scenario
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.sim.lockstep import TIMING_KEYS
+from warp_sp.core.params import EvalConfig
+from warp_sp.planners.sampling import make_fop
+from warp_sp.scenes.scenario import EGO_LENGTH, EGO_WIDTH, build_scene, collides, is_goal_reached, min_obstacle_distance
+from warp_sp.scenes.scene_cache import (_QUANTA, OFFROAD_TOL_M, CacheConfig, CacheError, GoalArrays, SceneCache, _corners, build_cache,
                                  cache_scene, load_scene, pack_chunks, save_scene)
-from warp_sp.sparse import bev_scene_of
+from warp_sp.planners.sparse import bev_scene_of
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = sorted((REPO / "data" / "scenarios").glob("*.xml.gz"))
@@ -211,7 +211,7 @@ def test_off_road_agrees_with_shapely_reference(scenes, exact):
             got = cs.off_road(x, y, th, EGO_LENGTH, EGO_WIDTH)
             assert got == ref, (name, x, y, th, area)
             if engineer is not None and (area == 0.0 or area >= 1e-2):
-                # warp_sp.scenario.off_road closes the lanelet union morphologically by 1 cm, so it
+                # warp_sp.scenes.scenario.off_road closes the lanelet union morphologically by 1 cm, so it
                 # may differ from this reference on excursions of a few square centimetres
                 assert bool(engineer(sc, x, y, th, EGO_LENGTH, EGO_WIDTH)) == ref, (name, x, y, th, area)
             counts[ref] += 1
@@ -232,7 +232,7 @@ def _same_record(a: dict, b: dict) -> None:
 def test_closed_loop_on_cached_scene_equals_built_scene(scenes, exact):
     ev = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=2)
     pl = make_fop(125, ev)
-    # the built scene checks off-road only where warp_sp.scenario has that check
+    # the built scene checks off-road only where warp_sp.scenes.scenario has that check
     kw = dict(max_cycles=50, check_off_road=hasattr(scenario_mod, "off_road"))
     for name in ("DEU_Lohmar-56_1_T-1.xml.gz", "USA_US101-26_2_T-1.xml.gz", "CHN_SIND-863_1579_T-1654.xml.gz"):
         _same_record(run_scenario(scenes[name], pl, **kw), run_scenario(exact[name], pl, **kw))
@@ -259,7 +259,7 @@ def test_cache_folder_freshness_and_errors(tmp_path):
     assert r["n_skipped"] == 1
     c = SceneCache(cache)
     assert len(c) == 3
-    from warp_sp.scenario import ScenarioError
+    from warp_sp.scenes.scenario import ScenarioError
     with pytest.raises(ScenarioError):
         c.load("Broken_1_T-1")
     sid = Path(files[1]).name[: -len(".xml.gz")]
@@ -305,11 +305,11 @@ class Block(importlib.abc.MetaPathFinder):
         if name.split('.')[0] in ('commonroad', 'commonroad_route_planner', 'shapely'):
             raise ImportError('blocked: ' + name)
 sys.meta_path.insert(0, Block())
-from warp_sp.scene_cache import load_scene
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.params import EvalConfig
-from warp_sp.registry import make_planner
-from warp_sp.lockstep import Lockstep, SceneItem
+from warp_sp.scenes.scene_cache import load_scene
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.core.params import EvalConfig
+from warp_sp.planners.registry import make_planner
+from warp_sp.sim.lockstep import Lockstep, SceneItem
 cs = load_scene({str(tmp_path / 'c' / (sc.scenario_id + '.npz'))!r})
 pl = make_planner('fop', 125, BatchEvaluator(EvalConfig(), device='cpu', cpu_threads=1))
 recs = []
@@ -326,7 +326,7 @@ print(json.dumps({{'n_cycles': recs[0]['n_cycles'], 'reason': recs[0]['reason'],
     assert (tmp_path / "bev.npz").is_file()
 
 
-class _OtherBestPlan:  # a changed result container (its source differs from warp_sp.containers')
+class _OtherBestPlan:  # a changed result container (its source differs from warp_sp.core.containers')
     extra = 1
 
 
@@ -337,8 +337,8 @@ class _OtherReferencePath:  # a changed scene container
 def test_code_key_follows_the_scene_containers_only(monkeypatch):
     """The cache key changes with a container a scene is made of (ReferencePath) and not with the
     evaluator's result containers (BestPlan), so evaluator work keeps the built caches."""
-    from warp_sp import containers
-    from warp_sp.scene_cache import code_key
+    from warp_sp.core import containers
+    from warp_sp.scenes.scene_cache import code_key
     k0 = code_key()
     monkeypatch.setattr(containers, "BestPlan", _OtherBestPlan)
     assert code_key() == k0

@@ -2,15 +2,15 @@
 import numpy as np
 import torch
 
-from warp_sp.bev import BevScene
-from warp_sp.containers import REJECT_COLLISION, EgoState, ObstaclePrediction, PlanningProblem
-from warp_sp.cvae import CVAE, CVAEConfig, save_checkpoint
-from warp_sp.evaluator import BatchEvaluator
-from warp_sp.params import EvalConfig
-from warp_sp.planners import SamplingPlanner
-from warp_sp.planning import PlanContext
-from warp_sp.refpath import straight_path
-from warp_sp.sparse import CVAESampler, make_sparse_planner
+from warp_sp.scenes.bev import BevScene
+from warp_sp.core.containers import REJECT_COLLISION, EgoState, ObstaclePrediction, PlanningProblem
+from warp_sp.planners.cvae import CVAE, CVAEConfig, save_checkpoint
+from warp_sp.core.evaluator import BatchEvaluator
+from warp_sp.core.params import EvalConfig
+from warp_sp.planners.sampling import SamplingPlanner
+from warp_sp.planners.base import PlanContext
+from warp_sp.core.refpath import straight_path
+from warp_sp.planners.sparse import CVAESampler, make_sparse_planner
 
 
 def _scene(parked_at=40.0):
@@ -54,8 +54,8 @@ def test_forced_infeasible_samples_trigger_fallback_and_never_return_infeasible(
     ev = BatchEvaluator(EvalConfig())
     # every proposal drives straight through the parked car
     bad = np.array([[0.0, 10.0, 4.0], [0.0, 12.0, 5.0], [0.1, 9.0, 3.5]], np.float32)
-    from warp_sp.params import SamplingGrid
-    from warp_sp.planners import GridSampler
+    from warp_sp.core.params import SamplingGrid
+    from warp_sp.planners.sampling import GridSampler
     planner = SamplingPlanner(_Fixed(bad), ev, fallback=GridSampler(SamplingGrid.uniform(5)))
     ev.set_problem(prob)
     assert np.all(ev.evaluate(bad).reasons & REJECT_COLLISION)
@@ -98,9 +98,9 @@ def test_no_fallback_and_nothing_feasible_fails_cleanly():
 # ----------------------------------------------------------------------------------------------
 import pytest  # noqa: E402
 
-from warp_sp.bev import BevConfig, BevRenderer  # noqa: E402
-from warp_sp.cvae import CheckpointError, load_checkpoint  # noqa: E402
-from warp_sp.sparse import DEFAULT_CHECKPOINT, bev_config_of, bev_scene_of, check_bev_contract  # noqa: E402
+from warp_sp.scenes.bev import BevConfig, BevRenderer  # noqa: E402
+from warp_sp.planners.cvae import CheckpointError, load_checkpoint  # noqa: E402
+from warp_sp.planners.sparse import DEFAULT_CHECKPOINT, bev_config_of, bev_scene_of, check_bev_contract  # noqa: E402
 
 
 def _ctx(prob, bev, step):
@@ -140,7 +140,7 @@ def test_static_buffer_path_equals_eager_and_is_seeded():
 def test_a_v_target_model_is_fed_the_cycles_target_speed():
     """CVAEConfig.ego_v_target: the sampler passes the problem's v_target as the 5th ego feature,
     the same as sampling the model by hand with ego_features(frenet, v_target)."""
-    from warp_sp.cvae import ego_features
+    from warp_sp.planners.cvae import ego_features
     torch.set_num_threads(1)
     prob, bev = _scene(parked_at=50.0)
     torch.manual_seed(4)
@@ -181,7 +181,7 @@ def test_temperature_scales_the_prior_noise_on_both_paths():
     with pytest.raises(ValueError, match="temperature"):
         CVAESampler(m, 4, temperature=0.0)
     # the lockstep batch (one encode of all stacks) applies it too, per slot's own noise stream
-    from warp_sp.lockstep import cvae_propose_batch
+    from warp_sp.sim.lockstep import cvae_propose_batch
     mk = lambda seed: CVAESampler(m, 24, include_mean=True, seed=seed, graph=False, temperature=2.5)  # noqa: E731
     batch = cvae_propose_batch([mk(7), mk(8)], [c, _ctx(prob, bev, 1)])
     alone = torch.stack([mk(7).propose(c), mk(8).propose(_ctx(prob, bev, 1))])
@@ -229,7 +229,7 @@ def test_the_sampling_box_comes_from_the_checkpoint():
 def test_sampler_keeps_one_bev_scene_per_scene_and_writes_nothing_on_it():
     from pathlib import Path
 
-    from warp_sp.scenario import build_scene
+    from warp_sp.scenes.scenario import build_scene
     f = sorted((Path(__file__).resolve().parents[1] / "data" / "scenarios").glob("*.xml.gz"))[0]
     scene = build_scene(f)
     before = set(vars(scene))

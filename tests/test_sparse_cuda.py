@@ -12,7 +12,7 @@ TOL = torch.tensor([0.025, 0.125, 0.025])
 
 def _setup(width=0.25, seed=0, **cfg):
     from tests.test_sparse import _scene
-    from warp_sp.cvae import CVAE, CVAEConfig
+    from warp_sp.planners.cvae import CVAE, CVAEConfig
     prob, bev = _scene(parked_at=45.0)
     torch.manual_seed(seed)
     return prob, bev, CVAE(CVAEConfig(width_mult=width, **cfg)).eval().to("cuda")
@@ -25,7 +25,7 @@ def _ctx(prob, bev, step):
 
 @pytest.mark.parametrize("width", [0.25, 1.0])
 def test_graph_bf16_matches_eager_fp32(width):
-    from warp_sp.sparse import CVAESampler
+    from warp_sp.planners.sparse import CVAESampler
     prob, bev, m = _setup(width)
     eager = CVAESampler(m, 64, seed=3, graph=False)
     graph = CVAESampler(m, 64, seed=3)  # the default on CUDA: graph + bf16
@@ -38,7 +38,7 @@ def test_graph_bf16_matches_eager_fp32(width):
 
 
 def test_graph_fp32_equals_eager_and_replays_reproducibly():
-    from warp_sp.sparse import CVAESampler
+    from warp_sp.planners.sparse import CVAESampler
     prob, bev, m = _setup(0.25, ego_state=False)
     eager = CVAESampler(m, 32, seed=5, include_mean=True, graph=False)
     graph = CVAESampler(m, 32, seed=5, include_mean=True, graph=True, amp=None)
@@ -53,9 +53,9 @@ def test_graph_fp32_equals_eager_and_replays_reproducibly():
 
 
 def test_graph_sampler_in_the_planner_on_cuda():
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
-    from warp_sp.sparse import make_sparse_planner
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig
+    from warp_sp.planners.sparse import make_sparse_planner
     prob, bev, m = _setup(0.25)
     planner = make_sparse_planner(64, BatchEvaluator(EvalConfig(), device="cuda:0"), model=m)
     assert planner.sampler.graph

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from eval.sweep import load_run, main as sweep_main, summarize
-from warp_sp.cvae import CVAE, CVAEConfig, save_checkpoint
+from warp_sp.planners.cvae import CVAE, CVAEConfig, save_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -103,7 +103,7 @@ def test_paired_ratio_hand_cases():
     interval of a noisy pair contains its ratio, and the counts are the per-scenario signs."""
     import numpy as np
 
-    from warp_sp.results import paired_ratio
+    from warp_sp.app.results import paired_ratio
     a = np.array([100.0, 200.0, 400.0, 800.0])
     r = paired_ratio(a, 1.1 * a, n_boot=500)
     assert r["ratio"] == pytest.approx(0.1) and r["ci95"] == pytest.approx((0.1, 0.1))

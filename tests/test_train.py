@@ -12,7 +12,7 @@ import torch
 
 from training.dataset import (SYNTHETIC_SCENE_FORMAT, BevRequest, ExpertDataset, load_samples,
                               make_synthetic_dataset, synthetic_render, synthetic_render_fn)
-from warp_sp.cvae import CVAEConfig, load_checkpoint
+from warp_sp.planners.cvae import CVAEConfig, load_checkpoint
 
 
 @pytest.fixture(autouse=True)
@@ -25,7 +25,7 @@ def _threads():
 
 def _bev_available() -> bool:
     try:
-        import warp_sp.bev  # noqa: F401
+        import warp_sp.scenes.bev  # noqa: F401
         return True
     except ImportError:
         return False
@@ -63,7 +63,7 @@ def test_synthetic_dataset_format_and_splits(tmp_path, use_bev):
         ExpertDataset(root, "test")
 
 
-@pytest.mark.skipif(not _bev_available(), reason="warp_sp.bev not available")
+@pytest.mark.skipif(not _bev_available(), reason="warp_sp.scenes.bev not available")
 def test_real_bev_scene_renders(tmp_path):
     root = make_synthetic_dataset(tmp_path / "ds", n_scenes=2, n_samples=6, seed=2, use_bev=True)
     ds = ExpertDataset(root, "all")
@@ -148,9 +148,9 @@ def test_planning_problem_leaves_out_obstacles_never_present(tmp_path):
     """A scene's obstacle that is valid at no recorded step has no size: the rebuilt problem leaves
     it out (the evaluator's disc cover divides by the width), the others are unchanged."""
     from training.dataset import planning_problem
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.containers import EgoState, PlanningProblem
-    from warp_sp.params import EvalConfig
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.containers import EgoState, PlanningProblem
+    from warp_sp.core.params import EvalConfig
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=1, n_samples=4, seed=0, image_size=64, use_bev=True)
     sid = str(np.load(os.path.join(data, "samples.npz"))["scenario_ids"][0])
     prob_f, scene_f = (os.path.join(data, d, sid + ".npz") for d in ("problems", "scenes"))
@@ -369,7 +369,7 @@ def test_training_with_two_workers_finishes_and_needs_no_warp(tmp_path):
         pytest.fail(f"training with --workers 2 hung (DataLoader workers deadlocked?): {e.stdout}")
     assert p.returncode == 0, p.stdout + p.stderr
     assert "epoch 1/1 " in p.stdout and "NO_WARP_OK" in p.stdout and "workers 2" in p.stdout
-    code = ("import sys, training.train, training.dataset, training.offline_val, training.device_io, warp_sp.runtime;"
+    code = ("import sys, training.train, training.dataset, training.offline_val, training.device_io, warp_sp.core.runtime;"
             "print(sorted(m for m in sys.modules if m == 'warp' or m.startswith('warp.')))")
     q = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert q.returncode == 0 and q.stdout.strip() == "[]", q.stdout + q.stderr
@@ -413,7 +413,7 @@ def test_deadline_writes_last_pt_and_resume_continues(tmp_path, capsys):
 
 def test_checkpoint_carries_the_datasets_box_and_bev_settings(tmp_path):
     from training.train import main
-    from warp_sp.bev import BevConfig
+    from warp_sp.scenes.bev import BevConfig
     data = Path(make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=12, seed=1, image_size=64, use_bev=True))
     man = json.load(open(data / "manifest.json"))
     man["sampling_box"]["t_range"] = [3.0, 6.0]  # a dataset recorded with another T range
@@ -455,7 +455,7 @@ def test_cli_bad_input_is_one_line(tmp_path):
 def test_set_threads_reports_what_it_set():
     import cv2
 
-    from warp_sp.runtime import set_threads
+    from warp_sp.core.runtime import set_threads
     t0, c0 = torch.get_num_threads(), cv2.getNumThreads()
     try:
         r = set_threads(1)
@@ -514,10 +514,10 @@ def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
     """The stored arrays are enough: on the rebuilt problem of every recorded cycle, the dense
     expert grid's argmin is the recorded label."""
     from training.dataset import planning_problem
-    from warp_sp.bev import BevConfig
-    from warp_sp.containers import EgoState, PlanningProblem
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import PLANNING_WEIGHTS, CostWeights, EvalConfig, SamplingGrid
+    from warp_sp.scenes.bev import BevConfig
+    from warp_sp.core.containers import EgoState, PlanningProblem
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import PLANNING_WEIGHTS, CostWeights, EvalConfig, SamplingGrid
     man = json.load(open(recorded / "manifest.json"))
     assert BevConfig.from_dict(man["bev_config"]) == BevConfig()
     # the union of the speed-adaptive boxes: 0 .. PlannerOptions.speed_cap (40 m/s)
@@ -525,7 +525,7 @@ def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
     arr = load_samples(recorded)
     sid = str(arr["scenario_ids"][0])
     path, obs, vt = planning_problem(str(recorded / "problems" / f"{sid}.npz"), str(recorded / "scenes" / f"{sid}.npz"))
-    from warp_sp.scenario import build_scene
+    from warp_sp.scenes.scenario import build_scene
     scene = build_scene(REPO / "data" / "scenarios" / f"{sid}.xml.gz")
     assert vt == scene.v_target and np.allclose(path.x, scene.path.x, atol=1e-3) and path.ds == scene.path.ds
     assert np.allclose(path.theta, scene.path.theta, atol=1e-6) and np.allclose(path.kappa, scene.path.kappa, atol=1e-6)
@@ -547,9 +547,9 @@ def test_offline_validator_equals_per_frame_evaluation(recorded):
     """The batched validator against an independent loop: one frame at a time, its own evaluator,
     CVAE.decode_prior with the validator's noise."""
     from training.offline_val import OfflineValidator, score_samples
-    from warp_sp.cvae import CVAE
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import CostWeights, EvalConfig
+    from warp_sp.planners.cvae import CVAE
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import CostWeights, EvalConfig
     v = OfflineValidator(str(recorded), 5, n_samples=16, seed=3, batch=2)
     assert v.n_frames == 5 and np.all(np.isfinite(v.expert_cost))
     torch.manual_seed(0)
@@ -574,7 +574,7 @@ def test_offline_validator_equals_per_frame_evaluation(recorded):
     for k in ("oval_cost_ratio_median", "oval_cost_ratio_mean"):
         assert rec[k] == pytest.approx(ref[k], rel=1e-5, nan_ok=True), k
     assert np.array_equal(v.sample(m), v.sample(m))  # fixed noise: the metric moves only with the model
-    # a temperature scales that noise, as the sampler does (warp_sp.sparse.CVAESampler)
+    # a temperature scales that noise, as the sampler does (warp_sp.planners.sparse.CVAESampler)
     with torch.no_grad():
         hot = m.decode_prior(m.encode_context(v.bevs[:1]), 2.0 * v._eps[0]).numpy()
     assert np.allclose(v.sample(m, temperature=2.0)[0], hot, atol=1e-5)

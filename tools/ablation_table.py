@@ -7,9 +7,9 @@ Each row is ``eval.sweep``'s table row (``_row``) of one run, with J̄ and J̄ p
 scenarios that every given run completes successfully, so the rows are comparable (each run's
 own table.md uses its own set).  The planner kind (and so whether p_B applies) comes from the
 records' "planner" label (e.g. "SP-64").  Prints a Markdown table.  Collisions are given as
-"all (at fault)" (``warp_sp.closed_loop.classify_collision``; records without the classification
+"all (at fault)" (``warp_sp.sim.closed_loop.classify_collision``; records without the classification
 count as at fault).  The last column compares each run's J̄ with the first run's over the same
-scenarios (``warp_sp.results.paired_ratio``): the ratio of the means with its paired-bootstrap
+scenarios (``warp_sp.app.results.paired_ratio``): the ratio of the means with its paired-bootstrap
 95 % interval, and in how many scenarios the run's J is lower / higher.
 """
 from __future__ import annotations
@@ -43,7 +43,7 @@ def main(argv: list) -> int:
             print(f"ablation_table: {path}: {e.strerror}", file=sys.stderr)
             return 2
     from eval.sweep import _row, _specs
-    from warp_sp.results import paired_ratio
+    from warp_sp.app.results import paired_ratio
     kind_of = {s.label: k for k, s in _specs().items()}
     common = set.intersection(*[{r["scenario_id"] for r in recs if r["success"] and r.get("J_total") is not None}
                                 for recs in runs.values()])

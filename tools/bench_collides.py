@@ -41,8 +41,8 @@ def main(argv=None) -> int:
         return 2
     import shapely
 
-    from warp_sp.provenance import git_commit
-    from warp_sp.scenario import build_scene, collides, collides_shapely
+    from warp_sp.app.provenance import git_commit
+    from warp_sp.scenes.scenario import build_scene, collides, collides_shapely
 
     files = sorted((ROOT / "data" / "scenarios").glob("*.xml.gz"))
     if not files:

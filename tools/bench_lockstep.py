@@ -36,10 +36,10 @@ _W: dict = {}
 
 
 def _init(n: int, threads: int, files: tuple = ()) -> None:
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.params import EvalConfig
-    from warp_sp.registry import PlannerOptions, make_planner
-    from warp_sp.scenario import build_scene
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.core.params import EvalConfig
+    from warp_sp.planners.registry import PlannerOptions, make_planner
+    from warp_sp.scenes.scenario import build_scene
 
     _W["planner"] = make_planner("fop", n, BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=threads),
                                  PlannerOptions())
@@ -48,7 +48,7 @@ def _init(n: int, threads: int, files: tuple = ()) -> None:
 
 
 def _one(path: str) -> int:
-    from warp_sp.closed_loop import run_scenario
+    from warp_sp.sim.closed_loop import run_scenario
     sc = _W["scenes"].get(path) or _W["build"](path)
     _W["scenes"][path] = sc
     return run_scenario(sc, _W["planner"])["n_cycles"]
@@ -60,7 +60,7 @@ def _stats(a) -> dict:
 
 
 def _same(a: dict, b: dict) -> bool:
-    from warp_sp.lockstep import TIMING_KEYS
+    from warp_sp.sim.lockstep import TIMING_KEYS
     skip = set(TIMING_KEYS) | {"timing", "lockstep", "error", "J_total", "J_terms", "mean_plan_cost",
                                "min_obstacle_distance"}
     ok = all(a[k] == b.get(k) for k in a if k not in skip)
@@ -71,18 +71,18 @@ def closed_loop(files: list, n: int, repeats: int, device: str = "cpu", cache_di
                 batch: int | None = None) -> dict:
     """Per-scenario against lockstep on the same scenes; on the CPU also today's 2 worker processes.
     With ``cache_dir`` the scenes come from a scene cache (no CommonRoad needed: the GPU machine)."""
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.lockstep import Lockstep, SceneItem
-    from warp_sp.params import EvalConfig
-    from warp_sp.registry import PlannerOptions, make_planner
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.sim.lockstep import Lockstep, SceneItem
+    from warp_sp.core.params import EvalConfig
+    from warp_sp.planners.registry import PlannerOptions, make_planner
 
     if cache_dir:
-        from warp_sp.scene_cache import SceneCache
+        from warp_sp.scenes.scene_cache import SceneCache
         c = SceneCache(cache_dir)
         scenes = [c.load(sid) for sid in c.ids if c.entries[sid]["status"] == "ok"]
     else:
-        from warp_sp.scenario import build_scene
+        from warp_sp.scenes.scenario import build_scene
         scenes = [build_scene(f) for f in files]
     pl = make_planner("fop", n, BatchEvaluator(EvalConfig(), device=device, cpu_threads=2), PlannerOptions())
     P = batch or len(scenes)
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "lockstep_cpu.json"))
     args = ap.parse_args(argv)
     os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
-    from warp_sp.provenance import git_commit
+    from warp_sp.app.provenance import git_commit
     from eval.sweep import device_name, versions
 
     files = sorted(str(p) for p in (ROOT / "data" / "scenarios").glob("*.xml.gz"))

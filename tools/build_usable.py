@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Build ``data/usable.csv``: which scenarios load, route and last >= 3 s at 0.1 s.
 
-For every file of the manifest, ``warp_sp.scenario.build_scene`` is run (``--workers`` processes,
+For every file of the manifest, ``warp_sp.scenes.scenario.build_scene`` is run (``--workers`` processes,
 default 1; a per-file timeout via SIGALRM so one huge file cannot stall the run).  Columns:
 
 * file, split, usable (1/0), reason (the ScenarioError message without the path, or "ok");
@@ -9,7 +9,7 @@ default 1; a per-file timeout via SIGALRM so one huge file cannot stall the run)
 * n_steps (time budget in 0.1 s steps from the start), capped (1 if the budget was cut to the
   15 s window);
 * dt_header (the file's dt), dt_used (the step the trajectories are taken to use,
-  ``warp_sp.scenario.estimate_dt``), dt_note (why);
+  ``warp_sp.scenes.scenario.estimate_dt``), dt_note (why);
 * path_length_m (route length ahead of the ego), n_obstacles, v0 (initial speed [m/s]),
   v_target (the planner's target, clipped to the box's 14 m/s), v_target_goal (the goal's);
 * start_clearance_m (rectangle distance ego - nearest obstacle at the start [m]; below ~0.9 m
@@ -17,11 +17,11 @@ default 1; a per-file timeout via SIGALRM so one huge file cannot stall the run)
 * start_on_road (1/0, ``off_road`` of the initial pose), start_off_road_m
   (``off_road_distance``), start_heading_error_deg (ego heading vs path heading), route_note;
 * spawn_conflict (why the start is not clear, where the scene code reports it; "" otherwise);
-* goal_reachable (1/0, ``warp_sp.scenario.goal_reachable``), goal_reason;
+* goal_reachable (1/0, ``warp_sp.scenes.scenario.goal_reachable``), goal_reason;
 * load_s (seconds for load + route + tables).
 
 For files that are not usable, n_planning_problems and dt_header are still filled when the file
-parses.  At the end the per-split counts (``warp_sp.splits.population_counts``) are printed.
+parses.  At the end the per-split counts (``warp_sp.scenes.splits.population_counts``) are printed.
 
 Usage: python tools/build_usable.py [--workers 1] [--timeout 60] [--limit N] [--out data/usable.csv]
 """
@@ -41,9 +41,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from warp_sp.scenario import (ScenarioError, build_scene, load_scenario, min_obstacle_distance,  # noqa: E402
+from warp_sp.scenes.scenario import (ScenarioError, build_scene, load_scenario, min_obstacle_distance,  # noqa: E402
                               off_road, off_road_distance)
-from warp_sp.splits import DEFAULT_MANIFEST, SPLITS_CSV, population_counts, split_of_files, write_splits  # noqa: E402
+from warp_sp.scenes.splits import DEFAULT_MANIFEST, SPLITS_CSV, population_counts, split_of_files, write_splits  # noqa: E402
 
 FIELDS = ["file", "split", "usable", "reason", "n_planning_problems", "planning_problem_id", "n_steps", "capped",
           "dt_header", "dt_used", "dt_note", "path_length_m", "n_obstacles", "v0", "v_target", "v_target_goal",

@@ -21,7 +21,7 @@ import numpy as np
 
 def classify(scene, x, y, th, step) -> dict:
     """The nearest obstacle (rectangle distance) at ``step`` relative to the ego pose."""
-    from warp_sp.scenario import _ego_polygon, _obstacle_polygons
+    from warp_sp.scenes.scenario import _ego_polygon, _obstacle_polygons
     import shapely
 
     polys, idx = _obstacle_polygons(scene, step)
@@ -53,8 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--planner", default=None, help="records file stem, e.g. fop-1000 (default: all)")
     ap.add_argument("--scenarios", default=None, help="scenario folder (default: the collection beside the checkout)")
     args = ap.parse_args(argv)
-    from warp_sp.scenario import build_scene
-    from warp_sp.splits import DEFAULT_MANIFEST
+    from warp_sp.scenes.scenario import build_scene
+    from warp_sp.scenes.splits import DEFAULT_MANIFEST
     root = Path(args.scenarios) if args.scenarios else DEFAULT_MANIFEST.parent
     files = sorted((args.run_dir / "records").glob(f"{args.planner or '*'}.jsonl"))
     if not files:

@@ -56,7 +56,7 @@ def _median_ms(fn, sync, repeats, warmup=5):
 
 def _shapes(cls) -> tuple:
     """The launch shapes the evaluator of this tree knows (older trees: rows and steps)."""
-    import warp_sp.evaluator as E
+    import warp_sp.core.evaluator as E
 
     return tuple(getattr(E, "SHAPES", ("auto", "rows", "steps")))
 
@@ -200,9 +200,9 @@ def main(argv=None):
     import warp as wp
     bounds = apply_launch_bounds(a.launch_bounds) if a.launch_bounds else {}
     from eval.bench import is_grid_n, make_scene, random_candidates
-    from warp_sp.evaluator import BatchEvaluator, init_warp
-    from warp_sp.params import EvalConfig, SamplingGrid
-    from warp_sp.planners import GridSampler
+    from warp_sp.core.evaluator import BatchEvaluator, init_warp
+    from warp_sp.core.params import EvalConfig, SamplingGrid
+    from warp_sp.planners.sampling import GridSampler
 
     init_warp()
     dev = a.device

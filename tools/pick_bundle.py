@@ -23,10 +23,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from warp_sp.refpath import project  # noqa: E402
-from warp_sp.scenario import build_scene  # noqa: E402
+from warp_sp.core.refpath import project  # noqa: E402
+from warp_sp.scenes.scenario import build_scene  # noqa: E402
 
-from warp_sp.splits import SHARED_SCENARIOS as SRC  # noqa: E402
+from warp_sp.scenes.splits import SHARED_SCENARIOS as SRC  # noqa: E402
 PERMISSIVE = ("MIT", "BSD", "Apache", "CC")
 #: files per data family (SUMO first: the paper's demo scenarios are SUMO scenes)
 QUOTA = {"SUMO": 5, "highD": 3, "NGSIM": 3, "SinD": 2, "inD": 1, "other": 1}
@@ -68,11 +68,11 @@ _FOP = None
 def fop_outcome(path: Path) -> str:
     """Closed-loop reason of FOP N=125 (CPU evaluator) on the scenario."""
     global _FOP
-    from warp_sp.closed_loop import run_scenario
+    from warp_sp.sim.closed_loop import run_scenario
     if _FOP is None:
-        from warp_sp.evaluator import BatchEvaluator
-        from warp_sp.params import EvalConfig
-        from warp_sp.planners import make_fop
+        from warp_sp.core.evaluator import BatchEvaluator
+        from warp_sp.core.params import EvalConfig
+        from warp_sp.planners.sampling import make_fop
         _FOP = make_fop(125, BatchEvaluator(EvalConfig(), device="cpu"))
     return run_scenario(build_scene(path), _FOP)["reason"]
 

@@ -124,7 +124,7 @@ echo "== $N_MODELS models ($NAMES), side by side: $PARALLEL, $WORKERS workers ea
 $PY - "$MODELS" <<'EOF' || die "--models: cannot build the models"
 import sys
 from training.device_io import fit
-from warp_sp.cvae import CVAE, CVAEConfig, count_parameters
+from warp_sp.planners.cvae import CVAE, CVAEConfig, count_parameters
 specs = [s.split(":") for s in sys.argv[1].split()]
 n = {name: count_parameters(CVAE(CVAEConfig(width_mult=float(w), ego_state=len(r) > 0 and r[0] == "ego")))
      for name, ab, w, *r in specs}

@@ -113,9 +113,9 @@ def main(argv=None):
 
     from eval.bench import batch_problems, make_scene
     from tools.gpu_profile import _graph_of, _median_ms
-    from warp_sp.evaluator import BatchEvaluator, init_warp
-    from warp_sp.params import EvalConfig, SamplingGrid
-    from warp_sp.planners import GridSampler
+    from warp_sp.core.evaluator import BatchEvaluator, init_warp
+    from warp_sp.core.params import EvalConfig, SamplingGrid
+    from warp_sp.planners.sampling import GridSampler
 
     init_warp()
     import kernels.frenet as KF

@@ -12,9 +12,9 @@ On-disk format (written by the lead's recorder, and by ``make_synthetic_dataset`
                                split          (n,) uint8   0 = train, 1 = val
                                scenario_ids   (m,) str
     DIR/scenes/<scenario_id>.npz
-        either a warp_sp.bev scene (``BevScene.to_arrays()``; rendered with
+        either a warp_sp.scenes.bev scene (``BevScene.to_arrays()``; rendered with
         ``BevRenderer(BevScene.from_arrays(arrays), BevConfig()).render(step, ego_pose)``),
-        or the synthetic fallback format (when warp_sp.bev is not available), recognised by the key
+        or the synthetic fallback format (when warp_sp.scenes.bev is not available), recognised by the key
         ``synthetic_format`` == "warp_sp.synthetic_scene/1" plus ``seed`` (int64 scalar) and
         ``image_size`` (int64 scalar); it is rendered by ``synthetic_render`` (see there).
 
@@ -22,7 +22,7 @@ On-disk format (written by the lead's recorder, and by ``make_synthetic_dataset`
         validation) the planning problem of every cycle except the ego state and step, which are per
         sample: see ``problem_arrays`` / ``planning_problem``.  Not needed for training.
 
-The BEV settings (``warp_sp.bev.BevConfig.to_dict()``) are ``manifest["bev_config"]``; the sampling
+The BEV settings (``warp_sp.scenes.bev.BevConfig.to_dict()``) are ``manifest["bev_config"]``; the sampling
 box the labels are normalised to is ``manifest["sampling_box"]`` (or the expert ``grid``'s ranges):
 see ``dataset_box``.  Both are copied into every checkpoint's config by training/train.py.
 
@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from warp_sp.params import SAMPLING_BOX
+from warp_sp.core.params import SAMPLING_BOX
 
 __all__ = ["BevRequest", "ExpertDataset", "PROBLEM_FORMAT", "SYNTHETIC_SCENE_FORMAT", "dataset_box", "load_samples",
            "loader_kwargs", "make_synthetic_dataset", "planning_problem", "problem_arrays", "synthetic_render",
@@ -195,9 +195,9 @@ class _SceneRenderer:
             self.image_size = int(arrays["image_size"])
         else:
             try:
-                from warp_sp.bev import BevConfig, BevRenderer, BevScene
+                from warp_sp.scenes.bev import BevConfig, BevRenderer, BevScene
             except ImportError as e:
-                raise ImportError(f"{scene_path} is a BEV scene but warp_sp.bev cannot be imported ({e})") from e
+                raise ImportError(f"{scene_path} is a BEV scene but warp_sp.scenes.bev cannot be imported ({e})") from e
             self.renderer = BevRenderer(BevScene.from_arrays(arrays), BevConfig.from_dict(bev_config or {}))
 
     def __call__(self, req: BevRequest) -> np.ndarray:
@@ -212,7 +212,7 @@ class _SceneRenderer:
 def dataset_box(manifest: dict) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) (3,) of the sampling box [d m, s_d m/s, T s] the labels live in: the manifest's
     "sampling_box" {d_range, v_range, t_range}, else its expert "grid" ranges (training/record.py),
-    else "box_lo"/"box_hi", else the project default ``warp_sp.params.SAMPLING_BOX``."""
+    else "box_lo"/"box_hi", else the project default ``warp_sp.core.params.SAMPLING_BOX``."""
     for key in ("sampling_box", "grid"):
         b = manifest.get(key)
         if isinstance(b, dict) and all(k in b for k in ("d_range", "v_range", "t_range")):
@@ -264,7 +264,7 @@ def planning_problem(problem_npz: str, scene_npz: str):
     """(ReferencePath, ObstaclePrediction, v_target) of a recorded scene, rebuilt from
     DIR/problems/<id>.npz and DIR/scenes/<id>.npz; ``PlanningProblem(path, obstacles,
     EgoState.from_array(frenet), v_target, t0=step)`` is then the problem of a sample."""
-    from warp_sp.containers import ObstaclePrediction, ReferencePath
+    from warp_sp.core.containers import ObstaclePrediction, ReferencePath
 
     for f in (problem_npz, scene_npz):
         if not os.path.isfile(f):
@@ -299,7 +299,7 @@ class ExpertDataset(Dataset):
     """Samples of one split of a dataset folder -> (bev uint8 (3, S, S), x_norm float32 (3,)).
 
     split: "train", "val", or "all"/None.  render_fn: optional BevRequest -> (3, S, S) uint8 (e.g.
-    ``synthetic_render_fn``); by default the scene file is rendered (warp_sp.bev or synthetic format)
+    ``synthetic_render_fn``); by default the scene file is rendered (warp_sp.scenes.bev or synthetic format)
     with an LRU cache of ``max_cached_scenes`` renderers per worker.  box_lo/box_hi: normalisation box
     (pass the model config's).  Labels are not clipped."""
 
@@ -390,7 +390,7 @@ class ExpertDataset(Dataset):
         bev = torch.from_numpy(np.ascontiguousarray(self.render(i)))
         x = torch.from_numpy(self.x_norm[i].copy())
         if self.with_ego:
-            from warp_sp.cvae import ego_features
+            from warp_sp.planners.cvae import ego_features
             return bev, x, ego_features(self.frenet[i], self.v_target[i] if self.with_v_target else None)[0]
         return bev, x
 
@@ -406,11 +406,11 @@ class ExpertDataset(Dataset):
 # Synthetic dataset writer
 # ----------------------------------------------------------------------------------------------
 def _try_bev_scene(rng: np.random.Generator, n_steps: int):
-    """A real warp_sp.bev.BevScene: a straight 3-lane road along +x (3.5 m lanes, route = middle
-    lane, reference path = its centre line) and 2..5 boxes driving along it; None if warp_sp.bev
+    """A real warp_sp.scenes.bev.BevScene: a straight 3-lane road along +x (3.5 m lanes, route = middle
+    lane, reference path = its centre line) and 2..5 boxes driving along it; None if warp_sp.scenes.bev
     cannot be imported."""
     try:
-        from warp_sp.bev import BevScene
+        from warp_sp.scenes.bev import BevScene
     except ImportError:
         return None
     x0, x1, w = _SYN_X0, _SYN_X0 + _SYN_LEN, 3.5
@@ -440,8 +440,8 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
 
     Labels lie on the dense expert grid (0.1 m, 0.5 m/s, 0.1 s); ego poses drive forward at the
     labelled speed; scenes are split by scenario (last ceil(val_fraction * n_scenes) scenes = val).
-    use_bev: True = real warp_sp.bev scenes (a straight 3-lane road with a few moving boxes; error if
-    warp_sp.bev is unavailable), None (default) = those if warp_sp.bev imports, else the synthetic
+    use_bev: True = real warp_sp.scenes.bev scenes (a straight 3-lane road with a few moving boxes; error if
+    warp_sp.scenes.bev is unavailable), None (default) = those if warp_sp.scenes.bev imports, else the synthetic
     scene format; False = always the synthetic format (label-dependent images, so a model can fit
     them).  image_size is recorded in manifest.json (``bev_config``) and used for both kinds.  Real
     BEV scenes also get DIR/problems/<id>.npz (the straight reference path, v_target 10 m/s), so the
@@ -458,11 +458,11 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
     for i, sid in enumerate(ids):
         scene = _try_bev_scene(rng, n_samples + 3) if use_bev in (True, None) else None
         if scene is None and use_bev is True:
-            raise RuntimeError("make_synthetic_dataset(use_bev=True): warp_sp.bev cannot be imported")
+            raise RuntimeError("make_synthetic_dataset(use_bev=True): warp_sp.scenes.bev cannot be imported")
         path = os.path.join(root, "scenes", sid + ".npz")
         if scene is not None:
             np.savez_compressed(path, **scene.to_arrays())
-            from warp_sp.refpath import straight_path
+            from warp_sp.core.refpath import straight_path
             os.makedirs(os.path.join(root, "problems"), exist_ok=True)
             np.savez_compressed(os.path.join(root, "problems", sid + ".npz"),
                                 **problem_arrays(straight_path(_SYN_LEN, origin=(_SYN_X0, 0.0)), 10.0, scene.origin,
@@ -502,7 +502,7 @@ def make_synthetic_dataset(root: str | os.PathLike, n_scenes: int = 4, n_samples
                 "sampling_box": {k: [float(_BOX_LO[i]), float(_BOX_HI[i])]
                                  for i, k in enumerate(("d_range", "v_range", "t_range"))}}
     try:
-        from warp_sp.bev import BevConfig
+        from warp_sp.scenes.bev import BevConfig
         manifest["bev_config"] = BevConfig(size_px=int(image_size)).to_dict()
     except ImportError:
         manifest["bev_config"] = {"size_px": int(image_size)}

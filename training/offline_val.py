@@ -77,7 +77,7 @@ def score_samples(feasible: np.ndarray, cost: np.ndarray, expert_cost: np.ndarra
 
 
 def _eval_config(manifest: dict):
-    from warp_sp.params import CostWeights, EvalConfig
+    from warp_sp.core.params import CostWeights, EvalConfig
     w = manifest.get("cost_weights")
     return EvalConfig(weights=CostWeights(**w)) if isinstance(w, dict) else EvalConfig()
 
@@ -104,7 +104,7 @@ class OfflineValidator:
         self.dataset = ds
         parts: dict[str, tuple] = {}
         self.problems = []
-        from warp_sp.containers import EgoState, PlanningProblem
+        from warp_sp.core.containers import EgoState, PlanningProblem
         for i in self.frames:
             sid = str(ds.scenario_ids[ds.scenario_index[i]])
             if sid not in parts:
@@ -119,7 +119,7 @@ class OfflineValidator:
         self.v_target = np.array([p.v_target for p in self.problems], np.float32)  # the problems' own
         self.bevs = torch.stack([torch.from_numpy(np.ascontiguousarray(ds.render(int(i)))) for i in self.frames])
 
-        from warp_sp.evaluator import BatchEvaluator  # Warp, only here
+        from warp_sp.core.evaluator import BatchEvaluator  # Warp, only here
         if eval_device is None:
             eval_device = "cpu"
         self.eval_device = eval_device
@@ -152,7 +152,7 @@ class OfflineValidator:
     def sample(self, model, device: Optional[torch.device] = None, batch: int = 32,
                temperature: float = 1.0) -> np.ndarray:
         """(F, n_samples, 3) prior samples of ``model`` for the fixed frames and the fixed noise,
-        scaled by ``temperature`` (the sampler's, ``warp_sp.sparse.CVAESampler``)."""
+        scaled by ``temperature`` (the sampler's, ``warp_sp.planners.sparse.CVAESampler``)."""
         device = device or model.device
         cfg = model.config
         if self._eps is None or self._eps.shape[-1] != cfg.latent_dim:
@@ -169,7 +169,7 @@ class OfflineValidator:
                 b = min(self.n_frames, a + batch)
                 ego = None
                 if cfg.ego_state:
-                    from warp_sp.cvae import ego_input
+                    from warp_sp.planners.cvae import ego_input
                     ego = ego_input(cfg, self.frenet[a:b], self.v_target[a:b]).to(device)
                 ctx = model.encode_context(self.bevs[a:b].to(device), ego).float()  # (B, T, E)
                 k = self.n_samples
@@ -208,8 +208,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not all(math.isfinite(t) and t > 0 for t in args.temperature):
         ap.error(f"argument --temperature: every value must be a number > 0, got {args.temperature}")
-    from warp_sp.cvae import CheckpointError, load_checkpoint
-    from warp_sp.runtime import set_threads
+    from warp_sp.planners.cvae import CheckpointError, load_checkpoint
+    from warp_sp.core.runtime import set_threads
     threads = set_threads(args.threads)
     rows = []
     validators: dict[bool, OfflineValidator] = {}

@@ -32,7 +32,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from warp_sp.provenance import git_commit
+from warp_sp.app.provenance import git_commit
 
 import numpy as np
 
@@ -61,7 +61,7 @@ def sample_row(ctx, res, eval_s: float) -> tuple:
     """One cycle's sample (the row layout of ``part_arrays``): step, ego Frenet state, pose stack,
     label, feasible, evaluation time [s], the cycle's target speed.  A label only where the expert
     itself found the plan (not the safety layer's stop)."""
-    from warp_sp.bev import ego_pose_stack
+    from warp_sp.scenes.bev import ego_pose_stack
 
     poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
     ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
@@ -75,7 +75,7 @@ _WORKER = {}
 def part_arrays(rows: list) -> dict:
     """One scenario's samples (the rows a recording planner kept per cycle: step, ego Frenet
     state, pose stack, label, feasible, evaluation time, the cycle's target speed: the goal timing
-    of ``warp_sp.closed_loop`` can lower it below the scene's) as the arrays of ``parts/<id>.npz``."""
+    of ``warp_sp.sim.closed_loop`` can lower it below the scene's) as the arrays of ``parts/<id>.npz``."""
     n = len(rows)
     return {
         "step": np.array([r[0] for r in rows], np.int32).reshape(n),
@@ -89,9 +89,9 @@ def part_arrays(rows: list) -> dict:
 
 
 def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False) -> None:
-    from warp_sp.cli import apply_threads, build_planner, init_warp_quietly
-    from warp_sp.config import RunConfig
-    from warp_sp.evaluator import BatchEvaluator
+    from warp_sp.app.cli import apply_threads, build_planner, init_warp_quietly
+    from warp_sp.core.config import RunConfig
+    from warp_sp.core.evaluator import BatchEvaluator
 
     init_warp_quietly(verbose)
     cfg = config or RunConfig()
@@ -117,22 +117,22 @@ def _record_one(args, data: bytes | None = None):
     record; with out_dir None (Ray backend: only the driver writes) returns (record, files) for
     the driver to pass to ``_store``.  ``data``: the file's bytes when the Ray backend ships them."""
     path, out_dir, max_cycles = args
-    from warp_sp.bev import BevScene
-    from warp_sp.closed_loop import run_scenario
-    from warp_sp.runner import task_scene
-    from warp_sp.scenario import ScenarioError, scenario_id_of
+    from warp_sp.scenes.bev import BevScene
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.sim.runner import task_scene
+    from warp_sp.scenes.scenario import ScenarioError, scenario_id_of
 
     sid = scenario_id_of(path)
     t = time.perf_counter()
     try:
         scene = task_scene(path, data)
     except (ScenarioError, Exception) as e:  # noqa: BLE001  a bad file is skipped, never fatal
-        from warp_sp.cli import skip_reason
+        from warp_sp.app.cli import skip_reason
         return {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}
     planner = _WORKER["planner"]
     warm = None
     if not _WORKER["warm"]:  # one throw-away cycle before the first timed one (kernels, buffers)
-        from warp_sp.cli import warm_up
+        from warp_sp.app.cli import warm_up
         warm = {"scenario_id": sid, "warmup_s": round(warm_up(planner.inner, scene), 4), "pid": os.getpid(),
                 "threads": _WORKER["threads"]}
         _WORKER["warm"] = True
@@ -242,7 +242,7 @@ def statistics(out_dir: Path, grid) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from warp_sp.cli import add_common_args, positive_int
+    from warp_sp.app.cli import add_common_args, positive_int
 
     ap = argparse.ArgumentParser(
         prog="training.record", description="Record the dense-FOP expert dataset (labels for the CVAE).",
@@ -272,10 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--problems-from", default=None, metavar="CACHE",
                     help="with --merge-only: (re)write problems/<id>.npz of the recorded scenarios from this scene "
                          "cache, as the recorder writes them (a GPU call returns only the parts)")
-    from warp_sp.lockstep import add_lockstep_args
+    from warp_sp.sim.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
-    from warp_sp.runner import add_runner_arguments
+    from warp_sp.sim.runner import add_runner_arguments
     add_runner_arguments(ap)
     return ap
 
@@ -284,7 +284,7 @@ def problem_of(scene, sid: str) -> dict:
     """problems/<id>.npz arrays of a built or cached scene, exactly as the recorder writes them."""
     from training.dataset import problem_arrays
     if getattr(scene, "bev_arrays", True) is not None:
-        from warp_sp.sparse import bev_scene_of
+        from warp_sp.planners.sparse import bev_scene_of
         origin = bev_scene_of(scene).origin
     else:  # a cache chunk packed with --drop-bev: its origin is the BEV origin it was cached with
         origin = scene.origin
@@ -293,7 +293,7 @@ def problem_of(scene, sid: str) -> dict:
 
 def export_problems(cache_dir, out, ids) -> int:
     """Write out/problems/<id>.npz for ``ids`` from a scene cache; returns the number written."""
-    from warp_sp.scene_cache import SceneCache
+    from warp_sp.scenes.scene_cache import SceneCache
     cache = SceneCache(cache_dir)
     (Path(out) / "problems").mkdir(parents=True, exist_ok=True)
     n = 0
@@ -306,25 +306,25 @@ def export_problems(cache_dir, out, ids) -> int:
 
 
 def main(argv=None) -> int:
-    from warp_sp.cli import run_main
+    from warp_sp.app.cli import run_main
     return run_main(_main, argv, prog="training.record")
 
 
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.bev import BevConfig
-    from warp_sp.registry import PlannerOptions
-    from warp_sp.cli import (CliError, check_device, check_n, thread_plan, now, scenario_root, split_names,
+    from warp_sp.scenes.bev import BevConfig
+    from warp_sp.planners.registry import PlannerOptions
+    from warp_sp.app.cli import (CliError, check_device, check_n, thread_plan, now, scenario_root, split_names,
                              write_json)
-    from warp_sp.config import config_to_dict, grid_for, load_config
-    from warp_sp.meta import run_metadata
-    from warp_sp.scenario import scenario_id_of
-    from warp_sp.splits import SPLITS, load_split, split_of_files
+    from warp_sp.core.config import config_to_dict, grid_for, load_config
+    from warp_sp.app.meta import run_metadata
+    from warp_sp.scenes.scenario import scenario_id_of
+    from warp_sp.scenes.splits import SPLITS, load_split, split_of_files
 
     ap = build_parser()
     args = ap.parse_args(argv)
-    from warp_sp.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
+    from warp_sp.sim.runner import TaskRunner, WorkerSpec, check_runner_args, config_from_args
     check_runner_args(ap, args)
     if args.backend == "ray" and (args.lockstep or args.scene_cache):
         ap.error("--backend ray: not with --lockstep / --scene-cache (the lockstep recorder runs in this process)")
@@ -380,7 +380,7 @@ def _main(argv=None) -> int:
     grid = grid_for(args.grid, cfg.box)
     if args.merge_only:
         if args.problems_from:
-            from warp_sp.scene_cache import CacheError
+            from warp_sp.scenes.scene_cache import CacheError
             try:
                 n = export_problems(args.problems_from, out, [p.stem for p in (out / "parts").glob("*.npz")])
             except (CacheError, KeyError) as e:
@@ -390,7 +390,7 @@ def _main(argv=None) -> int:
         stats = statistics(out, grid)
         print(json.dumps({"counts": counts, "stats": stats}))
         return 0
-    from warp_sp.closed_loop import done_ids
+    from warp_sp.sim.closed_loop import done_ids
     done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
     workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
@@ -402,7 +402,7 @@ def _main(argv=None) -> int:
                 "grid": asdict(grid), "grid_size": grid.size,
                 "cost_weights": asdict(cfg.weights), "config": config_to_dict(cfg), "splits": args.splits,
                 "n_files": len(files), "code_commit": git_commit(), "created": old.get("created", now()),
-                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.scenes.bev.BevScene)",
                 "bev_config": BevConfig().to_dict(),
                 # the CVAE's normalisation box: the union of the expert's boxes (the speed-adaptive box
                 # widens the speed range up to PlannerOptions.speed_cap for fast scenes)
@@ -466,8 +466,8 @@ def _main(argv=None) -> int:
 def _selected_ids(args, cache) -> tuple:
     """(scenario ids, files, split_of) of the --splits / --files selection; with a scene cache only the
     ids it holds (a chunk of the collection), without touching the scenario files."""
-    from warp_sp.scenario import scenario_id_of
-    from warp_sp.splits import SHARED_SCENARIOS, load_split, split_of_files
+    from warp_sp.scenes.scenario import scenario_id_of
+    from warp_sp.scenes.splits import SHARED_SCENARIOS, load_split, split_of_files
 
     sf = split_of_files()
     split_of = {Path(f).name[: -len(".xml.gz")]: sp for f, sp in sf.items()}
@@ -495,12 +495,12 @@ def hashed_order(files: list) -> list:
     of which files are already done, and spread over the collection's countries and sources."""
     import hashlib
 
-    from warp_sp.scenario import scenario_id_of
+    from warp_sp.scenes.scenario import scenario_id_of
     return sorted(files, key=lambda f: hashlib.sha1(scenario_id_of(f).encode()).hexdigest())
 
 
 def record_lockstep(args) -> int:
-    """``--lockstep P`` / ``--scene-cache DIR``: the expert recording with ``warp_sp.lockstep`` (P
+    """``--lockstep P`` / ``--scene-cache DIR``: the expert recording with ``warp_sp.sim.lockstep`` (P
     scenarios per evaluator call, on --device), from built or cached scenes.  Writes the same
     folder as the per-scenario recorder (parts/, scenes/, record.jsonl, samples.npz, manifest.json);
     per-sample ``eval_s`` is NaN (a batched cycle has no per-problem time), the manifest's
@@ -508,15 +508,15 @@ def record_lockstep(args) -> int:
     neither CommonRoad nor shapely is imported."""
     from tqdm import tqdm  # noqa: F401  (the lockstep's progress bar)
 
-    from warp_sp.closed_loop import _repair_tail, done_ids
-    from warp_sp.evaluator import BatchEvaluator
-    from warp_sp.lockstep import Lockstep, open_scene_cache, scene_items
-    from warp_sp.bev import BevConfig
-    from warp_sp.config import load_config
-    from warp_sp.params import SamplingGrid
-    from warp_sp.registry import PlannerOptions, make_planner
-    from warp_sp.scene_cache import CacheError
-    from warp_sp.sparse import bev_scene_of
+    from warp_sp.sim.closed_loop import _repair_tail, done_ids
+    from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.sim.lockstep import Lockstep, open_scene_cache, scene_items
+    from warp_sp.scenes.bev import BevConfig
+    from warp_sp.core.config import load_config
+    from warp_sp.core.params import SamplingGrid
+    from warp_sp.planners.registry import PlannerOptions, make_planner
+    from warp_sp.scenes.scene_cache import CacheError
+    from warp_sp.planners.sparse import bev_scene_of
 
     try:
         cache = open_scene_cache(args.scene_cache)
@@ -552,7 +552,7 @@ def record_lockstep(args) -> int:
                                  "t_range": list(grid.t_range)},
                 "cost_weights": asdict(cfg.weights), "splits": args.splits, "n_files": len(files),
                 "code_commit": git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.bev.BevScene)",
+                "dt": 0.1, "bev": "rendered on the fly from scenes/<id>.npz (warp_sp.scenes.bev.BevScene)",
                 "mode": "lockstep", "device": device, "threads": threads, "order": getattr(args, "order", "name"),
                 "scene_cache": None if cache is None else {"folder": str(cache.folder), "entries": len(cache),
                                                            "code_key": cache.index.get("code_key"),

@@ -18,7 +18,7 @@ selected on ``--select``: "auto" = the offline metrics (pB, then the cost ratio)
 --offline-val is given, else val_prior_mse.  --offline-val imports Warp; nothing else here does.
 
 The dataset's sampling box and BEV settings (manifest.json) go into the model config, hence into
-every checkpoint (the BEV contract: warp_sp.sparse refuses a renderer with other settings).
+every checkpoint (the BEV contract: warp_sp.planners.sparse refuses a renderer with other settings).
 
 Data loading: --workers N spawned worker processes render the BEVs (training.dataset.loader_kwargs;
 forked workers can deadlock in OpenCV).
@@ -55,9 +55,9 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from training.dataset import ExpertDataset, loader_kwargs, make_synthetic_dataset
-from warp_sp.cvae import (CVAE, CVAEConfig, CheckpointError, count_parameters, denormalize_x,
+from warp_sp.planners.cvae import (CVAE, CVAEConfig, CheckpointError, count_parameters, denormalize_x,
                           load_checkpoint, load_resnet18_weights, save_checkpoint)
-from warp_sp.runtime import set_threads
+from warp_sp.core.runtime import set_threads
 
 ABLATIONS = {"full": dict(prior="conditional", gen_weight=1.0),
              "no_gen": dict(prior="conditional", gen_weight=0.0),
@@ -282,7 +282,7 @@ def _bev_contract(ds: ExpertDataset, c: int, s: int) -> dict:
     checked against the rendered image shape (C, S, S)."""
     bev = dict(ds.bev_config)
     try:
-        from warp_sp.bev import BevConfig  # OpenCV; no Warp
+        from warp_sp.scenes.bev import BevConfig  # OpenCV; no Warp
         bev = BevConfig.from_dict(bev).to_dict()
     except ImportError:  # pragma: no cover - a synthetic-format dataset without OpenCV
         pass
@@ -356,7 +356,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.offline_val > 0 and str(args.offline_val_device).startswith("cuda"):
         # Warp's CUDA start before torch's: with Warp 1.5.1 and torch 2.11 (CUDA 13) on the device
         # machine, Warp's cuda_init failed (cuDeviceGetUuid entry point) once torch held the GPU.
-        from warp_sp.evaluator import init_warp  # imports Warp, only for the offline validation
+        from warp_sp.core.evaluator import init_warp  # imports Warp, only for the offline validation
         init_warp()
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():

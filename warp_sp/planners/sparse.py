@@ -1,0 +1,279 @@
+"""The Sparse Planner: CVAE-proposed end states on the shared evaluator, FOP-125 fallback.
+
+Per cycle (``SamplingPlanner.plan`` with a ``CVAESampler``):
+  1. render the 3-frame BEV stack of the current step (``warp_sp.scenes.bev``);
+  2. encode it once and decode N latents drawn from the prior p(z | BEV) in one batch;
+  3. clip the samples to the sampling box of the checkpoint (done by ``CVAE.decode_prior``);
+  4. hand the torch tensor, on the evaluator's device, zero-copy to the evaluator;
+  5. take the cheapest feasible sample;
+  6. if none is feasible, fall back to FOP on the 5 x 5 x 5 grid (counted as a fallback).
+
+The BEV contract: a checkpoint's config carries the BEV settings it was trained on
+(``CVAEConfig.bev``, copied from the dataset manifest) and its sampling box; the sampler renders
+with exactly those settings and refuses any other (:func:`check_bev_contract`).
+
+On CUDA the sampler replays one captured CUDA graph per cycle (encode + prior + decode, bf16
+autocast); the eager fp32 path is kept for the CPU.  Both draw their noise from the same seeded
+generator, so they propose the same samples up to bf16 rounding.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..scenes.bev import BevConfig, BevRenderer, BevScene, ego_pose_stack
+from .cvae import CVAE, CheckpointError, CVAEConfig, ego_input, load_checkpoint
+from ..core.evaluator import BatchEvaluator
+from ..core.params import SAMPLING_BOX, SamplingGrid
+from .sampling import GridSampler, SamplingPlanner
+from .base import PlanContext
+from ..core.paths import ASSETS
+
+DEFAULT_CHECKPOINT = ASSETS / "sp_default.pt"
+
+__all__ = ["CVAESampler", "DEFAULT_CHECKPOINT", "bev_config_of", "bev_scene_of", "check_bev_contract",
+           "make_sparse_planner"]
+
+
+def bev_scene_of(scene) -> BevScene:
+    """The BEV input of a scene, built anew on every call (the sampler keeps it per scene).
+
+    A ``BevScene`` is returned as it is.  A ``warp_sp.scenes.scenario.Scene`` gives its lanelets and
+    route from its CommonRoad scenario, its reference path, and its own obstacle prediction
+    (``scene.obstacles``: the obstacles the evaluator checks, with the recorded ego removed)."""
+    if isinstance(scene, BevScene):
+        return scene
+    cached = getattr(scene, "bev_scene", None)  # a cached scene (warp_sp.scenes.scene_cache) carries its own
+    if isinstance(cached, BevScene):
+        return cached
+    for attr in ("scenario", "route_lanelet_ids", "path", "obstacles"):
+        if not hasattr(scene, attr):
+            raise TypeError(f"bev_scene_of: expected a BevScene or a warp_sp.scenes.scenario.Scene, "
+                            f"got {type(scene).__name__} without .{attr}")
+    return BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
+                                    prediction=scene.obstacles)
+
+
+def bev_config_of(config: CVAEConfig) -> BevConfig:
+    """The BEV settings a model was trained on: ``config.bev`` if the checkpoint carries them,
+    else (checkpoints from before the contract) the defaults at ``image_size`` px with
+    ``in_channels`` frames, which is how those were trained."""
+    if config.bev:
+        try:
+            return BevConfig.from_dict(config.bev_dict)
+        except ValueError as e:
+            raise CheckpointError(f"the checkpoint's BEV settings cannot be read by this code: {e}") from None
+    return BevConfig(size_px=config.image_size, n_frames=config.in_channels)
+
+
+def check_bev_contract(config: CVAEConfig, bev_config: BevConfig, source: str = "the checkpoint") -> None:
+    """Refuse (CheckpointError, one line) a renderer whose images differ from the training BEVs."""
+    trained = bev_config_of(config)
+    if trained.image_fields() != bev_config.image_fields():
+        raise CheckpointError(f"BEV mismatch: {source} was trained on BEVs of {trained.describe()}, "
+                              f"the sampler would render {bev_config.describe()}")
+
+
+class CVAESampler:
+    """Samples N end states from the CVAE prior conditioned on the current BEV stack.
+
+    ctx.scene is a ``warp_sp.scenes.scenario.Scene`` or a ``BevScene``; its BEV scene and renderer are
+    built once and kept while the same scene object comes back (the closed loop passes one scene
+    per run).  ctx.ego_poses is the executed (k, 3) pose history.
+
+    bev_config: None = the checkpoint's (``bev_config_of``); anything else must match it.
+    graph: capture encode + prior + decode as one CUDA graph with static buffers (None = on
+        CUDA only).  On the CPU ``graph=True`` runs the same static-buffer code without capture.
+    amp: autocast dtype of the graph path: "auto" = bf16 on CUDA, fp32 on the CPU; None = fp32.
+    channels_last: convert the model's convolutions to channels_last (in place; None = on the CPU,
+        where oneDNN runs the ResNet about 1.2-1.4x faster that way: width 0.5 encodes in 16 ms of CPU
+        time instead of 23; the samples change by ~1e-6).
+    The noise is drawn by ``torch.randn`` from a generator seeded with ``seed`` (``reset()``
+    re-seeds it), outside the graph and in the same order as ``CVAE.sample``, so eager and graph
+    paths see the same noise.  With the graph path, ``propose`` returns the static output buffer,
+    overwritten by the next call.
+    temperature: scale of the prior's standard deviation (ours; 1 = the paper's sampler): the
+        noise is multiplied by it, so a wider prior covers more of the box with the same N."""
+
+    def __init__(self, model: CVAE, n: int, bev_config: Optional[BevConfig] = None, include_mean: bool = False,
+                 seed: int = 0, graph: Optional[bool] = None, amp="auto", channels_last: Optional[bool] = None,
+                 temperature: float = 1.0):
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"CVAESampler: n must be an int >= 1, got {n!r}")
+        if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+            raise ValueError(f"CVAESampler: temperature must be a number > 0, got {temperature!r}")
+        self.temperature = float(temperature)
+        if bev_config is None:
+            bev_config = bev_config_of(model.config)
+        else:
+            check_bev_contract(model.config, bev_config)
+        self.model = model.eval()
+        if (model.device.type == "cpu") if channels_last is None else channels_last:
+            model.to(memory_format=torch.channels_last)
+        self.n = n
+        self.bev_config = bev_config
+        self.include_mean = include_mean
+        self.name = f"cvae{n}"
+        self.seed = seed
+        dev = model.device
+        self.device = dev
+        self.graph = (dev.type == "cuda") if graph is None else bool(graph)
+        if amp == "auto":
+            amp = torch.bfloat16 if dev.type == "cuda" else None
+        if amp not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(f"CVAESampler: amp must be 'auto', None, torch.bfloat16 or torch.float16, got {amp!r}")
+        self.amp = amp if self.graph else None
+        self._scene_key = None  # the scene object whose renderer is cached (held, so its id stays unique)
+        self._renderer: Optional[BevRenderer] = None
+        shape = (1,) + bev_config.shape
+        # host image (pinned on CUDA) that the renderer writes into, and its device copy
+        self._bev_host = torch.zeros(shape, dtype=torch.uint8, pin_memory=dev.type == "cuda")
+        self._bev_np = self._bev_host.numpy()[0]
+        self._bev_t = self._bev_host if dev.type == "cpu" else torch.zeros(shape, dtype=torch.uint8, device=dev)
+        self._ego_t = torch.zeros((1, model.config.ego_dim), dtype=torch.float32, device=dev)  # unused without ego_state
+        self._eps = torch.zeros((n, model.config.latent_dim), dtype=torch.float32, device=dev)
+        self._out: Optional[torch.Tensor] = None
+        self._cuda_graph = None
+        self._gen = torch.Generator(device=dev)
+        self._gen.manual_seed(seed)
+        self.last_timings: dict = {}
+
+    def reset(self) -> None:
+        self._gen.manual_seed(self.seed)
+
+    def slot_copy(self) -> "CVAESampler":
+        """A sampler with this one's settings (model, N, BEV, seed, temperature, graph path) and its
+        own seed stream and renderer: one per lockstep slot, so a slot samples as this one would."""
+        return CVAESampler(self.model, self.n, bev_config=self.bev_config, include_mean=self.include_mean,
+                           seed=self.seed, graph=self.graph, amp=self.amp, temperature=self.temperature)
+
+    def draw_noise(self, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """The next cycle's (n, latent_dim) noise from this sampler's seed stream: standard normal
+        times the temperature, row 0 zeroed with include_mean (the prior mean); into ``out`` if given.
+        Every path (graph, eager through ``CVAE.sample``, the lockstep batch) draws the same."""
+        eps = torch.randn((self.n, self.model.config.latent_dim), generator=self._gen, device=self.device,
+                          dtype=torch.float32, out=out)
+        if self.temperature != 1.0:
+            eps.mul_(self.temperature)
+        if self.include_mean:
+            eps[0] = 0.0
+        return eps
+
+    # -- BEV ------------------------------------------------------------------------------------
+    def _renderer_for(self, scene) -> BevRenderer:
+        if self._renderer is None or self._scene_key is not scene:
+            self._renderer = BevRenderer(bev_scene_of(scene), self.bev_config)
+            self._scene_key = scene
+        return self._renderer
+
+    def render(self, ctx: PlanContext) -> np.ndarray:
+        """Render the current BEV stack into the sampler's host buffer and return it."""
+        if ctx.ego_poses is None:
+            raise ValueError("CVAESampler needs ctx.ego_poses (the executed pose history)")
+        poses = ego_pose_stack(ctx.ego_poses, n_frames=self.bev_config.n_frames)
+        return self._renderer_for(ctx.scene).render(ctx.step, poses, out=self._bev_np)
+
+    # -- graph path -------------------------------------------------------------------------------
+    def _body(self) -> torch.Tensor:
+        """What the graph holds: a pure function of the static buffers (bev, eps, ego)."""
+        ego = self._ego_t if self.model.config.ego_state else None
+        dev_type = self.device.type
+        with torch.autocast(device_type=dev_type, dtype=self.amp or torch.float32, enabled=self.amp is not None,
+                            cache_enabled=False):
+            return self.model.sample_from_noise(self._bev_t, self._eps, ego)
+
+    def _capture(self) -> None:
+        """Warm up on a side stream, then capture ``_body`` once (CUDA only)."""
+        cur = torch.cuda.current_stream(self.device)
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(cur)
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                self._body()
+        cur.wait_stream(side)
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            self._out = self._body()
+        self._cuda_graph = g
+
+    def _run_static(self) -> torch.Tensor:
+        self.draw_noise(out=self._eps)
+        if self.device.type != "cuda":
+            self._out = self._body()  # the graph path's code, without capture
+            return self._out
+        if self._cuda_graph is None:
+            # capture consumes no random numbers (the noise is an input), so the stream stays
+            # identical to the eager path's
+            self._capture()
+        self._cuda_graph.replay()
+        return self._out
+
+    # -- sampling ---------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def propose(self, ctx: PlanContext):
+        t = time.perf_counter()
+        self.render(ctx)
+        t1 = time.perf_counter()
+        x = self.sample_bev(ctx.problem.ego.as_array(), ctx.problem.v_target)
+        t2 = time.perf_counter()
+        self.last_timings = {"bev": t1 - t, "cvae": t2 - t1}
+        return x
+
+    @torch.inference_mode()
+    def sample_bev(self, ego_row: np.ndarray, v_target: float) -> torch.Tensor:
+        """The N samples of the BEV last rendered into the host buffer (``render``): upload, noise,
+        encode + prior + decode (the graph on CUDA), then wait for them.  ego_row: the ego's
+        (s, s_d, s_dd, d, d_d, d_dd) for an ego-state model."""
+        if self._bev_t is not self._bev_host:
+            self._bev_t.copy_(self._bev_host, non_blocking=True)
+        cfg = self.model.config
+        if cfg.ego_state:
+            self._ego_t.copy_(ego_input(cfg, ego_row, v_target), non_blocking=True)
+        if self.graph:
+            x = self._run_static()
+        else:
+            ego = self._ego_t if cfg.ego_state else None
+            x = self.model.sample(self._bev_t, self.n, include_mean=self.include_mean, generator=self._gen, ego=ego,
+                                  temperature=self.temperature)
+        if x.device.type == "cuda":
+            torch.cuda.synchronize(x.device)
+        return x.contiguous()
+
+
+def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
+                        include_mean: bool = False, model: Optional[CVAE] = None,
+                        bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
+                        fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False,
+                        temperature: float = 1.0, refine: int = 0, refine_when: str = "always") -> SamplingPlanner:
+    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
+    ``fallback_box`` (default: the paper's box).
+
+    The BEV is rendered with the checkpoint's settings (``bev_config`` must match them if given),
+    and the samples lie in the checkpoint's sampling box, whose horizon must fit the evaluator's
+    ``max_horizon``; either mismatch raises CheckpointError with one line."""
+    source = "the given model"
+    if model is None:
+        source = str(checkpoint or DEFAULT_CHECKPOINT)
+        model, _, _ = load_checkpoint(source, device=_torch_device(evaluator))
+    cfg = model.config
+    t_lo, t_hi = cfg.box_lo[2], cfg.box_hi[2]
+    if not (0.0 < t_lo and t_hi <= evaluator.config.max_horizon + 1e-9):
+        raise CheckpointError(f"{source}: its sampling box has T in [{t_lo:g}, {t_hi:g}] s, but the evaluator "
+                              f"accepts 0 < T <= max_horizon = {evaluator.config.max_horizon:g} s")
+    if bev_config is not None:
+        check_bev_contract(cfg, bev_config, source)
+    sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph,
+                          temperature=temperature)
+    fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
+    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start,
+                           refine=refine, refine_box=fallback_box or SAMPLING_BOX, refine_when=refine_when)
+
+
+def _torch_device(evaluator: BatchEvaluator) -> str:
+    d = evaluator.device
+    return "cpu" if d.is_cpu else f"cuda:{d.ordinal}"
