@@ -65,6 +65,7 @@ import warp as wp  # noqa: E402
 from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath  # noqa: E402
 from warp_sp.core.evaluator import BatchEvaluator, init_warp  # noqa: E402
 from warp_sp.core.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
+from warp_sp.core.params import is_grid_size  # noqa: E402
 from warp_sp.planners.sampling import GridSampler, make_fop  # noqa: E402
 from warp_sp.planners.base import PlanContext  # noqa: E402
 from warp_sp.app.provenance import git_info  # noqa: E402
@@ -160,13 +161,6 @@ def make_scene(m: int, seed: int = 7, ego_s: float = 10.0, ego_v: float = 10.0) 
     path = straight_path(400)
     obs = make_obstacles(path, m, ego_s=ego_s, seed=seed)
     return Scene(path=path, obstacles=obs, ego=EgoState(s=ego_s, s_d=ego_v, s_dd=0.0, d=0.0, d_d=0.0, d_dd=0.0))
-
-
-def is_grid_n(n: int) -> bool:
-    if n == 19040:
-        return True
-    k = round(n ** (1.0 / 3.0))
-    return k ** 3 == n
 
 
 def random_candidates(n: int, scene: Scene, seed: int, shape_prefix: tuple = ()) -> np.ndarray:
@@ -311,7 +305,7 @@ class Bench:
             for ev in evs.values():
                 ev.set_problem(sc.problem)
             for n in a.n:
-                modes = [md for md in a.modes if md != "grid" or is_grid_n(n)]
+                modes = [md for md in a.modes if md != "grid" or is_grid_size(n)]
                 for mode in modes:
                     if mode == "grid":
                         gs = GridSampler(SamplingGrid.for_n(n))
@@ -380,11 +374,11 @@ class Bench:
         sc = self.scene(m)
         n = a.batch_n
         Ps = a.batch_p if a.batch_p is not None else BATCH_P["cpu" if is_cpu else "cuda"]
-        modes = [md for md in a.modes if md != "grid" or is_grid_n(n)]
+        modes = [md for md in a.modes if md != "grid" or is_grid_size(n)]
         if is_cpu and "random" in modes and not a.cpu_batch_random:
             modes.remove("random")
             self.notes.append("batch random mode skipped on CPU (pass --cpu-batch-random)")
-        gs = GridSampler(SamplingGrid.for_n(n)) if is_grid_n(n) else None
+        gs = GridSampler(SamplingGrid.for_n(n)) if is_grid_size(n) else None
         for P in Ps:
             for e in evs.values():
                 e.set_problems(batch_problems(sc, P))

@@ -70,7 +70,7 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     from tqdm import tqdm
 
-    from warp_sp.app.cli import (EXIT_NOTHING_RAN, CliError, planner_labels, build_planner, check_checkpoint,
+    from warp_sp.app.cli import (EXIT_NOTHING_RAN, CliError, planner_labels, check_checkpoint,
                              check_device, check_n, thread_plan, fresh_run_dir, init_warp_quietly,
                              merge_scenarios, now, scenario_files, apply_threads, skip_reason, warm_up,
                              write_json, repo_relative, file_sha256)
@@ -87,9 +87,11 @@ def _main(argv=None) -> int:
     except ValueError as e:
         ap.error(f"argument --n: {e}")
     cfg = load_config(args.config, cost=args.cost)
-    device = check_device(args.device, args.verbose, need_torch=args.planner == "sp")
+    from warp_sp.planners.registry import get_spec
+    needs_checkpoint = get_spec(args.planner).needs_checkpoint
+    device = check_device(args.device, args.verbose, need_torch=needs_checkpoint)
     ckpt = None
-    if args.planner == "sp":
+    if needs_checkpoint:
         from warp_sp.planners.sparse import DEFAULT_CHECKPOINT
         ckpt = check_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
     if args.animate == "mp4":
@@ -138,7 +140,8 @@ def _main(argv=None) -> int:
         from warp_sp.app.viz import CycleRecorder, EvaluatorTap
         tap = EvaluatorTap(evaluator)
     try:
-        inner = build_planner(args.planner, args.n, tap or evaluator, checkpoint=ckpt, box=cfg.box)
+        from warp_sp.planners.registry import PlannerOptions, make_planner
+        inner = make_planner(args.planner, args.n, tap or evaluator, PlannerOptions(box=cfg.box, checkpoint=ckpt))
     except Exception as e:  # noqa: BLE001  e.g. a checkpoint whose BEV does not match the renderer
         raise CliError(f"{label} cannot be built: {type(e).__name__}: {str(e).splitlines()[0][:300]}") from None
     planner = CycleRecorder(inner, tap) if recording else inner

@@ -47,12 +47,9 @@ def peer_version() -> Optional[str]:
 
 def grid_dims(n: int) -> tuple[int, int, int]:
     """(num_width, num_speed, num_t) for a candidate count: a cube k^3 or the 19040 expert grid."""
-    if n == 19040:
-        return 34, 28, 20
-    k = round(n ** (1.0 / 3.0))
-    if k ** 3 != n:
-        raise ValueError(f"peer: N={n} is neither a cube nor 19040")
-    return k, k, k
+    from warp_sp.core.params import SamplingGrid
+    g = SamplingGrid.for_n(n)  # the grid planners' N rule (a cube k**3 or the dense expert)
+    return g.n_d, g.n_v, g.n_t
 
 
 @dataclass

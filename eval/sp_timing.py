@@ -152,7 +152,7 @@ def main(argv=None) -> int:
            for ex in execs}
     rows = []
     for n, ex in [(int(v), ex) for v in args.n.split(",") for ex in execs]:
-        planner = make_sparse_planner(n, evs[ex], model=model, warm_start=warm, temperature=temperature)
+        planner = make_sparse_planner(n, evs[ex], PlannerOptions(warm_start=warm, sp_temperature=temperature), model=model)
         stages: dict = {}
         totals = []
         prev = None

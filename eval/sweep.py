@@ -72,6 +72,15 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           sp_refine_when=opts.get("sp_refine_when", "always"))
 
 
+def fallback_label(n: int) -> str | None:
+    """The manifest's name of SP's fallback grid: "FOP-125 (5x5x5)", or None without one."""
+    if not n:
+        return None
+    from warp_sp.core.params import SamplingGrid
+    g = SamplingGrid.for_n(n)
+    return f"FOP-{n} ({g.n_d}x{g.n_v}x{g.n_t})"
+
+
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
           options: dict | None = None) -> None:
     from warp_sp.app.cli import apply_threads, init_warp_quietly
@@ -470,10 +479,11 @@ def _main(argv=None) -> int:
     if missing:
         ap.error(f"argument --n: no N given for {', '.join(missing)}")
     cfg = load_config(args.config, cost=args.cost)
-    device = check_device(args.device, args.verbose, need_torch="sp" in kinds)
+    learned = any(specs[k].needs_checkpoint for k in kinds)  # a planner that loads the CVAE checkpoint
+    device = check_device(args.device, args.verbose, need_torch=learned)
     from warp_sp.planners.sparse import DEFAULT_CHECKPOINT
     ckpt = str(args.checkpoint or DEFAULT_CHECKPOINT)
-    if "sp" in kinds:
+    if learned:
         check_checkpoint(ckpt)
     try:
         files = scenario_files(args.scenarios, args.limit)
@@ -496,9 +506,9 @@ def _main(argv=None) -> int:
     man_path = run_dir / "manifest.json"
     manifest = {"status": "started", "started": now(), "command": ["eval.sweep"] + list(argv if argv is not None
                                                                                        else sys.argv[1:]),
-                "planners": {k: list(nmap[k]) for k in kinds}, "fallback": "FOP-125 (5x5x5)",
-                "checkpoint": repo_relative(ckpt) if "sp" in kinds else None,
-                "checkpoint_sha256": file_sha256(ckpt) if "sp" in kinds else None,
+                "planners": {k: list(nmap[k]) for k in kinds}, "fallback": fallback_label(args.sp_fallback_n),
+                "checkpoint": repo_relative(ckpt) if learned else None,
+                "checkpoint_sha256": file_sha256(ckpt) if learned else None,
                 "scenarios": [Path(f).name for f in files],
                 "scenario_source": args.scenarios or "bundled", "workers": workers,
                 "threads": {**threads, "processes": workers},
@@ -523,7 +533,7 @@ def _main(argv=None) -> int:
         manifest["skipped"] = old.get("skipped", [])
     write_json(man_path, manifest)
 
-    from warp_sp.sim.closed_loop import done_ids
+    from warp_sp.sim.records import done_ids
     from warp_sp.scenes.scenario import scenario_id_of
     jobs = []
     for k in kinds:

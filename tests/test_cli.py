@@ -19,7 +19,7 @@ from eval.closed_loop import main as closed_loop_main
 from eval.sweep import build_parser as sweep_parser
 from eval.sweep import main as sweep_main
 from training.record import build_parser as record_parser
-from warp_sp.app.cli import (CliError, check_n, fresh_run_dir, is_grid_n, merge_scenarios, parse_n_spec, scenario_files,
+from warp_sp.app.cli import (CliError, check_n, fresh_run_dir, merge_scenarios, parse_n_spec, scenario_files,
                          scenario_root, split_names, thread_plan)
 from warp_sp.core.config import ConfigError, RunConfig, config_from_dict, config_to_dict, config_to_toml, grid_for, load_config
 
@@ -47,8 +47,9 @@ def _cli(args, timeout=600, env=None):
 # argument types
 # ------------------------------------------------------------------------------------------------
 def test_grid_sizes_and_n_specs():
-    assert [n for n in range(1, 1100) if is_grid_n(n)] == [k ** 3 for k in range(1, 11)]
-    assert is_grid_n(19040) and not is_grid_n(19041)
+    from warp_sp.core.params import is_grid_size
+    assert [n for n in range(1, 1100) if is_grid_size(n)] == [k ** 3 for k in range(1, 11)]
+    assert is_grid_size(19040) and not is_grid_size(19041) and not is_grid_size(0)
     check_n("sp", 130)  # any N for the CVAE sampler
     with pytest.raises(ValueError, match="130 is not a grid size of fop"):
         check_n("fop", 130)
@@ -347,7 +348,7 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
     assert 1e3 * max(w["warmup_s"] for w in man["warmup"]) > 20 * max(float(np.median(rec["cycle_times_ms"]))
                                                                      for recs in run.values() for rec in recs)
     assert man["threads"] == {"torch": 1, "warp_cpu": 2 if len(os.sched_getaffinity(0)) >= 2 else 1, "processes": 1}
-    assert all(w["threads"]["torch"] == 1 for w in man["warmup"])
+    assert all(w["threads"]["torch_threads"] == 1 and w["threads"]["opencv_threads"] == 1 for w in man["warmup"])
     import hashlib
     assert man["checkpoint"] == "warp_sp/assets/sp_default.pt"  # no machine path for the checkout's files
     assert man["checkpoint_sha256"] == hashlib.sha256((REPO / man["checkpoint"]).read_bytes()).hexdigest()
@@ -419,18 +420,18 @@ def test_config_reaches_planner_executed_cost_and_manifest(tmp_path, capsys):
     assert _err_line(capsys) == f"eval.closed_loop: error: --config: no such file: {tmp_path / 'nope.toml'}"
 
 
-def test_build_planner_uses_the_box():
-    from warp_sp.app.cli import build_planner
+def test_make_planner_uses_the_box():
     from warp_sp.core.evaluator import BatchEvaluator
+    from warp_sp.planners.registry import PlannerOptions, make_planner
     cfg = config_from_dict({"sampling": {"d_range": [-0.5, 0.5], "v_range": [2.0, 10.0]}})
     ev = BatchEvaluator(cfg.evaluator, device="cpu", cpu_threads=1)
     def sampling(p, v0=0.0):  # through the safety layer and the per-scene box
         return p.inner._planner(p.inner.options.box_for(v0))
 
-    fop = build_planner("fop", 216, ev, box=cfg.box)
+    fop = make_planner("fop", 216, ev, PlannerOptions(box=cfg.box))
     c = sampling(fop).sampler.candidates
     assert len(c) == 216 and c[:, 0].min() == -0.5 and c[:, 1].max() == 10.0 and c[:, 2].max() == 5.0
-    sp = build_planner("sp", 4, ev, box=cfg.box)
+    sp = make_planner("sp", 4, ev, PlannerOptions(box=cfg.box))
     assert sampling(sp).fallback.grid.d_range == (-0.5, 0.5) and sampling(sp).fallback.grid.size == 125
     assert thread_plan(None, 3) == {"torch": 1, "warp_cpu": 1} and thread_plan(4, 1) == {"torch": 4, "warp_cpu": 4}
 
@@ -439,7 +440,7 @@ def test_build_planner_uses_the_box():
 # --plot, --animate, --export-solution
 # ------------------------------------------------------------------------------------------------
 def test_recorder_keeps_each_cycles_candidates():
-    from warp_sp.app.cli import build_planner
+    from warp_sp.planners.registry import make_planner
     from warp_sp.sim.closed_loop import run_scenario
     from warp_sp.core.evaluator import BatchEvaluator
     from warp_sp.scenes.scenario import build_scene
@@ -448,7 +449,7 @@ def test_recorder_keeps_each_cycles_candidates():
     scene = build_scene(QUICK)
     ev = BatchEvaluator(device="cpu", cpu_threads=1)
     tap = EvaluatorTap(ev)
-    rec = CycleRecorder(build_planner("fop", 125, tap), tap)
+    rec = CycleRecorder(make_planner("fop", 125, tap), tap)
     r = run_scenario(scene, rec, max_cycles=6)
     cycles = rec.trace.cycles
     assert len(cycles) == len(r["cycle_times_ms"]) == 6
@@ -536,18 +537,18 @@ def test_every_flag_has_help_and_the_shared_flags_exist(parser):
 def test_console_scripts_point_at_mains(tmp_path):
     import tomllib
 
-    from warp_sp.app import cli
+    from warp_sp.app import programs
     proj = tomllib.loads((REPO / "pyproject.toml").read_text())
     scripts = proj["project"]["scripts"]
-    assert set(scripts) == set(cli.PROGRAMS)
+    assert set(scripts) == set(programs.PROGRAMS)
     for name, target in scripts.items():
         mod, fn = target.split(":")
         assert getattr(importlib.import_module(mod), fn).__name__ == name.replace("-", "_")
-        assert callable(importlib.import_module(cli.PROGRAMS[name]).main), name
+        assert callable(importlib.import_module(programs.PROGRAMS[name]).main), name
     # generic program folders are not installed packages
     assert proj["tool"]["setuptools"]["packages"]["find"]["include"] == ["warp_sp*", "kernels*"]
     # a console script runs the checkout's program from any folder
-    code = "import sys; from warp_sp.app.cli import sweep_entry; sys.argv = ['warp-sp-sweep', '--help']; sweep_entry()"
+    code = "import sys; from warp_sp.app.programs import sweep_entry; sys.argv = ['warp-sp-sweep', '--help']; sweep_entry()"
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert r.returncode == 0 and r.stdout.startswith("usage: eval.sweep"), r.stderr[-500:]

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.sim.closed_loop import executed_cost, load_records, run_many, run_scenario
+from warp_sp.sim.closed_loop import executed_cost, run_many, run_scenario
+from warp_sp.sim.records import load_records
 from warp_sp.core.containers import TRAJ, TRAJ_FIELDS, ObstaclePrediction
 from warp_sp.core.params import CostWeights
 from warp_sp.planners.base import PlanResult
@@ -232,14 +233,14 @@ def test_timed_v_target_with_the_ego_speed_hand_computed():
 def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
     """For every bundled scene whose goal opens later, the probed range meets the goal at the
     window's first step and the ego's first target speed does not exceed the nominal one."""
-    from warp_sp.sim.closed_loop import Episode, goal_windows, timed_goal
+    from warp_sp.sim.closed_loop import Episode, timed_goal
     from warp_sp.scenes.scenario import is_goal_reached
     seen = 0
     for sc in [build_scene(f) for f in FILES]:
         t = timed_goal(sc)
         if t is None:
             continue
-        assert any(w is not None and w[0] == t[2] for w in goal_windows(sc))
+        assert any(w is not None and w[0] == t[2] for w in sc.goal_windows())
         seen += 1
         s_lo, s_hi, k_lo, k_hi = t
         assert s_lo <= s_hi and k_lo <= k_hi and k_lo > sc.t_start

@@ -50,16 +50,23 @@ def test_bad_input():
         cost_terms([1.0], [0.0], [0.0], [0.0], [0.0], [0.0], [1.0], 10.0, weights=(0.1,))
 
 
-def test_executed_cost_of_the_closed_loop_agrees():
-    # the closed loop's executed-run cost must price a run exactly as cost_terms does
-    closed_loop = pytest.importorskip("warp_sp.sim.closed_loop")
-    rng = np.random.default_rng(4)
-    a = [rng.normal(size=30) for _ in range(6)] + [np.where(rng.random(30) < 0.2, np.inf, rng.uniform(1, 40, 30))]
-    w = CostWeights(w_v=0.3, w_d=50.0)
-    ref = closed_loop.executed_cost(11.0, *a, weights=w, dt=0.1)
-    got = terms_dict(cost_terms(*a, v_target=11.0, weights=w, dt=0.1))
-    for k, v in ref.items():
-        assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-12)
+def test_executed_cost_of_a_hand_computed_run():
+    """The closed loop's price of an executed run (three 0.1 s steps), computed by hand: every term
+    of Eq. 7 per executed state, the time term n dt, and no speed cost-to-go (t_tail prices a
+    plan's end speed, not a run's)."""
+    from warp_sp.sim.closed_loop import executed_cost
+    w = CostWeights(w_v=1.0, w_a=10.0, w_j=10.0, w_d=100.0, w_dist=0.1, w_t=1.0, w_lc=10.0, t_tail=5.0)
+    j = executed_cost(10.0, s_d=[10.0, 8.0, 12.0], s_dd=[0.0, -2.0, 1.0], d=[0.0, 1.0, -1.0], d_dd=[0.5, 0.0, 0.0],
+                      s_ddd=[0.0, 0.0, 2.0], d_ddd=[0.0, 0.0, 0.0], min_center_dist=[math.inf, 10.0, 20.0],
+                      weights=w, dt=0.1)
+    assert j["speed"] == pytest.approx(1.0 * (0 + 4 + 4) * 0.1)  # (v_t - s_d)^2 summed, no end-speed term
+    assert j["accel"] == pytest.approx(10.0 * (0.25 + 4 + 1) * 0.1)
+    assert j["jerk"] == pytest.approx(10.0 * 4 * 0.1)
+    assert j["obstacle"] == pytest.approx(100.0 * (math.exp(-1.0) + math.exp(-2.0)) * 0.1)  # the inf step adds 0
+    assert j["lateral"] == pytest.approx(10.0 * 2 * 0.1)
+    assert j["time"] == pytest.approx(0.3)
+    assert j["total"] == pytest.approx(0.8 + 5.25 + 4.0 + 10.0 * (math.exp(-1.0) + math.exp(-2.0)) + 2.0 + 0.3)
+    assert executed_cost(10.0, *([[]] * 7), weights=w)["total"] == 0.0  # no executed step, no cost
 
 
 def test_speed_cost_to_go_only_for_a_plan_with_an_end_speed():

@@ -311,7 +311,7 @@ def test_bounded_steps_kernel_equals_the_unbounded_one_on_cuda():
 
 def _bundled_scenes():
     """The bundled scenarios: from the scene cache ``WARP_SP_BUNDLED_CACHE`` (default
-    build/scene_cache/bundled, built with ``python -m warp_sp.scenes.scene_cache build --files
+    build/scene_cache/bundled, built with ``python tools/scene_cache.py build --files
     data/scenarios/*.xml.gz --out build/scene_cache/bundled``) where it exists, else built from the
     files (needs CommonRoad, which the GPU machine lacks).  Both loops below run on the same scene
     objects, so the cache's precision does not enter the comparison."""

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_sp.sim.closed_loop import load_records, run_scenario
+from warp_sp.sim.closed_loop import run_scenario
+from warp_sp.sim.records import load_records
 from warp_sp.core.evaluator import BatchEvaluator
 from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem, run_lockstep, scene_items
 from warp_sp.core.params import EvalConfig, SamplingGrid

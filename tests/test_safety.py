@@ -144,16 +144,38 @@ class _FakeScene:
         self.s_route_end = 1e9
         self.goal_reachable = True
 
+        # the checks of the scene protocol (warp_sp.scenes.protocol.SceneLike); a test replaces them
+        self.off_road_fn = lambda x, y, th, el, ew: False
+        self.goal_fn = lambda x, y, th, v, step: False
+        self.path_end_fn = None  # None: within 3 m of s_route_end
+
     def problem(self, ego, t0):
         return PlanningProblem(self.path, self.obstacles, ego, self.v_target, t0)
+
+    def collides(self, x, y, heading, step, ego_length, ego_width):
+        return False
+
+    def min_obstacle_distance(self, x, y, heading, step, ego_length, ego_width):
+        return float("inf")
+
+    def min_center_distance(self, x, y, step):
+        return float("inf")
+
+    def off_road(self, x, y, heading, ego_length, ego_width):
+        return self.off_road_fn(x, y, heading, ego_length, ego_width)
+
+    def is_goal_reached(self, x, y, heading, speed, step):
+        return self.goal_fn(x, y, heading, speed, step)
+
+    def reached_path_end(self, s):
+        return s >= self.s_route_end - 3.0 if self.path_end_fn is None else self.path_end_fn(s)
+
+    def goal_windows(self):
+        return []
 
 
 def test_episode_records_layers_and_the_papers_failure(ev, monkeypatch):
     import warp_sp.sim.closed_loop as cl
-    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
     for enabled in (True, False):
         inner = Switchable(ev)
         planner = SafePlanner(inner, SafetyConfig(enabled=enabled))
@@ -179,26 +201,27 @@ def test_a_start_outside_the_drivable_area_arms_the_off_road_check_later(ev, mon
     first executed pose inside the area, and leaving after that still ends the run "off_road"."""
     import warp_sp.sim.closed_loop as cl
     from warp_sp.scenes.scenario import EGO_LENGTH
-    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "is_goal_reached", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
     road = [8.0, 30.0]  # [m] the road's x extent; the start pose x = 10 has its rear at 7.7 m
-    monkeypatch.setattr(cl, "off_road", lambda sc, x, y, th, el=EGO_LENGTH, ew=0.0: not (
-        road[0] <= x - 0.5 * el and x + 0.5 * el <= road[1]))
+
+    def scene(n_steps):
+        sc = _FakeScene(n_steps=n_steps)
+        sc.off_road_fn = lambda x, y, th, el, ew: not (road[0] <= x - 0.5 * el and x + 0.5 * el <= road[1])
+        return sc
+
     planner = SafePlanner(make_fop(125, ev), SafetyConfig())
     planner.reset()
-    rec = cl.run_scenario(_FakeScene(n_steps=60), planner)
+    rec = cl.run_scenario(scene(60), planner)
     assert rec["start_off_road"] and rec["reason"] == "off_road"
     assert 2.0 < rec["n_cycles"] * 0.1 < 4.0  # left at x + 2.3 m > 30 m, about 17 m from the start at 8 m/s
     # never inside: never armed, the run goes on to its time budget
     road[:] = [50.0, 60.0]
     planner.reset()
-    rec = cl.run_scenario(_FakeScene(n_steps=20), planner)
+    rec = cl.run_scenario(scene(20), planner)
     assert rec["start_off_road"] and rec["reason"] == "timeout" and rec["n_cycles"] == 20
     # a start inside is armed from the first step: the same road end, the same failure
     road[:] = [0.0, 30.0]
     planner.reset()
-    rec = cl.run_scenario(_FakeScene(n_steps=60), planner)
+    rec = cl.run_scenario(scene(60), planner)
     assert not rec["start_off_road"] and rec["reason"] == "off_road"
 
 
@@ -207,16 +230,14 @@ def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev, mon
     DEU_Flensburg-64_1_T-1), reaching the route end does not end the run before the goal can be
     met; once the ego is past the range it does."""
     import warp_sp.sim.closed_loop as cl
-    monkeypatch.setattr(cl, "collides", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "off_road", lambda *a, **k: False)
-    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
-    monkeypatch.setattr(cl, "reached_path_end", lambda sc, s: s >= 12.0)  # the ego starts at s = 10
 
     def run(timing, goal):
-        monkeypatch.setattr(cl, "is_goal_reached", lambda sc, x, y, th, v, step: goal(x, step))
+        sc = _FakeScene(n_steps=60)
+        sc.path_end_fn = lambda s: s >= 12.0  # the ego starts at s = 10
+        sc.goal_fn = lambda x, y, th, v, step: goal(x, step)
         planner = SafePlanner(make_fop(125, ev), SafetyConfig())
         planner.reset()
-        ep = Episode(_FakeScene(n_steps=60), "x", goal_timing=False)
+        ep = Episode(sc, "x", goal_timing=False)
         ep.timing = timing  # (s_lo, s_hi, k_lo, k_hi): what timed_goal finds for a real goal
         while not ep.done:
             ep.advance(planner.plan(ep.context()), 1.0)
@@ -241,9 +262,9 @@ def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(mo
     import warp_sp.sim.closed_loop as cl
     from warp_sp.scenes.scenario import EGO_LENGTH, EGO_WIDTH, PATH_END_TOL
     road_end, half_width = 30.0, 1.75  # the map: x in [0, 30], |y| <= 1.75 (the path is the x axis)
-    monkeypatch.setattr(cl, "off_road", lambda sc, x, y, th, el=EGO_LENGTH, ew=EGO_WIDTH: not (
-        x + 0.5 * el <= road_end + 1e-9 and x - 0.5 * el >= 0.0 and abs(y) + 0.5 * ew <= half_width + 1e-9))
     sc = _FakeScene()
+    sc.off_road_fn = lambda x, y, th, el, ew: not (
+        x + 0.5 * el <= road_end + 1e-9 and x - 0.5 * el >= 0.0 and abs(y) + 0.5 * ew <= half_width + 1e-9)
     sc.s_route_end = road_end
     ep = Episode(sc, "x", goal_timing=False)
 
@@ -290,7 +311,7 @@ def test_speed_box_adapts_to_fast_scenes_only(ev):
     slow = PlanContext(problem=_problem(EgoState(s=10, s_d=5, s_dd=0, d=0, d_d=0, d_dd=0)), step=0, scene=S(5.0))
     assert fop.plan(slow).end_state[1] <= 14.0
     assert sorted(fop.inner._by_top) == [14.0, 30.0]
-    with pytest.raises(ValueError, match="not a cube"):
+    with pytest.raises(ValueError, match="130 is not a grid size of fop"):
         make_planner("fop", 130, ev)
     with pytest.raises(ValueError, match="unknown planner"):
         get_spec("nope")
@@ -312,9 +333,6 @@ def test_the_planners_weights_price_the_executed_run(monkeypatch):
     """run_scenario prices the executed run with the planner's own EvalConfig weights."""
     import warp_sp.sim.closed_loop as cl
     from warp_sp.core.params import CostWeights
-    for name in ("collides", "is_goal_reached", "off_road"):
-        monkeypatch.setattr(cl, name, lambda *a, **k: False)
-    monkeypatch.setattr(cl, "min_obstacle_distance", lambda *a, **k: float("inf"))
     recs = {}
     for w_t in (1.0, 5.0):
         ev = BatchEvaluator(EvalConfig(weights=CostWeights(w_t=w_t)), device="cpu", cpu_threads=1)

@@ -716,7 +716,7 @@ def test_lane_change_into_the_goal_lane_holds_the_goal_heading(sid):
     straight freeway).  Now the lane change spans the section: on the path, some point of the goal
     region has the goal's heading, and the path stays almost straight."""
     from warp_sp.scenes.scenario import GOAL_POSE_MIN_M, goal_pose_length
-    from warp_sp.scenes.scene_cache import GoalArrays
+    from warp_sp.scenes.goal import GoalArrays
 
     sc = build_scene(_shared(sid + ".xml.gz"))
     g = GoalArrays.from_commonroad(sc.goal)
@@ -806,7 +806,7 @@ def test_initial_pose_of_every_bundled_file_is_on_road():
 def test_rect_overlap_agrees_with_shapely():
     import shapely
 
-    from warp_sp.scenes.scenario import _rect_coords, rect_overlap
+    from warp_sp.scenes.geometry import rect_corners, rect_overlap
 
     rng = np.random.default_rng(7)
     n = 20000
@@ -822,17 +822,17 @@ def test_rect_overlap_agrees_with_shapely():
     phi = rng.uniform(-math.pi, math.pi, n)
     u = np.stack([np.cos(phi), np.sin(phi)], -1)
     lo, hi = np.zeros(n), np.full(n, 20.0)
-    P1 = shapely.polygons(_rect_coords(x1, y1, h1, L1, W1))
+    P1 = shapely.polygons(rect_corners(x1, y1, h1, L1, W1))
     for _ in range(45):
         mid = 0.5 * (lo + hi)
-        P2 = shapely.polygons(_rect_coords(x1 + mid * u[:, 0], y1 + mid * u[:, 1], h2, L2, W2))
+        P2 = shapely.polygons(rect_corners(x1 + mid * u[:, 0], y1 + mid * u[:, 1], h2, L2, W2))
         hit = shapely.intersects(P1, P2)
         lo, hi = np.where(hit, mid, lo), np.where(hit, hi, mid)
     push = rng.choice([-1.0, 1.0], n) * 10 ** rng.uniform(-6, -2, n)
     r = hi + push
     x2 = np.where(near, x1 + r * u[:, 0], x2)
     y2 = np.where(near, y1 + r * u[:, 1], y2)
-    P2 = shapely.polygons(_rect_coords(x2, y2, h2, L2, W2))
+    P2 = shapely.polygons(rect_corners(x2, y2, h2, L2, W2))
     ref = shapely.intersects(P1, P2)
     got = rect_overlap(x1, y1, h1, L1, W1, x2, y2, h2, L2, W2)
     assert got.shape == (n,) and got.dtype == bool

@@ -20,8 +20,10 @@ from warp_sp.sim.lockstep import TIMING_KEYS
 from warp_sp.core.params import EvalConfig
 from warp_sp.planners.sampling import make_fop
 from warp_sp.scenes.scenario import EGO_LENGTH, EGO_WIDTH, build_scene, collides, is_goal_reached, min_obstacle_distance
-from warp_sp.scenes.scene_cache import (_QUANTA, OFFROAD_TOL_M, CacheConfig, CacheError, GoalArrays, SceneCache, _corners, build_cache,
-                                 cache_scene, load_scene, pack_chunks, save_scene)
+from warp_sp.scenes.geometry import OFFROAD_TOL_M, rect_corners
+from warp_sp.scenes.goal import GoalArrays
+from warp_sp.scenes.scene_cache import (_QUANTA, CacheConfig, CacheError, SceneCache, build_cache, cache_scene,
+                                        load_scene, pack_chunks, save_scene)
 from warp_sp.planners.sparse import bev_scene_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -204,7 +206,7 @@ def test_off_road_agrees_with_shapely_reference(scenes, exact):
             th = p.theta[i] + rng.uniform(-0.6, 0.6)
             x, y = p.x[i] - math.sin(p.theta[i]) * d, p.y[i] + math.cos(p.theta[i]) * d
             # off road: a part of the footprint farther than OFFROAD_TOL_M from every lanelet
-            area = shapely.Polygon(_corners(x, y, th, EGO_LENGTH, EGO_WIDTH)).difference(union_tol).area
+            area = shapely.Polygon(rect_corners(x, y, th, EGO_LENGTH, EGO_WIDTH)).difference(union_tol).area
             if 1e-12 < area < 1e-4:
                 continue  # excursions below a square centimetre: either answer is right
             ref = area >= 1e-4

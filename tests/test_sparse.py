@@ -10,6 +10,7 @@ from warp_sp.core.params import EvalConfig
 from warp_sp.planners.sampling import SamplingPlanner
 from warp_sp.planners.base import PlanContext
 from warp_sp.core.refpath import straight_path
+from warp_sp.planners.options import PlannerOptions
 from warp_sp.planners.sparse import CVAESampler, make_sparse_planner
 
 
@@ -73,7 +74,7 @@ def test_sparse_planner_with_checkpoint_plans_feasibly(tmp_path):
     m = _model(1)
     save_checkpoint(ck, m, fp16=True)
     ev = BatchEvaluator(EvalConfig())
-    planner = make_sparse_planner(32, ev, checkpoint=ck)
+    planner = make_sparse_planner(32, ev, PlannerOptions(checkpoint=str(ck)))
     for step in range(3):
         ctx = PlanContext(PlanningProblem(prob.path, prob.obstacles, prob.ego, 13.5, step), step,
                           ego_poses=np.array([[10.0, 0.0, 0.0]] * (step + 1)), scene=bev)
@@ -181,7 +182,7 @@ def test_temperature_scales_the_prior_noise_on_both_paths():
     with pytest.raises(ValueError, match="temperature"):
         CVAESampler(m, 4, temperature=0.0)
     # the lockstep batch (one encode of all stacks) applies it too, per slot's own noise stream
-    from warp_sp.sim.lockstep import cvae_propose_batch
+    from warp_sp.planners.sparse import cvae_propose_batch
     mk = lambda seed: CVAESampler(m, 24, include_mean=True, seed=seed, graph=False, temperature=2.5)  # noqa: E731
     batch = cvae_propose_batch([mk(7), mk(8)], [c, _ctx(prob, bev, 1)])
     alone = torch.stack([mk(7).propose(c), mk(8).propose(_ctx(prob, bev, 1))])
@@ -201,7 +202,7 @@ def test_bev_contract_is_checked_when_the_sampler_is_built(tmp_path):
     save_checkpoint(ck, small)
     ev = BatchEvaluator(EvalConfig())
     with pytest.raises(CheckpointError) as e:
-        make_sparse_planner(8, ev, checkpoint=ck, bev_config=BevConfig())
+        make_sparse_planner(8, ev, PlannerOptions(checkpoint=str(ck)), bev_config=BevConfig())
     assert str(ck) in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(CheckpointError, match="v_route=90"):
         check_bev_contract(small.config, BevConfig(size_px=64, v_route=90))
@@ -232,6 +233,7 @@ def test_sampler_keeps_one_bev_scene_per_scene_and_writes_nothing_on_it():
     from warp_sp.scenes.scenario import build_scene
     f = sorted((Path(__file__).resolve().parents[1] / "data" / "scenarios").glob("*.xml.gz"))[0]
     scene = build_scene(f)
+    scene.bev_scene  # the scene's own BEV scene, built on first use (SceneLike.bev_scene)
     before = set(vars(scene))
     s = CVAESampler(_model(), 4)
     pose = np.array([list(scene.initial_pose[:3])])

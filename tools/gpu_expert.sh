@@ -6,7 +6,7 @@
 # machine stays warm for 30 s after a call, and what a call left in ignored folders of the tree
 # (build/, .device/) is still there in the next call on the same machine.  So:
 #
-#   here:  python -m warp_sp.scenes.scene_cache pack build/scene_cache/trainval --out build/chunks --chunk-mib 9
+#   here:  python tools/scene_cache.py pack build/scene_cache/trainval --out build/chunks --chunk-mib 9
 #          (four chunks of 10-11.6 MiB and 2.8 MiB on disk, BEV maps included: the 64 MiB of a call are
 #          counted in disk blocks, so check `du -sk` of the tree, .device and the chunk before a call)
 #   What ran on 2026-12-21 (one H200, 1 098 s of device time from the first start to the last file):
@@ -85,7 +85,7 @@ train)
     cp "$DS"/samples.npz "$DS"/manifest.json "$DEV/ds/" && cp "$DS"/stats.json "$DEV/ds/" 2>/dev/null
     pids=""
     for c in ${CHUNKS:-build/chunks/chunk-*}; do
-      python3 -m warp_sp.scenes.scene_cache export-bev "$c" --out "$DEV/ds/scenes" >> "$RUNS/dataset/merge.log" 2>&1 & pids="$pids $!"
+      python3 tools/scene_cache.py export-bev "$c" --out "$DEV/ds/scenes" >> "$RUNS/dataset/merge.log" 2>&1 & pids="$pids $!"
     done
     for p in $pids; do wait "$p" || { echo "gpu_expert.sh train: export-bev failed" >&2; exit 2; }; done
     echo "== $(ls "$DEV/ds/scenes" | wc -l) BEV scenes exported in $(( $(date +%s) - T0 )) s"
@@ -94,7 +94,7 @@ train)
     ls "$DEV"/rec/*.tar >/dev/null 2>&1 || { echo "gpu_expert.sh train: no recorded chunks in $DEV/rec" >&2; exit 2; }
     # the BEV scenes from the chunks' BEV maps (compact: 30 MiB for 1 903 scenes in the cache, 36 MiB exported)
     for c in ${CHUNKS:-build/chunks/chunk-*}; do
-      python3 -m warp_sp.scenes.scene_cache export-bev "$c" --out "$DEV/scenes" >> "$RUNS/dataset/merge.log" 2>&1 \
+      python3 tools/scene_cache.py export-bev "$c" --out "$DEV/scenes" >> "$RUNS/dataset/merge.log" 2>&1 \
         || { echo "gpu_expert.sh train: export-bev $c failed" >&2; exit 2; }
     done
     bash tools/record_gpu.sh merge "$DEV/ds" "$DEV/scenes" "$DEV"/rec/*.tar >> "$RUNS/dataset/merge.log" 2>&1 \

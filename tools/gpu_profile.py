@@ -199,7 +199,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     import warp as wp
     bounds = apply_launch_bounds(a.launch_bounds) if a.launch_bounds else {}
-    from eval.bench import is_grid_n, make_scene, random_candidates
+    from eval.bench import make_scene, random_candidates
+    from warp_sp.core.params import is_grid_size
     from warp_sp.core.evaluator import BatchEvaluator, init_warp
     from warp_sp.core.params import EvalConfig, SamplingGrid
     from warp_sp.planners.sampling import GridSampler
@@ -227,7 +228,7 @@ def main(argv=None):
         if variant == "copy":
             ev.best_readback = "copy"
         ev.set_problem(sc.problem)
-        if grid and is_grid_n(n):
+        if grid and is_grid_size(n):
             gs = GridSampler(SamplingGrid.for_n(n))
             cand, factors, mode = gs.candidates, gs.factors, "grid"
         else:

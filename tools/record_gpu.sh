@@ -19,7 +19,7 @@
 #     BevScene arrays) and, from a cache, problems/<id>.npz from SCENES, then merges samples.npz and the statistics
 #     (python -m training.record --merge-only).  SCENES is the full scene cache (a folder with
 #     index.json: export-bev runs here) or a folder of BevScene .npz files written earlier with
-#     python -m warp_sp.scenes.scene_cache export-bev CACHE --out FOLDER (what a GPU call carries: ~4 MiB).
+#     python tools/scene_cache.py export-bev CACHE --out FOLDER (what a GPU call carries: ~4 MiB).
 set -euo pipefail
 
 mode="${1:-}"
@@ -84,7 +84,7 @@ merge)
         rm -rf "$tmp"
     done
     if [ -f "$cache/index.json" ]; then
-        python3 -m warp_sp.scenes.scene_cache export-bev "$cache" --out "$dataset/scenes"
+        python3 tools/scene_cache.py export-bev "$cache" --out "$dataset/scenes"
     elif [ -d "$cache" ]; then
         cp "$cache"/*.npz "$dataset/scenes/"
     else

@@ -6,7 +6,7 @@
 #   carry: .device/warp-1.5.1.tar.xz (../shared/device/make-warp-payload.sh .device) and the cache
 #   OUT=$OUT [CACHE=.device/cache] [REC_S=200] [BUDGET=560] [EPOCHS=30] [MODELS="NAME:ABLATION:WIDTH[:ego] ..."]
 #       [OVAL=256] [CONFIG=file.toml] [DEVICE=cuda] [NO_PAYLOAD=1] bash tools/record_train_gpu.sh
-#   (the cache: python -m warp_sp.scenes.scene_cache build --files ... --out DIR, without its chunks/)
+#   (the cache: python tools/scene_cache.py build --files ... --out DIR, without its chunks/)
 set -uo pipefail
 T0=$(date +%s)
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warp_cache

@@ -6,7 +6,7 @@
 #   bash tools/sp_model_sweep.sh OUT "NS" WARM NAME=CKPT [NAME=CKPT ...]
 #       NS    SP sample counts, e.g. "64" or "1,8,16,64,125"
 #       WARM  on (ours, the default) | off (the paper's SP)
-#   env: CACHE (default build/scene_cache/test; python -m warp_sp.scenes.scene_cache build --splits test
+#   env: CACHE (default build/scene_cache/test; python tools/scene_cache.py build --splits test
 #        --out build/scene_cache/test), P (lockstep batch, default 64), THREADS (default 2),
 #        TEMPERATURE (the prior's sampling temperature, --sp-temperature; default 1, the paper; a run
 #        with another one goes to OUT/<model>_t<TEMPERATURE>[_nowarm]), SCENARIOS (default test),

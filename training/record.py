@@ -89,7 +89,8 @@ def part_arrays(rows: list) -> dict:
 
 
 def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False) -> None:
-    from warp_sp.app.cli import apply_threads, build_planner, init_warp_quietly
+    from warp_sp.app.cli import apply_threads, init_warp_quietly
+    from warp_sp.planners.registry import PlannerOptions, make_planner
     from warp_sp.core.config import RunConfig
     from warp_sp.core.evaluator import BatchEvaluator
 
@@ -98,7 +99,7 @@ def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, v
     _WORKER["threads"] = apply_threads(threads)
     _WORKER["config"] = cfg
     ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
-    _WORKER["planner"] = RecordingPlanner(build_planner("fop", n_grid, ev, box=cfg.box))
+    _WORKER["planner"] = RecordingPlanner(make_planner("fop", n_grid, ev, PlannerOptions(box=cfg.box)))
     _WORKER["warm"] = False
 
 
@@ -283,12 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
 def problem_of(scene, sid: str) -> dict:
     """problems/<id>.npz arrays of a built or cached scene, exactly as the recorder writes them."""
     from training.dataset import problem_arrays
-    if getattr(scene, "bev_arrays", True) is not None:
-        from warp_sp.planners.sparse import bev_scene_of
-        origin = bev_scene_of(scene).origin
-    else:  # a cache chunk packed with --drop-bev: its origin is the BEV origin it was cached with
-        origin = scene.origin
-    return problem_arrays(scene.path, scene.v_target, origin, sid, scene.t_start, scene.n_steps)
+    return problem_arrays(scene.path, scene.v_target, scene.bev_origin, sid, scene.t_start, scene.n_steps)
 
 
 def export_problems(cache_dir, out, ids) -> int:
@@ -390,7 +386,7 @@ def _main(argv=None) -> int:
         stats = statistics(out, grid)
         print(json.dumps({"counts": counts, "stats": stats}))
         return 0
-    from warp_sp.sim.closed_loop import done_ids
+    from warp_sp.sim.records import done_ids
     done = done_ids(jsonl)
     todo = [f for f in files if scenario_id_of(f) not in done]
     workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
@@ -508,7 +504,7 @@ def record_lockstep(args) -> int:
     neither CommonRoad nor shapely is imported."""
     from tqdm import tqdm  # noqa: F401  (the lockstep's progress bar)
 
-    from warp_sp.sim.closed_loop import _repair_tail, done_ids
+    from warp_sp.sim.records import _repair_tail, done_ids
     from warp_sp.core.evaluator import BatchEvaluator
     from warp_sp.sim.lockstep import Lockstep, open_scene_cache, scene_items
     from warp_sp.scenes.bev import BevConfig
@@ -516,7 +512,6 @@ def record_lockstep(args) -> int:
     from warp_sp.core.params import SamplingGrid
     from warp_sp.planners.registry import PlannerOptions, make_planner
     from warp_sp.scenes.scene_cache import CacheError
-    from warp_sp.planners.sparse import bev_scene_of
 
     try:
         cache = open_scene_cache(args.scene_cache)
@@ -575,8 +570,8 @@ def record_lockstep(args) -> int:
             fh.flush()
             return
         r = rows.pop(sid, [])
-        if getattr(scene, "bev_arrays", True) is not None:  # chunks packed with --drop-bev: scenes/ from export-bev
-            bev_scene_of(scene).save(out / "scenes" / f"{sid}.npz")
+        if scene.has_bev:  # chunks packed with --drop-bev: scenes/ from export-bev
+            scene.bev_scene.save(out / "scenes" / f"{sid}.npz")
         np.savez_compressed(out / "problems" / f"{sid}.npz", **problem_of(scene, sid))
         n = len(r)
         part = part_arrays(r)

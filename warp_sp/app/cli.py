@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
+from ..core.errors import UsageError
 from ..core.paths import CHECKOUT as REPO, DATA
 
 BUNDLED_SCENARIOS = DATA / "scenarios"
@@ -29,15 +30,13 @@ def planner_labels() -> dict:
     return {sp.kind: sp.label for sp in planner_specs()}
 #: Largest N accepted on the command line (any planner).
 MAX_N = 1_000_000
-#: The dense expert grid (34 x 28 x 20), the one non-cubic grid size.
-EXPERT_N = 19040
 
 EXIT_USAGE = 2  # bad arguments or input (argparse uses 2 too)
 EXIT_NOTHING_RAN = 3  # every scenario was skipped or failed
 
 
-class CliError(Exception):
-    """A one-line message for the user; the command exits with status 2 and no traceback."""
+#: A one-line message for the user; the command exits with status 2 and no traceback.
+CliError = UsageError
 
 
 # ------------------------------------------------------------------------------------------------
@@ -66,26 +65,13 @@ def n_value(text: str) -> int:
     return v
 
 
-def is_grid_n(n: int) -> bool:
-    """Whether n is a grid size of the grid planners: a cube k**3 or the 19040 expert grid."""
-    if n == EXPERT_N:
-        return True
-    k = round(n ** (1.0 / 3.0))
-    return any((k + d) ** 3 == n for d in (-1, 0, 1) if k + d >= 1)
-
-
 def check_n(kind: str, n: int) -> None:
-    """Raise ValueError (a one-line reason) if planner ``kind`` cannot run with N = n."""
+    """Raise ValueError (a one-line reason) if planner ``kind`` cannot run with N = n (its
+    ``PlannerSpec.check_n``: the grid planners' rule is ``warp_sp.core.params.check_grid_size``)."""
     if not isinstance(n, int) or not 1 <= n <= MAX_N:
         raise ValueError(f"{n!r} is out of range 1..{MAX_N}")
     from ..planners.registry import get_spec
-    spec = get_spec(kind)
-    if spec.valid_n is not None:
-        try:
-            spec.valid_n(n)
-        except ValueError:
-            raise ValueError(f"{n} is not a grid size of {kind}; allowed: a cube k**3 (125, 216, 343, 512, 729, "
-                             f"1000, ...) or {EXPERT_N}") from None
+    get_spec(kind).check_n(n)
 
 
 def planner_list(text: str) -> list:
@@ -312,52 +298,22 @@ def thread_plan(threads: Optional[int], workers: int = 1) -> dict:
     return {"torch": 1, "warp_cpu": default_threads(workers)}
 
 
-def set_threads(n: int) -> dict:
-    """Set torch's CPU thread counts explicitly: the intra-op pool to n and, where still
-    possible (before the first parallel work of the process), the inter-op pool.  Warp's CPU
-    launches are spread by the evaluator's own pool, whose size is ``BatchEvaluator``'s
-    ``cpu_threads`` argument.  Returns the torch counts in force."""
-    import torch
-
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"threads must be >= 1, got {n}")
-    torch.set_num_threads(n)
-    try:
-        torch.set_num_interop_threads(n)
-    except RuntimeError:  # already set, or parallel work has started
-        pass
-    return {"torch": int(torch.get_num_threads()), "torch_interop": int(torch.get_num_interop_threads())}
-
-
 def apply_threads(plan: dict) -> dict:
-    """``set_threads(plan["torch"])``; returns every count in force (torch, torch_interop,
-    warp_cpu) for the manifest."""
-    return {**set_threads(plan["torch"]), "warp_cpu": int(plan["warp_cpu"])}
+    """Set the process's thread counts from a ``thread_plan`` (``warp_sp.core.runtime.set_threads``:
+    torch's intra- and inter-op pools and OpenCV's); returns every count in force, with the Warp
+    evaluator's ``warp_cpu``, for the manifest."""
+    from ..core.runtime import set_threads
+    return {**set_threads(int(plan["torch"])), "warp_cpu": int(plan["warp_cpu"])}
 
 
 # ------------------------------------------------------------------------------------------------
 # planners and warm-up
 # ------------------------------------------------------------------------------------------------
-def build_planner(kind: str, n: int, evaluator, checkpoint=None, box=None, options=None):
-    """The planner of ``kind`` with N = n on ``evaluator``, from the registry
-    (``warp_sp.planners.registry.make_planner``: safety layer and speed-adaptive box included).  ``box``
-    (a ``SamplingGrid`` whose ranges are used, see ``warp_sp.core.config``) is the sampling box of the
-    grids (FOP, FISS+ and SP's FOP-125 fallback); the CVAE's own box is the checkpoint's.
-    ``options`` (``PlannerOptions``) overrides both ``checkpoint`` and ``box``."""
-    from ..core.params import SAMPLING_BOX
-    from ..planners.registry import PlannerOptions, make_planner
-
-    check_n(kind, n)
-    if options is None:
-        options = PlannerOptions(box=box or SAMPLING_BOX, checkpoint=None if checkpoint is None else str(checkpoint))
-    return make_planner(kind, n, evaluator, options)
-
-
 def warm_up(planner, scene) -> float:
     """One throw-away planning cycle on ``scene`` (kernels loaded, buffers allocated, the BEV
-    renderer built), plus one evaluation of a fallback sampler's candidates, so that no timed
-    cycle pays for a first call.  The planner is reset afterwards.  Returns the wall time [s]."""
+    renderer built), then the planner's ``warm_up(ctx)`` hook (the safety layer's candidates, a
+    fallback sampler's), so that no timed cycle pays for a first call.  The planner is reset
+    afterwards.  Returns the wall time [s]."""
     import numpy as np
 
     from ..sim.closed_loop import run_scenario
@@ -369,22 +325,9 @@ def warm_up(planner, scene) -> float:
     step = int(scene.t_start)
     ctx = PlanContext(problem=scene.problem(EgoState(**vars(scene.initial_state)), t0=step), step=step,
                       ego_poses=np.asarray([scene.initial_pose[:3]], np.float64), scene=scene)
-    inner = planner
-    while True:  # the planner that samples: through the safety layer and the per-scene box
-        if hasattr(inner, "warm_up"):
-            inner.warm_up(ctx)  # the safety layer's candidate set (its own buffers)
-        if hasattr(inner, "inner"):
-            inner = inner.inner
-        elif hasattr(inner, "box_of"):
-            inner = inner._planner(inner.box_of(ctx))
-        else:
-            break
-    fb = getattr(inner, "fallback", None)
-    ev = getattr(inner, "evaluator", None)
-    if fb is not None and ev is not None:
-        ev.set_problem(ctx.problem)
-        ev.evaluate(fb.propose(ctx), factors=getattr(fb, "factors", None))
-        ev.best_plan()
+    hook = getattr(planner, "warm_up", None)  # the optional hook of warp_sp.planners.base.Planner
+    if hook is not None:
+        hook(ctx)
     planner.reset()
     return time.perf_counter() - t
 
@@ -513,57 +456,7 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
         return 130
 
 
-__all__ = ["CliError", "planner_labels", "positive_int", "n_value", "is_grid_n", "check_n", "planner_list",
+__all__ = ["CliError", "planner_labels", "positive_int", "n_value", "check_n", "planner_list",
            "parse_n_spec", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
-           "check_checkpoint", "default_threads", "thread_plan", "set_threads", "apply_threads", "build_planner", "warm_up", "write_json",
+           "check_checkpoint", "default_threads", "thread_plan", "apply_threads", "warm_up", "write_json",
            "fresh_run_dir", "merge_scenarios", "repo_relative", "file_sha256", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]
-
-
-# ------------------------------------------------------------------------------------------------
-# console scripts (pyproject.toml [project.scripts])
-# ------------------------------------------------------------------------------------------------
-#: Console script -> the program module of the checkout whose ``main(argv)`` it runs.
-PROGRAMS = {
-    "warp-sp-sweep": "eval.sweep",
-    "warp-sp-closed-loop": "eval.closed_loop",
-    "warp-sp-figures": "eval.figures",
-    "warp-sp-record": "training.record",
-    "warp-sp-train": "training.train",
-}
-
-
-def run_program(module: str, argv: Optional[list] = None) -> int:
-    """Run ``<module>.main(argv)`` of the source checkout this ``warp_sp`` belongs to.
-
-    Only ``warp_sp`` and ``kernels`` are installed packages; ``eval/`` and ``training/`` are
-    programs of the checkout (their generic names stay out of site-packages).  ``pip install -e .``
-    points ``warp_sp`` at the checkout, so the console scripts find the programs beside it; from
-    a regular install there is no checkout, and the script says so in one line."""
-    import importlib
-
-    root = REPO
-    top = module.split(".")[0]
-    if not (root / top / "__init__.py").is_file():
-        print(f"{module}: this warp_sp is not a source checkout ({root} has no {top}/); install it with "
-              f"`pip install -e .` from the checkout, or run `python -m {module}` there", file=sys.stderr)
-        return EXIT_USAGE
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
-    main = importlib.import_module(module).main
-    rc = main(argv)
-    return rc if isinstance(rc, int) else 0
-
-
-def _entry(script: str) -> Callable[[], None]:
-    def entry() -> None:
-        sys.exit(run_program(PROGRAMS[script]))
-    entry.__name__ = script.replace("-", "_")
-    entry.__doc__ = f"Console script {script}: ``python -m {PROGRAMS[script]}``."
-    return entry
-
-
-sweep_entry = _entry("warp-sp-sweep")
-closed_loop_entry = _entry("warp-sp-closed-loop")
-figures_entry = _entry("warp-sp-figures")
-record_entry = _entry("warp-sp-record")
-train_entry = _entry("warp-sp-train")

@@ -10,32 +10,10 @@ import os
 from pathlib import Path
 from typing import Union
 
+from ..sim.outcomes import FAILURE_REASONS, OUTCOMES, SUCCESS_REASONS  # noqa: F401  (re-read by the tables)
+from ..sim.records import read_records
+
 PathLike = Union[str, os.PathLike]
-
-#: How a closed-loop run can end (``record["reason"]``; see ``warp_sp.sim.closed_loop``), successes first.
-SUCCESS_REASONS = ("goal_reached", "path_end", "window_end")
-FAILURE_REASONS = ("collision", "off_road", "timeout", "no_feasible_trajectory", "planner_error")
-OUTCOMES = SUCCESS_REASONS + FAILURE_REASONS
-
-
-def read_records(path: PathLike) -> list:
-    """Every complete JSON-line record of a file, in order.  A line cut by a kill (invalid
-    JSON) is left out; a missing file gives []."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    out = []
-    with open(path) as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return out
-
 
 def record_files(run_dir: PathLike) -> list:
     """``records/<planner>-<N>.jsonl`` of a sweep run folder, sorted."""

@@ -198,14 +198,14 @@ class SamplingGrid:
 
     @classmethod
     def for_n(cls, n: int, box: "SamplingGrid | None" = None) -> "SamplingGrid":
-        """The cubic grid with n samples (n must be a perfect cube) over the box (default: the
-        paper's), or the dense expert grid for n = 19040 (its size over another box differs)."""
+        """The grid planners' grid of size n (``check_grid_size``) over the box (default: the
+        paper's): the cubic k x k x k grid for n = k**3, or the dense expert grid for n = EXPERT_N
+        (its size over another box differs)."""
         box = box or SAMPLING_BOX
-        if n == 19040:
+        check_grid_size(n)
+        if n == EXPERT_N:
             return cls.dense_expert(box)
-        k = round(n ** (1.0 / 3.0))
-        _check(k ** 3 == n, f"N={n} is not a cube (125, 216, 512, 1000, ...) nor 19040")
-        return cls.uniform(k, d_range=box.d_range, v_range=box.v_range, t_range=box.t_range)
+        return cls.uniform(grid_side(n), d_range=box.d_range, v_range=box.v_range, t_range=box.t_range)
 
     def with_t_range(self, t_range: tuple) -> "SamplingGrid":
         """The same grid over another horizon range [s]."""
@@ -259,6 +259,37 @@ class SamplingGrid:
         i_d, rem = divmod(int(index), self.n_v * self.n_t)
         i_v, i_t = divmod(rem, self.n_t)
         return i_d, i_v, i_t
+
+
+#: The dense expert's grid size over the paper's box (34 x 28 x 20), the one grid size that is not a cube.
+EXPERT_N = 19040
+
+
+def grid_side(n: int) -> "int | None":
+    """k if n = k**3 (k >= 1), else None."""
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        return None
+    k = round(float(n) ** (1.0 / 3.0))
+    for c in (k - 1, k, k + 1):
+        if c >= 1 and c ** 3 == n:
+            return int(c)
+    return None
+
+
+def is_grid_size(n: int) -> bool:
+    """Whether the grid planners (FOP, FISS+) take N = n: a cube k**3 or EXPERT_N."""
+    return n == EXPERT_N or grid_side(n) is not None
+
+
+#: the grid planners' N rule in words (``check_grid_size``)
+GRID_SIZES = f"a cube k**3 (125, 216, 343, 512, 729, 1000, ...) or {EXPERT_N}"
+
+
+def check_grid_size(n: int, of: str = "the grid planners") -> None:
+    """The grid planners' N rule, in one place: raises ValueError "<n> is not a grid size of <of>;
+    allowed: <GRID_SIZES>"."""
+    if not is_grid_size(n):
+        raise ValueError(f"{n} is not a grid size of {of}; allowed: {GRID_SIZES}")
 
 
 #: The paper's sampling box (d in [-1.7, 1.7] m, s_d in [0, 14] m/s, T in [3, 5] s); also the

@@ -35,7 +35,19 @@ class Sampler(Protocol):
     """Proposes (N, 3) end states [d_f [m], s_d_f [m/s], T [s]] for one planning cycle.
 
     The result may be a torch tensor on the evaluator's device (used zero-copy), a NumPy
-    array or a Warp array."""
+    array or a Warp array.
+
+    Optional hooks, looked up by name (a sampler without them works everywhere):
+
+    * ``reset()``: forget per-scenario state (a seed stream is re-seeded); called at every
+      scenario's start.
+    * ``slot_copy() -> Sampler``: a sampler with this one's settings and its own state.  The
+      lockstep driver (``warp_sp.sim.lockstep``) gives every scenario slot its own copy, so a seeded
+      or stateful sampler samples in lockstep exactly as in the per-scenario loop.  Stateless
+      samplers leave it out and are shared.
+    * ``propose_batch(samplers, ctxs, exact=False) -> (P, N, 3)``: the proposals of P slots at
+      once (the slots' own samplers and contexts; ``exact``: bit-identical to P ``propose`` calls).
+      Without it the lockstep stacks P ``propose`` calls."""
 
     name: str
 
@@ -63,6 +75,10 @@ class PlanResult:
 
 @runtime_checkable
 class Planner(Protocol):
+    """Plans one cycle.  Optional hook, looked up by name: ``warm_up(ctx)``, called once before any
+    timed cycle (after one throw-away ``plan``) to load kernels and allocate the buffers of the
+    cycles that come rarely (a safety layer's or a fallback's); wrappers pass it on."""
+
     name: str
 
     def reset(self) -> None:

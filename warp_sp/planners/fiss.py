@@ -45,6 +45,7 @@ import kernels.frenet as KF
 from ..core.evaluator import BatchEvaluator
 from ..core.params import SamplingGrid
 from .base import PlanContext, PlanResult
+from .options import PlannerOptions
 
 _INF = float("inf")
 
@@ -446,7 +447,9 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else (hi if v > hi else v)
 
 
-def make_fiss(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None, **kw) -> FissPlusPlanner:
-    """FISS+ over the cubic grid with n samples (125, 216, 512, 1000) over ``box`` (default: the
-    paper's sampling box)."""
-    return FissPlusPlanner(SamplingGrid.for_n(n, box=box), evaluator, name=f"FISS+-{n}", **kw)
+def make_fiss(n: int, evaluator: BatchEvaluator, options: Optional[PlannerOptions] = None, **kw) -> FissPlusPlanner:
+    """FISS+ over the grid of N = n samples (a cube k**3) over ``options.box`` (default: the
+    paper's box); ``kw`` are ``FissPlusPlanner``'s search settings.  The planner alone: the
+    registry's ``make_planner("fiss", ...)`` adds the per-scene box and the safety layer."""
+    options = options or PlannerOptions()
+    return FissPlusPlanner(options.grid(n), evaluator, name=f"FISS+-{n}", **kw)

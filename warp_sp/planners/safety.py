@@ -115,10 +115,14 @@ class SafePlanner:
 
     def warm_up(self, ctx: PlanContext) -> None:
         """Evaluate the stopping candidates of ``ctx`` once (kernels loaded, buffers allocated), so
-        that the first cycle that needs the safety layer is not timed with a first allocation."""
+        that the first cycle that needs the safety layer is not timed with a first allocation; then
+        the wrapped planner's own ``warm_up``."""
         self.evaluator.set_problem(ctx.problem)
         cand, _ = self._candidates(ctx)
         self.evaluator.rollout(np.vstack([cand, cand[:1]]))  # one row more: room for the previous plan
+        inner = getattr(self.inner, "warm_up", None)
+        if inner is not None:
+            inner(ctx)
 
     def plan(self, ctx: PlanContext) -> PlanResult:
         # 1. the wrapped planner

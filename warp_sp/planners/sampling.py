@@ -15,6 +15,7 @@ import numpy as np
 from ..core.evaluator import BatchEvaluator, GridFactors, factorize
 from ..core.params import SamplingGrid
 from .base import PlanContext, PlanResult, Sampler
+from .options import REFINE_WHEN, PlannerOptions
 
 
 class GridSampler:
@@ -55,8 +56,6 @@ def refine_stencil(ends, box: Optional[SamplingGrid] = None, step=REFINE_STEP) -
     return out.astype(np.float32)
 
 
-#: when SamplingPlanner refines: every cycle, or only the cycles its fallback planned
-REFINE_WHEN = ("always", "fallback")
 
 
 class SamplingPlanner:
@@ -103,6 +102,15 @@ class SamplingPlanner:
         for s in (self.sampler, self.fallback):
             if s is not None and hasattr(s, "reset"):
                 s.reset()
+
+    def warm_up(self, ctx: PlanContext) -> None:
+        """Evaluate the fallback sampler's candidates once (its kernels and buffers), so that the
+        first cycle that falls back is not timed with a first call."""
+        if self.fallback is None:
+            return
+        self.evaluator.set_problem(ctx.problem)
+        self.evaluator.evaluate(self.fallback.propose(ctx), factors=getattr(self.fallback, "factors", None))
+        self.evaluator.best_plan()
 
     def _with_previous_end(self, cand, ctx):
         """``with_previous_end(cand, [ctx])``; for an (N, 3) torch tensor into a buffer of this
@@ -199,7 +207,9 @@ def with_previous_end(cand, ctxs: list):
     return np.concatenate([c, extra], 0) if single else np.concatenate([c, extra[:, None, :]], 1)
 
 
-def make_fop(n: int, evaluator: BatchEvaluator, box: Optional[SamplingGrid] = None) -> SamplingPlanner:
-    """FOP over the cubic grid with n samples (125, 216, 512, 1000) or the dense expert grid
-    (19040 over the paper's box), over ``box`` (default: the paper's sampling box)."""
-    return SamplingPlanner(GridSampler(SamplingGrid.for_n(n, box=box)), evaluator, name=f"FOP-{n}")
+def make_fop(n: int, evaluator: BatchEvaluator, options: Optional[PlannerOptions] = None) -> SamplingPlanner:
+    """FOP: the grid of N = n samples (``SamplingGrid.for_n``: a cube k**3 or the dense expert)
+    over ``options.box`` (default ``PlannerOptions()``: the paper's box).  The planner alone: the
+    registry's ``make_planner("fop", ...)`` adds the per-scene box and the safety layer."""
+    options = options or PlannerOptions()
+    return SamplingPlanner(GridSampler(options.grid(n)), evaluator, name=f"FOP-{n}")

@@ -29,35 +29,21 @@ import torch
 from ..scenes.bev import BevConfig, BevRenderer, BevScene, ego_pose_stack
 from .cvae import CVAE, CheckpointError, CVAEConfig, ego_input, load_checkpoint
 from ..core.evaluator import BatchEvaluator
-from ..core.params import SAMPLING_BOX, SamplingGrid
 from .sampling import GridSampler, SamplingPlanner
 from .base import PlanContext
+from .options import PlannerOptions
 from ..core.paths import ASSETS
 
 DEFAULT_CHECKPOINT = ASSETS / "sp_default.pt"
 
 __all__ = ["CVAESampler", "DEFAULT_CHECKPOINT", "bev_config_of", "bev_scene_of", "check_bev_contract",
-           "make_sparse_planner"]
+           "make_sparse_planner", "shared_model", "cvae_propose_batch"]
 
 
 def bev_scene_of(scene) -> BevScene:
-    """The BEV input of a scene, built anew on every call (the sampler keeps it per scene).
-
-    A ``BevScene`` is returned as it is.  A ``warp_sp.scenes.scenario.Scene`` gives its lanelets and
-    route from its CommonRoad scenario, its reference path, and its own obstacle prediction
-    (``scene.obstacles``: the obstacles the evaluator checks, with the recorded ego removed)."""
-    if isinstance(scene, BevScene):
-        return scene
-    cached = getattr(scene, "bev_scene", None)  # a cached scene (warp_sp.scenes.scene_cache) carries its own
-    if isinstance(cached, BevScene):
-        return cached
-    for attr in ("scenario", "route_lanelet_ids", "path", "obstacles"):
-        if not hasattr(scene, attr):
-            raise TypeError(f"bev_scene_of: expected a BevScene or a warp_sp.scenes.scenario.Scene, "
-                            f"got {type(scene).__name__} without .{attr}")
-    return BevScene.from_commonroad(scene.scenario, scene.route_lanelet_ids, scene.path.xy,
-                                    prediction=scene.obstacles)
-
+    """The BEV input of a cycle's scene: a ``BevScene`` as it is, else the scene's own
+    (``SceneLike.bev_scene``: built from CommonRoad, or the cached map arrays)."""
+    return scene if isinstance(scene, BevScene) else scene.bev_scene
 
 def bev_config_of(config: CVAEConfig) -> BevConfig:
     """The BEV settings a model was trained on: ``config.bev`` if the checkpoint carries them,
@@ -152,6 +138,11 @@ class CVAESampler:
         return CVAESampler(self.model, self.n, bev_config=self.bev_config, include_mean=self.include_mean,
                            seed=self.seed, graph=self.graph, amp=self.amp, temperature=self.temperature)
 
+    @staticmethod
+    def propose_batch(samplers: list, ctxs: list, exact: bool = False):
+        """The lockstep's batched hook (``warp_sp.planners.base.Sampler``): ``cvae_propose_batch``."""
+        return cvae_propose_batch(samplers, ctxs, exact)
+
     def draw_noise(self, out: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The next cycle's (n, latent_dim) noise from this sampler's seed stream: standard normal
         times the temperature, row 0 zeroed with include_mean (the prior mean); into ``out`` if given.
@@ -245,21 +236,73 @@ class CVAESampler:
         return x.contiguous()
 
 
-def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fallback_n: int = 125,
-                        include_mean: bool = False, model: Optional[CVAE] = None,
-                        bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None,
-                        fallback_box: Optional[SamplingGrid] = None, warm_start: bool = False,
-                        temperature: float = 1.0, refine: int = 0, refine_when: str = "always") -> SamplingPlanner:
-    """SP with N samples per cycle and the FOP fallback on the fallback_n grid (5 x 5 x 5) over
-    ``fallback_box`` (default: the paper's box).
+def cvae_propose_batch(samplers: list, ctxs: list, exact: bool = False):
+    """SP proposals of P scenarios: each slot's BEV stack rendered by its own ``CVAESampler``,
+    the P stacks encoded as one batch, N latents per scenario drawn from the slot's own generator
+    (the per-scenario seed stream), all P x N latents decoded as one batch.  Returns (P, N, 3)
+    float32 on the model's device.
+
+    exact: run each slot's ``CVAESampler.propose`` instead (encode and decode each scenario
+    alone).  A batched convolution or attention rounds differently from a single one (about 1e-6 in
+    the samples on the CPU) and the closed loop can amplify that; per-scenario proposals keep the
+    per-scenario results bit for bit, and only the evaluation is batched."""
+    if exact:
+        return torch.stack([s.propose(c) for s, c in zip(samplers, ctxs)])
+    s0 = samplers[0]
+    model = s0.model
+    n = s0.n
+    with torch.inference_mode():
+        bev = np.stack([s.render(c) for s, c in zip(samplers, ctxs)])
+        bev_t = torch.from_numpy(bev).to(model.device)
+        ego = None
+        if model.config.ego_state:
+            ego = ego_input(model.config, np.stack([c.problem.ego.as_array() for c in ctxs]),
+                            np.array([c.problem.v_target for c in ctxs], np.float32)).to(model.device)
+        was_training = model.training
+        model.eval()
+        try:
+            ctx = model.encode_context(bev_t, ego)  # (P, T, E)
+            mu, lv = model.prior(ctx)  # (P, latent)
+            eps = torch.stack([s.draw_noise() for s in samplers]).to(mu.dtype)
+            z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps  # (P, N, latent)
+            P = len(samplers)
+            x = model.denormalize_x(model.decode(z.reshape(P * n, -1), ctx.repeat_interleave(n, 0)).float(),
+                                    clip=True)
+        finally:
+            model.train(was_training)
+        if x.device.type == "cuda":
+            torch.cuda.synchronize(x.device)
+    return x.reshape(P, n, 3).contiguous()
+
+
+_MODELS: dict = {}  # (checkpoint, torch device) -> CVAE: one model per checkpoint and device, shared by every SP planner
+
+
+def shared_model(checkpoint, device: str) -> CVAE:
+    """The CVAE of ``checkpoint`` on ``device``, loaded once per process and shared."""
+    key = (str(checkpoint), str(device))
+    if key not in _MODELS:
+        _MODELS[key] = load_checkpoint(key[0], device=key[1])[0]
+    return _MODELS[key]
+
+
+def make_sparse_planner(n: int, evaluator: BatchEvaluator, options: Optional[PlannerOptions] = None, *,
+                        model: Optional[CVAE] = None, include_mean: bool = False,
+                        bev_config: Optional[BevConfig] = None, graph: Optional[bool] = None) -> SamplingPlanner:
+    """SP with N samples per cycle, from ``options`` (default ``PlannerOptions()``, the product's
+    defaults): the checkpoint (``options.checkpoint``, else the bundled one; ``model`` overrides it),
+    the FOP fallback on the ``options.fallback_n`` grid over ``options.box``, the warm start, the
+    temperature and the refinement.  The planner alone: the registry's ``make_planner("sp", ...)``
+    adds the per-scene box and the safety layer.
 
     The BEV is rendered with the checkpoint's settings (``bev_config`` must match them if given),
     and the samples lie in the checkpoint's sampling box, whose horizon must fit the evaluator's
     ``max_horizon``; either mismatch raises CheckpointError with one line."""
+    options = options or PlannerOptions()
     source = "the given model"
     if model is None:
-        source = str(checkpoint or DEFAULT_CHECKPOINT)
-        model, _, _ = load_checkpoint(source, device=_torch_device(evaluator))
+        source = str(options.checkpoint or DEFAULT_CHECKPOINT)
+        model = shared_model(source, _torch_device(evaluator))
     cfg = model.config
     t_lo, t_hi = cfg.box_lo[2], cfg.box_hi[2]
     if not (0.0 < t_lo and t_hi <= evaluator.config.max_horizon + 1e-9):
@@ -268,10 +311,10 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, checkpoint=None, fall
     if bev_config is not None:
         check_bev_contract(cfg, bev_config, source)
     sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph,
-                          temperature=temperature)
-    fallback = GridSampler(SamplingGrid.for_n(fallback_n, box=fallback_box)) if fallback_n else None
-    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=warm_start,
-                           refine=refine, refine_box=fallback_box or SAMPLING_BOX, refine_when=refine_when)
+                          temperature=float(options.sp_temperature))
+    fallback = GridSampler(options.grid(options.fallback_n)) if options.fallback_n else None
+    return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=options.warm_start,
+                           refine=options.sp_refine, refine_box=options.box, refine_when=options.sp_refine_when)
 
 
 def _torch_device(evaluator: BatchEvaluator) -> str:

@@ -61,8 +61,10 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from ..core.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
-from ..core.params import SAMPLING_BOX, adaptive_top_speed
+from ..core.params import SAMPLING_BOX, VehicleParams, adaptive_top_speed
 from ..core.refpath import frenet_state_from_cartesian, interpolate, project, reference_path_from_polyline
+from .geometry import min_center_distance, rect_corners, rect_overlap
+from .goal import step_windows
 
 DT = 0.1  #: [s] the planner's step
 DEFAULT_V_TARGET = 13.5  #: [m/s] target speed when the goal has no velocity interval ([FP])
@@ -74,8 +76,8 @@ PATH_END_TOL = 3.0  #: [m] "reached the path end" tolerance ([FP])
 EXTENSION_M = 30.0  #: [m] minimum extension of the reference path beyond the route end (see extension_needed)
 V_BOX_MAX = float(SAMPLING_BOX.v_range[1])  #: [m/s] top end speed of the paper's sampling box (14)
 A_REACH = 3.0  #: [m/s^2] acceleration / braking of the goal-reachability rule (goal_reachable)
-EGO_LENGTH = 4.569  #: [m] VW Vanagon
-EGO_WIDTH = 1.844  #: [m]
+EGO_LENGTH = VehicleParams().length  #: [m] the ego footprint (``VehicleParams``, VW Vanagon)
+EGO_WIDTH = VehicleParams().width  #: [m]
 
 PathLike = Union[str, os.PathLike]
 
@@ -184,6 +186,7 @@ class Scene:
     spawn_conflict: str = ""  # why the start is not clear within the first second (``spawn_conflicts``), "" if it is
     drivable: object = field(default=None, init=False, repr=False, compare=False)  # drivable_area(scene), lazy
     _drivable_buffered: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _bev: object = field(default=None, init=False, repr=False, compare=False)  # bev_scene, lazy
 
     def problem(self, ego: EgoState, t0: int) -> PlanningProblem:
         """The evaluator's planning problem for a plan that starts at absolute step t0 in ``ego``."""
@@ -193,6 +196,51 @@ class Scene:
     @property
     def n_obstacles(self) -> int:
         return self.obstacles.n_obstacles
+
+    # -- the checks of the scene protocol (``warp_sp.scenes.protocol.SceneLike``): CommonRoad's goal
+    # test and shapely's geometry, the references that the cached scene's NumPy checks are tested against
+    def collides(self, x: float, y: float, heading: float, step: int, ego_length: float = EGO_LENGTH,
+                 ego_width: float = EGO_WIDTH) -> bool:
+        return collides(self, x, y, heading, step, ego_length, ego_width)
+
+    def min_obstacle_distance(self, x: float, y: float, heading: float, step: int, ego_length: float = EGO_LENGTH,
+                              ego_width: float = EGO_WIDTH) -> float:
+        return min_obstacle_distance(self, x, y, heading, step, ego_length, ego_width)
+
+    def min_center_distance(self, x: float, y: float, step: int) -> float:
+        return min_center_distance(self.obstacles, x, y, step)
+
+    def off_road(self, x: float, y: float, heading: float, ego_length: float = EGO_LENGTH,
+                 ego_width: float = EGO_WIDTH) -> bool:
+        return off_road(self, x, y, heading, ego_length, ego_width)
+
+    def is_goal_reached(self, x: float, y: float, heading: float, speed: float, step: int) -> bool:
+        return is_goal_reached(self, x, y, heading, speed, step)
+
+    def reached_path_end(self, s: float, tol: float = PATH_END_TOL) -> bool:
+        return reached_path_end(self, s, tol)
+
+    def goal_windows(self) -> list:
+        """The goal states' time windows in 0.1 s steps (``warp_sp.scenes.goal.step_windows``)."""
+        ivs = [_interval(getattr(st, "time_step", None)) for st in self.goal.state_list]
+        return step_windows(ivs, self.dt, self.dt_source)
+
+    @property
+    def bev_scene(self):
+        """The ``warp_sp.scenes.bev.BevScene`` of this scene (lanelets and route from the CommonRoad
+        scenario, the reference path, the obstacle prediction), built on first use."""
+        if self._bev is None:
+            from .bev import BevScene
+            self._bev = BevScene.from_commonroad(self.scenario, self.route_lanelet_ids, self.path.xy,
+                                                 prediction=self.obstacles)
+        return self._bev
+
+    has_bev = True  #: a built scene can always render its BEV
+
+    @property
+    def bev_origin(self):
+        """[m] world position of the BEV map's (0, 0)."""
+        return self.bev_scene.origin
 
 
 # ---------------------------------------------------------------------------------------------
@@ -593,10 +641,10 @@ def goal_pose_length(poly: np.ndarray, goal, step: float = 0.25) -> Optional[flo
     interval holds the polyline's heading there (time and speed not checked), probed every ``step``
     metres; None when no goal state constrains both position and orientation, or the goal's
     shapes are not supported by ``scene_cache.GoalArrays``."""
-    from .scene_cache import CacheError, GoalArrays
+    from .goal import GoalArrays, GoalShapeError
     try:
         g = GoalArrays.from_commonroad(goal)
-    except CacheError:
+    except GoalShapeError:
         return None
     # (goal states with a position but no orientation are left out: this measure is about the
     # heading; a goal with such a state is met by position, and its default path is kept)
@@ -937,8 +985,8 @@ def spawn_conflicts(scene: Scene, window_s: float = 1.0, min_gap_m: float = 1.0,
 def _rect_distance(x1, y1, h1, l1, w1, x2, y2, h2, l2, w2) -> float:
     import shapely
 
-    a = shapely.polygons(_rect_coords(x1, y1, h1, l1, w1))
-    b = shapely.polygons(_rect_coords(x2, y2, h2, l2, w2))
+    a = shapely.polygons(rect_corners(x1, y1, h1, l1, w1))
+    b = shapely.polygons(rect_corners(x2, y2, h2, l2, w2))
     return float(shapely.distance(a, b))
 
 
@@ -1118,19 +1166,6 @@ def reached_path_end(scene: Scene, s: float, tol: float = PATH_END_TOL) -> bool:
 # independent collision check (exact oriented rectangles)
 # ---------------------------------------------------------------------------------------------
 
-def _rect_coords(x, y, heading, length, width) -> np.ndarray:
-    """(..., 4, 2) corners of oriented rectangles (broadcast over the inputs)."""
-    x, y, heading, length, width = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, heading, length, width)))
-    c, s = np.cos(heading), np.sin(heading)
-    ex = np.array([0.5, 0.5, -0.5, -0.5])
-    ey = np.array([0.5, -0.5, -0.5, 0.5])
-    lx = length[..., None] * ex
-    ly = width[..., None] * ey
-    cx = x[..., None] + c[..., None] * lx - s[..., None] * ly
-    cy = y[..., None] + s[..., None] * lx + c[..., None] * ly
-    return np.stack([cx, cy], -1)
-
-
 def _obstacle_polygons(scene: Scene, step: int):
     import shapely
 
@@ -1140,7 +1175,7 @@ def _obstacle_polygons(scene: Scene, step: int):
     idx = np.nonzero(ob.valid[step])[0]
     if len(idx) == 0:
         return np.empty(0, dtype=object), idx
-    corners = _rect_coords(ob.center[step, idx, 0], ob.center[step, idx, 1], ob.heading[step, idx],
+    corners = rect_corners(ob.center[step, idx, 0], ob.center[step, idx, 1], ob.heading[step, idx],
                            ob.length[idx], ob.width[idx])
     return shapely.polygons(corners), idx
 
@@ -1148,33 +1183,7 @@ def _obstacle_polygons(scene: Scene, step: int):
 def _ego_polygon(x, y, heading, ego_length, ego_width):
     import shapely
 
-    return shapely.polygons(_rect_coords(x, y, heading, ego_length, ego_width))
-
-
-def rect_overlap(x, y, heading, length, width, ox, oy, oheading, olength, owidth) -> np.ndarray:
-    """Exact oriented-rectangle overlap test (separating axes), NumPy only, broadcast over inputs.
-
-    Rectangle 1: centre (x, y) [m], heading [rad], length along the heading and width [m];
-    rectangle 2 likewise (o*).  Returns a bool array of the broadcast shape: True when the
-    closed rectangles share a point (touching counts, as in shapely's ``intersects``).  Two
-    convex polygons are disjoint iff one of their edge normals separates them; for rectangles
-    these are the 4 axes (cos, sin) and (-sin, cos) of both headings, and on an axis n the
-    rectangles are separated iff |(c2 - c1) . n| > r1(n) + r2(n), r = L/2 |u . n| + W/2 |w . n|."""
-    x, y, h, L, W, ox, oy, oh, oL, oW = np.broadcast_arrays(
-        *(np.asarray(a, dtype=np.float64) for a in (x, y, heading, length, width, ox, oy, oheading, olength, owidth)))
-    c1, s1, c2, s2 = np.cos(h), np.sin(h), np.cos(oh), np.sin(oh)
-    dx, dy = ox - x, oy - y
-    # cos of the angle between the headings and its orthogonal counterpart
-    cc = np.abs(c1 * c2 + s1 * s2)  # |u1 . u2| = |w1 . w2|
-    cs = np.abs(c1 * s2 - s1 * c2)  # |u1 . w2| = |w1 . u2|
-    sep = np.zeros(x.shape, bool)
-    # axes of rectangle 1: u1 = (c1, s1), w1 = (-s1, c1)
-    sep |= np.abs(dx * c1 + dy * s1) > 0.5 * L + 0.5 * (oL * cc + oW * cs)
-    sep |= np.abs(-dx * s1 + dy * c1) > 0.5 * W + 0.5 * (oL * cs + oW * cc)
-    # axes of rectangle 2
-    sep |= np.abs(dx * c2 + dy * s2) > 0.5 * oL + 0.5 * (L * cc + W * cs)
-    sep |= np.abs(-dx * s2 + dy * c2) > 0.5 * oW + 0.5 * (L * cs + W * cc)
-    return ~sep
+    return shapely.polygons(rect_corners(x, y, heading, ego_length, ego_width))
 
 
 def collides(scene: Scene, x: float, y: float, heading: float, step: int,
@@ -1277,7 +1286,7 @@ def off_road_distance(scene: Scene, x: float, y: float, heading: float, ego_leng
     import shapely
 
     area = _drivable_buffered(scene, 0.0)
-    c = _rect_coords(x, y, heading, ego_length, ego_width)
+    c = rect_corners(x, y, heading, ego_length, ego_width)
     pts = []
     for a, b in zip(c, np.roll(c, -1, axis=0)):
         n = max(int(math.ceil(np.linalg.norm(b - a) / spacing)), 1)
@@ -1286,18 +1295,6 @@ def off_road_distance(scene: Scene, x: float, y: float, heading: float, ego_leng
     p = np.concatenate(pts)
     return float(np.max(shapely.distance(area, shapely.points(p))))
 
-
-def min_center_distance(scene: Scene, x: float, y: float, step: int) -> float:
-    """[m] smallest centre distance ego - obstacle at ``step`` (inf when no obstacle is present);
-    the distance used by the cost's proximity term (Eq. 7)."""
-    ob = scene.obstacles
-    if step < 0 or step >= ob.n_steps:
-        return float("inf")
-    v = ob.valid[step]
-    if not v.any():
-        return float("inf")
-    d = ob.center[step, v] - np.array([x, y])
-    return float(np.sqrt(np.min(np.sum(d * d, axis=1))))
 
 
 __all__ = ["ScenarioError", "Scene", "DtEstimate", "load_scenario", "load_scenario_bytes", "build_scene",

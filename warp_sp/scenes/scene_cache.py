@@ -38,18 +38,16 @@ bytes, xz-compressed).  A cache folder holds ``<scenario_id>.npz`` files and ``i
 file's SHA-1, the code key (a hash of the scene-building code: ``CODE_FILES``, ``CODE_CONTAINERS``, ``CODE_PARAMS``) or the library
 versions change; ``load_scene`` refuses an entry written by other scene code.
 
-CLI: ``python -m warp_sp.scenes.scene_cache build|pack|export-bev|info`` (``tools/build_scene_cache.py``).
+CLI: ``python tools/scene_cache.py build|pack|export-bev|info``.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
 import lzma
 import math
 import os
-import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -59,6 +57,8 @@ from typing import Iterable, Optional, Sequence, Union
 import numpy as np
 
 from ..core.containers import EgoState, ObstaclePrediction, PlanningProblem, ReferencePath
+from .geometry import LaneletArea, boxes_overlap, min_center_distance, rect_corners, rect_distance, ring_of_bounds
+from .goal import GoalArrays, GoalShapeError, step_windows
 
 FORMAT_VERSION = 2  # 2: the drivable corridor (ReferencePath.d_left / d_right)
 #: files whose content decides what a built scene contains (their hash is the cache's code key);
@@ -75,7 +75,6 @@ CODE_PARAMS = ("adaptive_top_speed", "sampling_box", "SamplingGrid", "SAMPLING_B
 LIBRARIES = ("commonroad-io", "commonroad-route-planner", "scipy", "numpy")
 PRECISIONS = ("compact", "exact")
 from ..core.paths import CHECKOUT as _PKG_ROOT  # noqa: E402
-_TWO_PI = 2.0 * np.pi  # commonroad.TWO_PI
 
 PathLike = Union[str, os.PathLike]
 
@@ -235,292 +234,6 @@ class _Reader:
 
 
 # ---------------------------------------------------------------------------------------------
-# geometry (numpy only)
-# ---------------------------------------------------------------------------------------------
-def _corners(x, y, heading, length, width) -> np.ndarray:
-    """(..., 4, 2) corners of oriented rectangles (``warp_sp.scenes.bev.box_corners``'s convention)."""
-    x, y, heading, length, width = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64)
-                                                         for a in (x, y, heading, length, width)))
-    c, s = np.cos(heading), np.sin(heading)
-    dx = np.array([0.5, 0.5, -0.5, -0.5]) * length[..., None]
-    dy = np.array([0.5, -0.5, -0.5, 0.5]) * width[..., None]
-    return np.stack([x[..., None] + c[..., None] * dx - s[..., None] * dy,
-                     y[..., None] + s[..., None] * dx + c[..., None] * dy], axis=-1)
-
-
-def rects_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Whether closed oriented rectangles intersect (touching counts), by the separating-axis test.
-
-    a, b: (..., 5) [x, y, heading, length, width], broadcast against each other -> (...,) bool.
-    The four candidate axes are the rectangles' own; on an axis of a the projection radius of b is
-    hb |cos(tb - ta)| + wb |sin(tb - ta)| (hb, wb: half length and width), and the same for b."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    ca, sa, cb, sb = np.cos(a[..., 2]), np.sin(a[..., 2]), np.cos(b[..., 2]), np.sin(b[..., 2])
-    ha, wa, hb, wb = 0.5 * a[..., 3], 0.5 * a[..., 4], 0.5 * b[..., 3], 0.5 * b[..., 4]
-    c = np.abs(ca * cb + sa * sb)  # |cos(tb - ta)|
-    s = np.abs(ca * sb - sa * cb)  # |sin(tb - ta)|
-    sep = np.abs(dx * ca + dy * sa) > ha + hb * c + wb * s
-    sep |= np.abs(dy * ca - dx * sa) > wa + hb * s + wb * c
-    sep |= np.abs(dx * cb + dy * sb) > hb + ha * c + wa * s
-    sep |= np.abs(dy * cb - dx * sb) > wb + ha * s + wa * c
-    return ~sep
-
-
-def _point_segment_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance of points p (..., 2) to segments a-b (..., 2) (broadcast)."""
-    ax, ay = a[..., 0], a[..., 1]
-    abx, aby = b[..., 0] - ax, b[..., 1] - ay
-    px, py = p[..., 0] - ax, p[..., 1] - ay
-    den = abx * abx + aby * aby
-    t = np.clip((px * abx + py * aby) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    return np.hypot(px - t * abx, py - t * aby)
-
-
-def rect_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[m] distance between closed oriented rectangles a (5,) and b (M, 5): 0 where they
-    intersect, else the smallest corner-to-edge distance either way (exact for convex shapes)."""
-    a = np.asarray(a, dtype=np.float64).reshape(5)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 5)
-    ca = _corners(*a)  # (4, 2)
-    cb = _corners(b[:, 0], b[:, 1], b[:, 2], b[:, 3], b[:, 4])  # (M, 4, 2)
-    ea0, ea1 = ca, np.roll(ca, -1, axis=0)  # (4, 2) edges of a
-    eb0, eb1 = cb, np.roll(cb, -1, axis=1)  # (M, 4, 2) edges of b
-    # corners of b against edges of a: (M, 4 corners, 4 edges)
-    d1 = _point_segment_dist(cb[:, :, None, :], ea0[None, None], ea1[None, None]).min(axis=(1, 2))
-    # corners of a against edges of b
-    d2 = _point_segment_dist(ca[None, :, None, :], eb0[:, None], eb1[:, None]).min(axis=(1, 2))
-    d = np.minimum(d1, d2)
-    return np.where(rects_overlap(a[None], b), 0.0, d)
-
-
-def points_in_polygon(pts: np.ndarray, ring: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    """Closed point-in-polygon test (boundary included, as shapely's ``intersects``): even-odd
-    ray crossing, plus points within ``tol`` of an edge.  pts (n, 2), ring (K, 2) (closed or not)."""
-    p = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    r = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
-    if len(r) and np.array_equal(r[0], r[-1]):
-        r = r[:-1]
-    if len(r) < 2:
-        return np.zeros(len(p), bool)
-    a, b = r, np.roll(r, -1, axis=0)
-    px, py = p[:, 0:1], p[:, 1:2]
-    ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]
-    straddle = (ay > py) != (by > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xint = ax + (py - ay) * (bx - ax) / (by - ay)
-    cross = straddle & (px < xint)
-    inside = (np.count_nonzero(cross, axis=1) % 2) == 1
-    on_edge = (_point_segment_dist(p[:, None, :], a[None], b[None]) <= tol).any(axis=1)
-    return inside | on_edge
-
-
-def _segment_params(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Parameters t in (0, 1) along p0->p1 where it crosses the segments a-b (m, 2)."""
-    r = p1 - p0
-    s = b - a
-    den = r[0] * s[:, 1] - r[1] * s[:, 0]
-    qp = a - p0
-    ok = np.abs(den) > 1e-15
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (qp[:, 0] * s[:, 1] - qp[:, 1] * s[:, 0]) / den
-        u = (qp[:, 0] * r[1] - qp[:, 1] * r[0]) / den
-    hit = ok & (t > 0) & (t < 1) & (u >= 0) & (u <= 1)
-    return t[hit]
-
-
-#: [m] a footprint point within this distance of a lanelet counts as on the road: closes the
-#: millimetre gaps between neighbouring lanelets of converted maps and tolerates a centimetre at the edge
-OFFROAD_TOL_M = 0.3  # [m] the same tolerance as warp_sp.scenes.scenario.off_road (a kerb overhang; coarse lanelet outlines)
-
-
-class LaneletArea:
-    """The lanelet polygons of a scene, prepared for footprint tests (``off_road``)."""
-
-    def __init__(self, rings: Sequence[np.ndarray]):
-        self.rings = [np.asarray(r, dtype=np.float64).reshape(-1, 2) for r in rings]
-        rs = [r[:-1] if len(r) > 1 and np.array_equal(r[0], r[-1]) else r for r in self.rings]
-        lens = np.array([len(r) for r in rs], np.int64)
-        self.n = len(rs)
-        self.ea = np.concatenate(rs) if rs else np.zeros((0, 2))
-        self.eb = np.concatenate([np.roll(r, -1, axis=0) for r in rs]) if rs else np.zeros((0, 2))
-        self.poly = np.repeat(np.arange(self.n), lens)
-        self.ebox = np.concatenate([np.minimum(self.ea, self.eb), np.maximum(self.ea, self.eb)], 1)
-        self.pbox = np.array([[*r.min(0), *r.max(0)] for r in rs]).reshape(-1, 4)
-
-    def _inside(self, pts: np.ndarray, edges: np.ndarray) -> np.ndarray:
-        """(m,) whether each point lies inside (even-odd) at least one of the polygons whose edges
-        are ``edges`` (indices into ea/eb, grouped by polygon)."""
-        a, b = self.ea[edges], self.eb[edges]
-        py, px = pts[:, 1:2], pts[:, 0:1]
-        straddle = (a[None, :, 1] > py) != (b[None, :, 1] > py)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xint = a[None, :, 0] + (py - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (b[None, :, 1] - a[None, :, 1])
-        cross = (straddle & (px < xint)).astype(np.int64)
-        poly = self.poly[edges]
-        starts = np.r_[0, np.nonzero(np.diff(poly))[0] + 1]
-        return ((np.add.reduceat(cross, starts, axis=1) % 2) == 1).any(axis=1)
-
-    def off_road(self, corners: np.ndarray, tol: float = OFFROAD_TOL_M, min_piece_m: float = 1e-3,
-                 spacing_m: float = 0.05) -> bool:
-        """Whether the closed rectangle ``corners`` (4, 2) leaves the union of the polygons by more than
-        ``tol``: some point of it lies farther than ``tol`` from every polygon.
-
-        Each footprint edge is cut where it crosses a polygon edge; inside one piece the containment
-        in every polygon is constant, so the corners and one point per piece longer than
-        ``min_piece_m`` decide what is covered.  Uncovered pieces are sampled every ``spacing_m``
-        and compared with ``tol``.  A part of the footprint that leaves the road therefore shows on
-        its edges (a hole of the road wholly inside the footprint is not looked for)."""
-        c = np.asarray(corners, dtype=np.float64)
-        lo, hi = c.min(0) - tol, c.max(0) + tol
-        pb = self.pbox
-        near = (pb[:, 0] <= hi[0]) & (pb[:, 2] >= lo[0]) & (pb[:, 1] <= hi[1]) & (pb[:, 3] >= lo[1])
-        if not near.any():
-            return True
-        edges = np.nonzero(near[self.poly])[0]
-        eb = self.ebox[edges]
-        hit = edges[(eb[:, 0] <= hi[0]) & (eb[:, 2] >= lo[0]) & (eb[:, 1] <= hi[1]) & (eb[:, 3] >= lo[1])]
-        pts, pieces = [c, c.mean(0, keepdims=True)], []
-        for k in range(4):
-            p0, p1 = c[k], c[(k + 1) % 4]
-            t = np.unique(np.r_[0.0, _segment_params(p0, p1, self.ea[hit], self.eb[hit]), 1.0])
-            L = float(np.hypot(*(p1 - p0)))
-            keep = np.diff(t) * L > min_piece_m
-            mid = 0.5 * (t[:-1] + t[1:])
-            pts.append(p0 + mid[keep, None] * (p1 - p0))
-            pieces += [(p0, p1, t0, t1, L) for t0, t1 in zip(t[:-1][keep], t[1:][keep])]
-        pts = np.concatenate(pts)
-        covered = self._inside(pts, edges)
-        if covered.all():
-            return False
-        probe = [pts[:5][~covered[:5]]]  # uncovered corners / centre
-        for (p0, p1, t0, t1, L), cov in zip(pieces, covered[5:]):
-            if not cov:
-                m = max(int(math.ceil((t1 - t0) * L / spacing_m)), 1)
-                f = t0 + (t1 - t0) * (np.arange(m) + 0.5) / m
-                probe.append(p0 + f[:, None] * (p1 - p0))
-        probe = np.concatenate(probe)
-        d = _point_segment_dist(probe[:, None, :], self.ea[edges][None], self.eb[edges][None]).min(axis=1)
-        return bool((d > tol).any())
-
-
-def footprint_off_road(corners: np.ndarray, area: LaneletArea, tol: float = OFFROAD_TOL_M) -> bool:
-    """``LaneletArea.off_road`` (the function form)."""
-    return area.off_road(corners, tol)
-
-
-# ---------------------------------------------------------------------------------------------
-# the goal
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class GoalArrays:
-    """A CommonRoad ``GoalRegion`` as arrays; ``is_reached`` mirrors ``GoalRegion.is_reached``.
-
-    intervals: (G, 6) float64 [t_lo, t_hi, v_lo, v_hi, o_lo, o_hi] per goal state (NaN = not
-      constrained; the orientation interval as CommonRoad normalised it);
-    ring_xy / ring_offsets / ring_state: closed vertex rings of the position shapes (rectangles,
-      polygons, lanelet polygons) and the goal state each belongs to;
-    circles: (C, 4) [state, cx, cy, r];
-    has_position: (G,) bool."""
-
-    intervals: np.ndarray
-    ring_xy: np.ndarray
-    ring_offsets: np.ndarray
-    ring_state: np.ndarray
-    circles: np.ndarray
-    has_position: np.ndarray
-
-    @property
-    def n_states(self) -> int:
-        return len(self.intervals)
-
-    def rings_of(self, g: int) -> list:
-        return [self.ring_xy[self.ring_offsets[k]: self.ring_offsets[k + 1]]
-                for k in np.nonzero(self.ring_state == g)[0]]
-
-    @classmethod
-    def from_commonroad(cls, goal) -> "GoalArrays":
-        from commonroad.geometry.shape import Circle, Polygon, Rectangle, ShapeGroup
-
-        rows, rings, ring_state, circles, has_pos = [], [], [], [], []
-
-        def add_shape(sh, g: int) -> None:
-            if isinstance(sh, ShapeGroup):
-                for s in sh.shapes:
-                    add_shape(s, g)
-            elif isinstance(sh, Circle):
-                c = np.asarray(sh.center, dtype=np.float64).reshape(2)
-                circles.append([g, c[0], c[1], float(sh.radius)])
-            elif isinstance(sh, (Rectangle, Polygon)):
-                rings.append(np.asarray(sh.vertices, dtype=np.float64).reshape(-1, 2))
-                ring_state.append(g)
-            else:
-                raise CacheError(f"goal position shape {type(sh).__name__} is not supported")
-
-        for g, st in enumerate(goal.state_list):
-            row = [np.nan] * 6
-            for j, attr in enumerate(("time_step", "velocity", "orientation")):
-                iv = getattr(st, attr, None) if st.has_value(attr) else None
-                if iv is not None:
-                    row[2 * j], row[2 * j + 1] = float(iv.start), float(iv.end)
-            rows.append(row)
-            pos = st.has_value("position")
-            has_pos.append(bool(pos))
-            if pos:
-                add_shape(st.position, g)
-        offs = np.zeros(len(rings) + 1, np.int64)
-        offs[1:] = np.cumsum([len(r) for r in rings]) if rings else []
-        return cls(np.asarray(rows, np.float64).reshape(-1, 6),
-                   np.concatenate(rings) if rings else np.zeros((0, 2)), offs,
-                   np.asarray(ring_state, np.int64), np.asarray(circles, np.float64).reshape(-1, 4),
-                   np.asarray(has_pos, bool))
-
-    @staticmethod
-    def _angle_diff(lhs: float, rhs: float) -> float:
-        d = math.fmod(lhs - rhs, _TWO_PI)  # commonroad.common.util.vectorized_angle_difference
-        return np.arctan2(np.sin(d), np.cos(d))
-
-    def _angle_in(self, value: float, lo: float, hi: float) -> bool:
-        width = self._angle_diff(hi, lo)
-        if not width >= 0:
-            raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
-        d = self._angle_diff(value, lo)
-        return bool(0 <= d <= width)
-
-    def _position_in(self, g: int, x: float, y: float) -> bool:
-        p = np.array([[x, y]])
-        for ring in self.rings_of(g):
-            if points_in_polygon(p, ring)[0]:
-                return True
-        for row in self.circles[self.circles[:, 0] == g]:
-            if np.greater_equal(row[3], np.linalg.norm(np.array([x, y]) - row[1:3])):
-                return True
-        return False
-
-    def pose_in(self, g: int, x: float, y: float, orientation: float) -> bool:
-        """Whether goal state ``g`` holds the position and orientation (time and speed not checked)."""
-        if self.has_position[g] and not self._position_in(g, x, y):
-            return False
-        o_lo, o_hi = self.intervals[g, 4:6]
-        return bool(math.isnan(o_lo) or self._angle_in(orientation, o_lo, o_hi))
-
-    def time_ok(self, time_step) -> bool:
-        """Whether some goal state's time-step interval holds ``time_step``."""
-        t = self.intervals[:, :2]
-        return bool(np.any(np.isnan(t[:, 0]) | ((t[:, 0] <= time_step) & (time_step <= t[:, 1]))))
-
-    def is_reached(self, x: float, y: float, orientation: float, velocity: float, time_step) -> bool:
-        for g in range(self.n_states):
-            t_lo, t_hi, v_lo, v_hi = self.intervals[g, :4]
-            if not math.isnan(t_lo) and not (t_lo <= time_step <= t_hi):
-                continue
-            if self.pose_in(g, x, y, orientation) and (math.isnan(v_lo) or v_lo <= velocity <= v_hi):
-                return True
-        return False
-
-
-# ---------------------------------------------------------------------------------------------
 # the cached scene
 # ---------------------------------------------------------------------------------------------
 class CachedScene:
@@ -623,7 +336,7 @@ class CachedScene:
         near = (b[:, 0] - x) ** 2 + (b[:, 1] - y) ** 2 <= reach * reach * (1 + 1e-9) + 1e-9
         if not near.any():
             return False
-        return bool(rects_overlap(np.array([x, y, heading, ego_length, ego_width]), b[near]).any())
+        return bool(boxes_overlap(np.array([x, y, heading, ego_length, ego_width]), b[near]).any())
 
     def min_obstacle_distance(self, x: float, y: float, heading: float, step: int, ego_length: float,
                               ego_width: float) -> float:
@@ -635,7 +348,7 @@ class CachedScene:
         return float(rect_distance(np.array([x, y, heading, ego_length, ego_width]), b[near]).min())
 
     def off_road(self, x: float, y: float, heading: float, ego_length: float, ego_width: float) -> bool:
-        return self.lanelet_area.off_road(_corners(x, y, heading, ego_length, ego_width))
+        return self.lanelet_area.off_road(rect_corners(x, y, heading, ego_length, ego_width))
 
     def is_goal_reached(self, x: float, y: float, heading: float, speed: float, step: int) -> bool:
         """As ``warp_sp.scenes.scenario.is_goal_reached``: the step in the file's time base, the heading
@@ -654,6 +367,23 @@ class CachedScene:
     def reached_path_end(self, s: float, tol: Optional[float] = None) -> bool:
         from .scenario import PATH_END_TOL
         return bool(s >= self.s_route_end - (PATH_END_TOL if tol is None else tol))
+
+    def min_center_distance(self, x: float, y: float, step: int) -> float:
+        return min_center_distance(self.obstacles, x, y, step)
+
+    def goal_windows(self) -> list:
+        """The goal states' time windows in 0.1 s steps (``warp_sp.scenes.goal.step_windows``)."""
+        return step_windows(self.goal.time_intervals(), self.dt, self.dt_source)
+
+    @property
+    def has_bev(self) -> bool:
+        """Whether the entry carries its BEV map arrays (a chunk packed with ``--drop-bev`` does not)."""
+        return self.bev_arrays is not None
+
+    @property
+    def bev_origin(self) -> np.ndarray:
+        """[m] world position of the BEV map's (0, 0)."""
+        return self.origin
 
     def __repr__(self) -> str:
         return (f"CachedScene({self.scenario_id!r}, steps {self.t_start}..{self.n_steps}, "
@@ -680,11 +410,6 @@ def _lanelet_bounds(scene, margin: float) -> list:
     return out
 
 
-def ring_of_bounds(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """A lanelet's outline: left bound + reversed right bound (as ``warp_sp.scenes.bev`` draws it)."""
-    return np.vstack([left, right[::-1]])
-
-
 def _pack_polys(polys: list) -> tuple:
     offs = np.zeros(len(polys) + 1, np.int64)
     if polys:
@@ -698,12 +423,12 @@ def _unpack_polys(xy: np.ndarray, offs: np.ndarray) -> list:
 
 
 def _goal_reachable_of(scene) -> Optional[bool]:
-    v = getattr(scene, "goal_reachable", None)
+    """The scene's ``goal_reachable`` flag, computed (``warp_sp.scenes.scenario.goal_reachable``) where
+    the scene was built without it."""
+    v = scene.goal_reachable
     if v is None:
-        from . import scenario as _scenario
-        fn = getattr(_scenario, "goal_reachable", None)
-        if callable(fn):
-            v = fn(scene)
+        from .scenario import goal_reachable
+        v = goal_reachable(scene)[0]
     return None if v is None else bool(v)
 
 
@@ -717,8 +442,6 @@ def cache_scene(scene, config: CacheConfig = CacheConfig()) -> CachedScene:
 
 
 def _write(f, scene, config: CacheConfig, source_sha1: str = "", drop_bev: bool = False) -> None:
-    from ..planners.sparse import bev_scene_of
-
     if isinstance(scene, CachedScene):
         goal, bounds, bev_arrays, origin = scene.goal, scene.offroad_bounds, scene.bev_arrays, scene.origin
         goal_reachable = scene.goal_reachable
@@ -726,9 +449,12 @@ def _write(f, scene, config: CacheConfig, source_sha1: str = "", drop_bev: bool 
         libs = scene.meta.get("libraries", {})
         key = scene.meta.get("code_key", code_key())
     else:
-        goal = GoalArrays.from_commonroad(scene.goal)
+        try:
+            goal = GoalArrays.from_commonroad(scene.goal)
+        except GoalShapeError as e:
+            raise CacheError(str(e)) from None
         bounds = _lanelet_bounds(scene, config.offroad_margin_m)
-        bs = bev_scene_of(scene)
+        bs = scene.bev_scene
         bev_arrays = {k: v for k, v in bs.to_arrays().items() if k not in ("obstacle_boxes", "obstacle_valid")}
         origin = bev_arrays["origin"]
         goal_reachable = _goal_reachable_of(scene)
@@ -846,7 +572,7 @@ def _read(f, name: str, code: Optional[str]) -> CachedScene:
         raise CacheError(f"{name}: cache format {header.get('format')} (this code reads {FORMAT_VERSION}); rebuild it")
     if code is not None and header.get("code_key") != code:
         raise CacheError(f"{name}: built by other scene code (key {header.get('code_key')}, this checkout {code}); "
-                         f"rebuild the cache (python -m warp_sp.scenes.scene_cache build ...)")
+                         f"rebuild the cache (python tools/scene_cache.py build ...)")
     r = _Reader(header["arrays"], payload, name)
     ds, n = float(header["path_ds"]), int(header["path_n"])
     s = np.arange(n) * ds if header["path_uniform"] else r.get("path_s")
@@ -914,7 +640,7 @@ class SceneCache:
         self.code = code_key() if code == "current" else code
         if self.code is not None and self.index.get("code_key") != self.code:
             raise CacheError(f"{self.folder}: built by other scene code (key {self.index.get('code_key')}, this "
-                             f"checkout {self.code}); rebuild the cache (python -m warp_sp.scenes.scene_cache build ...)")
+                             f"checkout {self.code}); rebuild the cache (python tools/scene_cache.py build ...)")
         self.entries: dict = self.index.get("entries", {})
 
     @property
@@ -1113,94 +839,6 @@ def export_bev(folder: PathLike, out: PathLike, ids: Optional[Iterable[str]] = N
     return n
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------------
-def _select_files(args) -> list:
-    from .splits import SHARED_SCENARIOS, load_split
-
-    if args.files:
-        missing = [f for f in args.files if not Path(f).is_file()]
-        if missing:
-            raise CacheError(f"--files: no such file: {missing[0]}")
-        return list(args.files)
-    root = Path(args.scenarios) if args.scenarios else SHARED_SCENARIOS
-    if not root.is_dir():
-        raise CacheError(f"--scenarios: no such folder: {root}")
-    files = []
-    for sp in [s.strip() for s in args.splits.split(",") if s.strip()]:
-        names = load_split(sp, usable_only=not args.all)
-        if args.limit:
-            names = names[: args.limit]
-        files += [str(root / n) for n in names]
-    return files
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m warp_sp.scenes.scene_cache",
-                                 description="Cache built scenes as compact arrays (closed loop without CommonRoad).")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build", help="build / refresh the cache entries of a split or of files")
-    b.add_argument("--out", required=True, metavar="DIR", help="cache folder")
-    b.add_argument("--splits", default="train,val", metavar="LIST", help="splits (default train,val)")
-    b.add_argument("--scenarios", default=None, metavar="DIR", help="scenario folder (default: the shared collection)")
-    b.add_argument("--files", nargs="*", metavar="FILE", help="explicit scenario files instead of --splits")
-    b.add_argument("--limit", type=int, default=None, metavar="K", help="at most K files per split")
-    b.add_argument("--all", action="store_true", help="also the files data/usable.csv marks unusable")
-    b.add_argument("--precision", choices=PRECISIONS, default="compact")
-    b.add_argument("--workers", type=int, default=1, metavar="K")
-    b.add_argument("--chunk-mib", type=float, default=None, metavar="MiB",
-                   help="afterwards split the cache into chunk folders of at most this size (DIR/chunks/chunk-NN)")
-    b.add_argument("--drop-bev", action="store_true", help="chunks without the BEV map arrays (see pack)")
-    p = sub.add_parser("pack", help="split a cache folder into chunk folders")
-    p.add_argument("cache", metavar="DIR")
-    p.add_argument("--out", default=None, metavar="DIR", help="default: DIR/chunks")
-    p.add_argument("--chunk-mib", type=float, required=True, metavar="MiB")
-    p.add_argument("--drop-bev", action="store_true",
-                   help="leave out the BEV map arrays (enough for the expert recorder; export-bev needs the full cache)")
-    e = sub.add_parser("export-bev", help="write <id>.npz BevScene arrays of the cached scenes (recorder layout)")
-    e.add_argument("cache", metavar="DIR")
-    e.add_argument("--out", required=True, metavar="DIR")
-    i = sub.add_parser("info", help="counts and sizes of a cache folder")
-    i.add_argument("cache", metavar="DIR")
-    args = ap.parse_args(argv)
-    try:
-        if args.cmd == "build":
-            if args.workers < 1:
-                ap.error("--workers must be >= 1")
-            from .splits import split_of_files
-            files = _select_files(args)
-            t = time.perf_counter()
-            res = build_cache(files, args.out, CacheConfig(precision=args.precision), workers=args.workers,
-                              splits=split_of_files())
-            res["MiB"] = res["bytes"] / 2 ** 20
-            if args.chunk_mib:
-                from .scenario import scenario_id_of
-                res["chunks"] = pack_chunks(args.out, Path(args.out) / "chunks", args.chunk_mib,
-                                            ids=[scenario_id_of(f) for f in files], drop_bev=args.drop_bev)
-            res["wall_s"] = time.perf_counter() - t
-            print(json.dumps(res, indent=1))
-        elif args.cmd == "pack":
-            res = pack_chunks(args.cache, args.out or Path(args.cache) / "chunks", args.chunk_mib,
-                              drop_bev=args.drop_bev)
-            print(json.dumps([{"folder": f, "entries": n, "MiB": b / 2 ** 20} for f, n, b in res], indent=1))
-        elif args.cmd == "export-bev":
-            print(json.dumps({"written": export_bev(args.cache, args.out)}))
-        else:
-            c = SceneCache(args.cache, code=None)
-            ok = [e for e in c.entries.values() if e.get("status") == "ok"]
-            print(json.dumps({"folder": str(c.folder), "entries": len(c), "ok": len(ok), "skipped": len(c) - len(ok),
-                              "MiB": c.nbytes() / 2 ** 20, "code_key": c.index.get("code_key"),
-                              "this_checkout": code_key(), "precision": c.index.get("precision")}, indent=1))
-    except CacheError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
-
-
 __all__ = ["CacheConfig", "CacheError", "CachedScene", "GoalArrays", "SceneCache", "cache_scene", "save_scene",
-           "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "rects_overlap",
-           "rect_distance", "points_in_polygon", "footprint_off_road", "LaneletArea", "OFFROAD_TOL_M", "FORMAT_VERSION", "CODE_FILES", "CODE_CONTAINERS", "CODE_PARAMS"]
-
-if __name__ == "__main__":
-    sys.exit(main())
+           "load_scene", "read_header", "build_cache", "pack_chunks", "export_bev", "code_key", "FORMAT_VERSION",
+           "CODE_FILES", "CODE_CONTAINERS", "CODE_PARAMS"]

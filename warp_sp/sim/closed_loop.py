@@ -48,36 +48,13 @@ from ..core.cost import cost_terms, terms_dict
 from ..core.params import CostWeights
 from ..planners.base import PlanContext
 from ..planners.safety import LAYER_CODE, LAYERS
-from ..scenes.scenario import (EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, collides,
-                       is_goal_reached, min_center_distance, min_obstacle_distance, off_road, reached_path_end,
-                       rect_overlap, scenario_id_of)
+from ..scenes.geometry import rect_overlap
+from ..scenes.protocol import SceneLike
+from ..scenes.scenario import EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, scenario_id_of
 
-from ..app.results import FAILURE_REASONS, SUCCESS_REASONS  # noqa: E402  (declared once, with OUTCOMES)
+from .outcomes import FAILURE_REASONS, SUCCESS_REASONS
+from .records import load_records, prepare_records
 
-
-
-def _check(scene, name: str, fn: Callable) -> Callable:
-    """The scene's own check ``name`` (a ``warp_sp.scenes.scene_cache.CachedScene`` has numpy versions),
-    else the module function ``fn(scene, ...)``."""
-    own = getattr(scene, name, None)
-    return own if callable(own) else (lambda *a: fn(scene, *a))
-
-
-def goal_windows(scene) -> list:
-    """The goal states' time-step intervals in 0.1 s steps, [(k_lo, k_hi)] (None where a goal
-    state has no time interval), for a ``warp_sp.scenes.scenario.Scene`` or a cached scene."""
-    goal = getattr(scene, "goal", None)
-    if goal is None:
-        return []
-    f = getattr(scene, "dt_source", scene.dt) / scene.dt
-    if hasattr(goal, "intervals"):  # scene_cache.GoalArrays: [t_lo, t_hi, ...] per state, NaN = none
-        ivs = [None if math.isnan(t_lo) else (t_lo, t_hi) for t_lo, t_hi in goal.intervals[:, :2]]
-    else:  # CommonRoad GoalRegion
-        from ..scenes.scenario import _interval
-        ivs = [_interval(getattr(st, "time_step", None)) for st in goal.state_list]
-    return [None if iv is None else (int(math.ceil(iv[0] * f - 1e-6)),
-                                     int(math.floor(iv[1] * f + 1e-6)) if math.isfinite(iv[1]) else 10 ** 9)
-            for iv in ivs]
 
 
 #: [m] spacing of the path points probed for the goal's arc-length range (``timed_goal``)
@@ -95,7 +72,7 @@ def timed_goal(scene) -> Optional[tuple]:
     no time window, or no path point ahead of the ego meets it.  The earliest such window counts.
     Probed with the scene's own goal test at speed v_target (inside the goal's velocity interval,
     which ``v_target`` is clipped to)."""
-    wins = [w for w in goal_windows(scene) if w is not None and w[0] > scene.t_start + 1]
+    wins = [w for w in scene.goal_windows() if w is not None and w[0] > scene.t_start + 1]
     if not wins:
         return None
     k_lo, k_hi = min(wins)
@@ -105,7 +82,7 @@ def timed_goal(scene) -> Optional[tuple]:
     if len(s) == 0:
         return None
     x, y, th = (np.interp(s, path.s, getattr(path, k)) for k in ("x", "y", "theta"))
-    test = _check(scene, "is_goal_reached", is_goal_reached)
+    test = scene.is_goal_reached
     hit = np.array([test(float(a), float(b), float(c), float(scene.v_target), k_lo) for a, b, c in zip(x, y, th)])
     if not hit.any():
         return None
@@ -170,7 +147,7 @@ STOPPED_SPEED = 0.05  #: [m/s] nuPlan's threshold of a standing vehicle
 REAR_AXLE_OFFSET = 1.4227
 
 
-def classify_collision(scene: Scene, x: float, y: float, heading: float, speed: float, step: int,
+def classify_collision(scene: SceneLike, x: float, y: float, heading: float, speed: float, step: int,
                        ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
                        rear_axle: float = REAR_AXLE_OFFSET, assume_contact: bool = False) -> Optional[dict]:
     """What the ego rectangle at (x, y, heading) [m, rad], moving at ``speed`` [m/s], hits at
@@ -246,7 +223,7 @@ class Episode:
     ``record()`` is the JSON-serialisable record.  ``run_scenario`` drives one episode with one
     planner; a lockstep driver can advance many episodes with one batched planner call."""
 
-    def __init__(self, scene: Scene, planner_name: str, max_cycles: Optional[int] = None,
+    def __init__(self, scene: SceneLike, planner_name: str, max_cycles: Optional[int] = None,
                  weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True, keep_plans: bool = False,
                  check_off_road: bool = True, goal_timing: bool = True):
@@ -264,7 +241,7 @@ class Episode:
         x, y, th, v = (float(u) for u in scene.initial_pose)
         # A footprint that starts outside the drivable area (the ego placed at the very end of the
         # map) has not left it: the off-road check is armed at the first executed pose inside it.
-        self.start_off_road = bool(check_off_road and _check(scene, "off_road", off_road)(
+        self.start_off_road = bool(check_off_road and scene.off_road(
             x, y, th, self.ego_length, self.ego_width))
         self.road_armed = not self.start_off_road
         self.poses = [[x, y, th]]
@@ -351,7 +328,7 @@ class Episode:
             self.plans.append(traj.tolist())
         r0, r1 = traj[0], traj[1]
         self.rows0.append(r0)
-        self.dists.append(min_center_distance(sc, float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]]), self.step))
+        self.dists.append(sc.min_center_distance(float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]]), self.step))
         # move: the ego jumps to plan point 1 with its full Frenet state
         self.ego = EgoState(s=float(r1[TRAJ["s"]]), s_d=float(r1[TRAJ["s_d"]]), s_dd=float(r1[TRAJ["s_dd"]]),
                             d=float(r1[TRAJ["d"]]), d_d=float(r1[TRAJ["d_d"]]), d_dd=float(r1[TRAJ["d_dd"]]))
@@ -360,14 +337,13 @@ class Episode:
         self.poses.append([x, y, th])
         self.executed.append([self.step, x, y, th, v, self.ego.s, self.ego.d])
         el, ew = self.ego_length, self.ego_width
-        self.min_rect = min(self.min_rect, _check(sc, "min_obstacle_distance", min_obstacle_distance)(
-            x, y, th, self.step, el, ew))
-        if _check(sc, "collides", collides)(x, y, th, self.step, el, ew):
+        self.min_rect = min(self.min_rect, sc.min_obstacle_distance(x, y, th, self.step, el, ew))
+        if sc.collides(x, y, th, self.step, el, ew):
             self.reason = "collision"
             self.collision = classify_collision(sc, x, y, th, v, self.step, el, ew, assume_contact=True)
         elif self._left_road(x, y, th):
             self.reason = "off_road"
-        elif _check(sc, "is_goal_reached", is_goal_reached)(x, y, th, v, self.step):
+        elif sc.is_goal_reached(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
         elif self._route_end_ends_run():
             self.reason, self.success, self.path_end_hit = "path_end", True, True
@@ -381,7 +357,7 @@ class Episode:
         armed at the first pose inside the drivable area; from the start where that one is)."""
         if not self.check_off_road:
             return False
-        outside = bool(_check(self.scene, "off_road", off_road)(x, y, th, self.ego_length, self.ego_width))
+        outside = bool(self.scene.off_road(x, y, th, self.ego_length, self.ego_width))
         left = outside and self.road_armed and not self._out_only_past_route_end(x, y, th)
         self.road_armed = self.road_armed or not outside
         return left
@@ -401,11 +377,11 @@ class Episode:
             return True
         mid = 0.5 * (front + rear)
         cx, cy = x + mid * math.cos(th), y + mid * math.sin(th)
-        return not bool(_check(self.scene, "off_road", off_road)(cx, cy, th, length, self.ego_width))
+        return not bool(self.scene.off_road(cx, cy, th, length, self.ego_width))
 
     def _route_end_ends_run(self) -> bool:
         """The ego is at the route's end (``reached_path_end``) and no goal still to come holds it."""
-        return _check(self.scene, "reached_path_end", reached_path_end)(self.ego.s) and not self._waiting_for_goal()
+        return self.scene.reached_path_end(self.ego.s) and not self._waiting_for_goal()
 
     def _waiting_for_goal(self) -> bool:
         """Inside the arc-length range of a goal whose window has not opened yet: the route's end
@@ -469,7 +445,7 @@ class Episode:
         return rec
 
 
-def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
+def run_scenario(scene: SceneLike, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
                  weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True,
                  keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None,
@@ -522,37 +498,6 @@ def run_scenario(scene: Scene, planner, max_cycles: Optional[int] = None, progre
     return ep.record()
 
 
-def prepare_records(out_jsonl: Path, resume: bool) -> set:
-    """Get a JSON-lines results file ready for appending: with ``resume`` a last line cut by a
-    kill is dropped and the scenario ids already there are returned; without it the file is
-    emptied.  The folder is created."""
-    out = Path(out_jsonl)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if resume:
-        _repair_tail(out)
-        return done_ids(out)
-    out.write_text("", encoding="utf-8")
-    return set()
-
-
-def done_ids(out_jsonl: Path) -> set:
-    """Scenario ids already in a JSON-lines results file (a line cut by a kill is ignored)."""
-    from ..app.results import read_records
-    return {r["scenario_id"] for r in read_records(out_jsonl) if "scenario_id" in r}
-
-
-def _repair_tail(out_jsonl: Path) -> None:
-    """Drop a last line cut by a kill (no trailing newline / invalid JSON) before appending."""
-    if not out_jsonl.exists():
-        return
-    data = out_jsonl.read_bytes()
-    if not data or data.endswith(b"\n"):
-        return
-    cut = data.rfind(b"\n") + 1
-    with open(out_jsonl, "wb") as f:
-        f.write(data[:cut])
-
-
 def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_planner: Callable[[], object],
              out_jsonl: Union[str, os.PathLike], resume: bool = True, progress: bool = True,
              scene_kwargs: Optional[dict] = None, **run_kwargs) -> list:
@@ -600,10 +545,4 @@ def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_pla
     return written
 
 
-def load_records(path: Union[str, os.PathLike]) -> list:
-    """All JSON-line records of a results file (skipped ones included)."""
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "goal_windows", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

@@ -144,12 +144,9 @@ def _proposals(sampler, samplers: Optional[list], ctxs: list, ev: BatchEvaluator
         return _tiled(ev, sampler.candidates, len(ctxs)), sampler.factors, sampler.candidates, False
     if samplers is None:
         samplers = [sampler] * len(ctxs)
-    batch = getattr(samplers[0], "propose_batch", None)
-    if batch is None and _is_cvae(samplers[0]):
-        c = cvae_propose_batch(samplers, ctxs, exact_encode)
-        return c, None, c, True
+    batch = getattr(samplers[0], "propose_batch", None)  # the batched hook of warp_sp.planners.base.Sampler
     if batch is not None:
-        c = batch(samplers, ctxs)
+        c = batch(samplers, ctxs, exact=exact_encode)
         return c, None, c, True
     props = [s.propose(c) for s, c in zip(samplers, ctxs)]
     if hasattr(props[0], "detach"):
@@ -157,53 +154,6 @@ def _proposals(sampler, samplers: Optional[list], ctxs: list, ev: BatchEvaluator
     else:
         c = np.stack([np.asarray(p, np.float32).reshape(-1, 3) for p in props])
     return c, None, c, True
-
-
-def _is_cvae(sampler) -> bool:
-    from ..planners.sparse import CVAESampler
-    return isinstance(sampler, CVAESampler)
-
-
-def cvae_propose_batch(samplers: list, ctxs: list, exact_encode: bool = False):
-    """SP proposals of P scenarios: each slot's BEV stack rendered by its own ``CVAESampler``,
-    the P stacks encoded as one batch, N latents per scenario drawn from the slot's own generator
-    (the per-scenario seed stream), all P x N latents decoded as one batch.  Returns (P, N, 3)
-    float32 on the model's device.
-
-    exact_encode: run each slot's ``CVAESampler.propose`` instead (encode and decode each scenario
-    alone).  A batched convolution or attention rounds differently from a single one (about 1e-6 in
-    the samples on the CPU) and the closed loop can amplify that; per-scenario proposals keep the
-    per-scenario results bit for bit, and only the evaluation is batched."""
-    if exact_encode:
-        return _torch().stack([s.propose(c) for s, c in zip(samplers, ctxs)])
-    torch = _torch()
-    from ..planners.cvae import ego_input
-
-    s0 = samplers[0]
-    model = s0.model
-    n = s0.n
-    with torch.inference_mode():
-        bev = np.stack([s.render(c) for s, c in zip(samplers, ctxs)])
-        bev_t = torch.from_numpy(bev).to(model.device)
-        ego = None
-        if model.config.ego_state:
-            ego = ego_input(model.config, np.stack([c.problem.ego.as_array() for c in ctxs]),
-                            np.array([c.problem.v_target for c in ctxs], np.float32)).to(model.device)
-        was_training = model.training
-        model.eval()
-        try:
-            ctx = model.encode_context(bev_t, ego)  # (P, T, E)
-            mu, lv = model.prior(ctx)  # (P, latent)
-            eps = torch.stack([s.draw_noise() for s in samplers]).to(mu.dtype)
-            z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps  # (P, N, latent)
-            P = len(samplers)
-            x = model.denormalize_x(model.decode(z.reshape(P * n, -1), ctx.repeat_interleave(n, 0)).float(),
-                                    clip=True)
-        finally:
-            model.train(was_training)
-        if x.device.type == "cuda":
-            torch.cuda.synchronize(x.device)
-    return x.reshape(P, n, 3).contiguous()
 
 
 @dataclass
@@ -381,9 +331,16 @@ class _Spec:
         return p
 
 
-def _stateful(sampler) -> bool:
-    """Samplers with per-scenario state (the CVAE's seed stream and BEV renderer) get one copy per slot."""
-    return _is_cvae(sampler)
+def _slot_sampler(sampler):
+    """The slot's own sampler: a copy with its own state (``Sampler.slot_copy``, the per-slot hook of
+    samplers with a seed stream or a per-scene renderer, reset for the new scenario), else the shared one."""
+    copy = getattr(sampler, "slot_copy", None)
+    if copy is None:
+        return None
+    s = copy()
+    if hasattr(s, "reset"):
+        s.reset()
+    return s
 
 
 # ---------------------------------------------------------------------------------------------
@@ -482,10 +439,7 @@ class Lockstep:
         ep = Episode(scene, self.name, **self.episode_kw)
         ctx0 = ep.context()
         inner = self.spec.inner_for(ctx0)
-        sampler = None
-        if _stateful(inner.sampler):
-            sampler = inner.sampler.slot_copy()
-            sampler.reset()
+        sampler = _slot_sampler(inner.sampler)
         if inner.fallback is not None and hasattr(inner.fallback, "reset"):
             inner.fallback.reset()
         safe = given = None
@@ -661,7 +615,7 @@ def run_lockstep(planner, items: Iterable[SceneItem], out_jsonl, batch: int = 64
     import json
     from pathlib import Path
 
-    from .closed_loop import prepare_records
+    from .records import prepare_records
 
     out = Path(out_jsonl)
     done = prepare_records(out, resume)
@@ -699,5 +653,5 @@ def open_scene_cache(folder: Optional[str]):
     return SceneCache(folder)
 
 
-__all__ = ["Lockstep", "SceneItem", "scene_items", "plan_group", "cvae_propose_batch", "run_lockstep",
+__all__ = ["Lockstep", "SceneItem", "scene_items", "plan_group", "run_lockstep",
            "skip_record", "add_lockstep_args", "open_scene_cache", "LOCKSTEP_TIMING", "TIMING_KEYS"]

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Optional
 
-from ..app.cli import CliError
+from ..core.errors import UsageError
 
 BACKENDS = ("local", "ray")
 ACTOR_PING_S = 0.5  #: [s] between "are you back?" calls to a Ray worker that is restarting
@@ -61,7 +61,7 @@ SHIP_MODES = ("bytes", "paths")
 RAY_EXTRA_HINT = 'pip install -e ".[ray]"'
 
 
-class RunnerError(CliError):
+class RunnerError(UsageError):
     """A runner cannot start (bad option, Ray missing or unreachable); the message is one line
     (``warp_sp.app.cli.run_main`` prints it and exits with status 2)."""
 
