@@ -103,7 +103,7 @@ def test_cpu_call_replays_the_recorded_launch():
 def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):
     """The same sequence of problems and small calls (FISS+'s score, roll-outs, evaluate) on two
     evaluators, one with the CPU call and one without: bit-identical results."""
-    import kernels.frenet as KF
+    import kernels.launch as KL
     from warp_sp.core.params import EvalConfig
     from warp_sp.core.evaluator import BatchEvaluator
 
@@ -114,7 +114,7 @@ def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):
     pool = random_candidates(rng, 60)
 
     def run(enabled: bool) -> list:
-        monkeypatch.setattr(KF, "_CPU_CALL", [enabled])
+        monkeypatch.setattr(KL, "_CPU_CALL", [enabled])  # the CPU call's switch (kernels.launch)
         ev = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
         got = []
         for prob in problems + problems[:1]:  # (a problem set twice: its structs are refilled in place)
@@ -128,7 +128,7 @@ def test_evaluator_results_do_not_depend_on_the_cpu_call(monkeypatch):
         hits = [h for h in ev._small.launches._cmds.values() if h[3]]
         return got, len(hits)
 
-    if not KF.cpu_call_supported():
+    if not KL.cpu_call_supported():
         pytest.skip(f"Warp {wp.config.version}: its CPU invoke is not the one LaunchCache replays")
     with_call, n_with = run(True)
     without, n_without = run(False)
