@@ -3,7 +3,7 @@ the C++ planners of ``fiss-planner`` as peer rows.  A benchmark, not a timed tes
 
     python -m eval.bench                          # cpu (+ cuda if present), full grid, peers
     python -m eval.bench --devices cuda --repeats 100
-    python -m eval.bench --quick --no-peer --out results/tmp/bench.json
+    python -m eval.bench --quick --no-peer --out runs/bench.json
 
 Scene: ``straight_path(400)``, ego at s = 10 m, s_d = 10 m/s, d = 0; 0 / 5 / 20 moving cars in
 lanes d in {0, +3.5, -3.5}, ahead and behind (seeded, nested: the 5-car set is the first 5 of
@@ -66,6 +66,7 @@ from warp_sp.core.containers import EgoState, ObstaclePrediction, PlanningProble
 from warp_sp.core.evaluator import BatchEvaluator, init_warp  # noqa: E402
 from warp_sp.core.params import EvalConfig, SamplingGrid, VehicleParams, n_steps  # noqa: E402
 from warp_sp.core.params import is_grid_size  # noqa: E402
+from warp_sp.core.paths import RUNS  # noqa: E402
 from warp_sp.planners.sampling import GridSampler, make_fop  # noqa: E402
 from warp_sp.planners.base import PlanContext  # noqa: E402
 from warp_sp.app.provenance import git_info  # noqa: E402
@@ -682,7 +683,7 @@ def parse_args(argv=None):
     p.add_argument("--no-cycle", action="store_true", help="skip the evaluator-cycle rows")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--quick", action="store_true", help="tiny subset (CI): N 8,125; obstacles 0,5; batch P 1,2 of N=125")
-    p.add_argument("--out", default=None, help="JSON path (default results/bench/bench_<device>_<date>.json)")
+    p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench_<device>_<date>.json, git-ignored)")
     p.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
     a = p.parse_args(argv)
     a.warmup = max(a.warmup, 3)
@@ -819,7 +820,7 @@ def main(argv=None) -> dict:
         "targets": check_targets(b.rows, dev_info),
         "notes": b.notes,
     }
-    out = Path(a.out) if a.out else _REPO / "results" / "bench" / (
+    out = Path(a.out) if a.out else RUNS / "bench" / (
         f"bench_{'cuda' if any(d.startswith('cuda') for d in devices) else 'cpu'}_{started.strftime('%Y%m%d_%H%M%S')}.json")
     if out.suffix != ".json":
         out = out / f"bench_{started.strftime('%Y%m%d_%H%M%S')}.json"

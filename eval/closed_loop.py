@@ -2,7 +2,7 @@
 
 Runs the planner on every scenario (re-planning every 0.1 s), prints one line per unreadable
 file and a summary (success rate, mean J_total, mean / p95 cycle time), and writes a run folder
-(``--out``, default ``results/closed_loop/<date>_<planner>-<N>``, a new one per run unless
+(``--out``, default ``runs/closed_loop/<date>_<planner>-<N>`` (git-ignored), a new one per run unless
 ``--resume``)::
 
     manifest.json    status, planner, settings (--config), threads, warm-up, device, versions, commit
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from warp_sp.core.paths import RUNS  # noqa: E402  (run folders, git-ignored)
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -46,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", default=None, metavar="FILE.pt",
                     help="SP checkpoint (default: the bundled warp_sp/assets/sp_default.pt)")
     ap.add_argument("--out", default=None, metavar="DIR",
-                    help="run folder (default: results/closed_loop/<date>_<planner>-<N>, a new one per run)")
+                    help="run folder (default: runs/closed_loop/<date>_<planner>-<N>, git-ignored, a new one per run)")
     ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
                     help="stop each scenario after K cycles (a timeout unless it succeeded before)")
     ap.add_argument("--plot", action="store_true",
@@ -100,7 +101,7 @@ def _main(argv=None) -> int:
             raise CliError("--animate mp4: ffmpeg is not on the PATH; use --animate (gif)")
     files = scenario_files(args.scenarios, args.limit)
     label = f"{planner_labels()[args.planner]}-{args.n}"
-    default = REPO / "results" / "closed_loop" / f"{_dt.date.today().isoformat()}_{args.planner}-{args.n}"
+    default = RUNS / "closed_loop" / f"{_dt.date.today().isoformat()}_{args.planner}-{args.n}"
     run_dir = fresh_run_dir(args.out, default, args.resume, lambda d: (d / "records.jsonl").exists())
     run_dir.mkdir(parents=True, exist_ok=True)
     rec_path = run_dir / "records.jsonl"

@@ -1,8 +1,8 @@
 """Per-stage cycle time of the Sparse Planner (BEV rendering, CVAE inference, evaluation,
 selection) on CPU or CUDA, from an exported planning scene (no commonroad needed to run).
 
-    python -m eval.sp_timing --export data/scenarios/X.xml.gz results/sp_timing/X.npz   # CPU, once
-    python -m eval.sp_timing --problem results/sp_timing/X.npz --device cuda --n 1,8,16,64,125
+    python -m eval.sp_timing --export data/scenarios/X.xml.gz runs/sp_timing/X.npz   # CPU, once
+    python -m eval.sp_timing --problem runs/sp_timing/X.npz --device cuda --n 1,8,16,64,125
 
 The cycles re-plan from the scenario's initial state at successive start steps (t0 = 0, 1, …),
 so every cycle sees a different obstacle configuration; it is a timing harness, not a closed loop.
@@ -190,7 +190,8 @@ def main(argv=None) -> int:
            "scenario": sid, "cvae_width_mult": cfg.width_mult, "trained_model": trained, "rows": rows,
            "cvae_sample": samples,
            "date": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    path = Path(args.out or f"results/sp_timing/sp_timing_{dev.replace(':', '')}.json")
+    from warp_sp.core.paths import RUNS
+    path = Path(args.out) if args.out else RUNS / "sp_timing" / f"sp_timing_{dev.replace(':', '')}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=2), encoding="utf-8")
     print(f"wrote {path}")

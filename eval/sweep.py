@@ -2,7 +2,7 @@
 
 With no arguments it runs on the scenarios bundled in ``data/scenarios`` with the bundled
 checkpoint, on the CPU, with a reduced N list (FOP/FISS+ at 125 and 1000, SP at 16 and 64),
-and writes ``results/<date>_<name>/`` with its figures in ``<run>/figures/`` (``--figures-dir``
+and writes ``runs/<date>_<name>/`` (git-ignored) with its figures in ``<run>/figures/`` (``--figures-dir``
 puts them elsewhere, e.g. the repository's ``figures/``).
 
 Every planner is warmed up (one throw-away cycle on its first scene) before any cycle is
@@ -36,6 +36,7 @@ import numpy as np
 from warp_sp.app.meta import device_name, git_commit, versions  # noqa: F401  (eval.sp_timing imports them from here)
 from warp_sp.app.results import load_run
 
+from warp_sp.core.paths import RUNS  # noqa: E402  (run folders, git-ignored)
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"
 
@@ -386,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", default=None, metavar="FILE.pt",
                     help="SP checkpoint (default: the bundled warp_sp/assets/sp_default.pt)")
     ap.add_argument("--out", default=None, metavar="DIR",
-                    help="run folder (default: results/<date>_<name>, a new one per run)")
+                    help="run folder (default: runs/<date>_<name>, git-ignored, a new one per run)")
     ap.add_argument("--name", default="default", help="run name of the default --out (default: default)")
     ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios")
     ap.add_argument("--no-figures", action="store_true", help="do not draw the figures")
@@ -500,7 +501,7 @@ def _main(argv=None) -> int:
         files = files[: args.limit] if args.limit else files
     workers = args.workers if device == "cpu" or args.backend == "ray" else 1  # Ray: one actor per GPU share
     threads = thread_plan(args.threads, workers)
-    run_dir = fresh_run_dir(args.out, REPO / "results" / f"{_dt.date.today().isoformat()}_{args.name}",
+    run_dir = fresh_run_dir(args.out, RUNS / f"{_dt.date.today().isoformat()}_{args.name}",
                             args.resume, holds_records)
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
     man_path = run_dir / "manifest.json"

@@ -89,7 +89,7 @@ def test_fiss_pair_rows(tmp_path):
     both medians and the per-pair ratio (where the peer is installed, as in CI)."""
     from eval import peer
     if not peer.peer_available():
-        pytest.skip("fiss_planner is not installed")
+        pytest.skip("needs the C++ FISS+ peer fiss-planner: install .[dev]")
     res = bench.main(["--devices", "cpu", "--n", "1", "--obstacles", "5", "--modes", "grid", "--inputs", "numpy",
                       "--repeats", "4", "--no-batch", "--no-plan", "--no-cycle", "--lean-n", "1", "--peer-n", "125",
                       "--peer-kinds", "fiss_plus", "--cpu-threads", "1", "--fiss-pair", "--out", str(tmp_path / "b")])

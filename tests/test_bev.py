@@ -264,7 +264,7 @@ def _real_scenario_file():
         return f
     fs = sorted(SCEN_DIR.glob("*.xml*"))
     if not fs:
-        pytest.skip("no scenarios in /work/shared/scenarios")
+        pytest.skip("no scenario collection ($WARP_SP_SCENARIOS or ../shared/scenarios beside the checkout)")
     return fs[0]
 
 

@@ -321,6 +321,7 @@ def test_manifest_versions_are_real():
 # ------------------------------------------------------------------------------------------------
 # honest timings: warm-up before the first timed cycle
 # ------------------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_first_timed_cycle_is_no_outlier(tmp_path):
     """A fresh process on a cold kernel cache (the Warp compile has to happen, as on a fresh
     clone) running every planner on two bundled scenarios: no scenario's first timed cycle may
@@ -357,6 +358,7 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
     assert "Module kernels.frenet" not in r.stdout + r.stderr
 
 
+@pytest.mark.slow
 def test_verbose_brings_warp_messages_back(tmp_path):
     r = _cli(["eval.closed_loop", "--scenarios", str(QUICK), "--max-cycles", "2", "--out", str(tmp_path / "v"),
               "--verbose"])

@@ -230,6 +230,7 @@ def test_timed_v_target_with_the_ego_speed_hand_computed():
     assert timed_v_target(14.0, 0.0, 100, timing, 0.1, v=0.0) == 14.0
 
 
+@pytest.mark.slow
 def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
     """For every bundled scene whose goal opens later, the probed range meets the goal at the
     window's first step and the ego's first target speed does not exceed the nominal one."""

@@ -35,7 +35,9 @@ from warp_sp.scenes.scenario import ScenarioError
 if os.environ.get("CI"):
     import ray  # noqa: F401  CI installs the ray extra: a missing Ray fails there, never skips
 else:
-    pytest.importorskip("ray")
+    pytest.importorskip("ray", reason='needs the ray extra: install .[ray] (pip install -e ".[ray]")')
+
+pytestmark = pytest.mark.slow  # local Ray clusters: tens of seconds each
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "data" / "scenarios"

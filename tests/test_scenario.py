@@ -382,6 +382,7 @@ def test_obstacle_speeds_match_recorded_velocity(scenes):
             assert abs(np.median(ratios) - 1.0) < 0.1, (sc.scenario_id, sc.dt_header, sc.dt_source)
 
 
+@pytest.mark.slow
 def test_effective_dt_header_fix():
     from warp_sp.scenes.scenario import effective_dt
 
@@ -785,6 +786,7 @@ def test_off_road_synthetic(tmp_path):
     assert g.area == pytest.approx(2 * LANE_W * 300.0, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_initial_pose_of_every_bundled_file_is_on_road():
     """The initial pose of every bundled scenario lies on the lanelet network; 60 m beside the
     path (to the left or right, whichever is outside the network) it does not."""
@@ -803,6 +805,7 @@ def test_initial_pose_of_every_bundled_file_is_on_road():
 
 # --- 6. exact rectangle overlap -------------------------------------------------------------
 
+@pytest.mark.slow
 def test_rect_overlap_agrees_with_shapely():
     import shapely
 

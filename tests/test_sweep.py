@@ -57,6 +57,7 @@ def test_sweep_table_structure(tmp_path, ckpt):
     assert man["commit"] and man["versions"]["warp-lang"] and man["device"] == "cpu"
 
 
+@pytest.mark.slow
 def test_sweep_kill_and_resume(tmp_path):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "eval.sweep", "--scenarios", str(REPO / "data" / "scenarios"), "--limit", "3",
@@ -120,6 +121,7 @@ def test_paired_ratio_hand_cases():
         paired_ratio(a, b[:3])
 
 
+@pytest.mark.slow
 def test_sweep_under_an_ascii_locale(tmp_path):
     """A plain "C" locale without Python's coercion makes text files and redirected output ASCII
     by default; the sweep writes its tables (J̄, µ) as UTF-8 anyway and finishes (the device

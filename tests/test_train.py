@@ -208,6 +208,7 @@ def test_mid_epoch_stop_and_resume_is_exact(tmp_path):
     assert ha[-1]["train_loss"] == pytest.approx(hb[-1]["train_loss"], rel=1e-5)
 
 
+@pytest.mark.slow
 def test_a_resumed_epoch_times_its_steps_without_the_loaders_start_up(tmp_path, monkeypatch):
     """Resumed 2 steps before a loss flush, the first step rate must not include the loader's
     start-up: on an H100 the first resumed model read 2 steps + 20 s of worker start-up as its step
@@ -249,6 +250,7 @@ def test_lr_schedule_by_hand():
     assert _lr_at(5, 100, peak, 10, mf, progress=0.9) == pytest.approx(peak * 6 / 10)  # warm-up first
 
 
+@pytest.mark.slow
 def test_lr_horizon_budget_ends_a_cut_run_at_the_low_rate(tmp_path):
     """--lr-horizon budget: a run stopped by --max-minutes long before its epochs ends at the final
     learning rate, where the epoch horizon is still near the peak; it needs a budget."""
@@ -355,6 +357,7 @@ print("NO_WARP_OK")
 """
 
 
+@pytest.mark.slow
 def test_training_with_two_workers_finishes_and_needs_no_warp(tmp_path):
     """One step with --workers 2 on real (OpenCV) BEV scenes, in a subprocess with a timeout: a
     worker deadlock (as with forked workers) fails here instead of hanging CI.  Training without
@@ -369,7 +372,7 @@ def test_training_with_two_workers_finishes_and_needs_no_warp(tmp_path):
         pytest.fail(f"training with --workers 2 hung (DataLoader workers deadlocked?): {e.stdout}")
     assert p.returncode == 0, p.stdout + p.stderr
     assert "epoch 1/1 " in p.stdout and "NO_WARP_OK" in p.stdout and "workers 2" in p.stdout
-    code = ("import sys, training.train, training.dataset, training.offline_val, training.device_io, warp_sp.core.runtime;"
+    code = ("import sys, training.train, training.dataset, training.offline_val, tools.remote.device_io, warp_sp.core.runtime;"
             "print(sorted(m for m in sys.modules if m == 'warp' or m.startswith('warp.')))")
     q = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert q.returncode == 0 and q.stdout.strip() == "[]", q.stdout + q.stderr
@@ -618,7 +621,7 @@ def _fake_runs(root, sizes_mib, random=True):
 def test_pack_respects_the_out_limits_and_restores_byte_for_byte(tmp_path):
     import hashlib
 
-    from training.device_io import pack, plan, restore
+    from tools.remote.device_io import pack, plan, restore
     runs = tmp_path / "runs"
     # four full-width models: fp16 weights 22 MiB, resume state 132 MiB each
     _fake_runs(runs, {"full": (22, 132), "no_gen": (22, 132), "std_prior": (22, 132), "ego": (22, 132)}, random=False)
@@ -657,8 +660,9 @@ def test_pack_respects_the_out_limits_and_restores_byte_for_byte(tmp_path):
         restore(str(out2), str(tmp_path / "back2"))
 
 
+@pytest.mark.slow
 def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
-    """tools/train_gpu.sh with a CPU device override and a tiny model: smoke run, training, $OUT
+    """tools/remote/train_gpu.sh with a CPU device override and a tiny model: smoke run, training, $OUT
     within its limits; a second call restores the first call's $OUT and continues the run."""
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=24, seed=5, image_size=64, use_bev=True)
     env = {**os.environ, "RESERVE_S": "5", "PYTHON": sys.executable}
@@ -714,7 +718,7 @@ def test_best_of_k_metric_kept_epochs_and_selection(tmp_path):
 def test_pack_brings_kept_epochs_after_the_best_weights_and_restores_them(tmp_path):
     import hashlib
 
-    from training.device_io import pack, plan, restore
+    from tools.remote.device_io import pack, plan, restore
     runs = tmp_path / "runs"
     _fake_runs(runs, {"a": (2, 12), "b": (2, 12)})
     for r, n in (("a", 3), ("b", 2)):

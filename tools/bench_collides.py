@@ -4,10 +4,10 @@
 
 For every bundled scene, ``--poses`` random ego poses within 20 m of the start at random steps
 of its window are tested with both; the answers must agree (exit 1 otherwise).  Each call is
-timed after ``--warmup`` untimed calls; the JSON (default results/bench/collides_cpu.json) holds
+timed after ``--warmup`` untimed calls; the JSON (default runs/bench/collides_cpu.json) holds
 median and p95 per call [us], hit counts, versions, thread settings and the commit.
 
-Usage: python tools/bench_collides.py [--poses 500] [--warmup 50] [--out results/bench/collides_cpu.json]
+Usage: python tools/bench_collides.py [--poses 500] [--warmup 50] [--out runs/bench/collides_cpu.json]
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=int, default=500, help="random poses per bundled scene")
     ap.add_argument("--warmup", type=int, default=50, help="untimed calls before timing")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "collides_cpu.json"))
+    ap.add_argument("--out", default=str(ROOT / "runs" / "bench" / "collides_cpu.json"))
     a = ap.parse_args(argv)
     if a.poses < 1 or a.warmup < 0:
         print("bench_collides: --poses must be >= 1 and --warmup >= 0", file=sys.stderr)

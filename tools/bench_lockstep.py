@@ -11,7 +11,7 @@ Reports per mode the wall times (median, p95 over the repeats) and problem-cycle
 the lockstep records equal the per-scenario ones (reason, cycles, layers, executed states; J within
 1e-6 relative), and writes JSON with device, versions and commit.
 
-    python tools/bench_lockstep.py --out results/bench/lockstep_cpu.json
+    python tools/bench_lockstep.py --out runs/bench/lockstep_cpu.json
     # GPU machine (no CommonRoad): scenes from a carried cache folder
     python tools/bench_lockstep.py --device cuda --scene-cache DIR --skip recorder --repeats 2 --out $OUT/ls.json
 """
@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scene-cache", default=None, metavar="DIR",
                     help="closed-loop case on the scenes of this cache folder instead of the bundled files")
     ap.add_argument("--batch", type=int, default=None, help="lockstep P (default: all scenarios at once)")
-    ap.add_argument("--out", default=str(ROOT / "results" / "bench" / "lockstep_cpu.json"))
+    ap.add_argument("--out", default=str(ROOT / "runs" / "bench" / "lockstep_cpu.json"))
     args = ap.parse_args(argv)
     os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
     from warp_sp.app.provenance import git_commit

@@ -11,5 +11,7 @@ PACKAGE = Path(__file__).resolve().parents[1]
 CHECKOUT = PACKAGE.parent
 ASSETS = PACKAGE / "assets"
 DATA = CHECKOUT / "data"
+#: where runs and tools write by default (git-ignored): nothing a tool writes by default is tracked
+RUNS = CHECKOUT / "runs"
 
-__all__ = ["PACKAGE", "CHECKOUT", "ASSETS", "DATA"]
+__all__ = ["PACKAGE", "CHECKOUT", "ASSETS", "DATA", "RUNS"]

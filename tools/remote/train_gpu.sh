@@ -2,7 +2,7 @@
 # Train the Sparse Planner CVAEs in one device call: a smoke run first, then the models, resumable
 # across calls.  The one device script for training (see the README's "Training on a GPU").
 #
-#   bash tools/train_gpu.sh --data DIR [options]
+#   bash tools/remote/train_gpu.sh --data DIR [options]
 #
 #   --data DIR          dataset folder: manifest.json, samples.npz, scenes/ (problems/ only for
 #                       --offline-val)                                                  [required]
@@ -33,7 +33,7 @@
 #   --no-smoke          skip the smoke run (only for a second call on a machine known to work)
 #   --extra "ARGS"      more training.train arguments for every model
 #
-# $OUT (re-packed every 45 s and at the end by training/device_io.py, within 8 files, 16 MiB each,
+# $OUT (re-packed every 45 s and at the end by tools/remote/device_io.py, within 8 files, 16 MiB each,
 # 64 MiB in all, less OUT_RESERVE_FILES / OUT_RESERVE_MIB kept for other files of the call): summary.tgz (histories, summaries, configs, logs, pack.json) first, then each
 # model's best_fp16.pt as NAME.best.tar, then each model's last.pt as NAME.last.tar, split into
 # NAME.tar.00, .01, ... where larger than a file; pack.json names whatever did not fit.
@@ -123,7 +123,7 @@ echo "== $N_MODELS models ($NAMES), side by side: $PARALLEL, $WORKERS workers ea
 # weights and two Adam moments), within the $OUT limits
 $PY - "$MODELS" <<'EOF' || die "--models: cannot build the models"
 import sys
-from training.device_io import fit
+from tools.remote.device_io import fit
 from warp_sp.planners.cvae import CVAE, CVAEConfig, count_parameters
 specs = [s.split(":") for s in sys.argv[1].split()]
 n = {name: count_parameters(CVAE(CVAEConfig(width_mult=float(w), ego_state=len(r) > 0 and r[0] == "ego")))
@@ -139,7 +139,7 @@ EOF
 
 # -- restore a previous call ---------------------------------------------------------------------
 if [ -n "$RESUME_FROM" ]; then
-  $PY -m training.device_io restore --src "$RESUME_FROM" --runs "$RUNS" || die "restore from $RESUME_FROM failed"
+  $PY -m tools.remote.device_io restore --src "$RESUME_FROM" --runs "$RUNS" || die "restore from $RESUME_FROM failed"
 fi
 
 # -- the BEV store: every sample rendered once, shared by all models ----------------------------
@@ -169,15 +169,15 @@ if [ "$NO_SMOKE" = 0 ]; then
   mkdir -p "$RUNS/smoke" && mv "$SMOKE_LOG" "$RUNS/smoke/smoke.log" && rm -rf "$SMOKE_OUT"
   if [ $RC -ne 0 ] || ! grep -q "^epoch 1/1 " "$RUNS/smoke/smoke.log"; then
     echo "train_gpu.sh: the smoke run did not finish an epoch (status $RC): nothing else is run" >&2
-    $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
+    $PY -m tools.remote.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
     exit 3
   fi
   echo "== smoke run finished an epoch after $(( $(date +%s) - T0 )) s"
 fi
-[ "$SMOKE_ONLY" = 1 ] && { $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS; exit 0; }
+[ "$SMOKE_ONLY" = 1 ] && { $PY -m tools.remote.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS; exit 0; }
 
 # -- the models ----------------------------------------------------------------------------------
-( while sleep 45; do $PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS --quiet; done ) &
+( while sleep 45; do $PY -m tools.remote.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS --quiet; done ) &
 PACKER=$!
 RESERVE_S=${RESERVE_S:-40}   # seconds kept for the final pack and a margin before the call's limit
 train_one() {  # name ablation width ego free_nats minutes model_args
@@ -211,7 +211,7 @@ for spec in $MODELS; do
 done
 for p in $PIDS; do wait "$p"; done
 kill "$PACKER" 2>/dev/null; wait "$PACKER" 2>/dev/null
-$PY -m training.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
+$PY -m tools.remote.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
 echo "== done after $(( $(date +%s) - T0 )) s"
 for name in ${NAMES//,/ }; do
   f="$RUNS/$name/summary.json"

@@ -3,7 +3,7 @@
 #
 #   here:  rm -rf build/base && mkdir -p build/base && git archive <BASE> warp_sp kernels eval tests tools \
 #              results/sp_timing | tar -x -C build/base
-#   call:  carry .device, build/base, build/scene_cache/bundled;  BASE_COMMIT=<BASE> bash tools/gpu_latency.sh [STAGES]
+#   call:  carry .device, build/base, build/scene_cache/bundled;  BASE_COMMIT=<BASE> bash tools/remote/gpu_latency.sh [STAGES]
 #          (BASE_COMMIT names the baseline in its JSON files, which git would otherwise give this tree's commit)
 #
 # STAGES (default "profile checks bench sp"), each bounded by its own timeout, results in $OUT as soon

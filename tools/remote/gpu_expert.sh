@@ -11,28 +11,28 @@
 #          counted in disk blocks, so check `du -sk` of the tree, .device and the chunk before a call)
 #   What ran on 2026-12-21 (one H200, 1 098 s of device time from the first start to the last file):
 #   call 1 (carry .device, build/chunks/chunk-00; 61 MiB on disk with the 20.7 MiB tree), 57 s:
-#       bash tools/gpu_expert.sh record build/chunks/chunk-00 256
+#       bash tools/remote/gpu_expert.sh record build/chunks/chunk-00 256
 #   call 2, at once (carry build/chunks/chunk-01 .. chunk-03; the payload and chunk-00 stay), 552 s:
-#       for c in 01 02 03; do bash tools/gpu_expert.sh record build/chunks/chunk-$c 256; done
-#       EPOCHS=30 bash tools/gpu_expert.sh train <the rest of the call's 9.4 min> --smoke "MODELS"
+#       for c in 01 02 03; do bash tools/remote/gpu_expert.sh record build/chunks/chunk-$c 256; done
+#       EPOCHS=30 bash tools/remote/gpu_expert.sh train <the rest of the call's 9.4 min> --smoke "MODELS"
 #       (the four chunks' recording: 229 s, all 1 903 usable train/val scenarios, 125 013 dense cycles)
-#   call 3, at once (carry nothing new):  EPOCHS=30 bash tools/gpu_expert.sh train 9.2 "MODELS"
+#   call 3, at once (carry nothing new):  EPOCHS=30 bash tools/remote/gpu_expert.sh train 9.2 "MODELS"
 #   (the checks, with build/scene_cache/bundled carried, fit call 1 instead of chunk-03's 2.9 MiB.)
 #
 #   Or, with a dataset recorded on the CPU (python -m training.record --lockstep 32 --scene-cache
 #   build/scene_cache/trainval: about 30 min for all 1 903 scenarios on 2 cores), one call without Warp:
 #   carry build/chunks and a folder with its samples.npz and manifest.json (DS):
-#       DS=build/train_ds bash tools/gpu_expert.sh train 9.5
+#       DS=build/train_ds bash tools/remote/gpu_expert.sh train 9.5
 #
 #   checks            the CUDA checks (python -m tests.test_cuda, with the bundled scenes from the exact
 #                     cache build/scene_cache/bundled for the lockstep equality checks) -> $OUT/test_cuda.log
 #   record CHUNK [P]  the dense-FOP expert of one scene-cache chunk, lockstep P (default 256), on CUDA
-#                     (tools/record_gpu.sh); $OUT/<chunk>.tar.gz (parts, problems, records, manifest), and a
+#                     (tools/remote/record_gpu.sh); $OUT/<chunk>.tar.gz (parts, problems, records, manifest), and a
 #                     copy kept in build/dev/rec/ for the merge on this machine
 #   train MIN [--smoke] [MODELS]  (MODELS: NAME:ABLATION:WIDTH[:ego|-[:FREE_NATS]] ...)
 #                     export the BEV scenes of the chunks on this machine (CHUNKS, default build/chunks/chunk-*),
 #                     merge build/dev/rec/*.tar with them into build/dev/ds, render the BEV store
-#                     (build/dev/bev.npy, once), then tools/train_gpu.sh for MIN minutes with the runs
+#                     (build/dev/bev.npy, once), then tools/remote/train_gpu.sh for MIN minutes with the runs
 #                     in build/dev/runs (a later call continues them: --resume); --smoke runs the smoke
 #                     epoch first (the first training call on a machine).  MODELS: NAME:ABLATION:WIDTH[:ego] ...
 #   sweep [CACHE] [P]  the closed loop of the usable test split from its scene cache (default
@@ -67,7 +67,7 @@ record)
   chunk=${1:?usage: record CHUNK [P]}
   P=${2:-256}
   name=$(basename "$chunk")
-  KEEP_DIR="$DEV/rec" bash tools/record_gpu.sh record "$chunk" "$P" "$DEVICE" "${@:3}"
+  KEEP_DIR="$DEV/rec" bash tools/remote/record_gpu.sh record "$chunk" "$P" "$DEVICE" "${@:3}"
   rc=$?
   if [ -f "$OUT/$name.tar" ]; then gzip -c "$OUT/$name.tar" > "$OUT/$name.tar.gz" && rm "$OUT/$name.tar"; fi
   exit $rc
@@ -97,7 +97,7 @@ train)
       python3 tools/scene_cache.py export-bev "$c" --out "$DEV/scenes" >> "$RUNS/dataset/merge.log" 2>&1 \
         || { echo "gpu_expert.sh train: export-bev $c failed" >&2; exit 2; }
     done
-    bash tools/record_gpu.sh merge "$DEV/ds" "$DEV/scenes" "$DEV"/rec/*.tar >> "$RUNS/dataset/merge.log" 2>&1 \
+    bash tools/remote/record_gpu.sh merge "$DEV/ds" "$DEV/scenes" "$DEV"/rec/*.tar >> "$RUNS/dataset/merge.log" 2>&1 \
       || { tail -5 "$RUNS/dataset/merge.log"; echo "gpu_expert.sh train: merge failed" >&2; exit 2; }
     tail -2 "$RUNS/dataset/merge.log"
   fi
@@ -112,7 +112,7 @@ train)
   CPU_ARGS=()
   [ "$DEVICE" = cpu ] && CPU_ARGS=(--batch 16 --extra "$EXTRA_ARGS --smoke --max-train-batches 2 --max-val-batches 2")
   [ "$DEVICE" = cpu ] || CPU_ARGS=(--extra "$EXTRA_ARGS")
-  OUT_RESERVE_FILES=$NF OUT_RESERVE_MIB=$MB bash tools/train_gpu.sh --device "$DEVICE" --data "$DEV/ds" \
+  OUT_RESERVE_FILES=$NF OUT_RESERVE_MIB=$MB bash tools/remote/train_gpu.sh --device "$DEVICE" --data "$DEV/ds" \
     --bev-store "$DEV/bev.npy" --runs "$RUNS" --out "$OUT" --minutes "$LEFT" --epochs "${EPOCHS:-10}" \
     --models "$MODELS" $SMOKE "${CPU_ARGS[@]}"
   ;;

@@ -6,8 +6,8 @@
 #   3. the Sparse Planner stage timing, eager and captured evaluator (python -m eval.sp_timing).
 #
 # Usage, from the checkout root (warp, torch, numpy, scipy importable; no commonroad or shapely needed):
-#   OUT=results/gpu tools/gpu_session.sh          # on the GPU machine
-#   OUT=/tmp/gpu_dry tools/gpu_session.sh --cpu   # dry run of the same steps on the CPU, tiny sizes
+#   OUT=results/gpu tools/remote/gpu_session.sh          # on the GPU machine
+#   OUT=/tmp/gpu_dry tools/remote/gpu_session.sh --cpu   # dry run of the same steps on the CPU, tiny sizes
 # Writes into $OUT (default results/gpu): gpu_session.log, test_cuda.log, bench_<dev>.json,
 # sp_timing_<dev>.json.  Exit code: that of the CUDA checks (the benchmarks still run).
 set -uo pipefail

@@ -21,8 +21,8 @@ file is replaced atomically, and files of an older pack that are no longer plann
 it re-creates runs/<run>/ (history, summaries, logs, best_fp16.pt, last.pt), so that
 ``training.train --resume`` continues where the last call stopped.
 
-    python -m training.device_io pack --runs /tmp/sp_runs --out "$OUT" --order full,no_gen
-    python -m training.device_io restore --src .devruns --runs /tmp/sp_runs
+    python -m tools.remote.device_io pack --runs /tmp/sp_runs --out "$OUT" --order full,no_gen
+    python -m tools.remote.device_io restore --src .devruns --runs /tmp/sp_runs
 """
 from __future__ import annotations
 
@@ -175,7 +175,7 @@ def pack(runs_dir: str, out_dir: str, order: Optional[Sequence[str]] = None, max
     info = {"format": PACK_FORMAT, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "runs": _runs(runs_dir, order),
             "files": {k: v for k, v in written.items()}, "left_out": p["left_out"],
             "limits": {"max_files": max_files, "max_file_mib": max_file_mib, "max_total_mib": max_total_mib},
-            "join": "cat NAME.00 NAME.01 ... > NAME (then tar -xf NAME), or python -m training.device_io restore"}
+            "join": "cat NAME.00 NAME.01 ... > NAME (then tar -xf NAME), or python -m tools.remote.device_io restore"}
     sources = [s for it in p["items"] if it["kind"] == "summary" for s in it["sources"]]
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w:gz") as tf:
@@ -249,7 +249,7 @@ def restore(src_dir: str, runs_dir: str) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.device_io", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.remote.device_io", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("pack", help="fit the runs into an $OUT folder")
     a.add_argument("--runs", required=True)

@@ -6,9 +6,9 @@
 # manifests must agree on everything but the counts; a scenario recorded in two of them is taken once
 # (from the first).  What a training call carries: SNAP/samples.npz + manifest.json (+ the
 # scene-cache chunks for the BEV scenes).
-#   bash tools/snapshot_dataset.sh DATASET [DATASET ...] SNAP
+#   bash tools/remote/snapshot_dataset.sh DATASET [DATASET ...] SNAP
 set -euo pipefail
-[ $# -ge 2 ] || { echo "usage: bash tools/snapshot_dataset.sh DATASET [DATASET ...] SNAP" >&2; exit 2; }
+[ $# -ge 2 ] || { echo "usage: bash tools/remote/snapshot_dataset.sh DATASET [DATASET ...] SNAP" >&2; exit 2; }
 snap=${!#}
 srcs=("${@:1:$#-1}")
 for src in "${srcs[@]}"; do

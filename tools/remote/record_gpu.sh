@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Record the dense-FOP expert (19040 grid) from one scene-cache chunk, lockstep, on the GPU machine.
 #
-#   bash tools/record_gpu.sh record CHUNK_DIR [P] [DEVICE] [RECORDER ARGS...]
+#   bash tools/remote/record_gpu.sh record CHUNK_DIR [P] [DEVICE] [RECORDER ARGS...]
 #       CHUNK_DIR  a scene-cache chunk folder carried with the call (build/scene_cache/.../chunk-NN)
 #       P          scenarios per evaluator call (default 256)
 #       DEVICE     cuda (default) or cpu (a CPU test of this script)
@@ -13,7 +13,7 @@
 #     Warp comes from the payload .device/warp-1.5.1.tar.xz where the tree has it (the GPU machine),
 #     else from the installed package.  Needs numpy, scipy, torch, opencv, tqdm; no CommonRoad, no shapely.
 #
-#   bash tools/record_gpu.sh merge DATASET_DIR SCENES TAR...
+#   bash tools/remote/record_gpu.sh merge DATASET_DIR SCENES TAR...
 #     After the device calls (here, or on the GPU machine itself): unpacks every chunk's tar into
 #     DATASET_DIR (parts/, one record.jsonl, manifests/<chunk>.json), writes scenes/<id>.npz (the
 #     BevScene arrays) and, from a cache, problems/<id>.npz from SCENES, then merges samples.npz and the statistics
@@ -112,7 +112,7 @@ print(json.dumps({"chunks": list(chunks), "samples": keep["counts"].get("n_sampl
 EOF
     ;;
 *)
-    echo "usage: bash tools/record_gpu.sh record CHUNK_DIR [P] [DEVICE] | merge DATASET_DIR SCENES TAR..." >&2
+    echo "usage: bash tools/remote/record_gpu.sh record CHUNK_DIR [P] [DEVICE] | merge DATASET_DIR SCENES TAR..." >&2
     exit 2
     ;;
 esac
