@@ -723,7 +723,7 @@ for _name, _bounds in LAUNCH_BOUNDS.items():
     set_launch_bounds(globals()[_name], *_bounds)
 
 #: threads per block of candidate_walk (Warp's default is 256).  256 x 19040 on an H100
-#: (2026-12-22, results/2026-12-22_gpu_h100_s7/call4_*): 64: 9.70 ms, 128: 10.00, 256: 10.96, 512: 12.06
+#: (2026-12-22, results/2026-12-22_gpu_h100_latency/call4_*): 64: 9.70 ms, 128: 10.00, 256: 10.96, 512: 12.06
 WALK_BLOCK_DIM = 64
 
 
@@ -790,7 +790,7 @@ def launch_shortlist_steps(lon_rows, lay, st, obs, ego, lim, tab, *, device, cac
 #: passes of at least this many candidates are "large" on a GPU: candidate_steps_bounded (64 registers)
 #: with 256 threads per block; smaller ones run candidate_steps (94 registers, one wave: one thread's
 #: chain is the time) with SMALL_STEPS_BLOCK_DIM and candidate_sums with SMALL_SUMS_BLOCK_DIM threads per
-#: block, so that their few blocks spread over more SMs.  Measured (results/2026-12-23_gpu_s9/): at 64
+#: block, so that their few blocks spread over more SMs.  Measured (results/2026-12-23_gpu_latency/): at 64
 #: registers an early version took 18.2 us for 1 000 candidates against 15.7 unbounded (H200), and
 #: 42.4 us for 19 040 against 57.7 (H100); the small blocks took a 1 000-candidate pass from 50.6 to
 #: 48.6 us (H100, three rounds each).

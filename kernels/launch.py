@@ -33,7 +33,7 @@ def set_launch_bounds(kernel, threads: int, blocks: int) -> None:
     module options, whose values Warp hashes (a changed bound is then a new module, not a stale
     cached one).  The wrapper is what the GPU machine runs: there the bounds showed as 80
     registers per thread in Nsight Compute for (256, 3), and as the timings of
-    results/2026-12-23_gpu_s9/; on the CPU ``bounded_source`` is tested.  A launch of a bounded
+    results/2026-12-23_gpu_latency/; on the CPU ``bounded_source`` is tested.  A launch of a bounded
     kernel with more threads per block than its bound is refused when it is first recorded
     (``LaunchCache.prepare``): CUDA would not run it, and Warp 1.5 only prints the error."""
     if threads > 0:

@@ -813,7 +813,7 @@ class BatchEvaluator:
     def shape_for(self, n_total: int, factorised: bool = True) -> str:
         """The launch shape of a pass over n_total candidates (see ``shape``).  "auto": rows on the
         CPU; on CUDA steps up to ``AUTO_STEPS_MAX`` candidates, above it walk for grids (256 x 19040
-        on an H100: walk 13.4 ms, rows 16.5 ms, steps 21.8 ms; 2026-12-22, results/2026-12-22_gpu_h100_s7/)
+        on an H100: walk 13.4 ms, rows 16.5 ms, steps 21.8 ms; 2026-12-22, results/2026-12-22_gpu_h100_latency/)
         and rows for arbitrary samples (one fused kernel, no profile tables)."""
         if self.shape != "auto":
             return self.shape
