@@ -613,11 +613,58 @@ def format_row(r: dict) -> str:
             f"{r['obstacles']:>3} {r['median_ms']:10.3f} {r['p95_ms']:10.3f} {mcs} {gen} {r['repeats']:>3}")
 
 
-def print_report(result: dict) -> None:
+#: what each column of the printed table means (also in --help)
+LEGEND = """columns: device; kind (eval, batch, plan, cycle, lean, fiss, peer, pair: see the kinds above);
+  mode/planner (grid or random samples, or the planner; /graph: a replayed CUDA graph; /warm, /cold: FISS+
+  with its history kept or reset; /tN: the peer's threads); input (numpy or torch); N candidates per problem;
+  P problems; obs obstacles; median and p95 ms per call; Mcs/s million candidate-steps per second at the
+  median; gen candidates generated per call (FISS+, peer); R repeats measured."""
+
+
+def peer_summary(rows: list) -> list:
+    """One line per (grid, cost row) where our planner and the C++ peer ran on the same scene:
+    our FOP against the C++ FOP, our FISS+ (warm / cold) against the C++ fiss_plus, and at the end
+    how often the C++ planner was the faster, so that no single obstacle count speaks for all."""
+    ours = {}
+    for r in rows:
+        if r["kind"] == "plan" and r.get("device") == "cpu" and r.get("planner", "").startswith("FOP"):
+            ours[("fop", "", r["n"], r["obstacles"])] = r["median_ms"]
+        if r["kind"] == "fiss" and r.get("device") == "cpu":
+            ours[("fiss_plus", r.get("variant", ""), r["n"], r["obstacles"])] = r["median_ms"]
+    lines, faster = [], []
+    for r in rows:
+        if r["kind"] != "peer" or r.get("threads", 1) != 1:
+            continue
+        key = (r["planner"], r.get("variant", ""), r["n"], r["obstacles"])
+        if key not in ours:
+            continue
+        mine, peer = ours[key], r["median_ms"]
+        faster.append(peer < mine)
+        name = r["planner"] + (f"/{r['variant']}" if r.get("variant") else "")
+        lines.append(f"  {name:<16} N={r['n']:<5} obstacles {r['obstacles']:>2}: ours {mine:.3f} ms, C++ {peer:.3f} ms "
+                     f"({'C++' if peer < mine else 'ours'} faster, ratio ours / C++ {mine / peer:.2f})")
+    if faster:
+        lines.append(f"  the C++ peer was faster in {sum(faster)} of {len(faster)} comparisons (one thread each, the "
+                     f"same scenes)")
+    return lines
+
+
+def print_report(result: dict, targets: bool = False) -> None:
     print(HEADER)
     for r in result["rows"]:
         print(format_row(r))
-    print(f"\nload average: start {result['host']['loadavg_start']} end {result['host']['loadavg_end']}")
+    print(LEGEND)
+    print(f"\nload average: start {result['host']['loadavg_start']} end {result['host']['loadavg_end']} "
+          f"({result['host']['cpu_count']} cores; CPU threads {result['timing']['cpu_threads']})")
+    summary = peer_summary(result["rows"])
+    if summary:
+        print("ours against the C++ fiss-planner (median per call):")
+        for line in summary:
+            print(line)
+    for n in result["notes"]:
+        print("note:", n)
+    if not targets:
+        return
     print("targets:")
     for t in result["targets"]:
         if not t["measured"]:
@@ -634,8 +681,6 @@ def print_report(result: dict) -> None:
                   f"{'MET' if r['median_ms'] <= r['peer_median_ms'] else 'NOT met'} median {r['median_ms']:.3f} "
                   f"against {r['peer_median_ms']:.3f} ms, per-pair ratio {r['ratio_median']:.2f}, "
                   f"ours faster in {100 * r['ours_faster_share']:.0f} % of pairs")
-    for n in result["notes"]:
-        print("note:", n)
 
 
 # --- CLI --------------------------------------------------------------------------------------
@@ -649,22 +694,29 @@ def _strs(s: str) -> list:
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.split("\n")[0],
+    p = build_parser()
+    return _checked(p, p.parse_args(argv))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    doc = __doc__.strip().split("\n\n")
+    p = argparse.ArgumentParser(prog="python -m eval.bench", description=" ".join(doc[0].split()),
+                                epilog="\n\n".join(doc[1:]) + "\n\n" + LEGEND,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--devices", type=_strs, default=None, help="comma list: cpu,cuda (default: cpu + cuda if present)")
     p.add_argument("--n", type=_ints, default=None, help=f"candidate counts (default {','.join(map(str, FULL_N))})")
     p.add_argument("--obstacles", type=_ints, default=None, help="obstacle counts (default 0,5,20)")
-    p.add_argument("--modes", type=_strs, default=["grid", "random"], help="grid,random")
-    p.add_argument("--inputs", type=_strs, default=["numpy", "torch"], help="numpy,torch")
-    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--modes", type=_strs, default=["grid", "random"], help="candidate sets, comma list: grid (a cube grid or the dense expert, with its factorisation, as FOP) and random (seeded uniform samples) (default: grid,random)")
+    p.add_argument("--inputs", type=_strs, default=["numpy", "torch"], help="candidate containers, comma list: numpy, torch (a tensor on the device: zero-copy) (default: numpy,torch)")
+    p.add_argument("--repeats", type=int, default=50, help="timed calls per case after the warm-up (default 50)")
     p.add_argument("--warmup", type=int, default=3, help="warm-up calls per case (>= 3 enforced)")
     p.add_argument("--max-case-s", type=float, default=30.0,
                    help="time budget per case; slow cases run fewer repeats (>= 5)")
     p.add_argument("--batch-n", type=int, default=None, help="candidates per problem in batch rows (default 19040)")
     p.add_argument("--batch-p", type=_ints, default=None, help="problem counts (default cpu 1,4; cuda 1,16,256)")
-    p.add_argument("--batch-repeats", type=int, default=None)
+    p.add_argument("--batch-repeats", type=int, default=None, help="timed calls per batch case (default: --repeats)")
     p.add_argument("--cpu-batch-random", action="store_true", help="also (P, N, 3) random batch rows on the CPU")
-    p.add_argument("--no-batch", action="store_true")
+    p.add_argument("--no-batch", action="store_true", help="skip the batch rows (P problems per call)")
     p.add_argument("--plan-n", type=_ints, default=None, help="N of FOP / FISS+ planning-cycle rows (default 125,1000,19040)")
     p.add_argument("--no-plan", action="store_true", help="skip our FOP / FISS+ planning-cycle rows")
     p.add_argument("--no-fiss", action="store_true", help="skip our FISS+ planning-cycle rows")
@@ -674,18 +726,22 @@ def parse_args(argv=None):
     p.add_argument("--fiss-pair", action="store_true",
                    help="also our FISS+ and the C++ fiss_plus interleaved call by call (CPU, --peer-n grids)")
     p.add_argument("--peer-n", type=_ints, default=None, help=f"peer grids (default {','.join(map(str, PEER_N))})")
-    p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"])
-    p.add_argument("--peer-threads", type=_ints, default=[1])
+    p.add_argument("--peer-kinds", type=_strs, default=["fop", "fiss_plus"], help="the C++ planners of fiss-planner to time, comma list (default: fop,fiss_plus)")
+    p.add_argument("--peer-threads", type=_ints, default=[1], help="the C++ planners' threads, comma list (default: 1, as ours)")
     p.add_argument("--cpu-threads", type=int, default=min(os.cpu_count() or 1, 8),
                    help="threads that split large CPU launches (default min(cpu_count, 8))")
     p.add_argument("--no-graph", action="store_true", help="skip the captured-graph (CUDA) rows")
     p.add_argument("--lean-n", type=_ints, default=None, help=f"N of the lean rows (default {','.join(map(str, LEAN_N))})")
     p.add_argument("--no-cycle", action="store_true", help="skip the evaluator-cycle rows")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=7, help="seed of the scene's cars and the random candidates (default 7)")
     p.add_argument("--quick", action="store_true", help="tiny subset (CI): N 8,125; obstacles 0,5; batch P 1,2 of N=125")
     p.add_argument("--out", default=None, help="JSON path (default runs/bench/bench_<device>_<date>.json, git-ignored)")
-    p.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
-    a = p.parse_args(argv)
+    p.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured, and Warp's start-up banner and module loads (silenced otherwise)")
+    p.add_argument("--targets", action="store_true", help="also check the project's speed targets and print them (MET / NOT met)")
+    return p
+
+
+def _checked(p: argparse.ArgumentParser, a):
     a.warmup = max(a.warmup, 3)
     if a.quick:
         a.n = a.n or list(QUICK_N)
@@ -764,7 +820,8 @@ def run_fiss_isolated(b: Bench, a, dev: str) -> None:
 
 def main(argv=None) -> dict:
     a = parse_args(argv)
-    init_warp()
+    from warp_sp.app.cli import init_warp_quietly
+    init_warp_quietly(a.verbose)
     notes: list = []
     devices = resolve_devices(a.devices, notes)
     b = Bench(a)
@@ -817,7 +874,7 @@ def main(argv=None) -> dict:
                    "max_case_s": a.max_case_s, "cpu_threads": a.cpu_threads,
                    "torch_threads": None if torch is None else torch.get_num_threads()},
         "rows": b.rows,
-        "targets": check_targets(b.rows, dev_info),
+        "targets": check_targets(b.rows, dev_info) if a.targets else [],
         "notes": b.notes,
     }
     out = Path(a.out) if a.out else RUNS / "bench" / (
@@ -827,7 +884,7 @@ def main(argv=None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1, default=_json_default), encoding="utf-8")
     result["out"] = str(out)
-    print_report(result)
+    print_report(result, targets=a.targets)
     print(f"\nwrote {out}")
     return result
 

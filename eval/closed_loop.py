@@ -36,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="eval.closed_loop", description=__doc__.split("\n")[0].strip("`"),
                                  epilog="Split names (train, val, test, <split>-inbox) are looked up in "
                                         "$WARP_SP_SCENARIOS, else in ../shared/scenarios beside the checkout.")
-    ap.add_argument("--planner", default="fop", choices=tuple(planner_labels()), help="planner (default: fop)")
+    ap.add_argument("--planner", default="fop", type=_one_planner, metavar="KIND",
+                    help="planner: a registered kind (fop, fiss, sp, rnd, or an installed plugin's) or module:object "
+                         "for one of your own (see docs/extending.md) (default: fop)")
     ap.add_argument("--n", type=n_value, default=125, metavar="N",
                     help="samples per cycle: FOP / FISS+ a cube k**3 (125, 216, 512, 1000, ...) or 19040; "
                          "SP any N >= 1 (default: 125)")
@@ -66,6 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from warp_sp.app.cli import run_main
     return run_main(_main, argv, prog="eval.closed_loop")
+
+
+def _one_planner(text: str) -> str:
+    """--planner: one kind (``warp_sp.app.cli.planner_list``'s rules)."""
+    import argparse
+
+    from warp_sp.app.cli import planner_list
+    kinds = planner_list(text)
+    if len(kinds) != 1:
+        raise argparse.ArgumentTypeError(f"{text!r} names {len(kinds)} planners; --planner takes one")
+    return kinds[0]
 
 
 def _main(argv=None) -> int:
@@ -134,6 +147,10 @@ def _main(argv=None) -> int:
         done = {r["scenario_id"] for r in kept if "scenario_id" in r}
     todo = [f for f in files if scenario_id_of(f) not in done]
 
+    from warp_sp.app.cli import init_warp_quietly
+    from warp_sp.core.evaluator import prepare_kernels  # compiled once, here, before any worker or timed cycle
+    init_warp_quietly(args.verbose)
+    prepare_kernels(device, announce=lambda s: print(s, file=sys.stderr, flush=True))
     from warp_sp.core.evaluator import BatchEvaluator
     evaluator = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
     tap = None

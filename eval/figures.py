@@ -74,8 +74,14 @@ def _log_axis(axis, values=None) -> None:
     axis.set_major_formatter(fmt)
 
 
+#: the line every figure carries: the cost preset it was priced with and the machine (set by make_figures)
+_NOTE: list = [""]
+
+
 def _save(fig, out: Path, name: str, prefix: str) -> list:
     out.mkdir(parents=True, exist_ok=True)
+    if _NOTE[0]:
+        fig.text(0.995, 0.002, _NOTE[0], ha="right", va="bottom", fontsize=6, color="0.4")
     paths = []
     for ext in ("png", "pdf"):
         p = out / f"{prefix}{name}.{ext}"
@@ -359,6 +365,10 @@ def make_figures(run_dir, out=None, prefix=None, summary=None) -> list:
     run = load_run(run_dir)
     summary = summary if summary is not None else load_table(run_dir)
     manifest = load_manifest(run_dir)
+    from eval.sweep import run_context
+    ctx = summary.get("context") or run_context(manifest)
+    _NOTE[0] = "; ".join(x for x in (f"cost preset: {ctx.get('cost')}" if ctx.get("cost") else "",
+                                     ctx.get("device_name") or "") if x)
     paths = []
     for fn in (lambda: cost_vs_runtime(summary, out, prefix), lambda: runtime_variability(run, summary, out, prefix),
                lambda: fallback_failure(summary, out, prefix),

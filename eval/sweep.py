@@ -83,14 +83,19 @@ def fallback_label(n: int) -> str | None:
 
 
 def _init(device: str, checkpoint: str, threads: dict, config=None, verbose: bool = False,
-          options: dict | None = None) -> None:
+          options: dict | None = None, scene_cache: str | None = None, population: str | None = None) -> None:
     from warp_sp.app.cli import apply_threads, init_warp_quietly
     from warp_sp.core.config import RunConfig
+    from warp_sp.sim.lockstep import open_scene_cache
 
     init_warp_quietly(verbose)
     counts = apply_threads(threads)
+    from warp_sp.planners.registry import register_from
+    for ref in (options or {}).get("plugins", ()):  # the user's planners, in this (worker) process too
+        register_from(ref)
     _W.update(device=device, checkpoint=checkpoint, threads=threads["warp_cpu"], thread_counts=counts,
-              config=config or RunConfig(), planners={}, scenes={}, options=options or {})
+              config=config or RunConfig(), planners={}, scenes={}, options=options or {},
+              cache=open_scene_cache(scene_cache), population=population)
 
 
 def _planner(kind: str, n: int, scene):
@@ -116,12 +121,19 @@ def _planner(kind: str, n: int, scene):
 
 
 def _scene(path: str, data: bytes | None = None):
-    from warp_sp.sim.runner import task_scene
+    """The worker's scene of ``path`` (the last few are kept: the jobs come scenario-major), from the
+    run's scene cache where it holds it, checked against the run's population (``--filter``)."""
+    from warp_sp.sim.runner import load_run_scene
     sc = _W["scenes"]
     if path not in sc:
         if len(sc) > 4:
             sc.pop(next(iter(sc)))
-        sc[path] = task_scene(path, data)
+        try:
+            sc[path] = load_run_scene(path, data, cache=_W["cache"], population=_W["population"])
+        except Exception as e:  # noqa: BLE001  kept, so the scenario's other jobs skip it alike
+            sc[path] = e
+    if isinstance(sc[path], Exception):
+        raise sc[path]
     return sc[path]
 
 
@@ -136,32 +148,75 @@ def _job(args, data: bytes | None = None):
         scene = _scene(path, data)
     except Exception as e:  # noqa: BLE001  a scenario that fails to load is skipped, never fatal
         from warp_sp.app.cli import skip_reason
-        return kind, n, {"scenario_id": sid, "skipped": True, "file": str(path), "reason": skip_reason(path, e)}, None
+        from warp_sp.sim.lockstep import skip_record
+        rec = skip_record(sid, e)
+        if "filtered" not in rec:
+            rec["reason"] = skip_reason(path, e)
+        return kind, n, {**rec, "file": str(path)}, None
     planner, warm = _planner(kind, n, scene)
+    from warp_sp.app.cli import prepare_scene
+    setup_s = prepare_scene(planner, scene)  # a new sampling box's planner: built before the timed cycles
     veh = _W["config"].vehicle
     rec = run_scenario(scene, planner, weights=_W["config"].weights, ego_length=veh.length, ego_width=veh.width)
+    rec["setup_ms"] = round(1e3 * setup_s, 3)
     rec["planner_kind"], rec["N"] = kind, n
     return kind, n, rec, warm
 
 
+def refresh_scene_cache(files: list, folder: str, workers: int = 1) -> dict:
+    """Build the entries of ``files`` that the scene cache ``folder`` lacks (``build_cache``: the
+    up-to-date entries are kept), where CommonRoad is installed and the files exist; otherwise the
+    run loads what the cache holds.  A folder written by other scene code is refused, not rebuilt.
+    Returns counts."""
+    import importlib.util
+
+    from warp_sp.scenes.scene_cache import INDEX, SceneCache, build_cache
+    if (Path(folder) / INDEX).is_file():
+        SceneCache(folder)  # a cache of other scene code is refused (CacheError: one line), never rebuilt
+    real = [f for f in files if Path(f).is_file()]
+    if not real or importlib.util.find_spec("commonroad") is None:
+        return {"built": 0, "note": "not refreshed (no scenario files or no CommonRoad here)"}
+    res = build_cache(real, folder, workers=workers)
+    return {k: v for k, v in res.items() if isinstance(v, (int, float, str))}
+
+
+def _first_scene(items):
+    """The first scene of ``items`` that loads (and lies in the run's population), or None."""
+    for it in items:
+        try:
+            return it.load()
+        except Exception:  # noqa: BLE001  its record says why, when the lockstep driver meets it
+            continue
+    return None
+
+
 def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, threads: dict, config, verbose: bool,
-                      options: dict, batch: int, scene_cache: str | None) -> tuple:
+                      options: dict, batch: int, scene_cache: str | None, population: str | None = None) -> tuple:
     """``--lockstep P``: the jobs of every batchable planner (FOP, SP) run with ``warp_sp.sim.lockstep``,
     P scenarios per evaluator call, records streamed to the same ``records/<kind>-<N>.jsonl``
     (lockstep records carry ``"timing": "lockstep"`` and no per-problem cycle times).  Returns the
     jobs left for the per-scenario loop (FISS+: its sequential search has no batched form) and the
     lockstep statistics (batch time per cycle, problem-cycles per second) per planner and N."""
-    from warp_sp.sim.lockstep import Lockstep, open_scene_cache, run_lockstep, scene_items
+    from warp_sp.sim.lockstep import Lockstep, run_lockstep, scene_items
 
-    cache = open_scene_cache(scene_cache)
-    _init(device, checkpoint, threads, config, verbose, options)
+    _init(device, checkpoint, threads, config, verbose, options, scene_cache, population)
     by: dict = {}
     for kind, n, path in jobs:
         by.setdefault((kind, n), []).append(path)
     rest, stats = [], {}
     for (kind, n), paths in by.items():
-        items = scene_items(paths, cache)
-        planner, _ = _planner(kind, n, items[0].load())  # built and warmed up on the first scene
+        items = scene_items(paths, _W["cache"], population)
+        first = _first_scene(items)
+        if first is None:  # nothing loads (or lies in the population): a skipped record each, saying why
+            from warp_sp.sim.lockstep import skip_record
+            with open(run_dir / "records" / f"{kind}-{n}.jsonl", "a") as fh:
+                for it in items:
+                    try:
+                        it.load()
+                    except Exception as e:  # noqa: BLE001
+                        fh.write(json.dumps({**skip_record(it.scenario_id, e), "planner_kind": kind, "N": n}) + "\n")
+            continue
+        planner, _ = _planner(kind, n, first)  # built and warmed up on the first scene
         try:
             Lockstep(planner, 1, progress=False)
         except TypeError:  # FISS+
@@ -176,6 +231,10 @@ def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, t
 
 # --- table --------------------------------------------------------------------------------------
 from warp_sp.app.results import OUTCOMES  # noqa: E402  how a run can end, successes first
+
+
+#: [m] a run whose smallest footprint-to-footprint gap to an obstacle fell below this came close
+CLOSE_GAP_M = 0.5
 
 
 def _planner_failed(r: dict) -> bool:
@@ -224,6 +283,11 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
         # written before the classification count as at fault)
         "collisions_at_fault": sum(1 for r in recs if r.get("reason") == "collision"
                                    and (r.get("collision") or {}).get("at_fault", True)),
+        # the safety margin: runs whose footprint came within CLOSE_GAP_M of an obstacle's
+        "close_share": (sum(1 for r in recs if r.get("min_obstacle_distance") is not None
+                            and r["min_obstacle_distance"] < CLOSE_GAP_M) / n) if n else None,
+        "min_ttc_median_s": (float(np.median([r["min_ttc_s"] for r in recs if r.get("min_ttc_s") is not None]))
+                             if any(r.get("min_ttc_s") is not None for r in recs) else None),
         "failures": {k: sum(1 for r in recs if not r.get("success") and r.get("reason") == k)
                      for k in sorted({r.get("reason") for r in recs if not r.get("success")})},
         "layer_steps": layer_steps,
@@ -235,15 +299,16 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
 
 
 def summarize(run: dict) -> dict:
-    """The N-table's numbers.  J_bar is the mean executed cost over the scenarios that every
-    planner and N completes successfully (the paper's common-success subset); J_plan_bar the mean
-    cost of the chosen plan per cycle over the same subset (Eq. 7 over the plan's own horizon).
+    """The N-table's numbers.  J_bar is the mean executed cost over the scenarios in which every
+    planner and N reached the goal (the paper's common-success subset, with success the goal
+    itself: a run ended at the route's or the window's end is shorter and so cheaper); J_plan_bar
+    the mean cost of the chosen plan per cycle over the same subset (Eq. 7 over the plan's own horizon).
     Rows follow the planner registry's order; kinds that are not registered come last."""
     valid = {k: [r for r in v if not r.get("skipped")] for k, v in run.items()}
     skipped = {k: [r for r in v if r.get("skipped")] for k, v in run.items()}
     ids = None
-    for recs in valid.values():
-        s = {r["scenario_id"] for r in recs if r.get("success")}
+    for recs in valid.values():  # the runs where every planner and N reached the goal
+        s = {r["scenario_id"] for r in recs if r.get("reason") == "goal_reached"}
         ids = s if ids is None else ids & s
     ids = ids or set()
     order = list(_specs())
@@ -255,13 +320,16 @@ def summarize(run: dict) -> dict:
         row["n_skipped"] = len(skipped.get((kind, n), []))
         rows.append(row)
     skip_reasons: dict = {}
+    filtered: dict = {}
     for recs in skipped.values():
         for r in recs:
-            skip_reasons.setdefault(r["scenario_id"], r.get("reason", "?"))
+            (filtered if r.get("filtered") else skip_reasons).setdefault(r["scenario_id"], r.get("filtered") or
+                                                                         r.get("reason", "?"))
     loaded = set().union(*[{r["scenario_id"] for r in v} for v in valid.values()]) if valid else set()
     return {"rows": rows, "common_ids": sorted(ids),
             "population": {"run": len(loaded), "skipped": len(skip_reasons),
-                           "skip_reasons": _count_reasons(skip_reasons.values())}}
+                           "skip_reasons": _count_reasons(skip_reasons.values()), "filtered": len(filtered),
+                           "filter": next(iter(filtered.values()), None)}}
 
 
 def _count_reasons(reasons) -> dict:
@@ -274,6 +342,20 @@ def _count_reasons(reasons) -> dict:
 
 def _pct(v) -> str | None:
     return None if v is None else f"{100 * v:.1f}"
+
+
+def run_context(manifest: dict) -> dict:
+    """What a table says about how its numbers were made: the cost preset (``cost_preset_of`` of
+    the manifest's weights), the machine and its load (``warp_sp.app.meta.timing_warning``)."""
+    from warp_sp.app.meta import timing_warning
+    from warp_sp.core.params import CostWeights, cost_preset_of
+    w = ((manifest.get("config") or {}).get("weights")) or None
+    try:
+        preset = cost_preset_of(CostWeights(**w)) if w else None
+    except TypeError:
+        preset = "custom"
+    return {"cost": preset, "cpu": manifest.get("cpu"), "device_name": manifest.get("device_name"),
+            "warning": timing_warning(manifest)}
 
 
 def markdown_table(summary: dict) -> str:
@@ -305,22 +387,29 @@ def markdown_table(summary: dict) -> str:
         out += line("p_B (%)", p, lambda r: _pct(r["p_B"]))
     for p in planners:
         out += line("N_fail (%)", p, lambda r: _pct(r["N_fail"]))
-    for p in planners:
-        out += line("goal (%)", p, lambda r: _pct(r.get("goal_rate")))
     if any(r.get("n_reachable") for r in rows):
         for p in planners:
             out += line("goal, reachable (%)", p, lambda r: _pct(r.get("goal_rate_reachable")))
     for p in planners:
+        out += line("goal (%)", p, lambda r: _pct(r.get("goal_rate")))
+    for p in planners:
         out += line("success (%)", p, lambda r: _pct(r["success_rate"]))
     for p in planners:
+        out += line(f"gap < {CLOSE_GAP_M:g} m (%)", p, lambda r: _pct(r.get("close_share")))
+    for p in planners:
         out += line("safety steps (%)", p, lambda r: _pct(r.get("safety_share")))
+    for p in planners:
+        out += line("emergency steps", p, lambda r: str((r.get("layer_steps") or {}).get("emergency", 0)))
     out += ("\nJ̄: executed cost (Eq. 7 summed over the executed run), and J̄ plan: mean cost of the chosen plan "
-            f"per cycle, both over the {len(summary['common_ids'])} scenarios that every planner and N completes "
-            "successfully. t̄: mean per-cycle planning time (p95, standard deviation). N_fail: scenarios in which "
-            "the planner itself (with its fallback) found no feasible trajectory in some cycle (the paper's "
-            "measure; the safety layer then drove on). goal: the CommonRoad goal was reached; success also counts "
-            "the route's end and the end of a capped window. safety steps: executed steps planned by the safety "
-            "layer.\n")
+            f"per cycle, both over the {len(summary['common_ids'])} scenarios in which every planner and N reached "
+            "the goal. t̄: mean per-cycle planning time (p95, standard deviation). p_B: share of cycles planned by "
+            "SP's fallback. N_fail: scenarios in which the planner itself (with its fallback) found no feasible "
+            "trajectory in some cycle (the paper's measure; the safety layer then drove on). goal, reachable: the "
+            "CommonRoad goal was reached, over the scenarios whose goal can be reached in the recorded window (the "
+            "headline); goal: over all. success: the goal, or the route's end where the route does not meet the goal, "
+            "or the end of a capped window (warp_sp.sim.outcomes). gap: runs whose footprint came within "
+            f"{CLOSE_GAP_M:g} m of an obstacle's. safety steps: executed steps planned by the safety layer; emergency "
+            "steps: those braking at the limit.\n")
     # outcomes per planner and N
     out += ("\n| Planner | N | runs | " + " | ".join(OUTCOMES) + " | collision at fault | previous | stop | emergency |\n")
     out += "|---|---|---|" + "---|" * (len(OUTCOMES) + 4) + "\n"
@@ -330,19 +419,33 @@ def markdown_table(summary: dict) -> str:
                 + " | ".join(str(r.get("outcomes", {}).get(k, 0)) for k in OUTCOMES)
                 + f" | {r.get('collisions_at_fault', 0)}"
                 + f" | {ls.get('previous', 0)} | {ls.get('stop', 0)} | {ls.get('emergency', 0)} |\n")
+    ctx = summary.get("context") or {}
+    if ctx.get("cost"):
+        out += (f"\nPriced with the cost preset \"{ctx['cost']}\" (warp_sp.core.params.COST_PRESETS; \"ours\": Eq. 7 "
+                "with w_V = 1 and a 5 s speed cost-to-go, the default; \"paper\": Eq. 7 as published)"
+                + (f"; {ctx['device_name']}" if ctx.get("device_name") else "") + ".\n")
+    if ctx.get("warning"):
+        out += f"\n{ctx['warning']}\n"
     pop = summary.get("population") or {}
     out += (f"\nOutcome counts per run; collision at fault: the collisions of the ego's making (nuPlan's "
             "rule: not when the ego stands or is hit from behind); the last three columns count executed steps "
             "per safety layer. "
             f"Scenarios run: {pop.get('run', '?')}, skipped at load: {pop.get('skipped', 0)}"
             + (" (" + ", ".join(f"{k}: {v}" for k, v in (pop.get("skip_reasons") or {}).items()) + ")"
-               if pop.get("skipped") else "") + ".\n")
+               if pop.get("skipped") else "")
+            + (f", outside the population ({pop.get('filter')}): {pop['filtered']}" if pop.get("filtered") else "")
+            + ".\n")
     return out
 
 
-def write_outputs(run_dir: Path) -> dict:
+def write_outputs(run_dir: Path, manifest: dict | None = None) -> dict:
+    """table.md / .json / .csv and records.json of a run folder; ``manifest`` (default: the folder's)
+    names the cost preset the table was priced with and the load the run saw."""
     run = load_run(run_dir)
     summary = summarize(run)
+    if manifest is None and (run_dir / "manifest.json").is_file():
+        manifest = json.loads((run_dir / "manifest.json").read_text(encoding="utf-8"))
+    summary["context"] = run_context(manifest or {})
     md = markdown_table(summary)
     (run_dir / "table.md").write_text(md, encoding="utf-8")
     (run_dir / "table.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
@@ -376,8 +479,17 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenarios", default=None, metavar="PATH|SPLIT",
                     help="a folder of *.xml / *.xml.gz files, one file, or a split name (default: the bundled "
                          "data/scenarios)")
-    ap.add_argument("--planners", type=planner_list, default=planner_list("fop,fiss,sp"), metavar="LIST",
-                    help="comma-separated planners among fop, fiss, sp (default: fop,fiss,sp)")
+    ap.add_argument("--filter", choices=("usable", "reachable", "inbox"), default=None,
+                    help="keep only the scenarios of a population, decided per scene as the split names decide it "
+                         "(usable: the scene builds; reachable: its goal can be reached in the recorded window, "
+                         "warp_sp.scenes.scenario.goal_reachable; inbox: v0 <= 15 m/s and a start clear by 0.9 m): "
+                         "for any folder, without data/usable.csv. The others get a skipped record marked "
+                         "\"filtered\" (default: every usable scenario)")
+    ap.add_argument("--planners", type=planner_list, default=planner_list("fop,fiss,sp,rnd"), metavar="LIST",
+                    help="comma-separated planners: the registered kinds (fop, fiss, sp, rnd and those of installed "
+                         "plugins, entry-point group warp_sp.planners), or module:object for a planner of your own "
+                         "on the Python path (a PlannerSpec, a list of them, or a callable returning one; see "
+                         "docs/extending.md) (default: fop,fiss,sp,rnd)")
     ap.add_argument("--n", default=None, metavar="SPEC",
                     help='N lists: "125,1000" for every planner, or "fop=125,1000;fiss=125;sp=16,64"; FOP and '
                          'FISS+ take cubes k**3 or 19040, SP any N >= 1; "paper" = the paper\'s full lists '
@@ -465,7 +577,8 @@ def _main(argv=None) -> int:
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
                "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine,
-               "sp_fallback_n": args.sp_fallback_n, "sp_refine_when": args.sp_refine_when}
+               "sp_fallback_n": args.sp_fallback_n, "sp_refine_when": args.sp_refine_when,
+               "plugins": list(getattr(args.planners, "plugins", ()))}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:
@@ -511,7 +624,7 @@ def _main(argv=None) -> int:
                 "checkpoint": repo_relative(ckpt) if learned else None,
                 "checkpoint_sha256": file_sha256(ckpt) if learned else None,
                 "scenarios": [Path(f).name for f in files],
-                "scenario_source": args.scenarios or "bundled", "workers": workers,
+                "scenario_source": args.scenarios or "bundled", "filter": args.filter, "workers": workers,
                 "threads": {**threads, "processes": workers},
                 "config": config_to_dict(cfg), "planner_options": planner_options(options, ckpt, cfg.box).as_dict(),
                 **run_metadata(device)}
@@ -546,12 +659,20 @@ def _main(argv=None) -> int:
     handles = {}
     warmups = []
     skipped = {s["file"]: s for s in manifest.get("skipped", [])}
+    from warp_sp.app.cli import init_warp_quietly
+    from warp_sp.core.evaluator import prepare_kernels  # compiled once, here, before any worker or timed cycle
+    init_warp_quietly(args.verbose)
+    prepare_kernels(device, announce=lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    if args.lockstep or args.scene_cache:
+    if args.scene_cache:
+        manifest["scene_cache"] = {"folder": repo_relative(args.scene_cache), **refresh_scene_cache(files, args.scene_cache,
+                                                                                                   workers)}
+    if args.lockstep:
         jobs, manifest["lockstep"] = run_lockstep_jobs(jobs, run_dir, device, ckpt, threads, cfg, args.verbose,
-                                                       options, max(args.lockstep, 1), args.scene_cache)
+                                                       options, args.lockstep, args.scene_cache, args.filter)
         write_json(run_dir / "lockstep.json", {"runs": manifest["lockstep"], **run_metadata(device)})
-    spec = WorkerSpec(init=_init, initargs=(device, ckpt, threads, cfg, args.verbose, options), job=_job,
+    spec = WorkerSpec(init=_init, initargs=(device, ckpt, threads, cfg, args.verbose, options, args.scene_cache,
+                                            args.filter), job=_job,
                       scenario_index=2)
     runner = TaskRunner(spec, config_from_args(args, device=device, workers=workers))
     try:
@@ -562,7 +683,8 @@ def _main(argv=None) -> int:
                     warmups.append(warm)
                 if rec.get("skipped") and rec["file"] not in skipped:
                     skipped[rec["file"]] = {"file": rec["file"], "reason": rec["reason"]}
-                    tqdm.write(f"skipped {rec['file']}: {rec['reason']}", file=sys.stderr)
+                    tqdm.write(f"{'outside --filter' if rec.get('filtered') else 'skipped'} {rec['file']}: "
+                               f"{rec['reason']}", file=sys.stderr)
                 if key not in handles:
                     handles[key] = open(run_dir / "records" / f"{kind}-{n}.jsonl", "a")
                 handles[key].write(json.dumps(rec) + "\n")
@@ -581,10 +703,11 @@ def _main(argv=None) -> int:
     for task, why in runner.lost:
         print(f"eval.sweep: not done (its worker died {runner.config.max_task_retries + 1} times; --resume retries "
               f"it): {task[0]}-{task[1]} {Path(task[2]).name}: {why}", file=sys.stderr)
-    manifest.update(finished=now(), wall_s=time.perf_counter() - t0, warmup=warmups,
+    from warp_sp.app.meta import load_average
+    manifest.update(finished=now(), wall_s=time.perf_counter() - t0, warmup=warmups, load_average_end=load_average(),
                     warmup_s_total=round(sum(w["warmup_s"] for w in warmups), 4), skipped=list(skipped.values()),
                     runner=runner.stats.as_dict(), lost=[{"task": list(t), "reason": why} for t, why in runner.lost])
-    summary = write_outputs(run_dir)
+    summary = write_outputs(run_dir, manifest)
     run = load_run(run_dir)
     recs = [r for v in run.values() for r in v]
     counts = {"runs": len(recs), "succeeded": sum(1 for r in recs if r.get("success")),

@@ -14,8 +14,10 @@ from .rollout import frenet_offset
 wp.set_module_options({"enable_backward": False})  # forward only: no adjoint code to compile
 
 @wp.func
-def lon_point_flags(a: wp.vec4, u: float, m: int, lim: Limits) -> int:
-    """Longitudinal rejection bits of one point: |s_dd|, reversing, off the path's range."""
+def lon_point_flags(a: wp.vec4, u: float, m: int, lim: Limits, s_max: float) -> int:
+    """Longitudinal rejection bits of one point: |s_dd|, reversing, off the path's range, and (with
+    the road check) the footprint's front past the problem's ``s_max`` (OFFROAD: the end of the
+    mapped road while a goal is still to come)."""
     flag = int(0)
     if wp.abs(a[2]) > lim.a_max:
         flag = flag | ACCEL
@@ -23,6 +25,8 @@ def lon_point_flags(a: wp.vec4, u: float, m: int, lim: Limits) -> int:
         flag = flag | SPEED
     if u < 0.0 or u > float(m - 1):
         flag = flag | OFFPATH
+    if lim.check_road != 0 and a[0] + lim.half_length > s_max + lim.road_tol:
+        flag = flag | OFFROAD
     return flag
 
 

@@ -124,7 +124,7 @@ def longitudinal_rows(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: 
         for k in range(n):
             a = quartic_point(s0, sv0, sa0, c, float(k) * lim.dt)
             u = path_u(road, p, a[0])
-            flag = flag | lon_point_flags(a, u, m, lim)
+            flag = flag | lon_point_flags(a, u, m, lim, st.state[p, 8])
             b = ref_b(road, p, u)
             tab.lon_a[r, k] = a
             tab.lon_b[r, k] = b
@@ -254,7 +254,7 @@ def direct_row(lay: Layout, st: Starts, road: Road, obs: Obstacles, ego: EgoDisc
             la = quintic_point(d0, dv0, da0, cl, t)
             a = quartic_point(s0, sv0, sa0, co, t)
             u = path_u(road, p, a[0])
-            flag = flag | lon_point_flags(a, u, m, lim)
+            flag = flag | lon_point_flags(a, u, m, lim, st.state[p, 8])
             b = ref_b(road, p, u)
             c = ref_c(road, p, u)
             sl = frenet_slope(la, a, c[1], lim.min_sd)
@@ -373,7 +373,7 @@ def profile_steps(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Tables,
             sa0 = st.state[p, 2]
             a = quartic_point(st.state[p, 0], sv0, sa0, quartic(sv0, sa0, v1, T), t)
             u = path_u(road, p, a[0])
-            tab.lon_kflag[k, ro] = lon_point_flags(a, u, road.rows[p], lim)
+            tab.lon_kflag[k, ro] = lon_point_flags(a, u, road.rows[p], lim, st.state[p, 8])
             tab.lon_a[k, ro] = a
             tab.lon_b[k, ro] = ref_b(road, p, u)
             tab.lon_c[k, ro] = ref_c(road, p, u)
@@ -712,6 +712,24 @@ def best_trajectory(lay: Layout, st: Starts, road: Road, lim: Limits, tab: Table
         out.best_info[p, N_TERMS + 5] = float(feasible_count(out, p))
 
 
+# --- the input check ------------------------------------------------------------------------------
+
+@wp.kernel
+def candidate_stats(cand: wp.array2d(dtype=float), stats: wp.array(dtype=float)):
+    """stats = [1 if every value of every row is finite (else 0), min T, max T] of the (rows, 3)
+    candidates (stats reset to [1, +big, -big] before): the validation of a host array after its
+    upload, on the device, instead of NumPy passes over it on the host."""
+    r = wp.tid()
+    d = cand[r, 0]
+    v = cand[r, 1]
+    T = cand[r, 2]
+    if not (wp.isfinite(d) and wp.isfinite(v) and wp.isfinite(T)):
+        wp.atomic_min(stats, 0, 0.0)
+    else:
+        wp.atomic_min(stats, 1, T)
+        wp.atomic_max(stats, 2, T)
+
+
 # ---------------------------------------------------------------------------------------------
 # Host launchers: each owns its kernel's dim and device and names the outputs it writes
 # (``kernels.launch`` records and replays the launches).
@@ -835,6 +853,12 @@ def launch_candidate_walk(n_total, lay, st, obs, ego, lim, w, tab, out, *, devic
     their costs for argmin_cost (after profile_steps and, with tab.shortlist set, shortlist_steps).
     Threads per block: ``WALK_BLOCK_DIM``, read at each launch."""
     _launch(candidate_walk, n_total, [lay, st, obs, ego, lim, w, tab, out], device, cache, block_dim=WALK_BLOCK_DIM)
+
+
+def launch_candidate_stats(n_rows, cand, stats, *, device, cache=None):
+    """Writes stats[0:3] (finite flag, min T, max T) of the first n_rows rows of cand; stats must be
+    [1, +big, -big] before."""
+    _launch(candidate_stats, n_rows, [cand, stats], device, cache)
 
 
 def launch_argmin(n_total, n_per_problem, out, *, device, cache=None):

@@ -67,9 +67,10 @@ class Obstacles:
 
 @wp.struct
 class Starts:
-    """Per-problem start: state[p] = [s, s_d, s_dd, d, d_d, d_dd, v_target, t0] (t0 as float)."""
+    """Per-problem start: state[p] = [s, s_d, s_dd, d, d_d, d_dd, v_target, t0, s_max] (t0 as float;
+    s_max: the arc length the footprint's front must not pass, a large value for none)."""
 
-    state: wp.array2d(dtype=float)  # (P, 8)
+    state: wp.array2d(dtype=float)  # (P, 9)
 
 
 @wp.struct
@@ -96,6 +97,7 @@ class Limits:
     v_reverse: float  # [m/s] s_d below -v_reverse is rejected (SPEED)
     check_road: int  # keep the footprint inside the corridor (OFFROAD)
     road_tol: float  # [m] allowed overhang of the corridor
+    half_length: float  # [m] the ego's half length: its front lies this far ahead of s along the path
 
 
 @wp.struct

@@ -207,3 +207,46 @@ def kernel_search(p, ev) -> dict:
     key = p._search.key.numpy()
     return {"best": best, "n_calls": n_calls, "n_gen": n_gen, "n_valid": n_valid, "n_outer": n_outer,
             "n_feas": n_feas, "generated": gen, "cost": {i: float(key[i]) for i in gen}}
+
+
+def straight_scene(*, map_end: float = 200.0, route_end: float = 180.0, goal_x=(100.0, 110.0), goal_y=None,
+                   goal_steps=None,
+                   goal_speeds=None, v0: float = 10.0, v_target: float = 13.5, n_steps: int = 150,
+                   parked: tuple = (), half_width: float = 1.75, path_length: float = 260.0):
+    """A hand-built scene (a ``CachedScene``, so every check is the cache's NumPy one, as on the
+    GPU machine): a straight one-lane road along x (|y| <= half_width) from x = -10 to ``map_end``,
+    the reference path along it (with the corridor) to ``path_length``, the route ending at
+    ``route_end``, an ego at x = 0 at ``v0``, a rectangular goal over ``goal_x`` x ``goal_y`` (default:
+    the lane's width) with the time window ``goal_steps`` (0.1 s steps; None: always) and the speed interval
+    ``goal_speeds`` (None: any), and standing cars at the x positions ``parked``."""
+    from warp_sp.core.containers import EgoState, ObstaclePrediction
+    from warp_sp.core.refpath import straight_path
+    from warp_sp.scenes.corridor import map_end_s  # noqa: F401  (the rule the built scenes use)
+    from warp_sp.scenes.goal import GoalArrays
+    from warp_sp.scenes.scene_cache import CachedScene
+
+    path = straight_path(path_length, origin=(-10.0, 0.0))
+    s = path.s - 10.0  # x of each sample
+    inside = s <= map_end
+    last = s[inside].max()
+    d_left = np.where(inside, half_width, half_width)
+    path = path.with_corridor(d_left, -d_left)
+    steps = n_steps + 60
+    boxes = [[x, 0.0, 0.0, 4.5, 1.8] for x in parked]
+    obs = ObstaclePrediction.static(boxes, steps) if boxes else ObstaclePrediction.empty(steps)
+    t_lo, t_hi = (np.nan, np.nan) if goal_steps is None else map(float, goal_steps)
+    v_lo, v_hi = (np.nan, np.nan) if goal_speeds is None else map(float, goal_speeds)
+    a, b = goal_x
+    lo, hi = (-half_width, half_width) if goal_y is None else goal_y
+    ring = np.array([[a, lo], [b, lo], [b, hi], [a, hi], [a, lo]])
+    offs, state, has = np.array([0, len(ring)], np.int64), np.array([0], np.int64), np.array([True])
+    goal = GoalArrays(np.array([[t_lo, t_hi, v_lo, v_hi, np.nan, np.nan]]), ring, offs, state,
+                      np.zeros((0, 4)), has)
+    lane = (np.array([[-10.0, half_width], [map_end, half_width]]), np.array([[-10.0, -half_width], [map_end, -half_width]]))
+    return CachedScene(scenario_id="hand", path=path, obstacles=obs,
+                       initial_state=EgoState(s=10.0, s_d=v0, s_dd=0.0, d=0.0, d_d=0.0, d_dd=0.0),
+                       initial_pose=(0.0, 0.0, 0.0, v0), v_target=v_target, n_steps=n_steps, t_start=0, dt=0.1,
+                       dt_source=0.1, dt_header=0.1, capped=False, s_route_end=route_end + 10.0,
+                       path_length_m=route_end, goal=goal, goal_reachable=True, route_lanelet_ids=[],
+                       goal_lanelet_ids=[], ego_duplicate_ids=[], offroad_bounds=[lane], bev_arrays=None,
+                       origin=(0.0, 0.0), s_map_end=float(last) + 10.0)

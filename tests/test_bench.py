@@ -11,7 +11,7 @@ from eval import bench
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "tmp"
-    res = bench.main(["--quick", "--repeats", "2", "--no-peer", "--no-fiss", "--devices", "cpu",
+    res = bench.main(["--quick", "--repeats", "2", "--no-peer", "--no-fiss", "--devices", "cpu", "--targets",
                        "--out", str(out)])
     return res, json.loads(open(res["out"]).read())
 
@@ -30,7 +30,33 @@ def test_metadata_recorded(result):
     assert "commit" in js["git"] and "dirty" in js["git"]
     assert js["git"]["commit"] is None or len(js["git"]["commit"]) == 40
     assert js["date"] and "loadavg_start" in js["host"]
-    assert {t["name"] for t in js["targets"]} == {t[0] for t in bench.TARGETS}
+    assert {t["name"] for t in js["targets"]} == {t[0] for t in bench.TARGETS}  # with --targets
+
+
+def test_report_is_quiet_and_explains_its_columns(tmp_path, capsys):
+    """Without --targets no MET / NOT met lines, without --verbose no Warp banner; the legend is
+    printed, and --help documents every flag and the columns."""
+    bench.main(["--quick", "--repeats", "2", "--no-peer", "--no-fiss", "--no-batch", "--no-plan", "--no-cycle",
+                "--devices", "cpu", "--modes", "grid", "--inputs", "numpy", "--out", str(tmp_path / "b.json")])
+    out = capsys.readouterr().out
+    assert "targets:" not in out and "NOT met" not in out and "Warp " not in out and "columns:" in out
+    ap = bench.build_parser()
+    text = ap.format_help()
+    assert "columns:" in text and "Rows (``kind``)" in text
+    for a in ap._actions:  # every flag documented
+        assert a.help and (a.help == "==SUPPRESS==" or len(a.help) > 8), a.option_strings
+
+
+def test_peer_summary_counts_both_ways():
+    rows = [{"kind": "plan", "device": "cpu", "planner": "FOP-125", "n": 125, "obstacles": 0, "median_ms": 0.5},
+            {"kind": "peer", "planner": "fop", "n": 125, "obstacles": 0, "median_ms": 0.25, "threads": 1},
+            {"kind": "fiss", "device": "cpu", "planner": "FISS+-125", "variant": "cold", "n": 125, "obstacles": 20,
+             "median_ms": 0.4},
+            {"kind": "peer", "planner": "fiss_plus", "variant": "cold", "n": 125, "obstacles": 20, "median_ms": 0.6,
+             "threads": 1}]
+    lines = bench.peer_summary(rows)
+    assert "C++ faster" in lines[0] and "ours faster" in lines[1]
+    assert lines[-1].strip().startswith("the C++ peer was faster in 1 of 2")
 
 
 def test_eval_rows_for_each_case(result):

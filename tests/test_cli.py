@@ -324,8 +324,9 @@ def test_manifest_versions_are_real():
 @pytest.mark.slow
 def test_first_timed_cycle_is_no_outlier(tmp_path):
     """A fresh process on a cold kernel cache (the Warp compile has to happen, as on a fresh
-    clone) running every planner on two bundled scenarios: no scenario's first timed cycle may
-    exceed 100x its median cycle (it was ~10000x when the compile landed in it: seconds against
+    clone) running every planner on two bundled scenarios: the kernels are compiled once, in the
+    parent, before any worker starts (and it says so); no scenario's first timed cycle may exceed
+    100x its median cycle (it was ~10000x when the compile landed in it: seconds against
     sub-millisecond cycles), and every planner's warm-up is in the manifest.  The margin is wide
     because FISS+'s first call is a cold search (2-3x its warm calls) and a shared machine adds
     milliseconds of scheduling noise to 0.6 ms cycles (20x failed once that way, at 12.99 ms
@@ -335,6 +336,8 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
               "fop=125;fiss=125;sp=8", "--workers", "1", "--out", str(out), "--no-figures"],
              env={"WARP_CACHE_PATH": str(tmp_path / "cold_kernel_cache")})
     assert r.returncode == 0, r.stderr[-2000:]
+    # compiled once, in the parent, and said so (a warm cache says nothing)
+    assert r.stderr.count("compiling Warp kernels for cpu") == 1 and "compiled Warp kernels in" in r.stderr
     from warp_sp.app.results import load_run
     run = load_run(out)
     assert set(run) == {("fop", 125), ("fiss", 125), ("sp", 8)}
@@ -346,8 +349,6 @@ def test_first_timed_cycle_is_no_outlier(tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert sorted(w["planner"] for w in man["warmup"]) == ["FISS+-125", "FOP-125", "SP-8"]
     assert all(w["warmup_s"] > 0 for w in man["warmup"])
-    assert 1e3 * max(w["warmup_s"] for w in man["warmup"]) > 20 * max(float(np.median(rec["cycle_times_ms"]))
-                                                                     for recs in run.values() for rec in recs)
     assert man["threads"] == {"torch": 1, "warp_cpu": 2 if len(os.sched_getaffinity(0)) >= 2 else 1, "processes": 1}
     assert all(w["threads"]["torch_threads"] == 1 and w["threads"]["opencv_threads"] == 1 for w in man["warmup"])
     import hashlib
@@ -560,7 +561,7 @@ def test_cost_presets_and_overrides(tmp_path):
     from warp_sp.core.config import ConfigError, RunConfig, load_config
     from warp_sp.core.params import PAPER_WEIGHTS, PLANNING_WEIGHTS, CostWeights
     assert RunConfig().weights == PLANNING_WEIGHTS == load_config(None).weights
-    assert load_config(None, cost="paper").weights == PAPER_WEIGHTS == CostWeights()
+    assert load_config(None, cost="paper").weights == PAPER_WEIGHTS == CostWeights(w_v=0.1, t_tail=0.0)
     assert PLANNING_WEIGHTS.w_v == 1.0 and PLANNING_WEIGHTS.t_tail == 5.0 and PAPER_WEIGHTS.t_tail == 0.0
     f = tmp_path / "c.toml"
     f.write_text("[weights]\nw_d = 50.0\n")

@@ -72,7 +72,7 @@ def scenes():
 
 
 def test_executed_cost_hand_computed():
-    w = CostWeights()
+    w = CostWeights(w_v=0.1, t_tail=0.0)  # the paper's weights
     r = executed_cost(10.0, s_d=[8.0, 9.0], s_dd=[1.0, 0.0], d=[0.5, 0.0], d_dd=[0.0, 2.0],
                       s_ddd=[3.0, 0.0], d_ddd=[0.0, 1.0], min_center_dist=[10.0, math.inf], weights=w, dt=0.1)
     assert r["speed"] == pytest.approx(0.1 * (4 + 1) * 0.1)
@@ -109,9 +109,10 @@ def test_run_scenario_records(scenes):
     assert rec["n_fallback"] == n // 2
     assert rec["stage_ms"]["eval"] == pytest.approx(1.0)
     assert rec["min_obstacle_distance"] is None  # no obstacles at all
-    # executed cost: no obstacle term, v, d constant
+    # executed cost (a planner without an evaluator: the default preset, "ours": w_v = 1; an executed
+    # run has no speed cost-to-go): no obstacle term, v, d constant
     v0, d0 = sc.initial_state.s_d, sc.initial_state.d
-    exp = 0.1 * (sc.v_target - v0) ** 2 * 0.1 * n + 10 * d0 ** 2 * 0.1 * n + n * 0.1
+    exp = 1.0 * (sc.v_target - v0) ** 2 * 0.1 * n + 10 * d0 ** 2 * 0.1 * n + n * 0.1
     assert rec["J_total"] == pytest.approx(exp, rel=1e-6)
     assert rec["J_terms"]["obstacle"] == 0.0
 
@@ -186,72 +187,108 @@ def test_run_many_resume(tmp_path):
     assert len(load_records(out)) == 1
 
 
-def test_timed_v_target_hand_computed():
-    from warp_sp.sim.closed_loop import timed_v_target
-    timing = (100.0, 110.0, 50, 60)  # goal range 100-110 m along the path, open at steps 50-60
-    # 105 m to go by step 55 from step 5: 5 s -> 21 m/s, capped at the nominal 14
-    assert timed_v_target(14.0, 0.0, 5, timing, 0.1) == 14.0
-    # 45 m to go in 3.5 s: 12.857 m/s
-    assert timed_v_target(14.0, 60.0, 20, timing, 0.1) == pytest.approx(45.0 / 3.5)
-    # inside the range before the window opens: wait (0 beyond the middle)
-    assert timed_v_target(14.0, 106.0, 30, timing, 0.1) == 0.0
-    # once the window is open, past the range, or without a timed goal: nominal
-    assert timed_v_target(14.0, 60.0, 50, timing, 0.1) == 14.0
-    assert timed_v_target(14.0, 111.0, 30, timing, 0.1) == 14.0
-    assert timed_v_target(14.0, 60.0, 20, None, 0.1) == 14.0
-
-
-def test_timed_v_target_with_the_ego_speed_hand_computed():
-    """With the ego's speed the target is the cruise speed reached at 1 m/s^2 that still arrives:
-    e = v_c t - (v_c - v) |v_c - v| / (2 a)."""
-    from warp_sp.sim.closed_loop import GOAL_SCHEDULE_ACCEL, timed_v_target
+def test_cruise_speed_hand_computed():
+    """The cruise speed reached at 1 m/s^2 that still covers e in t:
+    e = v_c t - (v_c - v) |v_c - v| / (2 a); where out of reach, the ramp's end speed 2 e / t - v."""
+    from warp_sp.sim.goal_timing import GOAL_SCHEDULE_ACCEL, cruise_speed
     assert GOAL_SCHEDULE_ACCEL == 1.0
-    timing = (30.0, 45.0, 100, 100)  # the middle, 37.5 m, at step 100: 10 s from step 0
-    # standing: 5 s to 5 m/s (12.5 m), then 5 s at 5 m/s (25 m); the average would be 3.75
-    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=0.0) == pytest.approx(5.0)
-    assert timed_v_target(14.0, 0.0, 0, timing, 0.1) == pytest.approx(3.75)
-    # at the average speed already: hold it
-    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=3.75) == pytest.approx(3.75)
-    # too fast: brake to v_c, e = v_c t + (v - v_c)^2 / 2 (10 - sqrt(75) = 1.3397 m/s less)
-    v_c = timed_v_target(14.0, 0.0, 0, timing, 0.1, v=5.0)
-    assert v_c == pytest.approx(5.0 - (10.0 - 75.0 ** 0.5))
-    assert v_c * 10.0 + (5.0 - v_c) ** 2 / 2.0 == pytest.approx(37.5)
-    # out of reach at 1 m/s^2 (60 m from standstill in 10 s): the ramp's end speed 2 e / t - v
-    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=0.0) == pytest.approx(12.0)
-    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=11.5) == pytest.approx(0.5)  # brake harder
-    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=14.0) == 0.0
-    # continuous where the schedule just fits: |e - v t| = accel t^2 / 2 (v = 1: v + accel t = 11)
-    assert timed_v_target(14.0, -22.5, 0, timing, 0.1, v=1.0) == pytest.approx(11.0)
-    assert timed_v_target(14.0, -22.5 - 1e-6, 0, timing, 0.1, v=1.0) == pytest.approx(11.0, abs=1e-5)
-    assert timed_v_target(4.0, 0.0, 0, timing, 0.1, v=0.0) == pytest.approx(4.0)
-    assert timed_v_target(14.0, 0.0, 0, timing, 0.1, v=0.0, accel=2.0) == pytest.approx(20.0 - 250.0 ** 0.5)
-    # past the middle of the range before the window: wait; once open: nominal
-    assert timed_v_target(14.0, 40.0, 50, timing, 0.1, v=3.0) == 0.0
-    assert timed_v_target(14.0, 0.0, 100, timing, 0.1, v=0.0) == 14.0
+    # standing, 37.5 m in 10 s: 5 s to 5 m/s (12.5 m), then 5 s at 5 m/s (25 m); the average is 3.75
+    assert cruise_speed(37.5, 10.0, 0.0) == pytest.approx(5.0)
+    assert cruise_speed(37.5, 10.0, None) == pytest.approx(3.75)
+    assert cruise_speed(37.5, 10.0, 3.75) == pytest.approx(3.75)  # at the average already: hold it
+    v_c = cruise_speed(37.5, 10.0, 5.0)  # too fast: brake to v_c, e = v_c t + (v - v_c)^2 / 2
+    assert v_c == pytest.approx(5.0 - (10.0 - 75.0 ** 0.5)) and v_c * 10 + (5 - v_c) ** 2 / 2 == pytest.approx(37.5)
+    assert cruise_speed(60.0, 10.0, 0.0) == pytest.approx(12.0)  # out of reach at 1 m/s^2: the ramp
+    assert cruise_speed(60.0, 10.0, 11.5) == pytest.approx(0.5)
+    assert cruise_speed(60.0, 10.0, 14.0) == 0.0
+    assert cruise_speed(60.0, 10.0, 1.0) == pytest.approx(11.0)  # continuous where it just fits
+    assert cruise_speed(60.0 + 1e-6, 10.0, 1.0) == pytest.approx(11.0, abs=1e-5)
+    assert cruise_speed(37.5, 10.0, 0.0, accel=2.0) == pytest.approx(20.0 - 250.0 ** 0.5)
+    assert cruise_speed(0.0, 10.0, 3.0) == 0.0
+
+
+def test_timed_v_target_enters_and_waits_hand_computed():
+    """A goal that may be met standing: aim at the range's middle 1 s before the window opens,
+    slow enough to stop there at 1.5 m/s^2; from 2 m past the entry (at most the middle) wait (0);
+    the nominal speed once open, past the range, or for a goal that is open from the start."""
+    from warp_sp.sim.goal_timing import GOAL_BRAKE, GOAL_DWELL_S, GOAL_ENTRY_M, GoalOnRoute, timed_v_target
+    assert (GOAL_ENTRY_M, GOAL_DWELL_S, GOAL_BRAKE) == (2.0, 1.0, 1.5)
+    g = GoalOnRoute(100.0, 110.0, 60, 70)  # the range 100-110 m, open at steps 60-70
+    assert g.may_stand and g.s_mid == 105.0 and g.s_dwell == 102.0
+    # 55 m from 50 m at step 0, standing, to arrive at step 50: out of reach at 1 m/s^2 (the ramp:
+    # 22 m/s), capped by the stop at 105 m, sqrt(2 * 1.5 * 55) = 12.85 m/s, and by the box's top
+    assert timed_v_target(14.0, 50.0, 0, g, 0.1, v=0.0) == pytest.approx(165.0 ** 0.5)
+    assert timed_v_target(10.0, 50.0, 0, g, 0.1, v=0.0) == pytest.approx(10.0)  # nominal is the cap ...
+    assert timed_v_target(10.0, 50.0, 0, g, 0.1, v=0.0, v_cap=17.0) == pytest.approx(165.0 ** 0.5)  # ... unless raised
+    # far: 75 m in 8 s from 9 m/s: cruise 9 + 8 - sqrt(58) (holding 9 m/s falls 3 m short)
+    assert timed_v_target(14.0, 30.0, 0, GoalOnRoute(100.0, 110.0, 90, 95), 0.1, v=9.0) == pytest.approx(17 - 58 ** 0.5)
+    # 0.5 m before the dwell point: 3.5 m to the middle; 5 s from standing: 5 - sqrt(18)
+    assert timed_v_target(14.0, 101.5, 0, g, 0.1, v=0.0) == pytest.approx(5.0 - 18.0 ** 0.5)
+    # 1 s left at 3 m/s: cruise 4 m/s, capped by the stop: sqrt(2 * 1.5 * 3.5)
+    assert timed_v_target(14.0, 101.5, 40, g, 0.1, v=3.0) == pytest.approx(10.5 ** 0.5)
+    assert timed_v_target(14.0, 102.0, 40, g, 0.1, v=3.0) == 0.0  # at the dwell point: wait
+    assert timed_v_target(14.0, 109.0, 40, g, 0.1, v=0.0) == 0.0  # inside: wait
+    assert timed_v_target(14.0, 109.0, 60, g, 0.1, v=0.0) == 14.0  # open: nominal
+    assert timed_v_target(14.0, 111.0, 40, g, 0.1, v=5.0) == 14.0  # past the range: nominal
+    assert timed_v_target(14.0, 50.0, 0, None, 0.1, v=0.0) == 14.0
+    assert timed_v_target(14.0, 50.0, 0, GoalOnRoute(100.0, 110.0, 1, 70, timed=False), 0.1, v=0.0) == 14.0
+    assert GoalOnRoute(100.0, 103.0, 60, 70).s_dwell == 101.5  # a short range: wait from its middle
+    # the stop line: the ego's centre 0.5 m inside the range's end, plus half the ego's length
+    assert g.stop_line(4.0) == pytest.approx(109.5 + 2.0)
+
+
+def test_timed_v_target_passes_a_moving_goal_mid_window_hand_computed():
+    """A goal with a speed interval is passed moving: its range's middle is aimed at the middle of
+    its window, without the dwell and the stop cap; the target may rise above the nominal speed up
+    to the box's top."""
+    from warp_sp.sim.goal_timing import GoalOnRoute, timed_v_target
+    g = GoalOnRoute(200.0, 260.0, 150, 160, v_lo=13.0, v_hi=15.0)  # 230 m at step 155
+    assert not g.may_stand and g.s_mid == 230.0 and g.k_aim == 155.0
+    # 230 m in 15.5 s from 13.5 m/s: holding it falls 20.75 m short; cruise above the nominal 13.5
+    v_c = timed_v_target(13.5, 0.0, 0, g, 0.1, v=13.5, v_cap=17.0)
+    assert v_c == pytest.approx(13.5 + 15.5 - (15.5 ** 2 - 2 * 20.75) ** 0.5)
+    assert v_c * 15.5 - (v_c - 13.5) ** 2 / 2 == pytest.approx(230.0)
+    assert timed_v_target(13.5, 0.0, 0, g, 0.1, v=13.5) == 13.5  # without a cap above the nominal speed
+    # an open-ended window is aimed 50 steps (GOAL_AIM_MAX_STEPS / 2) after it opens
+    assert GoalOnRoute(200.0, 260.0, 150, 10 ** 9, v_lo=5.0).k_aim == 200.0
+
+
+def test_goal_speed_cap_is_goal_reachables():
+    """One speed cap for the goal timing and goal_reachable: the box's top speed, or v0 above it."""
+    from warp_sp.core.params import adaptive_top_speed
+    from warp_sp.scenes.scenario import goal_speed_cap
+    assert goal_speed_cap(5.0) == adaptive_top_speed(5.0) == 14.0
+    assert goal_speed_cap(20.0) == adaptive_top_speed(20.0) == 25.0
+    assert goal_speed_cap(20.0, v_max=14.0) == 20.0
 
 
 @pytest.mark.slow
-def test_goal_timing_of_a_late_window_holds_the_goal(scenes):
-    """For every bundled scene whose goal opens later, the probed range meets the goal at the
-    window's first step and the ego's first target speed does not exceed the nominal one."""
-    from warp_sp.sim.closed_loop import Episode, timed_goal
-    from warp_sp.scenes.scenario import is_goal_reached
-    seen = 0
+def test_the_goal_on_the_route_meets_the_goal(scenes):
+    """For every bundled scene whose route meets its goal, the probed range meets the goal at the
+    window's first step, and a late window's first target speed stays within the box's top."""
+    from warp_sp.scenes.scenario import goal_speed_cap
+    from warp_sp.sim.closed_loop import Episode
+    from warp_sp.sim.goal_timing import goal_on_route
+    seen = late = 0
     for sc in [build_scene(f) for f in FILES]:
-        t = timed_goal(sc)
-        if t is None:
+        g = goal_on_route(sc)
+        if g is None:
             continue
-        assert any(w is not None and w[0] == t[2] for w in sc.goal_windows())
         seen += 1
-        s_lo, s_hi, k_lo, k_hi = t
-        assert s_lo <= s_hi and k_lo <= k_hi and k_lo > sc.t_start
-        s = 0.5 * (s_lo + s_hi)
-        x, y, th = (float(np.interp(s, sc.path.s, getattr(sc.path, k))) for k in ("x", "y", "theta"))
-        assert is_goal_reached(sc, x, y, th, sc.v_target, k_lo) or is_goal_reached(sc, *(
-            float(np.interp(s_lo, sc.path.s, getattr(sc.path, k))) for k in ("x", "y", "theta")), sc.v_target, k_lo)
+        assert g.s_lo <= g.s_hi and g.k_lo <= g.k_hi and g.k_lo > sc.t_start
+        hits = []
+        for s in (g.s_lo, g.s_hi):
+            x, y, th = (float(np.interp(s, sc.path.s, getattr(sc.path, k))) for k in ("x", "y", "theta"))
+            hits.append(sc.is_goal_reached(x, y, th, min(max(sc.v_target, g.v_lo), g.v_hi), g.k_lo))
+        assert all(hits)
         ep = Episode(sc, "probe")
-        assert ep.context().problem.v_target <= sc.v_target
-    assert seen >= 1, "no bundled scene with a late goal window: the test would check nothing"
+        if g.timed:
+            late += 1
+            assert ep.timing == g and ep.context().problem.v_target <= goal_speed_cap(sc.initial_pose[3])
+            assert ep.context().problem.s_max == (min(sc.s_map_end, g.stop_line(ep.ego_length)) if g.may_stand else sc.s_map_end)
+        else:
+            assert ep.timing is None and ep.context().problem.v_target == sc.v_target
+    assert seen >= 5 and late >= 1, (seen, late)
 
 
 def _moving(boxes_v, n_steps=10, dt=0.1):

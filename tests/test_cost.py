@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from warp_sp.core.cost import cost_terms, terms_dict
-from warp_sp.core.params import COST_TERMS, CostTerm, CostWeights
+from warp_sp.core.params import (COST_PRESETS, COST_TERMS, DEFAULT_COST, PAPER_WEIGHTS, PLANNING_WEIGHTS, CostTerm,
+                                  CostWeights, EvalConfig, cost_preset_of)
 
 
 def test_cost_term_table():
@@ -18,7 +19,7 @@ def test_cost_term_table():
 
 
 def test_hand_computed_terms():
-    w = CostWeights()
+    w = PAPER_WEIGHTS
     j = cost_terms(s_d=[8.0, 9.0], s_dd=[1.0, 0.0], d=[0.5, 0.0], d_dd=[0.0, 2.0], s_ddd=[3.0, 0.0],
                    d_ddd=[0.0, 1.0], min_center_dist=[10.0, math.inf], v_target=10.0, weights=w, dt=0.1)
     expect = [0.1 * (4 + 1) * 0.1, 10 * (1 + 4) * 0.1, 10 * (9 + 1) * 0.1, 100 * math.exp(-1.0) * 0.1,
@@ -34,7 +35,7 @@ def test_hand_computed_terms():
 def test_each_weight_scales_only_its_term(term):
     rng = np.random.default_rng(int(term))
     a = [rng.normal(size=20) for _ in range(6)] + [rng.uniform(1, 30, 20)]
-    w = CostWeights()
+    w = PAPER_WEIGHTS
     base = cost_terms(*a, v_target=12.0, weights=w, dt=0.1)
     w2 = replace(w, **{term.weight: 3.0 * getattr(w, term.weight)})
     new = cost_terms(*a, v_target=12.0, weights=w2, dt=0.1)
@@ -76,5 +77,16 @@ def test_speed_cost_to_go_only_for_a_plan_with_an_end_speed():
     plan = cost_terms(*a, v_target=10.0, weights=w, dt=0.1, horizon=0.2, end_speed=9.5)
     assert run[CostTerm.SPEED] == pytest.approx(0.5 * (4 + 1) * 0.1)
     assert plan[CostTerm.SPEED] - run[CostTerm.SPEED] == pytest.approx(0.5 * 4.0 * 0.25)
-    paper = cost_terms(*a, v_target=10.0, weights=CostWeights(w_v=0.5), dt=0.1, end_speed=9.5)
+    paper = cost_terms(*a, v_target=10.0, weights=CostWeights(w_v=0.5, t_tail=0.0), dt=0.1, end_speed=9.5)
     assert paper[CostTerm.SPEED] == pytest.approx(run[CostTerm.SPEED])
+
+
+def test_one_cost_default_everywhere():
+    """The library and the programs price with the same preset: CostWeights(), EvalConfig() and
+    load_config's default are "ours"; the paper's is one name away."""
+    from warp_sp.core.config import RunConfig, load_config
+    assert DEFAULT_COST == "ours" and COST_PRESETS[DEFAULT_COST] == PLANNING_WEIGHTS == CostWeights()
+    assert EvalConfig().weights == RunConfig().weights == load_config(None).weights == PLANNING_WEIGHTS
+    assert PLANNING_WEIGHTS.w_v == 1.0 and PLANNING_WEIGHTS.t_tail == 5.0
+    assert PAPER_WEIGHTS.w_v == 0.1 and PAPER_WEIGHTS.t_tail == 0.0 and load_config(None, "paper").weights == PAPER_WEIGHTS
+    assert [cost_preset_of(w) for w in (CostWeights(), PAPER_WEIGHTS, CostWeights(w_d=1.0))] == ["ours", "paper", "custom"]

@@ -401,6 +401,30 @@ def test_fiss_search_kernel_equals_python_search_on_cuda():
     print(f"  FISS+ search kernel = Python search on {DEV}: 16 problems, costs bit-identical in {same}", flush=True)
 
 
+def test_numpy_batches_are_checked_on_the_device():
+    """A (P, N, 3) NumPy batch on CUDA is validated on the device after its upload (candidate_stats):
+    the same one-line errors as on the CPU, and the same results as the CUDA tensor path."""
+    import torch
+    rng = np.random.default_rng(3)
+    probs = [random_problem(rng, n_obs=4, t0=k) for k in range(3)]
+    cand = np.stack([random_candidates(rng, 200) for _ in probs])
+    ev = BatchEvaluator(EvalConfig(), device=DEV)
+    ev.set_problems(probs)
+    a = ev.evaluate(cand, output="numpy")
+    ca, ra = np.array(a.cost), np.array(a.reasons)
+    b = ev.evaluate(torch.from_numpy(cand).to("cuda:0"), output="numpy")
+    assert np.array_equal(ca, np.array(b.cost)) and np.array_equal(ra, np.array(b.reasons))
+    for bad, msg in ((np.nan, "NaN or inf"), (0.0, "must be > 0"), (9.0, "exceeds")):
+        c = cand.copy()
+        c[1, 17, 2] = bad
+        try:
+            ev.evaluate(c)
+        except ValueError as e:
+            assert msg in str(e), str(e)
+        else:
+            raise AssertionError(f"T = {bad} was not refused")
+
+
 def main() -> int:
     if not HAS_CUDA:
         print("no CUDA device: skipped")

@@ -112,8 +112,9 @@ def test_straight_constant_speed_has_zero_jerk_and_accel():
 
 def test_hand_computed_speed_term():
     # s_d goes 10 -> 10 at v_target 12: speed term = w_v * sum (12 - 10)^2 * dt = 0.1 * 4 * 30 * 0.1
+    # (the paper's weights: w_v = 0.1, no cost-to-go)
     prob = PlanningProblem(straight_path(300), ObstaclePrediction.empty(), EgoState(0, 10, 0, 0, 0, 0), 12.0)
-    ev = BatchEvaluator(EvalConfig())
+    ev = BatchEvaluator(EvalConfig(weights=CostWeights(w_v=0.1, t_tail=0.0)))
     ev.set_problem(prob)
     res = ev.evaluate(np.array([[0.0, 10.0, 3.0]], np.float32))
     assert res.terms[0, 0] == pytest.approx(0.1 * 4 * 30 * 0.1, rel=1e-5)
@@ -122,7 +123,7 @@ def test_hand_computed_speed_term():
 def test_hand_computed_speed_cost_to_go():
     # as above, plus the cost-to-go: w_v * t_tail * (12 - s_d(T))^2 = 0.1 * 5 * 4 once
     prob = PlanningProblem(straight_path(300), ObstaclePrediction.empty(), EgoState(0, 10, 0, 0, 0, 0), 12.0)
-    cfg = EvalConfig(weights=CostWeights(t_tail=5.0))
+    cfg = EvalConfig(weights=CostWeights(w_v=0.1, t_tail=5.0))
     ev = BatchEvaluator(cfg)
     ev.set_problem(prob)
     res = ev.evaluate(np.array([[0.0, 10.0, 3.0], [0.0, 12.0, 3.0]], np.float32))
@@ -130,7 +131,8 @@ def test_hand_computed_speed_cost_to_go():
     # ending at the target speed adds nothing beyond the integral
     ref = evaluate_reference(prob, np.array([[0.0, 12.0, 3.0]]), cfg)
     assert res.terms[0, 1] == pytest.approx(ref["terms"][0, 0], rel=1e-5)
-    assert ref["terms"][0, 0] == pytest.approx(evaluate_reference(prob, np.array([[0.0, 12.0, 3.0]]))["terms"][0, 0])
+    no_tail = EvalConfig(weights=CostWeights(w_v=0.1, t_tail=0.0))
+    assert ref["terms"][0, 0] == pytest.approx(evaluate_reference(prob, np.array([[0.0, 12.0, 3.0]]), no_tail)["terms"][0, 0])
 
 
 @pytest.mark.parametrize("device,shape", CONFIGS)
@@ -528,3 +530,46 @@ def test_order_is_validated_and_auto_is_natural_on_the_cpu():
         BatchEvaluator(EvalConfig(), device="cpu", order="sorted")
     ev = BatchEvaluator(EvalConfig(), device="cpu")
     assert ev.order_for("rows") == "natural" and ev.order_for("steps") == "natural"
+
+
+@pytest.mark.parametrize("device,shape", CONFIGS)
+@pytest.mark.parametrize("grid", [False, True])
+def test_s_max_holds_the_front_before_the_map_end(device, shape, grid):
+    """PlanningProblem.s_max (the mapped road's end while a goal is still to come): a plan whose
+    footprint front (s + length / 2) passes s_max + road_tolerance at some point is off road,
+    in every launch shape, grid or not, as in the float64 oracle; s_max = inf changes nothing."""
+    from dataclasses import replace
+
+    from warp_sp.core.containers import REJECT_OFF_ROAD
+    path = straight_path(300.0)
+    cfg = EvalConfig()
+    base = PlanningProblem(path, ObstaclePrediction.empty(100), EgoState(s=20, s_d=8, s_dd=0, d=0, d_d=0, d_dd=0),
+                           v_target=13.5)
+    cand = SamplingGrid.uniform(6).candidates()
+    ev = BatchEvaluator(cfg, device=device, shape=shape)
+    for s_max in (math.inf, 45.0, 60.0):
+        prob = replace(base, s_max=s_max)
+        ev.set_problem(prob)
+        res = ev.evaluate(cand, factors=factorize(cand) if grid else None, traj=True, output="numpy")
+        ref = evaluate_reference(prob, cand)
+        np.testing.assert_array_equal(np.asarray(res.reasons), ref["reasons"])
+        # by hand: the front at the plan's farthest point against s_max + tolerance
+        front = np.array([res.traj[i, :res.n_steps[i], TRAJ["s"]].max() for i in range(len(cand))]) + 0.5 * cfg.vehicle.length
+        expect = front > s_max + cfg.road_tolerance
+        assert np.array_equal((np.asarray(res.reasons) & REJECT_OFF_ROAD) != 0, expect)
+        if math.isfinite(s_max):
+            assert 0 < expect.sum() < len(cand)  # some plans stop in time, some do not
+        else:
+            assert not expect.any()
+
+
+def test_candidate_stats_kernel_hand_computed():
+    """The device-side input check of NumPy batches on CUDA (kernels.frenet.candidate_stats), run
+    on the CPU: finite flag, min and max T of the rows it is given."""
+    import kernels.frenet as KF
+    init_warp()
+    c = np.array([[0.0, 5.0, 3.5], [1.0, 2.0, 4.5], [0.0, 1.0, 3.25]], np.float32)
+    for rows, want in ((c, (1.0, 3.25, 4.5)), (np.vstack([c, [[np.inf, 0.0, 4.0]]]).astype(np.float32), (0.0, 3.25, 4.5))):
+        stats = wp.array(np.array([1.0, 3.0e38, -3.0e38], np.float32), dtype=float, device="cpu")
+        KF.launch_candidate_stats(len(rows), wp.array(rows, dtype=float, device="cpu"), stats, device=wp.get_device("cpu"))
+        np.testing.assert_array_equal(stats.numpy(), np.array(want, np.float32))

@@ -21,7 +21,9 @@ STEPS = 200
 
 @pytest.fixture(scope="module")
 def ev():
-    return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+    # the paper's Eq. 7 (FISS+'s own cost): the landscapes these tests reason about are its
+    from warp_sp.core.params import PAPER_WEIGHTS
+    return BatchEvaluator(EvalConfig(weights=PAPER_WEIGHTS), device="cpu", cpu_threads=1)
 
 
 @pytest.fixture(autouse=True)
@@ -246,7 +248,7 @@ def test_plan_trajectory_is_the_roll_out_of_its_end_state(ev, road, final):
     returned trajectory, terms and cost are exactly a fresh roll-out of the returned end state."""
     rng = np.random.default_rng(5)
     p = make_fiss(216, ev, refine_final_point=final)
-    fresh = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+    fresh = BatchEvaluator(ev.config, device="cpu", cpu_threads=1)
     rows_used = set()
     separate = 0
     for k in range(30):

@@ -5,6 +5,8 @@ same curve), the float64 oracle for which stopping horizons are admissible, and 
 straight-road problems with a parked car."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -142,6 +144,7 @@ class _FakeScene:
         self.dt = 0.1
         self.capped = False
         self.s_route_end = 1e9
+        self.s_map_end = math.inf
         self.goal_reachable = True
 
         # the checks of the scene protocol (warp_sp.scenes.protocol.SceneLike); a test replaces them
@@ -171,6 +174,9 @@ class _FakeScene:
         return s >= self.s_route_end - 3.0 if self.path_end_fn is None else self.path_end_fn(s)
 
     def goal_windows(self):
+        return []
+
+    def goal_speeds(self):
         return []
 
 
@@ -225,33 +231,39 @@ def test_a_start_outside_the_drivable_area_arms_the_off_road_check_later(ev, mon
     assert not rec["start_off_road"] and rec["reason"] == "off_road"
 
 
-def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev, monkeypatch):
+def test_the_route_end_inside_a_goal_that_opens_later_waits_for_the_goal(ev):
     """Where the route ends inside the arc range of a goal whose window opens later (as in
     DEU_Flensburg-64_1_T-1), reaching the route end does not end the run before the goal can be
-    met; once the ego is past the range it does."""
-    import warp_sp.sim.closed_loop as cl
+    met.  Passing the range before it opens, or reaching the route's end with the goal on the route
+    unmet, is "goal_missed" (a failure); "path_end" (a success) is left for a route that does not
+    meet the goal at all."""
+    from warp_sp.sim.goal_timing import GoalOnRoute
 
-    def run(timing, goal):
+    def run(goal, met):
         sc = _FakeScene(n_steps=60)
         sc.path_end_fn = lambda s: s >= 12.0  # the ego starts at s = 10
-        sc.goal_fn = lambda x, y, th, v, step: goal(x, step)
+        sc.goal_fn = lambda x, y, th, v, step: met(x, step)
         planner = SafePlanner(make_fop(125, ev), SafetyConfig())
         planner.reset()
         ep = Episode(sc, "x", goal_timing=False)
-        ep.timing = timing  # (s_lo, s_hi, k_lo, k_hi): what timed_goal finds for a real goal
+        ep.goal = goal  # what goal_on_route finds for a real goal
         while not ep.done:
             ep.advance(planner.plan(ep.context()), 1.0)
         return ep.record()
 
     # the goal [11, 60] m opens at step 8; the route end (12 m) comes at about step 3
-    rec = run((11.0, 60.0, 8, 20), lambda x, step: step >= 8 and 11.0 <= x <= 60.0)
-    assert rec["reason"] == "goal_reached" and rec["n_cycles"] == 8
-    # without a timed goal the route end ends the run as before
-    rec = run(None, lambda x, step: step >= 8 and 11.0 <= x <= 60.0)
-    assert rec["reason"] == "path_end" and rec["n_cycles"] < 8
-    # past the goal's range before it opens: the route end ends the run
-    rec = run((11.0, 13.0, 40, 50), lambda x, step: step >= 40 and 11.0 <= x <= 13.0)
-    assert rec["reason"] == "path_end" and rec["n_cycles"] < 40
+    rec = run(GoalOnRoute(11.0, 60.0, 8, 20), lambda x, step: step >= 8 and 11.0 <= x <= 60.0)
+    assert rec["reason"] == "goal_reached" and rec["success"] and rec["n_cycles"] == 8
+    # a route that does not meet the goal: its end is a success
+    rec = run(None, lambda x, step: False)
+    assert rec["reason"] == "path_end" and rec["success"] and rec["n_cycles"] < 8
+    # the goal on the route, open, but never met by the run: its end is a failure
+    rec = run(GoalOnRoute(11.0, 60.0, 1, 100, timed=False), lambda x, step: False)
+    assert rec["reason"] == "goal_missed" and not rec["success"] and rec["path_end_reached"]
+    # past the goal's range (and 1 m more) before it opens: missed, at once
+    rec = run(GoalOnRoute(9.0, 11.0, 40, 50), lambda x, step: step >= 40 and 9.0 <= x <= 11.0)
+    assert rec["reason"] == "goal_missed" and not rec["success"] and rec["n_cycles"] < 10
+    assert rec["executed"][-1][5] > 12.0  # the ego's s: past 11 + 1 m
 
 
 def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(monkeypatch):
@@ -280,7 +292,8 @@ def test_a_front_bumper_past_the_route_end_where_the_map_ends_is_not_off_road(mo
     assert not at(road_end + 1.0)  # the centre past the end as well
     assert at(s_front + 0.3, y=1.2)  # past the end and off the side: off road
     assert at(10.0, y=1.2)  # off the side, far from the end
-    ep.timing = (0.0, 400.0, 200, 210)  # inside a goal that opens later: the route end does not end the run
+    from warp_sp.sim.goal_timing import GoalOnRoute
+    ep.goal = GoalOnRoute(0.0, 400.0, 200, 210)  # inside a goal that opens later: the route end does not end the run
     assert at(s_front + 0.3)
 
 
@@ -364,3 +377,30 @@ def test_a_registered_planner_reaches_the_table_and_the_figures(tmp_path):
         assert markdown_table(summary) == md
     finally:
         unregister("dummy")
+
+
+def test_a_new_sampling_box_is_set_up_before_the_timed_cycles():
+    """A scene whose speed-adaptive box is new to the process: prepare_scene builds and warms its
+    planner before the scene's first timed cycle (no planner is built inside run_scenario), and the
+    run's records are those without the preparation."""
+    from warp_sp.app.cli import prepare_scene
+    from warp_sp.sim.closed_loop import run_scenario
+
+    from .helpers import straight_scene
+    slow = straight_scene(goal_x=(150.0, 160.0), v0=5.0, n_steps=30)
+    fast = straight_scene(goal_x=(150.0, 160.0), v0=20.0, n_steps=30, path_length=400.0)
+    recs = {}
+    for prepared in (False, True):
+        ev = BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=1)
+        p = make_planner("fiss", 125, ev)
+        run_scenario(slow, p)
+        boxes = sorted(p.inner._by_top)
+        if prepared:
+            assert prepare_scene(p, fast) > 0.0 and sorted(p.inner._by_top) == sorted(boxes + [25.0])
+            built = dict(p.inner._by_top)
+        rec = run_scenario(fast, p)
+        if prepared:
+            assert p.inner._by_top == built  # nothing built inside the timed run
+        recs[prepared] = rec
+    a, b = recs[False], recs[True]
+    assert a["executed"] == b["executed"] and a["J_total"] == b["J_total"] and a["reason"] == b["reason"]

@@ -666,7 +666,7 @@ def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
     within its limits; a second call restores the first call's $OUT and continues the run."""
     data = make_synthetic_dataset(tmp_path / "ds", n_scenes=3, n_samples=24, seed=5, image_size=64, use_bev=True)
     env = {**os.environ, "RESERVE_S": "5", "PYTHON": sys.executable}
-    base = ["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(data), "--device", "cpu",
+    base = ["bash", str(REPO / "tools" / "remote" / "train_gpu.sh"), "--data", str(data), "--device", "cpu",
             "--models", "tiny:std_prior:0.125:-:2.5", "--batch", "8", "--workers", "0", "--minutes", "4"]
     out1 = tmp_path / "out1"
     p = subprocess.run(base + ["--epochs", "1", "--runs", str(tmp_path / "runs1"), "--out", str(out1)], cwd=REPO,
@@ -686,10 +686,10 @@ def test_device_script_on_the_cpu_trains_packs_and_resumes(tmp_path):
     assert "[tiny] resuming from" in p.stdout and "[tiny] epoch 2/2 " in p.stdout and "== smoke run" not in p.stdout
     hist = [json.loads(line) for line in open(tmp_path / "runs2" / "tiny" / "history.jsonl")]
     assert [h["epoch"] for h in hist] == [1, 2]
-    bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(tmp_path / "nothing"),
+    bad = subprocess.run(["bash", str(REPO / "tools" / "remote" / "train_gpu.sh"), "--data", str(tmp_path / "nothing"),
                           "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "samples.npz" in bad.stderr
-    bad = subprocess.run(["bash", str(REPO / "tools" / "train_gpu.sh"), "--data", str(data), "--models", "a:full:0.25:-:x",
+    bad = subprocess.run(["bash", str(REPO / "tools" / "remote" / "train_gpu.sh"), "--data", str(data), "--models", "a:full:0.25:-:x",
                           "--out", str(tmp_path / "o")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "FREE_NATS" in bad.stderr
 

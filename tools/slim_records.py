@@ -9,8 +9,9 @@ import json
 import sys
 
 KEYS = ("scenario_id", "planner", "success", "reason", "goal_reached", "goal_reachable", "planner_failed",
-        "first_fail_cycle", "n_cycles", "n_fallback", "J_total", "mean_plan_cost", "v_target", "goal_timing",
-        "start_off_road", "n_layers", "collision")
+        "first_fail_cycle", "n_cycles", "final_step", "n_fallback", "J_total", "mean_plan_cost", "v_target", "goal",
+        "goal_timing", "path_end_reached", "start_off_road", "n_layers", "collision", "min_obstacle_distance",
+        "min_ttc_s")
 
 
 def main(argv: list) -> int:

@@ -411,6 +411,10 @@ def _main(argv=None) -> int:
         manifest["earlier_runs"] = old.get("earlier_runs", []) + [{k: old.get(k) for k in (
             "started", "finished", "status", "commit", "code_commit", "warmup", "threads", "command")}]
     write_json(man_path, manifest)
+    from warp_sp.app.cli import init_warp_quietly
+    from warp_sp.core.evaluator import prepare_kernels  # compiled once, here, before any worker starts
+    init_warp_quietly(args.verbose)
+    prepare_kernels(device, announce=lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
     n_cycles = 0
     warmups, skipped = [], []

@@ -23,7 +23,7 @@ every checkpoint (the BEV contract: warp_sp.planners.sparse refuses a renderer w
 Data loading: --workers N spawned worker processes render the BEVs (training.dataset.loader_kwargs;
 forked workers can deadlock in OpenCV).
 
-Smoke run (seconds, CPU or GPU; what tools/train_gpu.sh runs first): --smoke (width 0.125,
+Smoke run (seconds, CPU or GPU; what tools/remote/train_gpu.sh runs first): --smoke (width 0.125,
 batch 8, 2 epochs unless given), e.g. ``--smoke --data DIR --epochs 1 --max-train-batches 4
 --max-val-batches 2 --device cuda --amp --workers 4``; it must print an "epoch 1/1" line.
 

@@ -74,15 +74,38 @@ def check_n(kind: str, n: int) -> None:
     get_spec(kind).check_n(n)
 
 
+class PlannerList(list):
+    """The kinds of ``--planners``, with ``plugins``: the module:object references among them (a
+    worker process registers them again)."""
+
+    plugins: tuple = ()
+
+
 def planner_list(text: str) -> list:
-    """"fop,fiss,sp" -> ["fop", "fiss", "sp"] (known kinds, no repeats)."""
-    kinds = [k.strip().lower() for k in str(text).split(",") if k.strip()]
-    if not kinds:
+    """"fop,fiss,sp" -> ["fop", "fiss", "sp"] (known kinds, no repeats).  An item "module:object"
+    registers the planners that object names (``warp_sp.planners.registry.register_from``: a
+    ``PlannerSpec``, a list of them, or a callable returning one) and stands for their kinds."""
+    items = [k.strip() for k in str(text).split(",") if k.strip()]
+    if not items:
         raise argparse.ArgumentTypeError(f"no planner given; choose from {', '.join(planner_labels())}")
-    for k in kinds:
+    kinds, refs = [], []
+    for item in items:
+        if ":" in item:
+            from ..planners.registry import register_from
+            try:
+                kinds += register_from(item)
+            except ValueError as e:
+                raise argparse.ArgumentTypeError(str(e)) from None
+            refs.append(item)
+            continue
+        k = item.lower()
         if k not in planner_labels():
-            raise argparse.ArgumentTypeError(f"unknown planner {k!r}; choose from {', '.join(planner_labels())}")
-    return list(dict.fromkeys(kinds))
+            raise argparse.ArgumentTypeError(f"unknown planner {k!r}; choose from {', '.join(planner_labels())}, "
+                                             f"or module:object for your own")
+        kinds.append(k)
+    out = PlannerList(dict.fromkeys(kinds))
+    out.plugins = tuple(refs)
+    return out
 
 
 def parse_n_spec(text: str, kinds: Sequence[str]) -> dict:
@@ -332,6 +355,24 @@ def warm_up(planner, scene) -> float:
     return time.perf_counter() - t
 
 
+def prepare_scene(planner, scene) -> float:
+    """The planner's per-scene set-up (its ``prepare`` hook, see ``warp_sp.planners.base.Planner``)
+    before the scene's first timed cycle; returns its wall time [s] (0 without the hook)."""
+    hook = getattr(planner, "prepare", None)
+    if hook is None:
+        return 0.0
+    import numpy as np
+
+    from ..core.containers import EgoState
+    from ..planners.base import PlanContext
+
+    t = time.perf_counter()
+    step = int(scene.t_start)
+    hook(PlanContext(problem=scene.problem(EgoState(**vars(scene.initial_state)), t0=step), step=step,
+                     ego_poses=np.asarray([scene.initial_pose[:3]], np.float64), scene=scene))
+    return time.perf_counter() - t
+
+
 # ------------------------------------------------------------------------------------------------
 # run folders and manifests
 # ------------------------------------------------------------------------------------------------
@@ -407,6 +448,7 @@ def merge_scenarios(old: Sequence[str], new: Sequence[str]) -> list:
 def add_common_args(ap: argparse.ArgumentParser, timing: bool = True, device: bool = True,
                     resume: bool = True, config: bool = True) -> None:
     """The flags every tool shares, with the same names and help everywhere."""
+    from ..core.params import COST_PRESETS, DEFAULT_COST
     if device:
         ap.add_argument("--device", default="cpu", metavar="DEV",
                         help="cpu, cuda or cuda:<index> (default: cpu)")
@@ -421,7 +463,7 @@ def add_common_args(ap: argparse.ArgumentParser, timing: bool = True, device: bo
         ap.add_argument("--config", default=None, metavar="FILE.toml",
                         help="cost weights, vehicle limits, evaluator settings and sampling box "
                              "(see warp_sp/core/config.py); the values used are written into the manifest")
-        ap.add_argument("--cost", choices=("ours", "paper"), default="ours",
+        ap.add_argument("--cost", choices=tuple(COST_PRESETS), default=DEFAULT_COST,
                         help="cost weights that --config overrides: ours (default: Eq. 7 with w_v = 1 and a 5 s "
                              "speed cost-to-go, t_tail) or paper (Eq. 7 with the paper's weights)")
     ap.add_argument("--verbose", action="store_true",
@@ -457,6 +499,6 @@ def run_main(fn: Callable[[Optional[list]], int], argv: Optional[list] = None, p
 
 
 __all__ = ["CliError", "planner_labels", "positive_int", "n_value", "check_n", "planner_list",
-           "parse_n_spec", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
-           "check_checkpoint", "default_threads", "thread_plan", "apply_threads", "warm_up", "write_json",
+           "parse_n_spec", "PlannerList", "scenario_root", "split_names", "scenario_files", "skip_reason", "init_warp_quietly", "check_device",
+           "check_checkpoint", "default_threads", "thread_plan", "apply_threads", "warm_up", "prepare_scene", "write_json",
            "fresh_run_dir", "merge_scenarios", "repo_relative", "file_sha256", "add_common_args", "run_main", "EXIT_USAGE", "EXIT_NOTHING_RAN"]

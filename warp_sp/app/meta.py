@@ -125,13 +125,42 @@ def git_commit() -> str:
     return g["commit"] + ("-dirty" if g["dirty"] else "")
 
 
+def load_average() -> Optional[list]:
+    """The 1, 5 and 15 minute load averages (None where the system has none)."""
+    try:
+        return [round(float(x), 2) for x in os.getloadavg()]
+    except (OSError, AttributeError):
+        return None
+
+
+def cpu_count() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def run_metadata(device: str, threads: Optional[dict] = None) -> dict:
-    """What a manifest records about where and with what a run ran."""
+    """What a manifest records about where and with what a run ran: the device, the CPU model and
+    its cores, the load average when the run starts (``timing_context`` adds the end's), versions
+    and commit."""
     out = {"device": str(device), "device_name": device_name(device), "host": platform.node(),
-           "platform": platform.platform(), "versions": versions(), "commit": git_commit()}
+           "platform": platform.platform(), "cpu": cpu_name(), "cpu_count": cpu_count(),
+           "load_average_start": load_average(), "versions": versions(), "commit": git_commit()}
     if threads is not None:
         out["threads"] = dict(threads)
     return out
 
 
-__all__ = ["RESULT_DEPENDENCIES", "versions", "cpu_name", "device_name", "git_info", "git_commit", "run_metadata"]
+def timing_warning(manifest: dict) -> Optional[str]:
+    """A line for the tables when the machine was busier than its cores during the run (its 1-minute
+    load average above the core count at the start or the end): its times are then not the
+    machine's own.  None otherwise."""
+    cores = manifest.get("cpu_count") or 0
+    loads = [la[0] for la in (manifest.get("load_average_start"), manifest.get("load_average_end")) if la]
+    if not cores or not loads or max(loads) <= cores:
+        return None
+    return (f"Warning: the load average ({', '.join(f'{x:.1f}' for x in loads)} at the start / end) exceeded the "
+            f"{cores} cores: other work shared the machine, so t̄ is not the planners' alone.")
+
+
+__all__ = ["RESULT_DEPENDENCIES", "versions", "cpu_name", "cpu_count", "device_name", "git_info", "git_commit",
+           "load_average", "run_metadata", "timing_warning"]

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from .params import COST_PRESETS, SAMPLING_BOX, CostWeights, EvalConfig, SamplingGrid, VehicleParams
+from .params import COST_PRESETS, DEFAULT_COST, SAMPLING_BOX, CostWeights, EvalConfig, SamplingGrid, VehicleParams
 
 
 class ConfigError(ValueError):
@@ -45,7 +45,7 @@ class RunConfig:
     """Everything a run takes from a config file.  ``box`` is a 1 x 1 x 1 ``SamplingGrid``
     whose ranges are the sampling box (as ``params.SAMPLING_BOX``)."""
 
-    evaluator: EvalConfig = field(default_factory=lambda: EvalConfig(weights=COST_PRESETS["ours"]))
+    evaluator: EvalConfig = field(default_factory=lambda: EvalConfig(weights=COST_PRESETS[DEFAULT_COST]))
     box: SamplingGrid = SAMPLING_BOX
     source: Optional[str] = None  # the file it came from (None: the defaults)
 
@@ -101,7 +101,7 @@ def _preset(cost: str) -> CostWeights:
     return COST_PRESETS[cost]
 
 
-def config_from_dict(d: dict, source: Optional[str] = None, cost: str = "ours") -> RunConfig:
+def config_from_dict(d: dict, source: Optional[str] = None, cost: str = DEFAULT_COST) -> RunConfig:
     """A ``RunConfig`` from the TOML-shaped dict (sections weights, vehicle, evaluator, sampling);
     [weights] keys override the cost preset ``cost`` (``params.COST_PRESETS``)."""
     base = _preset(cost)
@@ -135,7 +135,7 @@ def config_from_dict(d: dict, source: Optional[str] = None, cost: str = "ours") 
     return RunConfig(evaluator=evaluator, box=grid, source=source)
 
 
-def load_config(path, cost: str = "ours") -> RunConfig:
+def load_config(path, cost: str = DEFAULT_COST) -> RunConfig:
     """Read a TOML file into a ``RunConfig``; ``None`` gives the defaults.  cost: the preset of the
     cost weights (``params.COST_PRESETS``: "ours", the default, or "paper") that the file's
     [weights] keys override."""

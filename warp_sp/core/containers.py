@@ -228,6 +228,9 @@ class PlanningProblem:
     ego: EgoState
     v_target: float  # [m/s] target speed of the cost's speed term
     t0: int = 0  # absolute scenario step of the plan start (index into obstacles)
+    #: [m] the arc length the footprint's front must not pass (with the road check; REJECT_OFF_ROAD):
+    #: the end of the mapped road while a goal is still to come (``warp_sp.sim.goal_timing``); inf: none
+    s_max: float = math.inf
 
 
 class CandidateResults:

@@ -56,6 +56,7 @@ except ImportError:  # pragma: no cover
 
 _initialised = False
 _SMALL = 4096  # CPU numpy candidates up to this many rows are copied into an owned buffer
+S_MAX_NONE = 1.0e30  #: [m] the start state's s_max without a limit (finite in float32)
 SHAPES = ("auto", "rows", "steps", "walk")
 ORDERS = ("auto", "natural", "lon")  # thread order of grid passes: ``BatchEvaluator.order_for``
 
@@ -72,6 +73,48 @@ def init_warp(quiet: bool = True) -> None:
         wp.config.kernel_cache_dir = cache
         wp.init()
         _initialised = True
+
+
+#: the Warp modules whose kernels the planners launch (the evaluator's passes and FISS+'s search)
+KERNEL_MODULES = ("kernels.frenet", "kernels.fiss")
+
+
+def prepare_kernels(device: str = "cpu", announce=None) -> dict:
+    """Load the planners' Warp kernels for ``device`` in this process, compiling them where the
+    kernel cache lacks them, so that worker processes started afterwards only load them (the
+    first run of a checkout compiles once, not once per worker) and no timed cycle compiles.
+    ``announce(text)`` (e.g. ``print``) is told before a compilation starts and when it ends.
+    Returns {"compiled": bool, "seconds": float, "modules": [...]}."""
+    import importlib
+    import time
+
+    init_warp()
+    dev = wp.get_device(device)
+    from warp._src import context as _ctx  # Warp's module registry (Warp 1.5 and 1.20 alike)
+
+    mods = [importlib.import_module(name) and _ctx.get_module(name) for name in KERNEL_MODULES]
+    dims = (1,) if dev.is_cpu else (256, 128, 64)  # CPU launches run at 1; small CUDA passes at 128, 64
+
+    def cached(m, bd) -> bool:
+        try:
+            return os.path.isdir(os.path.join(wp.config.kernel_cache_dir, m.get_module_identifier(bd)))
+        except (AttributeError, TypeError):  # another Warp: say nothing, just load
+            return True
+
+    todo = [(m, bd) for m in mods for bd in (dims if m.name == "kernels.frenet" else dims[:1]) if not cached(m, bd)]
+    if todo and announce is not None:
+        announce(f"compiling Warp kernels for {dev} (once per checkout and Warp version; 5-20 s on 2 cores) ...")
+    t0 = time.perf_counter()
+    for m in mods:
+        for bd in dims if m.name == "kernels.frenet" else dims[:1]:
+            try:
+                m.load(dev, block_dim=bd)
+            except TypeError:  # a Warp whose load takes no block size
+                m.load(dev)
+    dt = time.perf_counter() - t0
+    if todo and announce is not None:
+        announce(f"compiled Warp kernels in {dt:.1f} s (kept in {wp.config.kernel_cache_dir})")
+    return {"compiled": bool(todo), "seconds": round(dt, 3), "modules": [m.name for m in mods]}
 
 
 @dataclass(frozen=True)
@@ -313,6 +356,7 @@ class BatchEvaluator:
         lim.v_reverse = float(v_reverse)
         lim.check_road = int(cfg.check_road)
         lim.road_tol = float(cfg.road_tolerance)
+        lim.half_length = 0.5 * float(cfg.vehicle.length)
         return lim
 
     @staticmethod
@@ -361,7 +405,7 @@ class BatchEvaluator:
         problems = _to_problem_list(problems)
         P = len(problems)
         key = tuple([(id(p.path), id(p.obstacles)) for p in problems])
-        state = []  # (P, 8) rows of Python floats; float32 once written into the start-state buffer
+        state = []  # (P, 9) rows of Python floats; float32 once written into the start-state buffer
         for i, p in enumerate(problems):
             e = p.ego  # the float64 values of EgoState.as_array(), without the array
             row = [float(e.s), float(e.s_d), float(e.s_dd), float(e.d), float(e.d_d), float(e.d_dd)]
@@ -373,12 +417,15 @@ class BatchEvaluator:
                 raise ValueError(f"problem {i}: t0 must be an int in [0, 2^24), got {p.t0!r}")
             row.append(float(p.v_target))
             row.append(float(p.t0))  # exact below 2^24
+            if math.isnan(p.s_max):
+                raise ValueError(f"problem {i}: s_max is NaN")
+            row.append(min(float(p.s_max), S_MAX_NONE))
             state.append(row)
         if key != self._static_key:
             self._upload_static(problems)
             self._static_key = key
         S = self._static
-        dev_state = S.get("state", (P, 8), float)
+        dev_state = S.get("state", (P, 9), float)
         if dev_state is not self._starts.state:
             self._starts.state = dev_state
             self._static_gen += 1
@@ -545,7 +592,7 @@ class BatchEvaluator:
             N = c.shape[-2]
             flat = c.reshape(-1, 3)
             total, kind = flat.shape[0], "numpy"
-            if validate:
+            if validate and self.device.is_cpu:
                 self._validate_numpy(flat)
             if self.device.is_cpu and total > _SMALL:
                 flat = np.ascontiguousarray(flat, dtype=np.float32)
@@ -560,6 +607,8 @@ class BatchEvaluator:
                 host.numpy()[:total] = flat
                 arr = B.get("cand", host.shape, float)
                 wp.copy(arr, host, count=total * 3)
+                if validate:  # checked on the device after the upload: one pass, three floats read back
+                    self._validate_device(arr, total, B)
         if total == 0:
             raise ValueError("candidates: N = 0, nothing to evaluate")
         if total != P * N:
@@ -593,6 +642,20 @@ class BatchEvaluator:
         if c.size == 0:
             raise ValueError("candidates: N = 0, nothing to evaluate")
         self._check_values(bool(np.isfinite(c).all()), float(c[:, 2].min()), float(c[:, 2].max()))
+
+    def _validate_device(self, arr: wp.array, total: int, B: _Buffers) -> None:
+        """``_validate_numpy`` of an uploaded (rows, 3) warp array, by the candidate_stats kernel."""
+        if total == 0:
+            raise ValueError("candidates: N = 0, nothing to evaluate")
+        stats = B.get("cand_stats", (3,), float)
+        host = B.get("cand_stats_host", (3,), float, pinned=True)
+        host.numpy()[:] = (1.0, 3.0e38, -3.0e38)
+        wp.copy(stats, host)
+        K.launch_candidate_stats(total, arr, stats, device=self.device)
+        wp.copy(host, stats)
+        wp.synchronize_device(self.device)
+        s = host.numpy()
+        self._check_values(bool(s[0] > 0), float(s[1]), float(s[2]))
 
     def _validate_torch(self, t) -> None:
         if t.numel() == 0:
@@ -690,7 +753,7 @@ class BatchEvaluator:
         """CUDA: the first P problems' start states (32 bytes each), from the pinned staging buffer
         set_problems wrote, into the device array the kernels read (in stream order)."""
         st = self._starts
-        wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 8)
+        wp.copy(st.state, self._static.get("state_host", st.state.shape, float, pinned=True), count=P * 9)
 
     def _score_cpu(self, B: _Buffers, c: np.ndarray, k: int) -> tuple:
         """``score`` on the CPU: B's layout is wired for ``cap`` rows of its own candidate buffer

@@ -83,16 +83,23 @@ def disc_cover(length: float, width: float, n: Optional[int] = None) -> tuple[fl
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the FISS+ cost (Sparse Planner paper, Eq. 7); the terms are ``CostTerm``."""
+    """Weights of the FISS+ cost (Sparse Planner paper, Eq. 7); the terms are ``CostTerm``.
 
-    w_v: float = 0.1  # speed deviation (v_target - s_d)^2
+    The defaults are the project's one cost preset, "ours" (``DEFAULT_COST``): the paper's terms
+    and weights but a 10x speed weight (w_v = 1 instead of 0.1) and a 5 s speed cost-to-go
+    (t_tail).  With the paper's weights a receding-horizon planner never pays for speeding up (a
+    3-5 s plan sees the acceleration cost, not the time it saves), so it stands still at
+    intersections and stays below the target speed on highways (docs/design.md).  The paper's
+    Eq. 7 as published is ``PAPER_WEIGHTS`` (``--cost paper``)."""
+
+    w_v: float = 1.0  # speed deviation (v_target - s_d)^2 (the paper: 0.1)
     w_a: float = 10.0  # acceleration s_dd^2 + d_dd^2
     w_j: float = 10.0  # jerk s_ddd^2 + d_ddd^2
     w_d: float = 100.0  # obstacle proximity max_i exp(-w_dist * dist_i)
     w_dist: float = 0.1  # [1/m] decay of the proximity term (a shape parameter, not a term weight)
     w_t: float = 1.0  # [1/s] horizon T
     w_lc: float = 10.0  # lateral offset d^2
-    t_tail: float = 0.0  # [s] speed cost-to-go: the plan's end speed held t_tail s more (0: the paper's Eq. 7)
+    t_tail: float = 5.0  # [s] speed cost-to-go: the plan's end speed held t_tail s more (the paper: 0)
 
     def __post_init__(self) -> None:
         _finite("CostWeights", *self.as_tuple())
@@ -102,15 +109,19 @@ class CostWeights:
         return (self.w_v, self.w_a, self.w_j, self.w_d, self.w_dist, self.w_t, self.w_lc, self.t_tail)
 
 
-#: Eq. 7 with the paper's weights (the ``CostWeights`` defaults): ``--cost paper``, the reproduction.
-PAPER_WEIGHTS = CostWeights()
-#: Ours, the planners' default (``--cost ours``): the paper's terms with a 10x speed weight and a
-#: 5 s speed cost-to-go.  With the paper's weights a receding-horizon planner never pays for
-#: speeding up (a 3-5 s plan sees the acceleration cost, not the time it saves), so it stands still
-#: at intersections and stays below the target speed on highways; see the README (robustness).
-PLANNING_WEIGHTS = CostWeights(w_v=1.0, t_tail=5.0)
+#: Ours, the one default of the library and of every program (``CostWeights()``, ``--cost ours``).
+PLANNING_WEIGHTS = CostWeights()
+#: Eq. 7 with the paper's weights (``--cost paper``), the reproduction: w_v = 0.1, no cost-to-go.
+PAPER_WEIGHTS = CostWeights(w_v=0.1, t_tail=0.0)
 #: the named cost presets of ``--cost`` (warp_sp.core.config.load_config)
 COST_PRESETS = {"ours": PLANNING_WEIGHTS, "paper": PAPER_WEIGHTS}
+#: the preset that ``CostWeights()``, ``EvalConfig()`` and every program's ``--cost`` default to
+DEFAULT_COST = "ours"
+
+
+def cost_preset_of(weights: "CostWeights") -> str:
+    """The name of the preset ``weights`` equal ("ours", "paper"), or "custom"."""
+    return next((name for name, w in COST_PRESETS.items() if w == weights), "custom")
 
 
 class CostTerm(IntEnum):
@@ -322,7 +333,9 @@ def sampling_box(t_range: tuple = (3.0, 5.0), d_range: tuple = (-1.7, 1.7), v_ra
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Evaluator settings shared by every planner."""
+    """Evaluator settings shared by every planner.  ``weights`` defaults to the project's one cost
+    preset, "ours" (``CostWeights()``, the programs' ``--cost`` default too); pass
+    ``weights=PAPER_WEIGHTS`` for the paper's Eq. 7."""
 
     dt: float = 0.1  # [s] trajectory sampling step, t_k = k * dt for t_k < T
     max_horizon: float = 5.0  # [s] largest T the evaluator accepts (sets the step capacity)

@@ -181,6 +181,8 @@ def evaluate_reference(problem: PlanningProblem, candidates, config: EvalConfig 
             tol = config.road_tolerance
             if np.any(hi > left + tol) or np.any(lo < right - tol):
                 flag |= REJECT_OFF_ROAD
+        if config.check_road and np.any(s + 0.5 * veh.length > problem.s_max + config.road_tolerance):
+            flag |= REJECT_OFF_ROAD  # the footprint's front past the problem's s_max
         min_dist = np.full(K, np.inf)
         for k in range(K):
             step = problem.t0 + k

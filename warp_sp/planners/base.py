@@ -75,9 +75,14 @@ class PlanResult:
 
 @runtime_checkable
 class Planner(Protocol):
-    """Plans one cycle.  Optional hook, looked up by name: ``warm_up(ctx)``, called once before any
-    timed cycle (after one throw-away ``plan``) to load kernels and allocate the buffers of the
-    cycles that come rarely (a safety layer's or a fallback's); wrappers pass it on."""
+    """Plans one cycle.  Optional hooks, looked up by name; wrappers pass them on:
+
+    * ``warm_up(ctx)``: called once before any timed cycle (after one throw-away ``plan``) to load
+      kernels and allocate the buffers of the cycles that come rarely (a safety layer's or a
+      fallback's);
+    * ``prepare(ctx)``: called with each scene's first context before its first timed cycle, for
+      the set-up that a scene can need (``PerSceneBox``: the planner of a sampling box that is new
+      to the process), so that no timed cycle includes it."""
 
     name: str
 

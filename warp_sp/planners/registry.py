@@ -117,6 +117,22 @@ class PerSceneBox:
         for p in self._by_top.values():
             p.reset()
 
+    def prepare(self, ctx) -> bool:
+        """Before a scene's first timed cycle: build the planner of its box if the box is new to
+        this process, and run one throw-away cycle and its ``warm_up`` on it (its buffers and
+        recorded launches), so that the scene's timed cycles do not pay for that set-up.  Returns
+        whether a planner was built."""
+        top = self.box_of(ctx).v_range[1]
+        if top in self._by_top:
+            return False
+        p = self._planner(self.box_of(ctx))
+        p.plan(ctx)
+        hook = getattr(p, "warm_up", None)
+        if hook is not None:
+            hook(ctx)
+        p.reset()
+        return True
+
     def warm_up(self, ctx) -> None:
         """The ``warm_up`` of the planner of ``ctx``'s box (built here if new)."""
         hook = getattr(self._planner(self.box_of(ctx)), "warm_up", None)
@@ -143,6 +159,11 @@ def _sp(n, evaluator, options):
     return make_sparse_planner(n, evaluator, options)
 
 
+def _rnd(n, evaluator, options):
+    from .uniform import make_random_planner
+    return make_random_planner(n, evaluator, options)
+
+
 def _ensure_builtins() -> None:
     if "fop" in _REGISTRY:
         return
@@ -153,7 +174,73 @@ def _ensure_builtins() -> None:
     register(PlannerSpec("sp", "SP", _sp, default_n=(16, 64), paper_n=(1, 8, 16, 64, 125, 216, 512, 1000),
                          has_fallback=True, needs_checkpoint=True,
                          doc="Sparse Planner: CVAE samples, FOP-125 fallback"))
+    register(PlannerSpec("rnd", "RND", _rnd, default_n=(16, 64), paper_n=(1, 8, 16, 64, 125, 216, 512, 1000),
+                         has_fallback=True,
+                         doc="the control: N uniform random end states in the box, with SP's warm start and fallback"))
+    load_plugins()
 
 
-__all__ = ["PlannerOptions", "SP_TEMPERATURE", "PlannerSpec", "register", "unregister", "planner_specs", "get_spec", "label_of",
-           "make_planner"]
+# --- planners from other packages ----------------------------------------------------------------
+#: the entry-point group through which an installed package adds planners (pyproject.toml:
+#: ``[project.entry-points."warp_sp.planners"] NAME = "package.module:OBJECT"``)
+ENTRY_POINT_GROUP = "warp_sp.planners"
+_PLUGINS: dict = {}  # reference -> the kinds it registered
+
+
+def _register_object(obj, where: str) -> list:
+    """Register what a plugin reference names: a ``PlannerSpec``, a list of them, or a callable that
+    returns one or a list (called with no arguments).  Returns the kinds."""
+    if callable(obj) and not isinstance(obj, PlannerSpec):
+        obj = obj()
+    specs = [obj] if isinstance(obj, PlannerSpec) else list(obj) if isinstance(obj, (list, tuple)) else None
+    if not specs or not all(isinstance(s, PlannerSpec) for s in specs):
+        raise TypeError(f"{where}: expected a PlannerSpec, a list of them, or a callable returning one; "
+                        f"got {type(obj).__name__}")
+    for s in specs:
+        if _REGISTRY.get(s.kind) != s:
+            register(s)  # a kind that is taken by another planner is refused
+    return [s.kind for s in specs]
+
+
+def register_from(ref: str) -> list:
+    """Register the planners of ``"package.module:object"`` (``--planners package.module:object``:
+    a module on the path, no installation needed); returns their kinds.  Raises ValueError with
+    one line when the reference cannot be imported or names no ``PlannerSpec``."""
+    if ref in _PLUGINS:
+        return _PLUGINS[ref]
+    mod, sep, attr = ref.partition(":")
+    if not (mod and sep and attr):
+        raise ValueError(f"{ref!r} is not module:object")
+    import importlib
+    try:
+        obj = getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"{ref}: {type(e).__name__}: {e}") from None
+    try:
+        kinds = _register_object(obj, ref)
+    except Exception as e:  # noqa: BLE001  the plugin's own error, in one line
+        raise ValueError(f"{ref}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+    _PLUGINS[ref] = kinds
+    return kinds
+
+
+def load_plugins() -> None:
+    """Register the planners of every installed package's ``warp_sp.planners`` entry points (once per
+    process; the programs and their worker processes all see them).  A plugin that fails to load is
+    reported on stderr in one line and left out."""
+    import sys
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        ref = f"entry point {ep.name} ({ep.value})"
+        if ref in _PLUGINS:
+            continue
+        try:
+            _PLUGINS[ref] = _register_object(ep.load(), ref)
+        except Exception as e:  # noqa: BLE001
+            _PLUGINS[ref] = []
+            print(f"warp_sp: the planner plugin {ref} is left out: {type(e).__name__}: {e}", file=sys.stderr)
+
+
+__all__ = ["PlannerOptions", "SP_TEMPERATURE", "PlannerSpec", "register", "unregister", "planner_specs", "get_spec",
+           "label_of", "make_planner", "register_from", "load_plugins", "ENTRY_POINT_GROUP"]

@@ -124,6 +124,11 @@ class SafePlanner:
         if inner is not None:
             inner(ctx)
 
+    def prepare(self, ctx: PlanContext):
+        """The wrapped planner's per-scene set-up (``PerSceneBox.prepare``), outside any timed cycle."""
+        hook = getattr(self.inner, "prepare", None)
+        return hook(ctx) if hook is not None else None
+
     def plan(self, ctx: PlanContext) -> PlanResult:
         # 1. the wrapped planner
         res = self.inner.plan(ctx)

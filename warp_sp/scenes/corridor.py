@@ -114,4 +114,20 @@ def corridor_bounds(path: ReferencePath, drivable, reach: float = DEFAULT_REACH,
     return np.interp(s, s[rows], left), np.interp(s, s[rows], right)
 
 
-__all__ = ["corridor_bounds", "DEFAULT_REACH"]
+def map_end_s(path: ReferencePath, drivable) -> float:
+    """[m] arc length where the mapped road ends along ``path``: the last sample whose reference point
+    lies in ``drivable``, when samples after it lie outside (the path's straight extension beyond the
+    end of the map); inf when the last sample is inside or nothing is.  The corridor above assumes
+    the road goes on past it; a plan that must not leave the map (while a goal is still to come) is
+    held before it (``PlanningProblem.s_max``)."""
+    import shapely
+
+    if drivable is None or shapely.is_empty(drivable):
+        return float("inf")
+    inside = shapely.contains_xy(drivable, path.x, path.y)
+    if not inside.any() or inside[-1]:
+        return float("inf")
+    return float(path.s[np.nonzero(inside)[0][-1]])
+
+
+__all__ = ["corridor_bounds", "map_end_s", "DEFAULT_REACH"]

@@ -213,5 +213,51 @@ def min_center_distance(obstacles, x: float, y: float, step: int) -> float:
     return float(np.sqrt(np.min(np.sum(d * d, axis=1))))
 
 
+
+
+#: [s] the horizon and step of ``time_to_collision``'s constant-velocity look-ahead
+TTC_HORIZON_S = 5.0
+TTC_STEP_S = 0.1
+#: [m/s] below this the ego stands: no time-to-collision is defined
+TTC_MIN_SPEED = 0.5
+
+
+def time_to_collision(obstacles, step: int, x: float, y: float, heading: float, speed: float, ego_length: float,
+                      ego_width: float, dt: float = 0.1, horizon: float = TTC_HORIZON_S,
+                      tau_step: float = TTC_STEP_S) -> float:
+    """[s] the ego's time to collision at absolute step ``step``: the first tau in (0, horizon] (on a
+    ``tau_step`` grid) at which the ego rectangle, moving on at ``speed`` along ``heading``, overlaps
+    an obstacle of the ``ObstaclePrediction`` moving on at its own velocity (its positions at
+    ``step`` and ``step + 1``, ``dt`` apart; 0 without a next position): the constant-velocity
+    TTC.  inf when nothing is hit within the horizon or the ego stands (speed < TTC_MIN_SPEED)."""
+    ob = obstacles
+    if speed < TTC_MIN_SPEED or step < 0 or step >= ob.n_steps:
+        return float("inf")
+    idx = np.nonzero(ob.valid[step])[0]
+    if len(idx) == 0:
+        return float("inf")
+    c = ob.center[step, idx]
+    vel = np.zeros_like(c)
+    if step + 1 < ob.n_steps:
+        nxt = ob.valid[step + 1, idx]
+        vel[nxt] = (ob.center[step + 1, idx[nxt]] - c[nxt]) / dt
+    ev = np.array([math.cos(heading), math.sin(heading)]) * float(speed)
+    r = 0.5 * np.hypot(ob.length[idx], ob.width[idx]) + 0.5 * math.hypot(ego_length, ego_width)
+    rel = c - np.array([x, y])
+    reach = np.hypot(*(vel - ev).T) * horizon + r  # the relative motion's bound
+    near = np.hypot(rel[:, 0], rel[:, 1]) <= reach
+    if not near.any():
+        return float("inf")
+    j = idx[near]
+    taus = tau_step * np.arange(1, int(round(horizon / tau_step)) + 1)  # (T,)
+    ex = x + ev[0] * taus[:, None]
+    ey = y + ev[1] * taus[:, None]
+    ox = c[near, 0][None] + vel[near, 0][None] * taus[:, None]
+    oy = c[near, 1][None] + vel[near, 1][None] * taus[:, None]
+    hit = rect_overlap(ex, ey, heading, ego_length, ego_width, ox, oy, ob.heading[step, j][None],
+                       ob.length[j][None], ob.width[j][None]).any(axis=1)
+    return float(taus[np.argmax(hit)]) if hit.any() else float("inf")
+
 __all__ = ["OFFROAD_TOL_M", "rect_corners", "rect_overlap", "boxes_overlap", "rect_distance", "points_in_polygon",
-           "LaneletArea", "footprint_off_road", "ring_of_bounds", "min_center_distance"]
+           "LaneletArea", "footprint_off_road", "ring_of_bounds", "min_center_distance", "time_to_collision",
+           "TTC_HORIZON_S", "TTC_STEP_S", "TTC_MIN_SPEED"]

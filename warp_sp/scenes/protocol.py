@@ -30,6 +30,7 @@ class SceneLike(Protocol):
     dt_source: float  # [s] the recording's own step (goal intervals are in its time base)
     capped: bool  # the time budget was cut to a 15 s window
     s_route_end: float  # [m] arc length of the route's end along the path
+    s_map_end: float  # [m] arc length where the mapped road ends along the path (inf: it does not)
     goal_reachable: Optional[bool]  # the goal can be met in the window (``warp_sp.scenes.scenario.goal_reachable``)
     has_bev: bool  # whether ``bev_scene`` can be built
 
@@ -58,6 +59,9 @@ class SceneLike(Protocol):
 
     def goal_windows(self) -> list:
         """The goal states' time windows in planner steps, [(k_lo, k_hi)] (None: no time window)."""
+
+    def goal_speeds(self) -> list:
+        """The goal states' speed intervals [(v_lo, v_hi)] [m/s], in the order of ``goal_windows`` (None: none)."""
 
     @property
     def bev_scene(self):

@@ -184,6 +184,7 @@ class Scene:
     goal_reachable: Optional[bool] = None  # goal_reachable(scene)[0], set by build_scene
     goal_reason: str = ""  # goal_reachable(scene)[1]
     spawn_conflict: str = ""  # why the start is not clear within the first second (``spawn_conflicts``), "" if it is
+    s_map_end: float = math.inf  # [m] arc length where the mapped road ends along the path (``corridor.map_end_s``)
     drivable: object = field(default=None, init=False, repr=False, compare=False)  # drivable_area(scene), lazy
     _drivable_buffered: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     _bev: object = field(default=None, init=False, repr=False, compare=False)  # bev_scene, lazy
@@ -224,6 +225,10 @@ class Scene:
         """The goal states' time windows in 0.1 s steps (``warp_sp.scenes.goal.step_windows``)."""
         ivs = [_interval(getattr(st, "time_step", None)) for st in self.goal.state_list]
         return step_windows(ivs, self.dt, self.dt_source)
+
+    def goal_speeds(self) -> list:
+        """The goal states' speed intervals [(v_lo, v_hi)] [m/s] (None where a state has none)."""
+        return [_interval(getattr(st, "velocity", None)) for st in self.goal.state_list]
 
     @property
     def bev_scene(self):
@@ -929,14 +934,56 @@ def build_scene(path_or_bytes: Union[PathLike, bytes], scenario_id: Optional[str
         if collides(sc, x0, y0, th0, t_start):
             raise ScenarioError(f"{name}: the ego overlaps an obstacle at the initial state "
                                 f"(min distance {min_obstacle_distance(sc, x0, y0, th0, t_start):.2f} m)")
-    from .corridor import corridor_bounds, map_open_ends  # the evaluator's road check (REJECT_OFF_ROAD)
+    from .corridor import corridor_bounds, map_end_s, map_open_ends  # the evaluator's road check (REJECT_OFF_ROAD)
     bounds = corridor_bounds(path, drivable_area(sc), open_ends=map_open_ends(scenario.lanelet_network))
     sc.path = path.with_corridor(*bounds)
+    sc.s_map_end = map_end_s(path, drivable_area(sc))
     sc.goal_reachable, sc.goal_reason = goal_reachable(sc)
     sc.spawn_conflict = spawn_conflicts(sc)
     if sc.spawn_conflict and sc.goal_reachable:
         sc.goal_reachable, sc.goal_reason = False, f"start not clear: {sc.spawn_conflict}"
+    if sc.goal_reachable:
+        stuck = start_cannot_be_left(sc)
+        if stuck:
+            sc.goal_reachable, sc.goal_reason = False, f"start cannot be left: {stuck}"
     return sc
+
+
+#: [s] the horizons of ``start_cannot_be_left``'s grid: the planners' and the safety layer's stops together
+LEAVE_T_RANGE = (1.0, 5.0)
+_LEAVE_EV: list = []  # one CPU evaluator for the check, made on first use
+
+
+def start_cannot_be_left(scene) -> str:
+    """Why no planner of the scene's box can leave its start, or "" if one can.
+
+    At the start state, every end state of the dense grid (0.1 m x 0.5 m/s x 0.1 s) over the
+    scene's speed-adaptive box with T from 1 to 5 s, which holds the planners' candidates and the
+    safety layer's stops, is checked by the evaluator.  The start cannot be left when none of them
+    keeps the vehicle's limits (speed, acceleration, curvature, the path's range): then not even
+    the emergency stop exists, and the run ends without a plan at its first cycle, whatever the
+    planner (a start far off the path's heading, for instance).  Collisions and the corridor are
+    not counted here: the closed loop's exact checks decide them, as for the emergency stop."""
+    from ..core.containers import REJECT_COLLISION, REJECT_NAMES, REJECT_OFF_ROAD
+    from ..core.evaluator import BatchEvaluator
+    from ..core.params import SamplingGrid, sampling_box
+
+    v0 = float(scene.initial_pose[3])
+    box = sampling_box(t_range=LEAVE_T_RANGE, v_range=(0.0, adaptive_top_speed(v0)))
+    cand = SamplingGrid.dense_expert(box).candidates()
+    if not _LEAVE_EV:
+        _LEAVE_EV.append(BatchEvaluator(device="cpu", cpu_threads=1))
+    ev = _LEAVE_EV[0]
+    ev.set_problem(scene.problem(scene.initial_state, int(scene.t_start)))
+    reasons = np.asarray(ev.evaluate(cand).reasons)
+    limits = reasons & ~(REJECT_COLLISION | REJECT_OFF_ROAD)
+    if (limits == 0).any():
+        return ""
+    bits = [name for bit, name in REJECT_NAMES.items() if bit not in (REJECT_COLLISION, REJECT_OFF_ROAD)
+            and (limits & bit).any()]
+    return (f"none of the {len(cand)} end states of the box (T {LEAVE_T_RANGE[0]:g}-{LEAVE_T_RANGE[1]:g} s) keeps "
+            f"the vehicle's limits from the start (violated: {', '.join(bits)}; start heading "
+            f"{math.degrees(scene.start_heading_error):.0f} deg off the path)")
 
 
 def spawn_conflicts(scene: Scene, window_s: float = 1.0, min_gap_m: float = 1.0, brake: float = 8.0) -> str:
@@ -1058,6 +1105,13 @@ def _travel_bounds(v0: float, tau: np.ndarray, a: float, v_cap: float) -> tuple[
     return lo, hi
 
 
+def goal_speed_cap(v0: float, v_max: Optional[float] = None) -> float:
+    """[m/s] the fastest a scene's ego may drive to its goal: the top speed of its sampling box
+    (``adaptive_top_speed(v0)``, or ``v_max``), or its initial speed where that is higher.  The one
+    rule of ``goal_reachable`` and of the goal timing's target speed (``warp_sp.sim.goal_timing``)."""
+    return max(float(v0), float(adaptive_top_speed(v0) if v_max is None else v_max))
+
+
 def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: Optional[float] = None,
                    heading_tol: float = 0.25) -> tuple[bool, str]:
     """Can the goal be reached inside the scene's time window by a vehicle within the planner's
@@ -1087,7 +1141,7 @@ def goal_reachable(scene: Scene, a_max: float = A_REACH, v_max: Optional[float] 
     v0 = float(sc.initial_pose[3])
     if v_max is None:
         v_max = adaptive_top_speed(v0)
-    v_cap = max(v0, float(v_max))
+    v_cap = goal_speed_cap(v0, v_max)
     s_stop = float(sc.s_route_end) - PATH_END_TOL  # the path-end test fires at s >= s_stop
     k_first, k_last = int(sc.t_start) + 1, int(sc.n_steps)
     f = sc.dt_source / sc.dt  # goal steps (file time base) -> 0.1 s steps
@@ -1299,6 +1353,6 @@ def off_road_distance(scene: Scene, x: float, y: float, heading: float, ego_leng
 
 __all__ = ["ScenarioError", "Scene", "DtEstimate", "load_scenario", "load_scenario_bytes", "build_scene",
            "planning_problem_ids", "build_obstacles", "obstacle_boxes", "ego_duplicate_ids", "estimate_dt",
-           "effective_dt", "extension_needed", "goal_reachable", "is_goal_reached", "reached_path_end", "collides",
+           "effective_dt", "extension_needed", "goal_reachable", "goal_speed_cap", "start_cannot_be_left", "is_goal_reached", "reached_path_end", "collides",
            "collides_shapely", "rect_overlap", "min_obstacle_distance", "min_center_distance", "drivable_area", "off_road",
            "off_road_distance", "scenario_id_of", "DT", "MAX_WINDOW_STEPS", "MAX_GOAL_WINDOW_STEPS", "PLAUSIBLE_DT", "V_BOX_MAX", "A_REACH"]

@@ -60,7 +60,7 @@ from ..core.containers import EgoState, ObstaclePrediction, PlanningProblem, Ref
 from .geometry import LaneletArea, boxes_overlap, min_center_distance, rect_corners, rect_distance, ring_of_bounds
 from .goal import GoalArrays, GoalShapeError, step_windows
 
-FORMAT_VERSION = 2  # 2: the drivable corridor (ReferencePath.d_left / d_right)
+FORMAT_VERSION = 3  # 2: the drivable corridor (ReferencePath.d_left / d_right); 3: s_map_end, goal_reason
 #: files whose content decides what a built scene contains (their hash is the cache's code key);
 #: a change of what this module stores or how it encodes it bumps FORMAT_VERSION instead
 CODE_FILES = ("warp_sp/scenes/scenario.py", "warp_sp/core/refpath.py", "warp_sp/scenes/bev.py", "warp_sp/scenes/corridor.py")
@@ -250,7 +250,8 @@ class CachedScene:
                  path_length_m: float, goal: GoalArrays, goal_reachable: Optional[bool],
                  route_lanelet_ids: list, goal_lanelet_ids: list, ego_duplicate_ids: list,
                  offroad_bounds: list, bev_arrays: Optional[dict], origin, source: str = "", source_sha1: str = "",
-                 precision: str = "exact", meta: Optional[dict] = None):
+                 precision: str = "exact", meta: Optional[dict] = None, s_map_end: float = math.inf,
+                 goal_reason: str = ""):
         self.scenario_id = scenario_id
         self.path = path
         self.obstacles = obstacles
@@ -264,9 +265,11 @@ class CachedScene:
         self.dt_header = float(dt_header)
         self.capped = bool(capped)
         self.s_route_end = float(s_route_end)
+        self.s_map_end = float(s_map_end)
         self.path_length_m = float(path_length_m)
         self.goal = goal
         self.goal_reachable = goal_reachable
+        self.goal_reason = str(goal_reason)
         self.route_lanelet_ids = list(route_lanelet_ids)
         self.goal_lanelet_ids = list(goal_lanelet_ids)
         self.ego_duplicate_ids = list(ego_duplicate_ids)
@@ -374,6 +377,10 @@ class CachedScene:
     def goal_windows(self) -> list:
         """The goal states' time windows in 0.1 s steps (``warp_sp.scenes.goal.step_windows``)."""
         return step_windows(self.goal.time_intervals(), self.dt, self.dt_source)
+
+    def goal_speeds(self) -> list:
+        """The goal states' speed intervals [(v_lo, v_hi)] [m/s] (None where a state has none)."""
+        return [None if math.isnan(v_lo) else (float(v_lo), float(v_hi)) for v_lo, v_hi in self.goal.intervals[:, 2:4]]
 
     @property
     def has_bev(self) -> bool:
@@ -512,6 +519,8 @@ def _write(f, scene, config: CacheConfig, source_sha1: str = "", drop_bev: bool 
         "dt": float(scene.dt), "dt_source": float(scene.dt_source), "dt_header": float(getattr(scene, "dt_header", scene.dt_source)),
         "capped": bool(scene.capped), "s_route_end": float(scene.s_route_end),
         "path_length_m": float(getattr(scene, "path_length_m", 0.0)), "goal_reachable": goal_reachable,
+        "goal_reason": str(getattr(scene, "goal_reason", "")),
+        "s_map_end": None if not math.isfinite(scene.s_map_end) else float(scene.s_map_end),
         "route_lanelet_ids": [int(i) for i in getattr(scene, "route_lanelet_ids", [])],
         "goal_lanelet_ids": [int(i) for i in getattr(scene, "goal_lanelet_ids", [])],
         "ego_duplicate_ids": [int(i) for i in getattr(scene, "ego_duplicate_ids", [])],
@@ -610,7 +619,8 @@ def _read(f, name: str, code: Optional[str]) -> CachedScene:
         goal_reachable=header["goal_reachable"], route_lanelet_ids=header["route_lanelet_ids"],
         goal_lanelet_ids=header["goal_lanelet_ids"], ego_duplicate_ids=header["ego_duplicate_ids"],
         offroad_bounds=bounds, bev_arrays=bev, origin=o, source=header["source"], source_sha1=header["source_sha1"],
-        precision=header["precision"], meta={k: header[k] for k in ("code_key", "libraries", "created", "format")})
+        precision=header["precision"], meta={k: header[k] for k in ("code_key", "libraries", "created", "format")},
+        s_map_end=math.inf if header["s_map_end"] is None else header["s_map_end"], goal_reason=header["goal_reason"])
 
 
 # ---------------------------------------------------------------------------------------------

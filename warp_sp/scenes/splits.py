@@ -125,6 +125,38 @@ IN_BOX_MIN_CLEARANCE = 0.9  # [m]
 POPULATIONS = ("usable", "reachable", "inbox")
 
 
+def is_in_box(v0: float, start_clearance_m: float, max_v0: float = IN_BOX_MAX_V0,
+              min_clearance: float = IN_BOX_MIN_CLEARANCE) -> bool:
+    """The in-box rule: the start inside the sampling box's speeds and clear of every obstacle."""
+    return float(v0) <= max_v0 and float(start_clearance_m) >= min_clearance
+
+
+class NotInPopulation(ValueError):
+    """A scene outside the population a run was asked for (``--filter``); the message says why."""
+
+    def __init__(self, population: str, reason: str):
+        super().__init__(f"not {population}: {reason}")
+        self.population = population
+
+
+def check_population(scene, population: str) -> None:
+    """Raise ``NotInPopulation`` unless a built (hence usable) scene belongs to ``population``
+    ("usable", "reachable" or "inbox", ``POPULATIONS``): the rules of the split names, applied to
+    any scene (``--scenarios DIR --filter ...``), so that a folder needs no ``data/usable.csv``."""
+    if population not in POPULATIONS:
+        raise ValueError(f"unknown population {population!r}: one of {', '.join(POPULATIONS)}")
+    if population == "reachable" and not scene.goal_reachable:
+        raise NotInPopulation(population, getattr(scene, "goal_reason", "") or "the goal cannot be reached")
+    if population == "inbox":
+        x, y, th, v0 = (float(u) for u in scene.initial_pose)
+        from ..core.params import VehicleParams
+        veh = VehicleParams()
+        clear = scene.min_obstacle_distance(x, y, th, int(scene.t_start), veh.length, veh.width)
+        if not is_in_box(v0, clear):
+            raise NotInPopulation(population, f"v0 {v0:.1f} m/s, start clearance {clear:.2f} m "
+                                              f"(in-box: <= {IN_BOX_MAX_V0:g} m/s, >= {IN_BOX_MIN_CLEARANCE:g} m)")
+
+
 def _usable_rows(usable_csv: Union[str, Path] = USABLE_CSV) -> dict:
     with open(usable_csv, newline="") as f:
         return {r["file"]: r for r in csv.DictReader(f)}
@@ -147,7 +179,7 @@ def in_box_files(name: str, usable_csv: Union[str, Path] = USABLE_CSV, splits_cs
             v0, clear = float(r["v0"]), float(r["start_clearance_m"] or "inf")
         except (KeyError, ValueError):
             continue
-        if v0 <= max_v0 and clear >= min_clearance:
+        if is_in_box(v0, clear, max_v0, min_clearance):
             out.append(r["file"])
     return sorted(out)
 

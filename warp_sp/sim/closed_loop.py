@@ -10,23 +10,28 @@ pose is checked independently of the planner: against the obstacles' true orient
 (shapely), against the drivable area (the lanelet polygons), then the CommonRoad goal, then the
 end of the reference path, then the time budget.
 
-Goal timing (ours, ``goal_timing``; on by default): a goal whose time window opens after the start
-sets each cycle's target speed (``timed_v_target``: the cruise speed that, reached from the ego's
-speed at 1 m/s^2, arrives in the goal's range along the reference path when the window opens), so
-that the ego neither passes the goal early nor, starting slow, arrives late.
+Goal timing (ours, ``goal_timing``; on by default; ``warp_sp.sim.goal_timing``): a goal whose time
+window opens after the start sets each cycle's target speed so that the ego enters the goal's
+range on the route shortly before the window opens and waits there (or, for a goal with a speed
+interval, arrives when it opens), and while the goal is awaited the plans stay on the mapped road
+(``PlanningProblem.s_max`` = the map's end along the path).
 
 Off road: a run whose footprint starts outside the drivable area (an ego placed at the very end of
 the map) is checked from its first pose inside it (``record["start_off_road"]``).
 
-Outcomes (``record["reason"]``):
-  success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the
-           route end; not while inside the range of a timed goal that has not opened yet),
-           "window_end" (the end of a capped 15 s window reached without failure, only for
-           scenes with ``scene.capped``; see ``warp_sp.scenes.scenario``);
-  failure: "collision", "off_road" (the footprint left the drivable area), "timeout",
-           "no_feasible_trajectory" (no plan at all: only without the safety layer, or when even
-           the emergency stop is kinematically impossible), "planner_error" (an exception in
-           ``plan``, its text in ``record["error"]``).
+Outcomes (``record["reason"]``; the one definition of success is ``warp_sp.sim.outcomes``):
+  success: "goal_reached" (CommonRoad GoalRegion.is_reached), "path_end" (within 3 m of the route's
+           end, where the route does not meet the goal at all), "window_end" (the end of a capped
+           15 s window reached without failure, only for scenes with ``scene.capped``; see
+           ``warp_sp.scenes.scenario``);
+  failure: "goal_missed" (the goal lies on the route and the run passed its range before its
+           window opened, or reached the route's end without meeting it), "collision",
+           "off_road" (the footprint left the drivable area), "timeout", "no_feasible_trajectory"
+           (no plan at all: only without the safety layer, or when even the emergency stop is
+           kinematically impossible), "planner_error" (an exception in ``plan``, its text in
+           ``record["error"]``).
+The safety margin: ``record["min_obstacle_distance"]`` (the smallest footprint-to-footprint gap)
+and ``record["min_ttc_s"]`` (the smallest constant-velocity time to collision while the ego moved).
 The paper's N_fail is ``record["planner_failed"]``: the planner itself (with its fallback) found
 no feasible candidate in some cycle, whatever the safety layer then did.
 """
@@ -52,75 +57,12 @@ from ..scenes.geometry import rect_overlap
 from ..scenes.protocol import SceneLike
 from ..scenes.scenario import EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, scenario_id_of
 
+from ..scenes.geometry import time_to_collision
+from ..scenes.scenario import goal_speed_cap
+from .goal_timing import GoalOnRoute, goal_on_route, passed_early, timed_v_target, waiting_inside
 from .outcomes import FAILURE_REASONS, SUCCESS_REASONS
 from .records import load_records, prepare_records
 
-
-
-#: [m] spacing of the path points probed for the goal's arc-length range (``timed_goal``)
-GOAL_PROBE_DS = 0.5
-#: [steps] a window longer than this (or open-ended) is aimed at this far after its opening
-GOAL_AIM_MAX_STEPS = 100
-#: [m/s^2] the acceleration of the schedule that ``timed_v_target`` aims with (a comfortable one)
-GOAL_SCHEDULE_ACCEL = 1.0
-
-
-def timed_goal(scene) -> Optional[tuple]:
-    """(s_lo, s_hi, k_lo, k_hi) of a goal that opens later than the start: the arc-length range
-    [m] of reference-path points (d = 0, path heading) that meet the goal at step k_lo, and the
-    goal's step window [k_lo, k_hi] (0.1 s steps).  None when the goal is open from the start, has
-    no time window, or no path point ahead of the ego meets it.  The earliest such window counts.
-    Probed with the scene's own goal test at speed v_target (inside the goal's velocity interval,
-    which ``v_target`` is clipped to)."""
-    wins = [w for w in scene.goal_windows() if w is not None and w[0] > scene.t_start + 1]
-    if not wins:
-        return None
-    k_lo, k_hi = min(wins)
-    path = scene.path
-    s0 = float(scene.initial_state.s)
-    s = np.arange(s0, float(scene.s_route_end), GOAL_PROBE_DS)
-    if len(s) == 0:
-        return None
-    x, y, th = (np.interp(s, path.s, getattr(path, k)) for k in ("x", "y", "theta"))
-    test = scene.is_goal_reached
-    hit = np.array([test(float(a), float(b), float(c), float(scene.v_target), k_lo) for a, b, c in zip(x, y, th)])
-    if not hit.any():
-        return None
-    return float(s[hit].min()), float(s[hit].max()), int(k_lo), int(k_hi)
-
-
-def timed_v_target(v_nominal: float, s: float, step: int, timing: Optional[tuple], dt: float,
-                   v: Optional[float] = None, accel: float = GOAL_SCHEDULE_ACCEL) -> float:
-    """[m/s] target speed that arrives in the goal's arc-length range when its window opens
-    (ours, beyond the paper): before step k_lo, the cruise speed that covers the distance e to the
-    middle of [s_lo, s_hi] by the middle of the window (0 inside the range past its middle: wait
-    there), capped at v_nominal; v_nominal once the window is open, without a timed goal, or past
-    the range.
-
-    v: the ego's speed [m/s]; None gives the average speed e / t.  With v, the cruise speed v_c
-    is reached from v at ``accel`` [m/s^2] first:
-    e = v_c t - (v_c - v) |v_c - v| / (2 accel), so a standing ego aims above the average speed
-    (it loses distance while it speeds up) and a fast one below it.  Where no such v_c exists
-    (the speed change takes longer than t at ``accel``), the target is the end speed of the
-    constant-acceleration ramp that covers e in t: v_c = 2 e / t - v."""
-    if timing is None:
-        return float(v_nominal)
-    s_lo, s_hi, k_lo, k_hi = timing
-    if step >= k_lo or s > s_hi:
-        return float(v_nominal)
-    k_mid = 0.5 * (k_lo + min(k_hi, k_lo + GOAL_AIM_MAX_STEPS))
-    t = max((k_mid - step) * dt, dt)
-    dist = max(0.0, 0.5 * (s_lo + s_hi) - s)
-    if v is None or dist == 0.0:
-        return float(min(v_nominal, dist / t))
-    short = dist - float(v) * t  # > 0: holding v arrives short, speed up
-    at = accel * t
-    disc = at * at - 2.0 * accel * abs(short)
-    if disc >= 0.0:
-        v_c = float(v) + math.copysign(at - math.sqrt(disc), short)
-    else:  # out of reach at ``accel``: the constant-acceleration ramp that arrives at t (v_c = 2 e / t - v)
-        v_c = 2.0 * dist / t - float(v)
-    return float(min(v_nominal, max(0.0, v_c)))
 
 
 def executed_cost(v_target: float, s_d, s_dd, d, d_dd, s_ddd, d_ddd, min_center_dist,
@@ -228,8 +170,14 @@ class Episode:
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True, keep_plans: bool = False,
                  check_off_road: bool = True, goal_timing: bool = True):
         self.scene = scene
-        # ours: a goal whose time window opens later sets a target speed that arrives on time
-        self.timing = timed_goal(scene) if goal_timing else None
+        #: where the goal lies on the route (None: the route does not meet it); its outcomes hold
+        #: with or without the goal timing
+        self.goal: Optional[GoalOnRoute] = goal_on_route(scene)
+        # ours: a goal whose time window opens later sets a target speed that arrives on time, and
+        # while it is awaited the plans stay on the mapped road (PlanningProblem.s_max)
+        self.timing: Optional[GoalOnRoute] = self.goal if goal_timing and self.goal is not None and self.goal.timed \
+            else None
+        self.v_cap = goal_speed_cap(float(scene.initial_pose[3]))
         self.planner_name = planner_name
         self.weights = weights
         self.ego_length, self.ego_width = float(ego_length), float(ego_width)
@@ -257,6 +205,7 @@ class Episode:
         self.rows0: list = []  # row 0 of each executed plan = the executed state of that step
         self.dists: list = []
         self.min_rect = math.inf
+        self.min_ttc = math.inf  # [s] the smallest constant-velocity time to collision while the ego moved
         self.plans: list = []
         self.reason: Optional[str] = None
         self.collision: Optional[dict] = None  # classify_collision of the colliding step
@@ -284,9 +233,13 @@ class Episode:
 
     def context(self) -> PlanContext:
         problem = self.scene.problem(self.ego, t0=self.step)
-        if self.timing is not None:
+        if self.timing is not None and self.step < self.timing.k_lo:  # the goal is awaited
+            s_max = float(self.scene.s_map_end)  # never off the mapped road
+            if self.timing.may_stand:  # stop inside the range, however short
+                s_max = min(s_max, self.timing.stop_line(self.ego_length))
             problem = dataclasses.replace(problem, v_target=timed_v_target(
-                problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt, v=self.ego.s_d))
+                problem.v_target, self.ego.s, self.step, self.timing, self.scene.dt, v=self.ego.s_d,
+                v_cap=self.v_cap), s_max=s_max)
         return PlanContext(problem=problem, step=self.step, previous_end=self.previous_end,
                            ego_poses=np.asarray(self.poses, dtype=np.float64), scene=self.scene)
 
@@ -338,6 +291,7 @@ class Episode:
         self.executed.append([self.step, x, y, th, v, self.ego.s, self.ego.d])
         el, ew = self.ego_length, self.ego_width
         self.min_rect = min(self.min_rect, sc.min_obstacle_distance(x, y, th, self.step, el, ew))
+        self.min_ttc = min(self.min_ttc, time_to_collision(sc.obstacles, self.step, x, y, th, v, el, ew, sc.dt))
         if sc.collides(x, y, th, self.step, el, ew):
             self.reason = "collision"
             self.collision = classify_collision(sc, x, y, th, v, self.step, el, ew, assume_contact=True)
@@ -345,8 +299,14 @@ class Episode:
             self.reason = "off_road"
         elif sc.is_goal_reached(x, y, th, v, self.step):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
+        elif passed_early(self.goal, self.ego.s, self.step):
+            self.reason = "goal_missed"  # past the goal's range before its window opened
         elif self._route_end_ends_run():
-            self.reason, self.success, self.path_end_hit = "path_end", True, True
+            self.path_end_hit = True
+            if self.goal is None:  # the route does not meet the goal: its end is where the run can get
+                self.reason, self.success = "path_end", True
+            else:  # the goal lies on the route and was not met
+                self.reason = "goal_missed"
         if self.reason is not None:
             self.done = True
         self._check_budget()
@@ -380,16 +340,10 @@ class Episode:
         return not bool(self.scene.off_road(cx, cy, th, length, self.ego_width))
 
     def _route_end_ends_run(self) -> bool:
-        """The ego is at the route's end (``reached_path_end``) and no goal still to come holds it."""
-        return self.scene.reached_path_end(self.ego.s) and not self._waiting_for_goal()
-
-    def _waiting_for_goal(self) -> bool:
-        """Inside the arc-length range of a goal whose window has not opened yet: the route's end
-        (often just past such a goal) does not end the run before the goal can be met."""
-        if self.timing is None:
-            return False
-        s_lo, s_hi, k_lo, _ = self.timing
-        return self.step < k_lo and s_lo <= self.ego.s <= s_hi
+        """The ego is at the route's end (``reached_path_end``) and not inside the range of a goal
+        whose window has not opened yet (``goal_timing.waiting_inside``: a route often ends just past
+        such a goal, and the goal can still be met there)."""
+        return self.scene.reached_path_end(self.ego.s) and not waiting_inside(self.goal, self.ego.s, self.step)
 
     def record(self) -> dict:
         sc = self.scene
@@ -414,7 +368,8 @@ class Episode:
             "n_steps": sc.n_steps,
             "capped": bool(sc.capped),
             "v_target": float(sc.v_target),
-            "goal_timing": None if self.timing is None else [round(float(u), 3) for u in self.timing],
+            "goal": None if self.goal is None else self.goal.as_record(),
+            "goal_timing": self.timing is not None,
             "start_off_road": self.start_off_road,
             "goal_reached": self.goal_hit,
             "path_end_reached": self.path_end_hit,
@@ -430,6 +385,7 @@ class Episode:
             "J_terms": {k: v_ for k, v_ in terms.items() if k != "total"},
             "mean_plan_cost": float(np.mean(self.plan_costs)) if self.plan_costs else None,
             "min_obstacle_distance": _finite_or_none(self.min_rect),
+            "min_ttc_s": _finite_or_none(self.min_ttc),
             "collision": self.collision,
             "n_fallback": int(self.n_fallback),
             "fallback_rate": self.n_fallback / n_plans if cyc else None,
@@ -463,7 +419,7 @@ def run_scenario(scene: SceneLike, planner, max_cycles: Optional[int] = None, pr
     keep_plans: also store every cycle's chosen trajectory (large) under "plans".
     check_off_road: end the run as "off_road" when the ego footprint leaves the drivable area.
     goal_timing: a goal whose time window opens later lowers the target speed so that the ego
-      arrives when it opens (``timed_goal``, ``timed_v_target``; ours, on by default).
+      arrives when it opens (``warp_sp.sim.goal_timing``; ours, on by default).
     on_cycle: optional callback(ctx, result) after each plan call (e.g. a plot recorder).
 
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
@@ -545,4 +501,4 @@ def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_pla
     return written
 
 
-__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "timed_goal", "timed_v_target", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

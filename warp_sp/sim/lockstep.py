@@ -64,26 +64,22 @@ class SceneItem:
     load: Callable[[], object]
 
 
-def scene_items(files: Sequence[str], cache=None) -> list:
-    """SceneItems for scenario files: loaded from ``cache`` (a ``warp_sp.scenes.scene_cache.SceneCache``:
-    no CommonRoad needed) where it holds the scenario, else built with ``warp_sp.scenes.scenario.build_scene``."""
+def scene_items(files: Sequence[str], cache=None, population: Optional[str] = None) -> list:
+    """SceneItems for scenario files, loaded by ``warp_sp.sim.runner.load_run_scene``: from ``cache``
+    where it holds the scenario, else built; outside ``population`` (if given) a skipped record."""
     from ..scenes.scenario import scenario_id_of
+    from .runner import load_run_scene
 
-    out = []
-    for f in files:
-        sid = scenario_id_of(f)
-        if cache is not None and sid in cache:
-            out.append(SceneItem(sid, lambda sid=sid: cache.load(sid)))
-        else:
-            def _build(f=f):
-                from ..scenes.scenario import build_scene
-                return build_scene(f)
-            out.append(SceneItem(sid, _build))
-    return out
+    return [SceneItem(scenario_id_of(f), lambda f=f: load_run_scene(f, cache=cache, population=population))
+            for f in files]
 
 
 def skip_record(sid: str, exc: BaseException) -> dict:
-    """The record of a scenario whose scene cannot be loaded (as ``eval.sweep`` writes it)."""
+    """The record of a scenario whose scene cannot be loaded, or that lies outside the run's
+    population (``"filtered"``: the population's name), as ``eval.sweep`` writes it."""
+    from ..scenes.splits import NotInPopulation
+    if isinstance(exc, NotInPopulation):
+        return {"scenario_id": sid, "skipped": True, "filtered": exc.population, "reason": str(exc)}
     return {"scenario_id": sid, "skipped": True, "reason": f"{type(exc).__name__}: {exc}"}
 
 
@@ -639,8 +635,11 @@ def add_lockstep_args(ap, device: bool = True) -> None:
                          "measured in this mode; batch times and throughput are reported instead")
     ap.add_argument("--scene-cache", default=None, metavar="DIR",
                     help="load the scenes from this scene cache folder (warp_sp.scenes.scene_cache; needs neither "
-                         "CommonRoad nor the scenario files) instead of building them; runs through the lockstep "
-                         "driver (P = 1 unless --lockstep is given)")
+                         "CommonRoad nor the scenario files) instead of building them. eval.sweep: the run's scenes "
+                         "missing from it (or stale) are built into it first where CommonRoad is installed, so that "
+                         "repeated sweeps over one folder build each scene once; the runs stay per scenario, with "
+                         "their cycle times, unless --lockstep is given. training.record: runs through the "
+                         "lockstep driver (P = 1 unless --lockstep is given)")
     if device and "--device" not in ap._option_string_actions:  # noqa: SLF001 - other entry points add it too
         ap.add_argument("--device", default="cpu", help="cpu or cuda[:k] (default cpu)")
 

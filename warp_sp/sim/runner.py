@@ -207,6 +207,23 @@ def task_scene(path: str, data: Optional[bytes] = None):
         raise
 
 
+def load_run_scene(path: str, data: Optional[bytes] = None, cache=None, population: Optional[str] = None):
+    """The scene a run of the scenario file ``path`` drives: loaded from ``cache`` (a
+    ``warp_sp.scenes.scene_cache.SceneCache``: no CommonRoad needed) where it holds the scenario,
+    else built (``task_scene``: from ``data`` when the file travelled as bytes); then, with
+    ``population`` ("usable", "reachable", "inbox"), checked against it
+    (``warp_sp.scenes.splits.check_population``, raising ``NotInPopulation``).  The one loader of
+    the per-scenario runs and the lockstep driver."""
+    from ..scenes.scenario import scenario_id_of
+
+    sid = scenario_id_of(path)
+    scene = cache.load(sid) if cache is not None and sid in cache else task_scene(path, data)
+    if population:
+        from ..scenes.splits import check_population
+        check_population(scene, population)
+    return scene
+
+
 class _RayWorker:
     """Body of one Ray actor: ``init`` once, then ``job`` per task."""
 
