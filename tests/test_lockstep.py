@@ -167,18 +167,19 @@ def test_sp_refine_lockstep_equals_per_scenario_and_lowers_plan_costs(scenes, ev
 
 def test_sp_refine_in_fallback_cycles_only(scenes, ev):
     """PlannerOptions(sp_refine_when="fallback"): lockstep equals the per-scenario loop; a cycle
-    that the CVAE samples planned evaluates no stencil (9 candidates), a fallback cycle 9 + 125 and
-    at least one stencil of 6; an invalid choice is refused with one line."""
+    that the CVAE samples planned evaluates no stencil (1 sample + the warm start), a fallback cycle
+    2 + 125 and at least one stencil of 6; an invalid choice is refused with one line.  SP-1, so that
+    some cycles fall back."""
     from warp_sp.planners.sampling import SamplingPlanner
-    pl = make_planner("sp", 8, ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
+    pl = make_planner("sp", 1, ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
     sub = scenes[:3]
     seen: list = []
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25, on_cycle=lambda c, r: seen.append(r)) for s in sub}
     got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
     _assert_same(ref, got)
     planned = [r for r in seen if r.success and getattr(r, "layer", "planner") in (None, "planner")]
-    assert any(not r.fallback for r in planned) and all(r.n_evaluated == 9 for r in planned if not r.fallback)
-    assert any(r.fallback for r in planned) and all(r.n_evaluated >= 9 + 125 + 6 for r in planned if r.fallback)
+    assert any(not r.fallback for r in planned) and all(r.n_evaluated <= 2 for r in planned if not r.fallback)
+    assert any(r.fallback for r in planned) and all(r.n_evaluated >= 1 + 125 + 6 for r in planned if r.fallback)
     with pytest.raises(ValueError, match="refine_when"):
         SamplingPlanner(pl.inner._planner(PlannerOptions().box).sampler, ev, refine=1,
                         refine_box=PlannerOptions().box, refine_when="sometimes")

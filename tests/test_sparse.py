@@ -220,11 +220,43 @@ def test_the_sampling_box_comes_from_the_checkpoint():
     m = CVAE(CVAEConfig(width_mult=0.125, **box)).eval()
     with pytest.raises(CheckpointError, match="max_horizon = 5"):
         make_sparse_planner(16, BatchEvaluator(EvalConfig()), model=m)
-    planner = make_sparse_planner(16, BatchEvaluator(EvalConfig(max_horizon=6.0)), model=m)
+    # the CVAE's samples (no uniform share here: those lie in the scene's box, see the next test)
+    planner = make_sparse_planner(16, BatchEvaluator(EvalConfig(max_horizon=6.0)), PlannerOptions(sp_uniform_share=0.0),
+                                  model=m)
     x = planner.sampler.propose(_ctx(prob, bev, 0))
     lo, hi = torch.tensor(box["box_lo"]), torch.tensor(box["box_hi"])
     assert bool(((x >= lo - 1e-6) & (x <= hi + 1e-6)).all())
     assert planner.plan(_ctx(prob, bev, 0)).success
+
+
+def test_sp_mixes_uniform_samples_drawn_in_the_scenes_box():
+    import zlib
+    from warp_sp.planners.sparse import CVAESampler, MixtureSampler, uniform_count
+    from warp_sp.planners.uniform import UniformSampler
+    assert [uniform_count(n, s) for n, s in ((1, 0.25), (16, 0.25), (64, 0.25), (2, 0.9), (5, 1.0), (8, 0.0))] == \
+        [0, 4, 16, 1, 5, 0]
+    prob, bev = _scene(parked_at=80.0)
+    m = CVAE(CVAEConfig(width_mult=0.125)).eval()
+    ev = BatchEvaluator(EvalConfig())
+    planner = make_sparse_planner(16, ev, PlannerOptions(), model=m)  # the default share, 0.25
+    s = planner.sampler
+    assert isinstance(s, MixtureSampler) and (s.cvae.n, s.uniform.n, s.n) == (12, 4, 16)
+    assert s.bev_config == s.cvae.bev_config  # the CVAE's settings read through
+    ctx = _ctx(prob, bev, 0)
+    x = s.propose(ctx).cpu().numpy()
+    box = PlannerOptions().box
+    sid = str(getattr(ctx.scene, "scenario_id", "") or "")
+    want = box.lower + np.random.default_rng([1, zlib.crc32(sid.encode())]).random((4, 3)) * (box.upper - box.lower)
+    assert x.shape == (16, 3) and np.allclose(x[12:], want, atol=1e-5)  # uniform, seeded per scenario (seed 1)
+    s.reset()
+    assert np.allclose(s.propose(ctx).cpu().numpy(), x, atol=1e-6)  # reset: the same draws again
+    assert planner.plan(ctx).success
+    assert isinstance(make_sparse_planner(16, ev, PlannerOptions(sp_uniform_share=0.0), model=m).sampler, CVAESampler)
+    assert isinstance(make_sparse_planner(16, ev, PlannerOptions(sp_uniform_share=1.0), model=m).sampler,
+                      UniformSampler)
+    assert isinstance(make_sparse_planner(1, ev, PlannerOptions(), model=m).sampler, CVAESampler)  # SP-1: the CVAE
+    with pytest.raises(ValueError):
+        PlannerOptions(sp_uniform_share=1.5)
 
 
 def test_sampler_keeps_one_bev_scene_per_scene_and_writes_nothing_on_it():

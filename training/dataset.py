@@ -36,6 +36,7 @@ A spawned worker is a fresh interpreter, so ``worker_init`` can set its thread c
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import os
 from collections import OrderedDict
@@ -48,11 +49,12 @@ from torch.utils.data import Dataset
 from warp_sp.core.params import SAMPLING_BOX
 
 __all__ = ["BevRequest", "ExpertDataset", "PROBLEM_FORMAT", "SYNTHETIC_SCENE_FORMAT", "dataset_box", "load_samples",
-           "loader_kwargs", "make_synthetic_dataset", "planning_problem", "problem_arrays", "synthetic_render",
+           "loader_kwargs", "make_synthetic_dataset", "frame_problems", "planning_problem", "problem_arrays", "scene_speed", "synthetic_render",
            "synthetic_render_fn", "worker_init"]
 
 SYNTHETIC_SCENE_FORMAT = "warp_sp.synthetic_scene/1"
-PROBLEM_FORMAT = "warp_sp.planning_problem/1"
+PROBLEM_FORMAT = "warp_sp.planning_problem/2"  # /2: with the corridor and v0
+PROBLEM_FORMATS = ("warp_sp.planning_problem/1", PROBLEM_FORMAT)
 SPLITS = {"train": 0, "val": 1}
 _BOX_LO = np.array([SAMPLING_BOX.d_range[0], SAMPLING_BOX.v_range[0], SAMPLING_BOX.t_range[0]], np.float64)
 _BOX_HI = np.array([SAMPLING_BOX.d_range[1], SAMPLING_BOX.v_range[1], SAMPLING_BOX.t_range[1]], np.float64)
@@ -244,39 +246,57 @@ def dataset_bev_config(manifest: dict) -> dict:
 # Planning problems (offline validation)
 # ----------------------------------------------------------------------------------------------
 def problem_arrays(path, v_target: float, origin, scenario_id: str = "", t_start: int = 0,
-                   n_steps: int = 0) -> dict:
+                   n_steps: int = 0, v0: float = float("nan")) -> dict:
     """Arrays for DIR/problems/<id>.npz: what the planning problem of a recorded cycle needs besides
     the obstacles (read from the scene's BevScene, the same prediction) and the ego state / step
     (per sample).  ``path`` is the scene's ``ReferencePath`` (uniform arc length); it is stored as
     float32 relative to ``origin`` (the BevScene origin), which is finer than the float32 world
-    table the evaluator uploads."""
+    table the evaluator uploads, with its drivable corridor (d_left, d_right; +-inf: none).  v0
+    [m/s]: the scene's initial speed, which sets its sampling box (``PlannerOptions.box_for``)."""
     o = np.asarray(origin, np.float64).reshape(2)
     s = np.asarray(path.s, np.float64)
     if len(s) > 1 and not np.allclose(np.diff(s), path.ds, rtol=0, atol=1e-6):
         raise ValueError("problem_arrays: the reference path's arc length is not uniform")
     table = np.stack([path.x - o[0], path.y - o[1], path.theta, path.kappa, path.dkappa], 1).astype(np.float32)
+    corridor = np.stack([np.asarray(path.d_left, np.float64), np.asarray(path.d_right, np.float64)], 1)
     return {"format": np.array(PROBLEM_FORMAT), "origin": o, "path": table, "path_s0": np.float64(s[0]),
             "path_ds": np.float64(path.ds), "v_target": np.float64(v_target), "scenario_id": np.array(str(scenario_id)),
-            "t_start": np.int64(t_start), "n_steps": np.int64(n_steps)}
+            "t_start": np.int64(t_start), "n_steps": np.int64(n_steps), "corridor": corridor.astype(np.float32),
+            "v0": np.float64(v0)}
 
 
 def planning_problem(problem_npz: str, scene_npz: str):
     """(ReferencePath, ObstaclePrediction, v_target) of a recorded scene, rebuilt from
     DIR/problems/<id>.npz and DIR/scenes/<id>.npz; ``PlanningProblem(path, obstacles,
-    EgoState.from_array(frenet), v_target, t0=step)`` is then the problem of a sample."""
+    EgoState.from_array(frenet), v_target, t0=step, s_max=...)`` is then the problem of a sample.
+    Files of format /1 carry no corridor (the path is then unbounded sideways)."""
+    return _planning_problem(problem_npz, scene_npz)[:3]
+
+
+def scene_speed(problem_npz: str) -> float:
+    """[m/s] the scene's initial speed recorded in DIR/problems/<id>.npz (NaN in format /1)."""
+    return _planning_problem(problem_npz, None)[3]
+
+
+def _planning_problem(problem_npz: str, scene_npz):
     from warp_sp.core.containers import ObstaclePrediction, ReferencePath
 
     for f in (problem_npz, scene_npz):
-        if not os.path.isfile(f):
+        if f is not None and not os.path.isfile(f):
             raise FileNotFoundError(f"{f}: missing (record the dataset with training/record.py)")
     with np.load(problem_npz, allow_pickle=False) as z:
         fmt = str(z["format"]) if "format" in z.files else "?"
-        if fmt != PROBLEM_FORMAT:
-            raise ValueError(f"{problem_npz}: format {fmt!r}, expected {PROBLEM_FORMAT!r}")
+        if fmt not in PROBLEM_FORMATS:
+            raise ValueError(f"{problem_npz}: format {fmt!r}, expected one of {PROBLEM_FORMATS}")
         o = np.asarray(z["origin"], np.float64)
         t = np.asarray(z["path"], np.float64)
         s0, ds, vt = float(z["path_s0"]), float(z["path_ds"]), float(z["v_target"])
-    path = ReferencePath(s0 + ds * np.arange(len(t)), t[:, 0] + o[0], t[:, 1] + o[1], t[:, 2], t[:, 3], t[:, 4], ds)
+        corridor = np.asarray(z["corridor"], np.float64) if "corridor" in z.files else None
+        v0 = float(z["v0"]) if "v0" in z.files else float("nan")
+    if scene_npz is None:
+        return None, None, vt, v0
+    path = ReferencePath(s0 + ds * np.arange(len(t)), t[:, 0] + o[0], t[:, 1] + o[1], t[:, 2], t[:, 3], t[:, 4], ds,
+                         None if corridor is None else corridor[:, 0], None if corridor is None else corridor[:, 1])
     with np.load(scene_npz, allow_pickle=False) as z:
         boxes = np.asarray(z["obstacle_boxes"], np.float64)
         valid = np.asarray(z["obstacle_valid"], bool)
@@ -289,7 +309,30 @@ def planning_problem(problem_npz: str, scene_npz: str):
     width = np.where(valid, boxes[..., 4], 0.0).max(0) if len(boxes) else np.zeros(boxes.shape[1])
     obs = ObstaclePrediction(np.where(valid[..., None], center, 0.0), np.where(valid, boxes[..., 2], 0.0), valid,
                              length, width)
-    return path, obs, vt
+    return path, obs, vt, v0
+
+
+def frame_problems(ds: "ExpertDataset", rows) -> tuple:
+    """The planning problems of samples ``rows`` of a dataset (indices into ``ds``): each with its
+    scene's path, corridor and obstacles, the sample's ego state and step, its cycle's target speed
+    (the scene's where not recorded) and map-end bound.  Returns (problems, v0 (F,) the scenes'
+    initial speeds, NaN where not recorded)."""
+    from warp_sp.core.containers import EgoState, PlanningProblem
+
+    parts: dict = {}
+    problems, v0 = [], []
+    for i in np.asarray(rows, np.int64):
+        sid = str(ds.scenario_ids[ds.scenario_index[i]])
+        if sid not in parts:
+            pnpz = os.path.join(ds.root, "problems", sid + ".npz")
+            parts[sid] = _planning_problem(pnpz, os.path.join(ds.root, "scenes", sid + ".npz"))
+        path, obs, vt, speed = parts[sid]
+        if np.isfinite(ds.v_target[i]):
+            vt = float(ds.v_target[i])
+        s_max = float(ds.s_max[i]) if np.isfinite(ds.s_max[i]) and ds.s_max[i] < 1e29 else math.inf
+        problems.append(PlanningProblem(path, obs, EgoState.from_array(ds.frenet[i]), vt, int(ds.step[i]), s_max))
+        v0.append(speed)
+    return problems, np.array(v0, np.float64)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -305,7 +348,7 @@ class ExpertDataset(Dataset):
 
     def __init__(self, root: str | os.PathLike, split: str | None = "train", render_fn: RenderFn | None = None,
                  box_lo=None, box_hi=None, max_cached_scenes: int = 32, with_ego: bool = False,
-                 with_v_target: bool = False) -> None:
+                 with_v_target: bool = False, label_set: bool = False, label_temp: float = 0.02) -> None:
         self.root = os.fspath(root)
         self.with_ego = bool(with_ego)
         self.with_v_target = bool(with_v_target)  # the ego features get v_target as a 5th (CVAEConfig.ego_v_target)
@@ -333,11 +376,37 @@ class ExpertDataset(Dataset):
         vt = arrs.get("v_target")
         self.v_target = (np.full(len(idx), np.nan, np.float32) if vt is None or len(vt) != len(arrs["label"])
                          else vt[idx].astype(np.float32))
+        sm = arrs.get("s_max")  # [m] the cycle's map-end bound (inf: none; absent in older datasets)
+        self.s_max = (np.full(len(idx), np.inf, np.float32) if sm is None or len(sm) != len(arrs["label"])
+                      else sm[idx].astype(np.float32))
         mlo, mhi = dataset_box(self.manifest)
         lo = mlo if box_lo is None else np.asarray(box_lo, np.float64)
         hi = mhi if box_hi is None else np.asarray(box_hi, np.float64)
         self.box_lo, self.box_hi = lo, hi
         self.x_norm = (2.0 * (self.labels - lo) / (hi - lo) - 1.0).astype(np.float32)
+        # the expert's near-optimal set per sample (recorder --labels K): (n, K, 3) normalised and
+        # (n, K) weights exp(-(c_k - c_0) / (label_temp * |c_0|)), 0 past a sample's labels; without
+        # recorded sets, K = 1: the label itself
+        self.label_set = bool(label_set)
+        if not (math.isfinite(label_temp) or label_temp == math.inf) or label_temp <= 0:
+            raise ValueError(f"label_temp must be a number > 0 (inf: uniform), got {label_temp!r}")
+        self.label_temp = float(label_temp)
+        self.set_norm, self.set_weight = None, None
+        if self.label_set:
+            te, tc = arrs.get("top_ends"), arrs.get("top_costs")
+            if te is None or tc is None or len(te) != len(arrs["label"]):
+                ends, costs = self.labels[:, None, :], np.zeros((len(idx), 1), np.float32)
+            else:
+                ends, costs = te[idx].astype(np.float32), tc[idx].astype(np.float64)
+            ok = np.isfinite(costs) & np.isfinite(ends).all(-1)
+            ok[:, 0] |= ~ok.any(1)  # a sample always has its own label
+            ends = np.where(ok[..., None], ends, self.labels[:, None, :])
+            c0 = np.where(np.isfinite(costs[:, :1]), costs[:, :1], 0.0)
+            rel = np.where(ok, (np.where(ok, costs, 0.0) - c0) / np.maximum(np.abs(c0), 1e-9), np.inf)
+            rel[:, 0] = 0.0
+            w = np.exp(-rel / self.label_temp) if math.isfinite(self.label_temp) else ok.astype(np.float64)
+            self.set_norm = (2.0 * (ends - lo) / (hi - lo) - 1.0).astype(np.float32)
+            self.set_weight = np.where(ok, w, 0.0).astype(np.float32)
         if self.with_v_target and not (self.with_ego and np.isfinite(self.v_target).all()):
             raise ValueError(f"{self.root}: ego features with v_target need with_ego and a finite v_target per sample "
                              f"(samples.npz of a recorder from 2026-12-15 on)")
@@ -385,14 +454,17 @@ class ExpertDataset(Dataset):
         return img
 
     def __getitem__(self, i: int):
-        """(bev uint8 (C,S,S), x_norm (3,)), plus the ego features (4,) when ``with_ego`` ((5,) with
+        """(bev uint8 (C,S,S), x_norm (3,)), then with ``label_set`` the sample's label set (K, 3)
+        normalised and its weights (K,), then the ego features (4,) when ``with_ego`` ((5,) with
         ``with_v_target``)."""
         bev = torch.from_numpy(np.ascontiguousarray(self.render(i)))
-        x = torch.from_numpy(self.x_norm[i].copy())
+        out = [bev, torch.from_numpy(self.x_norm[i].copy())]
+        if self.label_set:
+            out += [torch.from_numpy(self.set_norm[i].copy()), torch.from_numpy(self.set_weight[i].copy())]
         if self.with_ego:
             from warp_sp.planners.cvae import ego_features
-            return bev, x, ego_features(self.frenet[i], self.v_target[i] if self.with_v_target else None)[0]
-        return bev, x
+            out.append(ego_features(self.frenet[i], self.v_target[i] if self.with_v_target else None)[0])
+        return tuple(out)
 
     @property
     def image_shape(self) -> tuple[int, int, int]:

@@ -6,7 +6,7 @@ that the best of them is cheap.  The prior-sample MSE does not measure that; thi
 per validation frame (one recorded cycle of the val split), draw ``n_samples`` (64) end states
 from the prior p(z | BEV), evaluate them on that cycle's planning problem (reference path,
 obstacle prediction, ego Frenet state, start step t0, rebuilt from the dataset: see
-``training.dataset.planning_problem``), and evaluate the expert's own end state (the label) on the
+``training.dataset.frame_problems``), and evaluate the expert's own end state (the label) on the
 same problem.  Metrics (``oval_*``):
 
   feasible_share      share of frames where at least one sample is feasible
@@ -39,7 +39,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 import torch
 
-from training.dataset import ExpertDataset, planning_problem
+from training.dataset import ExpertDataset, frame_problems
 
 __all__ = ["OfflineValidator", "score_samples", "selection_key"]
 
@@ -102,18 +102,7 @@ class OfflineValidator:
             raise ValueError(f"{self.root}: the val split is empty (offline validation needs val frames)")
         self.frames = np.unique(np.round(np.linspace(0, len(ds) - 1, min(n_frames, len(ds)))).astype(np.int64))
         self.dataset = ds
-        parts: dict[str, tuple] = {}
-        self.problems = []
-        from warp_sp.core.containers import EgoState, PlanningProblem
-        for i in self.frames:
-            sid = str(ds.scenario_ids[ds.scenario_index[i]])
-            if sid not in parts:
-                parts[sid] = planning_problem(os.path.join(self.root, "problems", sid + ".npz"),
-                                              os.path.join(self.root, "scenes", sid + ".npz"))
-            path, obs, vt = parts[sid]
-            if np.isfinite(ds.v_target[i]):  # the cycle's own target speed (goal timing)
-                vt = float(ds.v_target[i])
-            self.problems.append(PlanningProblem(path, obs, EgoState.from_array(ds.frenet[i]), vt, int(ds.step[i])))
+        self.problems, _ = frame_problems(ds, self.frames)  # corridor, the cycle's v_target and map end
         self.labels = ds.labels[self.frames].astype(np.float32)
         self.frenet = ds.frenet[self.frames].astype(np.float32)
         self.v_target = np.array([p.v_target for p in self.problems], np.float32)  # the problems' own
@@ -173,11 +162,7 @@ class OfflineValidator:
                     ego = ego_input(cfg, self.frenet[a:b], self.v_target[a:b]).to(device)
                 ctx = model.encode_context(self.bevs[a:b].to(device), ego).float()  # (B, T, E)
                 k = self.n_samples
-                ctx_rep = ctx.repeat_interleave(k, 0)
-                mu, lv = model.prior(ctx)
-                z = (mu.repeat_interleave(k, 0) + torch.exp(0.5 * lv).repeat_interleave(k, 0)
-                     * (float(temperature) * self._eps[a:b].reshape(-1, cfg.latent_dim)).to(device))
-                x = model.denormalize_x(model.decode(z, ctx_rep).float(), clip=True)
+                x = model.decode_prior_batch(ctx, (float(temperature) * self._eps[a:b]).to(device), clip=True)
                 out.append(x.reshape(b - a, k, 3).cpu().numpy())
         finally:
             model.train(was)

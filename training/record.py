@@ -33,6 +33,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from warp_sp.app.provenance import git_commit
+from warp_sp.planners.options import LABEL_BAND
 
 import numpy as np
 
@@ -66,7 +67,9 @@ def sample_row(ctx, res, eval_s: float) -> tuple:
     poses = ego_pose_stack(ctx.ego_poses) if ctx.ego_poses is not None else np.zeros((3, 3))
     ok = bool(res.success) and not bool(getattr(res, "planner_failed", False))
     label = res.end_state if ok else np.full(3, np.nan)
-    return (ctx.step, ctx.problem.ego.as_array(), poses, label, ok, eval_s, float(ctx.problem.v_target))
+    top = (res.info or {}).get("top") if ok else None  # the expert's labels (good_feasible)
+    return (ctx.step, ctx.problem.ego.as_array(), poses, label, ok, eval_s, float(ctx.problem.v_target),
+            float(min(ctx.problem.s_max, 1e30)), int(res.n_feasible), top)
 
 
 _WORKER = {}
@@ -85,10 +88,28 @@ def part_arrays(rows: list) -> dict:
         "feasible": np.array([r[4] for r in rows], np.uint8).reshape(n),
         "eval_s": np.array([r[5] for r in rows], np.float32).reshape(n),
         "v_target": np.array([r[6] for r in rows], np.float32).reshape(n),
+        "s_max": np.array([r[7] for r in rows], np.float32).reshape(n),
+        "n_feasible": np.array([r[8] for r in rows], np.int32).reshape(n),
+        **_top_arrays(rows),
     }
 
 
-def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False) -> None:
+def _top_arrays(rows: list) -> dict:
+    """top_ends (n, K, 3) float16 and top_costs (n, K) float32 (NaN / inf where a cycle had fewer
+    than K labels, or none) of rows that carry the expert's labels; {} if none do."""
+    k = max((len(r[9][1]) for r in rows if r[9] is not None), default=0)
+    if k == 0:
+        return {}
+    ends = np.full((len(rows), k, 3), np.nan, np.float16)
+    costs = np.full((len(rows), k), np.inf, np.float32)
+    for i, r in enumerate(rows):
+        if r[9] is not None:
+            ends[i], costs[i] = r[9][0].astype(np.float16), r[9][1]
+    return {"top_ends": ends, "top_costs": costs}
+
+
+def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False,
+                 labels: int = 0) -> None:
     from warp_sp.app.cli import apply_threads, init_warp_quietly
     from warp_sp.planners.registry import PlannerOptions, make_planner
     from warp_sp.core.config import RunConfig
@@ -99,7 +120,7 @@ def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, v
     _WORKER["threads"] = apply_threads(threads)
     _WORKER["config"] = cfg
     ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
-    _WORKER["planner"] = RecordingPlanner(make_planner("fop", n_grid, ev, PlannerOptions(box=cfg.box)))
+    _WORKER["planner"] = RecordingPlanner(make_planner("fop", n_grid, ev, PlannerOptions(box=cfg.box, keep_top=labels)))
     _WORKER["warm"] = False
 
 
@@ -162,7 +183,8 @@ def merge(out_dir: Path, split_of: dict) -> dict:
     """Merge parts/*.npz into samples.npz (train = 0, val = 1); returns counts."""
     parts = sorted((out_dir / "parts").glob("*.npz"))
     parts = [p for p in parts if not p.name.endswith(".tmp.npz")]
-    ids, cols = [], {k: [] for k in ("scenario_index", "step", "label", "frenet", "ego_pose", "split", "v_target")}
+    ids, cols = [], {k: [] for k in ("scenario_index", "step", "label", "frenet", "ego_pose", "split", "v_target",
+                                     "s_max", "n_feasible", "top_ends", "top_costs")}
     n_infeasible = 0
     for p in parts:
         sid = p.name[: -len(".npz")]
@@ -180,6 +202,9 @@ def merge(out_dir: Path, split_of: dict) -> dict:
         cols["frenet"].append(d["frenet"][ok])
         cols["ego_pose"].append(d["ego_pose"][ok])
         cols["v_target"].append(d["v_target"][ok] if "v_target" in d.files else np.full(m, np.nan, np.float32))
+        for k in ("s_max", "n_feasible", "top_ends", "top_costs"):  # recordings with the expert's top K
+            if k in d.files:
+                cols[k].append(d[k][ok])
         sp = {"train": 0, "val": 1, "test": 2}.get(split_of.get(sid, "train"), 0)
         cols["split"].append(np.full(m, sp, np.uint8))
     if not ids:
@@ -188,7 +213,7 @@ def merge(out_dir: Path, split_of: dict) -> dict:
                   "ego_pose": np.zeros((0, 3, 3), np.float32), "split": np.zeros(0, np.uint8),
                   "v_target": np.zeros(0, np.float32)}
     else:
-        arrays = {k: np.concatenate(v) for k, v in cols.items()}
+        arrays = {k: np.concatenate(v) for k, v in cols.items() if v and len(v) == len(ids)}
     np.savez_compressed(out_dir / "samples.npz", scenario_ids=np.array(ids), **arrays)
     counts = {"n_samples": int(len(arrays["step"])), "n_scenarios_with_samples": len(ids),
               "n_infeasible_cycles": n_infeasible,
@@ -257,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default=str(REPO / "datasets" / "expert"), metavar="DIR",
                     help="dataset folder (default: datasets/expert)")
     ap.add_argument("--workers", type=positive_int, default=2, metavar="K", help="worker processes (default: 2)")
+    ap.add_argument("--labels", type=int, default=16, metavar="K",
+                    help="keep K labels per cycle besides the expert's choice: the feasible end states within "
+                         "5 %% of its cost, stratified by rank (top_ends / top_costs in samples.npz; the "
+                         "near-optimal set a sampler can learn; warp_sp.planners.sampling.good_feasible); "
+                         "0: the choice only; default 16")
     ap.add_argument("--grid", type=positive_int, default=19040, metavar="N",
                     help="expert grid size: 19040 = 34 x 28 x 20 (default), or a cube k**3")
     ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios per split")
@@ -284,7 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
 def problem_of(scene, sid: str) -> dict:
     """problems/<id>.npz arrays of a built or cached scene, exactly as the recorder writes them."""
     from training.dataset import problem_arrays
-    return problem_arrays(scene.path, scene.v_target, scene.bev_origin, sid, scene.t_start, scene.n_steps)
+    pose = getattr(scene, "initial_pose", None)
+    return problem_arrays(scene.path, scene.v_target, scene.bev_origin, sid, scene.t_start, scene.n_steps,
+                          float(pose[3]) if pose is not None else float("nan"))
 
 
 def export_problems(cache_dir, out, ids) -> int:
@@ -328,6 +360,8 @@ def _main(argv=None) -> int:
         check_n("fop", args.grid)
     except ValueError as e:
         ap.error(f"argument --grid: {e}")
+    if args.labels < 0:
+        ap.error(f"argument --labels: must be an int >= 0, got {args.labels}")
     splits = [s.strip() for s in args.splits.split(",") if s.strip()]
     for sp in splits:
         if sp not in SPLITS:
@@ -393,7 +427,8 @@ def _main(argv=None) -> int:
     threads = thread_plan(args.threads, workers)
     man_path = out / "manifest.json"
     old = json.loads(man_path.read_text(encoding="utf-8")) if (args.resume and man_path.exists()) else {}
-    manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(),
+    manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(), "labels": args.labels,
+                "label_band": LABEL_BAND,
                 "command": ["training.record"] + list(argv if argv is not None else sys.argv[1:]),
                 "grid": asdict(grid), "grid_size": grid.size,
                 "cost_weights": asdict(cfg.weights), "config": config_to_dict(cfg), "splits": args.splits,
@@ -421,7 +456,8 @@ def _main(argv=None) -> int:
     runner_cfg = config_from_args(args, device=device, workers=workers, maxtasksperchild=50)
     driver_writes = runner_cfg.backend == "ray"  # Ray workers hand their files to the driver
     jobs = [(f, None if driver_writes else str(out), args.max_cycles) for f in todo]
-    spec = WorkerSpec(init=_init_worker, initargs=(args.grid, threads, device, cfg, args.verbose), job=_record_one,
+    spec = WorkerSpec(init=_init_worker, initargs=(args.grid, threads, device, cfg, args.verbose, args.labels),
+                      job=_record_one,
                       scenario_index=0)
     runner = TaskRunner(spec, runner_cfg)
     try:
@@ -539,12 +575,13 @@ def record_lockstep(args) -> int:
         todo = hashed_order(todo)
     items = scene_items(todo, cache)
     cfg = load_config(getattr(args, "config", None), cost=getattr(args, "cost", "ours"))
-    options = PlannerOptions(box=cfg.box)  # the expert: safety layer and speed-adaptive box, as the sweeps
+    options = PlannerOptions(box=cfg.box, keep_top=args.labels)  # the expert: safety layer, adaptive box, as the sweeps
     grid = SamplingGrid.for_n(args.grid, box=cfg.box)
     threads = getattr(args, "threads", None) or min(2, os.cpu_count() or 1)
     ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
     planner = make_planner("fop", args.grid, ev, options)
-    manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size,
+    manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size, "labels": args.labels,
+                "label_band": LABEL_BAND,
                 "bev_config": BevConfig().to_dict(),
                 "sampling_box": {"d_range": list(grid.d_range), "v_range": [grid.v_range[0], max(grid.v_range[1],
                                                                                                  options.speed_cap)],

@@ -107,6 +107,18 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--kl-free-nats", type=float, default=0.0,
                    help="free nats of the posterior against posterior collapse (0 = the paper's ELBO; ours)")
     p.add_argument("--beta-warmup-epochs", type=float, default=0.0, help="linear KL warm-up 0 -> beta over E epochs")
+    p.add_argument("--labels-per-scene", type=int, default=0, metavar="M",
+                   help="train on M labels per BEV, drawn from the expert's near-optimal set that the recorder "
+                        "keeps (top_ends / top_costs) with weights exp(-(c - c0) / (label_temp * c0)): the "
+                        "distribution of good end states, not only the argmin (ours; 0 = the argmin, the paper)")
+    p.add_argument("--label-temp", type=float, default=0.02,
+                   help="relative cost temperature of the label weights (inf: uniform over the set)")
+    p.add_argument("--gen-samples", type=int, default=1, metavar="S",
+                   help="prior samples of the gen term, a set distance to the M labels with S or M > 1 "
+                        "(CVAEConfig.gen_samples; ours; 1 = the paper's)")
+    p.add_argument("--mirror", type=float, default=0.0, metavar="P",
+                   help="mirror augmentation with probability P: the BEV flipped across the ego's axis, "
+                        "d -> -d in the labels and the ego state (ours; 0 = off)")
     p.add_argument("--select", default="auto",
                    choices=["auto", "offline", "val_prior_mse", "val_bestof_mse", "val_loss", "val_prior_mean_mse"],
                    help="validation metric (lower is better) that picks best.pt; auto = offline if --offline-val "
@@ -115,8 +127,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                    help="val_bestof_mse: per val example the smallest squared error of K prior samples (what SP "
                         "needs: one good sample among N); 0 = off")
     p.add_argument("--keep-epochs", action="store_true",
-                   help="also keep every validated epoch's fp16 weights as epochs/epoch_NNN_fp16.pt (for a later "
-                        "offline selection)")
+                   help="also keep every epoch's fp16 weights as epochs/epoch_NNN_fp16.pt, and those a time budget "
+                        "ended with as epochs/final_fp16.pt (for a later offline selection: training.coverage)")
     p.add_argument("--offline-val", type=int, default=0, metavar="N_FRAMES",
                    help="offline SP metrics on N val frames per validation (needs Warp and DIR/problems/)")
     p.add_argument("--offline-val-samples", type=int, default=64, help="prior samples per offline-val frame")
@@ -212,9 +224,52 @@ def _log(msg: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
+def unpack(batch, label_set: bool) -> tuple:
+    """A loader batch -> (bev, x (B, 3), label set (B, K, 3) or None, its weights (B, K) or None,
+    ego features or None), whatever the dataset's ``label_set`` / ``with_ego``."""
+    bev, x = batch[0], batch[1]
+    rest = list(batch[2:])
+    xset = wset = None
+    if label_set:
+        xset, wset = rest[0], rest[1]
+        rest = rest[2:]
+    return bev, x, xset, wset, (rest[0] if rest else None)
+
+
+def draw_labels(xset: torch.Tensor, wset: torch.Tensor, m: int, generator: torch.Generator) -> torch.Tensor:
+    """M labels per sample (B, M, 3), drawn with replacement from its set (B, K, 3) by weight (B, K)."""
+    idx = torch.multinomial(wset.float(), m, replacement=True, generator=generator)  # (B, M)
+    return torch.gather(xset, 1, idx[..., None].expand(-1, -1, 3))
+
+
+#: the ego features that change sign in the mirror image (``warp_sp.planners.cvae.ego_features``:
+#: s_d, s_dd, d, d_d[, v_target]): the lateral offset and its rate
+_MIRRORED_EGO = (2, 3)
+
+
+def mirror(bev: torch.Tensor, x: torch.Tensor, ego, p: float, generator: torch.Generator) -> tuple:
+    """Mirror augmentation: with probability p per sample, the scene reflected across the ego's
+    longitudinal axis.  The BEV (ego heading up, its left on the image's left, the ego on the
+    column boundary S / 2) flips its columns exactly; the labels' d (normalised over a box that is
+    symmetric in d) and the ego's d and d_d change sign."""
+    flip = torch.rand(bev.shape[0], generator=generator, device=bev.device) < p
+    if not bool(flip.any()):
+        return bev, x, ego
+    bev = torch.where(flip.view(-1, 1, 1, 1), bev.flip(-1), bev)
+    sign = torch.ones(x.shape[-1], device=x.device, dtype=x.dtype)
+    sign[0] = -1.0
+    fl = flip.view((-1,) + (1,) * (x.ndim - 1))
+    x = torch.where(fl, x * sign, x)
+    if ego is not None:
+        es = torch.ones(ego.shape[-1], device=ego.device, dtype=ego.dtype)
+        es[list(_MIRRORED_EGO)] = -1.0
+        ego = torch.where(flip.view(-1, 1), ego * es, ego)
+    return bev, x, ego
+
+
 @torch.no_grad()
 def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw: dict, seed: int,
-             progress: bool = False, max_batches: int = 0, best_of: int = 0) -> dict[str, Any]:
+             progress: bool = False, max_batches: int = 0, best_of: int = 0, label_set: bool = False) -> dict[str, Any]:
     """Validation: loss terms (beta_scale 1) and the MSE of prior samples / of the prior mean
     (over the first ``max_batches`` batches if > 0); with ``best_of`` K > 0 also
     ``val_bestof_mse``: the mean over examples of the smallest squared error (normalised, summed
@@ -232,11 +287,12 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
     if progress:
         from tqdm import tqdm
         it = tqdm(loader, desc="val", leave=False, mininterval=2.0, dynamic_ncols=True)
-    for k, (bev, x, *ego) in enumerate(it):
+    for k, batch in enumerate(it):
         if max_batches > 0 and k >= max_batches:
             break
+        bev, x, _, _, ego = unpack(batch, label_set)
         bev, x = bev.to(device, non_blocking=True), x.to(device, non_blocking=True)
-        ego = ego[0].to(device, non_blocking=True) if ego else None
+        ego = ego.to(device, non_blocking=True) if ego is not None else None
         b = x.shape[0]
         with torch.autocast(**autocast_kw):
             ctx = model.encode_context(bev, ego)
@@ -249,6 +305,7 @@ def evaluate(model: CVAE, loader: DataLoader, device: torch.device, autocast_kw:
                 xk = model.decode(z, ctx.repeat_interleave(best_of, 0)).float().view(b, best_of, 3)
                 bestof_sum += float(((xk - x[:, None].float()) ** 2).sum(-1).min(1).values.sum())
         xp = out["x_hat_p"].float()
+        xp = xp[:, 0] if xp.ndim == 3 else xp  # gen_samples > 1: the first prior sample
         for k in ("loss", "rec", "kl", "gen"):
             sums[k] += float(out[k]) * b
         sums["prior_mean_mse"] += float(((xm - x) ** 2).sum(-1).sum())
@@ -335,6 +392,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
     if args.lr_horizon == "budget" and not math.isfinite(budget):
         raise SystemExit("--lr-horizon budget needs --max-minutes M > 0")
+    if args.labels_per_scene < 0 or args.gen_samples < 1 or not 0.0 <= args.mirror <= 1.0 or not args.label_temp > 0:
+        raise SystemExit("--labels-per-scene must be >= 0, --gen-samples >= 1, --mirror in [0, 1], --label-temp > 0")
     if args.ego_v_target and not args.ego_state:
         raise SystemExit("--ego-v-target needs --ego-state")
     if select == "val_bestof_mse" and args.val_best_of <= 0:
@@ -401,7 +460,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         config = CVAEConfig(in_channels=c, image_size=s, n_bev_tokens=(s // 32) ** 2, width_mult=args.width_mult,
                             n_blocks=args.n_blocks, dropout=args.dropout, prior=preset["prior"],
                             gen_weight=preset["gen_weight"], beta=args.beta, ego_state=args.ego_state,
-                            kl_free_nats=args.kl_free_nats, ego_v_target=args.ego_v_target, box_lo=box_lo, box_hi=box_hi, bev=bev)
+                            kl_free_nats=args.kl_free_nats, ego_v_target=args.ego_v_target, box_lo=box_lo, box_hi=box_hi, bev=bev,
+                            gen_samples=args.gen_samples)
         model = CVAE(config)
         if args.init_resnet:
             load_resnet18_weights(model, args.init_resnet)
@@ -419,10 +479,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             raise CheckpointError(f"{last_path}: sampling box {config.box_lo}..{config.box_hi} differs from the "
                                   f"dataset's {box_lo}..{box_hi}")
         model.train()
+    label_set = args.labels_per_scene > 0
     train_ds = ExpertDataset(args.data, "train", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
-                             with_ego=config.ego_state, with_v_target=config.ego_v_target)
+                             with_ego=config.ego_state, with_v_target=config.ego_v_target, label_set=label_set,
+                             label_temp=args.label_temp)
     val_ds = ExpertDataset(args.data, "val", render_fn=render_fn, box_lo=config.box_lo, box_hi=config.box_hi,
-                           with_ego=config.ego_state, with_v_target=config.ego_v_target)
+                           with_ego=config.ego_state, with_v_target=config.ego_v_target, label_set=label_set,
+                           label_temp=args.label_temp)
+    if label_set and train_ds.set_norm.shape[1] == 1:
+        _log(f"--labels-per-scene {args.labels_per_scene}: {args.data} has no recorded label sets (recorder "
+             f"--labels K); every draw is the argmin")
     raw = model.to(device)
     if args.channels_last:
         raw = raw.to(memory_format=torch.channels_last)
@@ -459,6 +525,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     batches_per_epoch = min(full_batches, args.max_train_batches) if args.max_train_batches > 0 else full_batches
     total_steps = batches_per_epoch * args.epochs
     warmup = int(round(args.warmup_frac * total_steps))
+
+    aug_gen = torch.Generator(device=device).manual_seed(args.seed + 4242)  # label draws and mirroring
 
     # -- optimiser -----------------------------------------------------------------------------
     opt = torch.optim.AdamW(_param_groups(raw, args.weight_decay), lr=args.lr, betas=(0.9, 0.999))
@@ -545,7 +613,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     stopped = True
                     break
                 try:
-                    bev_b, x, *ego = next(it)
+                    bev_b, x, xset, wset, ego = unpack(next(it), label_set)
                 except StopIteration:
                     break
                 if bi == start:  # the step rate is timed from the first batch: not the loader's start-up
@@ -560,7 +628,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 beta_scale = min(1.0, frac / args.beta_warmup_epochs) if args.beta_warmup_epochs > 0 else 1.0
                 bev_b = bev_b.to(device, non_blocking=True)
                 x = x.to(device, non_blocking=True)
-                ego = ego[0].to(device, non_blocking=True) if ego else None
+                ego = ego.to(device, non_blocking=True) if ego is not None else None
+                if label_set:  # M labels per BEV from its near-optimal set
+                    x = draw_labels(xset.to(device, non_blocking=True), wset.to(device, non_blocking=True),
+                                    args.labels_per_scene, aug_gen)
+                if args.mirror > 0:
+                    bev_b, x, ego = mirror(bev_b, x, ego, args.mirror, aug_gen)
                 with torch.autocast(**autocast_kw):
                     out = fwd(bev_b, x, beta_scale=torch.tensor(beta_scale, device=device) if args.compile else beta_scale,
                               ego=ego)
@@ -615,6 +688,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             n_steps_ep, train_time = 0, 0.0
         if stopped:
             _save_last(args.out, raw, opt, scaler, state, args_d)
+            if args.keep_epochs:  # the weights the budget ended with (with --lr-horizon budget: at the low rate)
+                os.makedirs(os.path.join(args.out, "epochs"), exist_ok=True)
+                save_checkpoint(os.path.join(args.out, "epochs", "final_fp16.pt"), raw, raw.config,
+                                {"epoch": epoch + state["step_in_epoch"] / max(1, batches_per_epoch),
+                                 "metric": select, "args": args_d, "stopped_on_budget": True}, fp16=True)
             rate = args.batch_size / timing["mean_step"] if timing["mean_step"] > 0 else float("nan")
             _log(f"time budget reached at epoch {epoch + 1} step {state['step_in_epoch']}/{batches_per_epoch} "
                  f"({(time.time() - t_start) / 60:.1f} min, {rate:.0f} samples/s): saved {last_path}; "
@@ -631,7 +709,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if do_val:
             tv = time.time()
             rec.update(evaluate(raw, val_loader, device, autocast_kw, args.seed, progress, args.max_val_batches,
-                                best_of=args.val_best_of))
+                                best_of=args.val_best_of, label_set=label_set))
             if oval is not None:
                 rec.update(oval(raw, device))
             last_val_s = time.time() - tv
@@ -650,7 +728,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "args": args_d}
             save_checkpoint(os.path.join(args.out, "best.pt"), raw, raw.config, meta)
             save_checkpoint(os.path.join(args.out, "best_fp16.pt"), raw, raw.config, meta, fp16=True)
-        if args.keep_epochs and do_val:
+        if args.keep_epochs:
             os.makedirs(os.path.join(args.out, "epochs"), exist_ok=True)
             save_checkpoint(os.path.join(args.out, "epochs", f"epoch_{epoch + 1:03d}_fp16.pt"), raw, raw.config,
                             {"epoch": epoch + 1, "metric": select, "record": rec, "args": args_d}, fp16=True)

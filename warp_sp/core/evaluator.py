@@ -90,7 +90,10 @@ def prepare_kernels(device: str = "cpu", announce=None) -> dict:
 
     init_warp()
     dev = wp.get_device(device)
-    from warp._src import context as _ctx  # Warp's module registry (Warp 1.5 and 1.20 alike)
+    try:  # Warp's module registry: warp._src.context in newer Warp, warp.context in 1.5
+        from warp._src import context as _ctx
+    except ImportError:
+        import warp.context as _ctx
 
     mods = [importlib.import_module(name) and _ctx.get_module(name) for name in KERNEL_MODULES]
     dims = (1,) if dev.is_cpu else (256, 128, 64)  # CPU launches run at 1; small CUDA passes at 128, 64

@@ -102,6 +102,14 @@ class CVAEConfig:
         the goal timing changes per cycle) as a 5th ego feature.  Not in the paper: the expert's
         label depends on it and the BEV does not show it (a 28 m/s motorway target and a 13.5 m/s
         urban one look alike), so a model without it guesses the speed regime.
+    gen_samples: S prior samples per example in the gen term, which becomes the symmetric set
+        distance between the S decoded prior samples and the example's M labels (``CVAE.losses``
+        with labels (B, M, 3)): 0.5 * (mean over labels of the squared error to the nearest sample
+        + mean over samples of the squared error to the nearest label).  With S = M = 1 it is the
+        paper's |x_hat(z_p) - x|^2.  Not in the paper: with several labels per scene (the expert's
+        near-optimal set, ``warp_sp.planners.sampling.good_feasible``) the paper's term is smallest
+        for a prior that decodes every sample to the labels' mean, the collapse it should prevent;
+        the set distance is smallest for samples that cover the labels.
     """
 
     in_channels: int = 3
@@ -124,6 +132,7 @@ class CVAEConfig:
     kl_free_nats: float = 0.0  # beyond the paper: free nats of the posterior (0 = plain ELBO)
     ego_v_target: bool = False  # beyond the paper: v_target as one more ego feature (needs ego_state)
     bev: tuple = ()  # BevConfig.to_dict() as sorted (field, value) pairs; () = legacy default
+    gen_samples: int = 1  # beyond the paper: prior samples of the set-valued gen term (1 = the paper's)
 
     def __post_init__(self) -> None:
         def check(cond: bool, msg: str) -> None:
@@ -175,6 +184,8 @@ class CVAEConfig:
         check(is_num(self.kl_free_nats) and self.kl_free_nats >= 0,
               f"kl_free_nats must be >= 0, got {self.kl_free_nats!r}")
         check(isinstance(self.ego_v_target, bool), f"ego_v_target must be a bool, got {self.ego_v_target!r}")
+        check(is_int(self.gen_samples) and self.gen_samples >= 1,
+              f"gen_samples must be an int >= 1, got {self.gen_samples!r}")
         check(self.ego_state or not self.ego_v_target, "ego_v_target needs ego_state")
         for name in ("box_lo", "box_hi"):
             v = getattr(self, name)
@@ -409,7 +420,7 @@ def gaussian_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, 
 # CVAE
 # ----------------------------------------------------------------------------------------------
 #: Config fields added after CHECKPOINT_VERSION 1, and the value older checkpoints imply.
-_ADDED_FIELDS = {"ego_state": False, "bev": (), "kl_free_nats": 0.0, "ego_v_target": False}
+_ADDED_FIELDS = {"ego_state": False, "bev": (), "kl_free_nats": 0.0, "ego_v_target": False, "gen_samples": 1}
 
 #: Scale of the ego-state features (s_d [m/s], s_dd [m/s^2], d [m], d_d [m/s]) -> about unit range.
 EGO_SCALE = (14.0, 3.0, 1.7, 1.0)
@@ -570,29 +581,52 @@ class CVAE(nn.Module):
 
     def losses(self, ctx: torch.Tensor, x_norm: torch.Tensor, beta_scale: float | torch.Tensor = 1.0,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """forward() after encode_context: the same dict from context tokens (B, T, E)."""
+        """forward() after encode_context: the same dict from context tokens (B, T, E).
+
+        x_norm: normalised labels (B, 3), or (B, M, 3) for M labels per scene (the expert's
+        near-optimal set).  With M labels the ELBO terms (rec, KL) are averaged over the B * M
+        (scene, label) pairs, each label with its own posterior sample against the scene's prior,
+        and gen is the set distance of ``config.gen_samples`` prior samples to the M labels (see
+        CVAEConfig.gen_samples).  x_hat_q is then (B, M, 3), x_hat_p (B, S, 3) with S > 1."""
         cfg = self.config
         x_norm = x_norm.to(ctx.device, non_blocking=True).float()
-        mu_q, lv_q = self.posterior(x_norm, ctx)
+        multi = x_norm.ndim == 3
+        b = ctx.shape[0]
+        m = x_norm.shape[1] if multi else 1
+        xs = x_norm.reshape(b * m, 3)
+        ctx_m = ctx.repeat_interleave(m, 0) if m > 1 else ctx
+        mu_q, lv_q = self.posterior(xs, ctx_m)
         mu_p, lv_p = self.prior(ctx)
-        x_hat_q = self.decode(self.reparameterize(mu_q, lv_q, generator), ctx)
+        mu_pm, lv_pm = (mu_p.repeat_interleave(m, 0), lv_p.repeat_interleave(m, 0)) if m > 1 else (mu_p, lv_p)
+        x_hat_q = self.decode(self.reparameterize(mu_q, lv_q, generator), ctx_m)
+        S = cfg.gen_samples
+        mu_s, lv_s, ctx_s = ((mu_p.repeat_interleave(S, 0), lv_p.repeat_interleave(S, 0), ctx.repeat_interleave(S, 0))
+                             if S > 1 else (mu_p, lv_p, ctx))
         if cfg.gen_weight > 0:
-            x_hat_p = self.decode(self.reparameterize(mu_p, lv_p, generator), ctx)
+            x_hat_p = self.decode(self.reparameterize(mu_s, lv_s, generator), ctx_s)
         else:
             with torch.no_grad():
-                x_hat_p = self.decode(self.reparameterize(mu_p.detach(), lv_p.detach(), generator), ctx.detach())
-        rec = ((x_hat_q.float() - x_norm) ** 2).sum(-1).mean()
-        gen = ((x_hat_p.float() - x_norm) ** 2).sum(-1).mean()
-        kl = gaussian_kl(mu_q.float(), lv_q.float(), mu_p.float(), lv_p.float()).mean()
+                x_hat_p = self.decode(self.reparameterize(mu_s.detach(), lv_s.detach(), generator), ctx_s.detach())
+        rec = ((x_hat_q.float() - xs) ** 2).sum(-1).mean()
+        if S == 1 and m == 1:
+            gen = ((x_hat_p.float() - xs) ** 2).sum(-1).mean()
+        else:  # the symmetric set distance of the S samples and the M labels of each scene
+            d2 = ((x_hat_p.float().view(b, S, 1, 3) - x_norm.view(b, 1, m, 3)) ** 2).sum(-1)  # (B, S, M)
+            gen = 0.5 * (d2.min(1).values.mean() + d2.min(2).values.mean())
+        kl = gaussian_kl(mu_q.float(), lv_q.float(), mu_pm.float(), lv_pm.float()).mean()
         if cfg.kl_free_nats > 0:
             # the same gradient as kl above the threshold; below it only the prior is pulled
-            kl_prior = gaussian_kl(mu_q.detach().float(), lv_q.detach().float(), mu_p.float(), lv_p.float()).mean()
-            kl_post = gaussian_kl(mu_q.float(), lv_q.float(), mu_p.detach().float(), lv_p.detach().float()).mean()
+            kl_prior = gaussian_kl(mu_q.detach().float(), lv_q.detach().float(), mu_pm.float(), lv_pm.float()).mean()
+            kl_post = gaussian_kl(mu_q.float(), lv_q.float(), mu_pm.detach().float(), lv_pm.detach().float()).mean()
             kl_term = kl_prior + torch.clamp(kl_post, min=cfg.kl_free_nats) - kl_prior.detach()
         else:
             kl_term = kl
         bs = beta_scale if isinstance(beta_scale, torch.Tensor) else float(beta_scale)  # tensor: no recompiles
         loss = rec + (cfg.beta * bs) * kl_term + (cfg.gen_weight * gen if cfg.gen_weight > 0 else 0.0)
+        if multi:
+            x_hat_q = x_hat_q.view(b, m, 3)
+        if S > 1:
+            x_hat_p = x_hat_p.view(b, S, 3)
         return dict(loss=loss, rec=rec, kl=kl, gen=gen, x_hat_q=x_hat_q, x_hat_p=x_hat_p,
                     mu_q=mu_q, logvar_q=lv_q, mu_p=mu_p, logvar_p=lv_p)
 
@@ -645,6 +679,17 @@ class CVAE(nn.Module):
         mu, lv = self.prior(ctx)  # (1, latent)
         z = mu + torch.exp(0.5 * lv) * eps.to(mu.dtype)
         return self.denormalize_x(self.decode(z, ctx).float(), clip=clip)
+
+    def decode_prior_batch(self, ctx: torch.Tensor, eps: torch.Tensor, clip: bool = True) -> torch.Tensor:
+        """:meth:`decode_prior` for P scenes at once: ctx (P, T, E), eps (P, n, latent_dim) noise
+        (already scaled by a temperature) -> (P, n, 3) float32 SI units.  What the lockstep's SP
+        proposals and the offline coverage run; a batched decode rounds differently from P single
+        ones (about 1e-6)."""
+        p, n = eps.shape[0], eps.shape[1]
+        mu, lv = self.prior(ctx)  # (P, latent)
+        z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps.to(mu.dtype)
+        x = self.decode(z.reshape(p * n, -1), ctx.repeat_interleave(n, 0)).float()
+        return self.denormalize_x(x, clip=clip).reshape(p, n, 3)
 
     def sample_from_noise(self, bev: torch.Tensor, eps: torch.Tensor, ego: torch.Tensor | None = None,
                           clip: bool = True) -> torch.Tensor:

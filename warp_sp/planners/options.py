@@ -22,6 +22,19 @@ REFINE_WHEN = ("always", "fallback")
 #: p_B a little more but cost more.
 SP_TEMPERATURE = 2.0
 
+#: SP's default share of uniform samples among its N (``PlannerOptions.sp_uniform_share``; ours).
+#: Chosen on the validation split with the offline coverage (``python -m training.coverage``,
+#: sampler ``mix:SHARE:CKPT``): see docs/results.md.
+SP_UNIFORM_SHARE = 0.25
+
+#: the expert labels' cost band (``PlannerOptions.label_band``): end states within 5 % of the
+#: cycle's cheapest feasible cost count as "almost as good" (``planners.sampling.good_feasible``)
+LABEL_BAND = 0.05
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -44,7 +57,13 @@ class PlannerOptions:
       ``SP_TEMPERATURE`` = 2; 1 = the paper's sampler).
     sp_refine: SP's refinement steps around the chosen end state (ours, ``SamplingPlanner.refine``;
       0 = none, the paper's SP).
-    sp_refine_when: "always" (every cycle) or "fallback" (only cycles the fallback planned)."""
+    sp_refine_when: "always" (every cycle) or "fallback" (only cycles the fallback planned).
+    sp_uniform_share: the share of SP's N samples drawn uniformly in the scene's box instead of
+      from the CVAE (ours, ``SP_UNIFORM_SHARE``; 0 = the paper's SP): a defensive mixture, so that
+      the cycles where the CVAE puts every sample in an infeasible region still have feasible
+      candidates (``warp_sp.planners.sparse.MixtureSampler``).
+    keep_top / label_band: grid planners report up to ``keep_top`` labels per cycle (the
+      recorder's; 0 = none): the feasible end states within ``label_band`` of the cheapest."""
 
     box: SamplingGrid = SAMPLING_BOX
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -57,6 +76,9 @@ class PlannerOptions:
     sp_temperature: float = SP_TEMPERATURE
     sp_refine: int = 0
     sp_refine_when: str = "always"
+    sp_uniform_share: float = SP_UNIFORM_SHARE
+    keep_top: int = 0  # report K labels per cycle, PlanResult.info["top"] (planners.sampling.good_feasible)
+    label_band: float = LABEL_BAND  # the labels' cost band, relative to the cycle's cheapest feasible
 
     def __post_init__(self) -> None:
         _check(isinstance(self.box, SamplingGrid), "PlannerOptions.box must be a SamplingGrid")
@@ -67,6 +89,12 @@ class PlannerOptions:
                and self.sp_temperature > 0, "PlannerOptions.sp_temperature must be a number > 0")
         _check(isinstance(self.sp_refine, int) and not isinstance(self.sp_refine, bool) and self.sp_refine >= 0,
                "PlannerOptions.sp_refine must be an int >= 0")
+        _check(isinstance(self.keep_top, int) and not isinstance(self.keep_top, bool) and self.keep_top >= 0,
+               "PlannerOptions.keep_top must be an int >= 0")
+        _check(_is_num(self.label_band) and math.isfinite(self.label_band) and self.label_band >= 0,
+               "PlannerOptions.label_band must be a number >= 0")
+        _check(_is_num(self.sp_uniform_share) and 0.0 <= self.sp_uniform_share <= 1.0,
+               "PlannerOptions.sp_uniform_share must be a number in [0, 1]")
         _check(self.sp_refine_when in REFINE_WHEN, f"PlannerOptions.sp_refine_when must be one of {REFINE_WHEN}")
         _check(math.isfinite(self.speed_cap) and self.speed_cap >= self.box.v_range[1],
                "PlannerOptions.speed_cap must be >= the box's top speed")
@@ -96,7 +124,9 @@ class PlannerOptions:
                 "fallback_n": self.fallback_n, "adaptive_speed": self.adaptive_speed,
                 "speed_margin": self.speed_margin, "speed_cap": self.speed_cap, "warm_start": self.warm_start,
                 "sp_temperature": self.sp_temperature, "sp_refine": self.sp_refine,
-                "sp_refine_when": self.sp_refine_when}
+                "sp_refine_when": self.sp_refine_when, "sp_uniform_share": self.sp_uniform_share,
+                "keep_top": self.keep_top,
+                "label_band": self.label_band}
 
 
-__all__ = ["PlannerOptions", "SP_TEMPERATURE", "REFINE_WHEN"]
+__all__ = ["LABEL_BAND", "PlannerOptions", "SP_TEMPERATURE", "SP_UNIFORM_SHARE", "REFINE_WHEN"]

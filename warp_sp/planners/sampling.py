@@ -7,6 +7,7 @@ and has its own planner class on the same evaluator.
 """
 from __future__ import annotations
 
+import math
 import time
 from typing import Optional
 
@@ -15,7 +16,7 @@ import numpy as np
 from ..core.evaluator import BatchEvaluator, GridFactors, factorize
 from ..core.params import SamplingGrid
 from .base import PlanContext, PlanResult, Sampler
-from .options import REFINE_WHEN, PlannerOptions
+from .options import LABEL_BAND, REFINE_WHEN, PlannerOptions
 
 
 class GridSampler:
@@ -79,11 +80,17 @@ class SamplingPlanner:
     state 0.1 s later), so a plan that stays good is not lost when the samples miss it.
     """
 
+    _last_candidates = None  # the candidates of the last pass (``keep_top``)
+
     def __init__(self, sampler: Sampler, evaluator: BatchEvaluator, fallback: Optional[Sampler] = None,
                  name: Optional[str] = None, warm_start: bool = False, refine: int = 0,
-                 refine_box: Optional[SamplingGrid] = None, refine_when: str = "always"):
+                 refine_box: Optional[SamplingGrid] = None, refine_when: str = "always", keep_top: int = 0,
+                 label_band: float = LABEL_BAND):
         if not (isinstance(refine, int) and refine >= 0):
             raise ValueError(f"refine must be an int >= 0, got {refine!r}")
+        if not (isinstance(keep_top, int) and keep_top >= 0):
+            raise ValueError(f"keep_top must be an int >= 0, got {keep_top!r}")
+        self.keep_top, self.label_band = keep_top, float(label_band)
         if refine_when not in REFINE_WHEN:
             raise ValueError(f"refine_when must be one of {REFINE_WHEN}, got {refine_when!r}")
         self.refine_when = refine_when
@@ -139,6 +146,7 @@ class SamplingPlanner:
         if self.warm_start and sampler is self.sampler:
             cand = self._with_previous_end(cand, ctx)
         timings[f"{key}sample"] = time.perf_counter() - t
+        self._last_candidates = cand
         for k, v in getattr(sampler, "last_timings", {}).items():
             timings[f"{key}{k}"] = v
         t = time.perf_counter()
@@ -161,6 +169,10 @@ class SamplingPlanner:
         timings["setup"] = time.perf_counter() - t
         # 2-4. propose, evaluate, select
         res, best, n_eval, n_feas = self._propose_evaluate_select(self.sampler, ctx, timings, "")
+        info = {}
+        if self.keep_top:  # labels: the near-optimal feasible set of the sampler's own pass
+            ends, costs = good_feasible(res.cost, self._last_candidates, self.keep_top, self.label_band)
+            info["top"] = (ends[0], costs[0])
         fallback = False
         # 5. fallback
         if best.index[0] < 0 and self.fallback is not None:
@@ -184,10 +196,52 @@ class SamplingPlanner:
             timings["refine"] = time.perf_counter() - t
         if best.index[0] < 0:
             return PlanResult(success=False, n_evaluated=n_eval, n_validated=n_eval, n_feasible=n_feas,
-                              fallback=fallback, timings=timings)
+                              fallback=fallback, timings=timings, info=info)
         return PlanResult(success=True, trajectory=best.trajectory(0), end_state=best.end_state[0].copy(),
                           cost=float(best.cost[0]), terms=best.terms[0].copy(), n_evaluated=n_eval,
-                          n_validated=n_eval, n_feasible=n_feas, fallback=fallback, timings=timings)
+                          n_validated=n_eval, n_feasible=n_feas, fallback=fallback, timings=timings, info=info)
+
+
+def good_feasible(cost, cand, k: int, band: float = LABEL_BAND) -> tuple:
+    """Up to k labels per problem of one pass: the near-optimal feasible set, stratified by rank.
+
+    The feasible candidates whose cost is within ``band`` (relative) of the problem's cheapest,
+    c <= c0 + band * |c0|, are sorted by cost; of these m, the k at evenly spaced ranks
+    round(i * (m - 1) / (k - 1)), i = 0..k-1, are kept (all m when m <= k).  Rank 0, the argmin,
+    always comes first.  So the labels spread over the set of end states that are almost as good
+    as the expert's choice, weighted as that set is, not over the argmin's nearest grid neighbours
+    (the 32 cheapest of 19,040 span about 0.1 m, 0.2 m/s and 0.1 s; the 5 % set 0.3 m, 0.4 m/s,
+    0.4 s).  Deterministic: no random draw, so lockstep and per-scenario recordings agree.
+
+    cost: the pass's (N,) or (P, N) costs (+inf where infeasible; NumPy or torch); cand: its (N, 3)
+    or (P, N, 3) candidates.  Returns ends (P, k, 3) float32 (NaN past a problem's m) and costs
+    (P, k) float32 (+inf there), cheapest first."""
+    if not (isinstance(k, int) and k >= 1):
+        raise ValueError(f"good_feasible: k must be an int >= 1, got {k!r}")
+    if not (math.isfinite(band) and band >= 0):
+        raise ValueError(f"good_feasible: band must be a number >= 0, got {band!r}")
+    if hasattr(cost, "detach"):
+        import torch
+        vals, idx = torch.sort(cost.detach().reshape(-1, cost.shape[-1]).float(), dim=1, stable=True)
+        vals, idx = vals.cpu().numpy(), idx.cpu().numpy()
+    else:
+        c = np.asarray(cost, np.float32).reshape(-1, np.shape(cost)[-1])
+        idx = np.argsort(c, axis=1, kind="stable")
+        vals = np.take_along_axis(c, idx, 1)
+    x = cand.detach().cpu().numpy() if hasattr(cand, "detach") else np.asarray(cand)
+    x = x.reshape((-1,) + x.shape[-2:]) if x.ndim == 3 else x[None]
+    P = len(vals)
+    ends = np.full((P, k, 3), np.nan, np.float32)
+    costs = np.full((P, k), np.inf, np.float32)
+    for p in range(P):
+        c0 = vals[p, 0]
+        if not np.isfinite(c0):
+            continue
+        m = int(np.searchsorted(vals[p], c0 + band * abs(c0), side="right"))
+        ranks = np.arange(m) if m <= k else np.unique(np.round(np.linspace(0, m - 1, k)).astype(np.int64))
+        ends[p, :len(ranks)] = x[p if len(x) == P else 0, idx[p, ranks]]
+        costs[p, :len(ranks)] = vals[p, ranks]
+    return ends, costs
 
 
 def with_previous_end(cand, ctxs: list):
@@ -212,4 +266,5 @@ def make_fop(n: int, evaluator: BatchEvaluator, options: Optional[PlannerOptions
     over ``options.box`` (default ``PlannerOptions()``: the paper's box).  The planner alone: the
     registry's ``make_planner("fop", ...)`` adds the per-scene box and the safety layer."""
     options = options or PlannerOptions()
-    return SamplingPlanner(GridSampler(options.grid(n)), evaluator, name=f"FOP-{n}")
+    return SamplingPlanner(GridSampler(options.grid(n)), evaluator, name=f"FOP-{n}", keep_top=options.keep_top,
+                           label_band=options.label_band)

@@ -236,6 +236,13 @@ class CVAESampler:
         return x.contiguous()
 
 
+def uniform_count(n: int, share: float) -> int:
+    """How many of SP's n samples are uniform ones at a uniform share (``PlannerOptions.sp_uniform_share``):
+    round(share * n), and at most n - 1 while share < 1 (at least one CVAE sample)."""
+    k = int(round(share * n))
+    return min(k, n - 1) if share < 1.0 else n
+
+
 def cvae_propose_batch(samplers: list, ctxs: list, exact: bool = False):
     """SP proposals of P scenarios: each slot's BEV stack rendered by its own ``CVAESampler``,
     the P stacks encoded as one batch, N latents per scenario drawn from the slot's own generator
@@ -262,17 +269,57 @@ def cvae_propose_batch(samplers: list, ctxs: list, exact: bool = False):
         model.eval()
         try:
             ctx = model.encode_context(bev_t, ego)  # (P, T, E)
-            mu, lv = model.prior(ctx)  # (P, latent)
-            eps = torch.stack([s.draw_noise() for s in samplers]).to(mu.dtype)
-            z = mu[:, None] + torch.exp(0.5 * lv)[:, None] * eps  # (P, N, latent)
+            eps = torch.stack([s.draw_noise() for s in samplers])  # (P, N, latent)
             P = len(samplers)
-            x = model.denormalize_x(model.decode(z.reshape(P * n, -1), ctx.repeat_interleave(n, 0)).float(),
-                                    clip=True)
+            x = model.decode_prior_batch(ctx, eps, clip=True)
         finally:
             model.train(was_training)
         if x.device.type == "cuda":
             torch.cuda.synchronize(x.device)
     return x.reshape(P, n, 3).contiguous()
+
+
+class MixtureSampler:
+    """SP's defensive mixture (ours): N = n_cvae + n_uniform samples per cycle, the CVAE's first
+    and then uniform ones in the scene's sampling box (``warp_sp.planners.uniform.UniformSampler``,
+    seeded per scenario).  A CVAE that is confidently wrong puts all its samples in one infeasible
+    region; the uniform share keeps a few candidates spread over the box, so the cycle seldom
+    needs the fallback grid, while the CVAE's samples keep the cost low (defensive importance
+    sampling).  Lockstep: ``propose_batch`` batches the CVAE part as ``cvae_propose_batch`` does
+    and draws each slot's uniform part from that slot's own stream."""
+
+    def __init__(self, cvae: CVAESampler, uniform):
+        self.cvae, self.uniform = cvae, uniform
+        self.n = cvae.n + uniform.n
+        self.name = f"cvae{cvae.n}+uniform{uniform.n}"
+
+    def __getattr__(self, name):  # the CVAE sampler's settings (model, bev_config, temperature, graph, ...)
+        if name == "cvae":
+            raise AttributeError(name)
+        return getattr(self.cvae, name)
+
+    def reset(self) -> None:
+        self.cvae.reset()
+        self.uniform.reset()
+
+    def slot_copy(self) -> "MixtureSampler":
+        return MixtureSampler(self.cvae.slot_copy(), self.uniform.slot_copy())
+
+    def warm_up(self, ctx) -> None:
+        hook = getattr(self.cvae, "warm_up", None)
+        if hook is not None:
+            hook(ctx)
+
+    def propose(self, ctx: PlanContext):
+        x = self.cvae.propose(ctx)
+        u = torch.from_numpy(self.uniform.propose(ctx)).to(x.device)
+        return torch.cat([x, u], 0)
+
+    @staticmethod
+    def propose_batch(samplers: list, ctxs: list, exact: bool = False):
+        x = cvae_propose_batch([s.cvae for s in samplers], ctxs, exact)  # (P, n_cvae, 3)
+        u = torch.from_numpy(np.stack([s.uniform.propose(c) for s, c in zip(samplers, ctxs)])).to(x.device)
+        return torch.cat([x, u], 1).contiguous()
 
 
 _MODELS: dict = {}  # (checkpoint, torch device) -> CVAE: one model per checkpoint and device, shared by every SP planner
@@ -310,8 +357,13 @@ def make_sparse_planner(n: int, evaluator: BatchEvaluator, options: Optional[Pla
                               f"accepts 0 < T <= max_horizon = {evaluator.config.max_horizon:g} s")
     if bev_config is not None:
         check_bev_contract(cfg, bev_config, source)
-    sampler = CVAESampler(model, n, bev_config=bev_config, include_mean=include_mean, graph=graph,
-                          temperature=float(options.sp_temperature))
+    k = uniform_count(n, float(options.sp_uniform_share))
+    sampler = CVAESampler(model, n - k, bev_config=bev_config, include_mean=include_mean, graph=graph,
+                          temperature=float(options.sp_temperature)) if k < n else None
+    if k:
+        from .uniform import UniformSampler
+        uni = UniformSampler(k, options.box, seed=1)
+        sampler = uni if sampler is None else MixtureSampler(sampler, uni)
     fallback = GridSampler(options.grid(options.fallback_n)) if options.fallback_n else None
     return SamplingPlanner(sampler, evaluator, fallback=fallback, name=f"SP-{n}", warm_start=options.warm_start,
                            refine=options.sp_refine, refine_box=options.box, refine_when=options.sp_refine_when)

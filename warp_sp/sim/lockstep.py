@@ -227,6 +227,10 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
     out = "torch" if hasattr(cand, "detach") or not ev.device.is_cpu else "numpy"
     res = ev.evaluate(cand, factors=factors, output=out, validate=check)
     ch = _select(res, P)
+    top = None
+    if getattr(planner, "keep_top", 0):  # SamplingPlanner.keep_top: the labels of the sampler's own pass
+        from ..planners.sampling import good_feasible
+        top = good_feasible(res.cost.reshape(P, -1), rows, planner.keep_top, planner.label_band)
     tick("evaluate", t)
     ends = _rows(rows, ch.best, P)
     n_eval = np.full(P, ch.n_eval, np.int64)
@@ -279,14 +283,15 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
         tick("rollout", t)
     results = []
     for p in range(P):
+        info = {} if top is None else {"top": (top[0][p], top[1][p])}
         if not ok[p]:
             results.append(PlanResult(success=False, n_evaluated=int(n_eval[p]), n_validated=int(n_eval[p]),
-                                      n_feasible=int(n_feas[p]), fallback=bool(fallback[p]), timings={}))
+                                      n_feasible=int(n_feas[p]), fallback=bool(fallback[p]), timings={}, info=info))
         else:
             results.append(PlanResult(success=True, trajectory=trajs[p], end_state=ends[p].copy(),
                                       cost=float(ch.cost[p]), terms=ch.terms[p].copy(), n_evaluated=int(n_eval[p]),
                                       n_validated=int(n_eval[p]), n_feasible=int(n_feas[p]),
-                                      fallback=bool(fallback[p]), timings={}))
+                                      fallback=bool(fallback[p]), timings={}, info=info))
     return results
 
 
