@@ -10,7 +10,9 @@ file and a summary (success rate, mean J_total, mean / p95 cycle time), and writ
     plots/<id>.png   with --plot: the run and one cycle's candidate set (--plot-cycle)
     plots/<id>.gif   with --animate: one frame per cycle (.mp4 with --animate mp4 and ffmpeg)
 
-``--export-solution DIR`` writes each executed trajectory as a CommonRoad solution XML.
+``--export-solution DIR`` writes each executed trajectory as a CommonRoad solution XML;
+``--validate commonroad`` checks each executed run with CommonRoad's collision and feasibility
+checkers (``warp_sp.app.validate``; the record gets ``cr_valid`` and its parts).
 The planner is warmed up (one throw-away cycle on the first scene) before any cycle is timed.
 Exit status: 0 when at least one scenario succeeded, 3 when every one was skipped or failed,
 2 for bad arguments.
@@ -61,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write <out>/plots/<scenario>.gif (or .mp4, needs ffmpeg), one frame per cycle")
     ap.add_argument("--export-solution", default=None, metavar="DIR",
                     help="write each executed trajectory as a CommonRoad solution XML into DIR")
+    from warp_sp.app.validate import add_validate_argument
+    add_validate_argument(ap)
     add_common_args(ap)
     return ap
 
@@ -112,6 +116,9 @@ def _main(argv=None) -> int:
         from matplotlib import animation
         if not animation.writers.is_available("ffmpeg"):
             raise CliError("--animate mp4: ffmpeg is not on the PATH; use --animate (gif)")
+    if args.validate == "commonroad":
+        from warp_sp.app.validate import check_available
+        check_available()  # the extra is installed, or one line
     files = scenario_files(args.scenarios, args.limit)
     label = f"{planner_labels()[args.planner]}-{args.n}"
     default = RUNS / "closed_loop" / f"{_dt.date.today().isoformat()}_{args.planner}-{args.n}"
@@ -129,7 +136,7 @@ def _main(argv=None) -> int:
                 "checkpoint": repo_relative(ckpt) if ckpt else None,
                 "checkpoint_sha256": file_sha256(ckpt) if ckpt else None,
                 "scenarios": [Path(f).name for f in files], "scenario_source": args.scenarios or "bundled",
-                "config": config_to_dict(cfg), "max_cycles": args.max_cycles,
+                "config": config_to_dict(cfg), "max_cycles": args.max_cycles, "validate": args.validate,
                 "recording_candidates": recording, **run_metadata(device, counts)}
     if args.resume and man_path.exists():
         old = json.loads(man_path.read_text(encoding="utf-8"))
@@ -187,6 +194,9 @@ def _main(argv=None) -> int:
                 rec = run_scenario(scene, planner, max_cycles=args.max_cycles, weights=cfg.weights,
                                    ego_length=veh.length, ego_width=veh.width)
                 rec["planner_kind"], rec["N"] = args.planner, args.n
+                if args.validate == "commonroad":  # after the run: no timed cycle contains it
+                    from warp_sp.app.validate import validation_fields
+                    rec.update(validation_fields(rec, scene, path))
                 fh.write(json.dumps(rec) + "\n")
                 fh.flush()
                 bar.set_postfix_str(f"{sid[:24]} {rec['reason']}")
@@ -209,6 +219,12 @@ def _main(argv=None) -> int:
     cyc = f"{t.mean():.2f} ms mean, {np.percentile(t, 95):.2f} ms p95" if t.size else "no cycle"
     print(f"{label}: {len(ok)}/{len(ran)} succeeded ({reasons or 'none ran'}); {len(recs) - len(ran)} skipped; "
           f"mean J_total (successes) {j}; cycle {cyc}{' (recording candidates)' if recording else ''}")
+    if args.validate == "commonroad":
+        from warp_sp.app.validate import valid_share
+        share, n_val = valid_share(ran)
+        print(f"CommonRoad-valid: {sum(1 for r in ran if r.get('cr_valid'))}/{n_val} validated runs"
+              + (f" ({100 * share:.1f} %)" if share is not None else "")
+              + (f"; not validated: {len(ran) - n_val}" if len(ran) > n_val else ""))
     print(f"results: {run_dir}")
     if not ok:
         print("eval.closed_loop: error: no scenario succeeded (every one was skipped or failed)", file=sys.stderr)

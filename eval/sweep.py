@@ -9,6 +9,9 @@ Every planner is warmed up (one throw-away cycle on its first scene) before any 
 timed; the warm-up times, thread counts, settings (``--config``), device, dependency versions
 and commit go into the manifest.  A scenario file that cannot be read is reported, recorded as
 skipped and counted; the sweep goes on.  The exit status is 3 when no scenario run succeeded.
+``--validate commonroad`` checks every executed run with CommonRoad's collision and feasibility
+checkers (``warp_sp.app.validate``; in the worker right after the run, or after a lockstep run):
+the records get ``cr_valid`` and its parts, the table a "CommonRoad-valid" row.
 
 Output folder:
     manifest.json      status (started / finished / failed), planners, N lists, checkpoint,
@@ -60,6 +63,7 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
     """``PlannerOptions`` from the sweep's plain-dict options (picklable across worker processes);
     ``box`` is the config file's sampling box (its T range is replaced by ``opts["t_range"]``)."""
     from warp_sp.core.params import SAMPLING_BOX, sampling_box
+    from warp_sp.planners.options import SP_UNIFORM_SHARE
     from warp_sp.planners.registry import SP_TEMPERATURE, PlannerOptions
     from warp_sp.planners.safety import SafetyConfig
     b = box or SAMPLING_BOX
@@ -70,7 +74,17 @@ def planner_options(opts: dict, checkpoint: str | None, box=None):
                           warm_start=opts.get("warm_start", "on") == "on",
                           sp_temperature=float(opts.get("sp_temperature", SP_TEMPERATURE)),
                           sp_refine=int(opts.get("sp_refine", 0)), fallback_n=int(opts.get("sp_fallback_n", 125)),
-                          sp_refine_when=opts.get("sp_refine_when", "always"))
+                          sp_refine_when=opts.get("sp_refine_when", "always"),
+                          sp_uniform_share=float(opts.get("sp_uniform_share", SP_UNIFORM_SHARE)))
+
+
+def _validation_manifest(mode: str) -> dict:
+    """The manifest's ``validate``: the mode and, for commonroad, the checker and its checks."""
+    if mode != "commonroad":
+        return {"mode": mode}
+    from warp_sp.app.validate import COLLISION_CHECK, FEASIBILITY_CHECK, checker_version
+    return {"mode": mode, "checker": f"commonroad-drivability-checker {checker_version()}",
+            "collision": COLLISION_CHECK, "feasibility": f"{FEASIBILITY_CHECK} (PM, VW_VANAGON, dt = the file's step)"}
 
 
 def fallback_label(n: int) -> str | None:
@@ -160,6 +174,9 @@ def _job(args, data: bytes | None = None):
     rec = run_scenario(scene, planner, weights=_W["config"].weights, ego_length=veh.length, ego_width=veh.width)
     rec["setup_ms"] = round(1e3 * setup_s, 3)
     rec["planner_kind"], rec["N"] = kind, n
+    if _W["options"].get("validate") == "commonroad":  # after the run: no timed cycle contains it
+        from warp_sp.app.validate import validation_fields
+        rec.update(validation_fields(rec, scene, path))
     return kind, n, rec, warm
 
 
@@ -224,9 +241,45 @@ def run_lockstep_jobs(jobs: list, run_dir: Path, device: str, checkpoint: str, t
             continue
         Lockstep(planner, 1, max_cycles=2, progress=False).run(items[:1], lambda r, s: None)  # warm-up
         label = _specs()[kind].label
-        stats[f"{kind}-{n}"] = run_lockstep(planner, items, run_dir / "records" / f"{kind}-{n}.jsonl", batch=batch,
-                                            resume=True, extra={"planner_kind": kind, "N": n}, desc=f"{label}-{n}")
+        out = run_dir / "records" / f"{kind}-{n}.jsonl"
+        stats[f"{kind}-{n}"] = run_lockstep(planner, items, out, batch=batch, resume=True,
+                                            extra={"planner_kind": kind, "N": n}, desc=f"{label}-{n}")
+        if options.get("validate") == "commonroad":  # after the lockstep run, outside its timed cycles
+            validate_records(out, items, paths)
     return rest, stats
+
+
+def validate_records(path: Path, items: list, files: list) -> int:
+    """``--validate commonroad`` of a lockstep run: each record in ``path`` of a scenario of ``items``
+    (``warp_sp.sim.lockstep.SceneItem``; ``files``: their scenario files) that has no verdict yet gets
+    one (``warp_sp.app.validate.validation_fields``, the scene loaded again); the file is rewritten
+    atomically.  Returns how many records were validated."""
+    from warp_sp.app.validate import validation_fields
+    from warp_sp.scenes.scenario import scenario_id_of
+    from warp_sp.sim.records import read_records
+
+    by_id = {it.scenario_id: it for it in items}
+    file_of = {scenario_id_of(f): f for f in files}
+    recs = read_records(path)
+    n = changed = 0
+    for r in recs:
+        it = by_id.get(r.get("scenario_id"))
+        if it is None or r.get("skipped") or "cr_valid" in r:
+            continue
+        changed += 1
+        try:
+            scene = it.load()
+        except Exception as e:  # noqa: BLE001  loaded for the run, so only a file changed since fails here
+            from warp_sp.app.validate import not_validated
+            r.update(not_validated(f"not validated (the scene does not load again: {type(e).__name__})").as_record())
+            continue
+        r.update(validation_fields(r, scene, file_of.get(it.scenario_id)))
+        n += 1
+    if changed:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in recs), encoding="utf-8")
+        os.replace(tmp, path)
+    return n
 
 
 # --- table --------------------------------------------------------------------------------------
@@ -245,6 +298,7 @@ def _planner_failed(r: dict) -> bool:
 
 
 def _row(kind: str, n: int, recs: list, ids: set) -> dict:
+    from warp_sp.app.validate import valid_share
     from warp_sp.planners.safety import LAYERS
     spec = _specs().get(kind)
     label = spec.label if spec else kind
@@ -295,6 +349,8 @@ def _row(kind: str, n: int, recs: list, ids: set) -> dict:
         "mean_n_evaluated": float(np.mean([r["mean_n_evaluated"] for r in recs if r.get("mean_n_evaluated")]))
         if any(r.get("mean_n_evaluated") for r in recs) else None,
         "stage_ms": {k: float(np.mean(v)) for k, v in stage.items()},
+        # --validate commonroad: the share of the validated runs that CommonRoad's checkers accept
+        **dict(zip(("cr_valid_share", "n_cr_validated"), valid_share(recs))),
     }
 
 
@@ -394,6 +450,12 @@ def markdown_table(summary: dict) -> str:
         out += line("goal (%)", p, lambda r: _pct(r.get("goal_rate")))
     for p in planners:
         out += line("success (%)", p, lambda r: _pct(r["success_rate"]))
+    validated = any(r.get("n_cr_validated") for r in rows)
+    if validated:
+        for p in planners:
+            out += line("CommonRoad-valid (%)", p, lambda r: None if r.get("cr_valid_share") is None else
+                        _pct(r["cr_valid_share"]) + ("" if r["n_cr_validated"] == r["n_scenarios"] else
+                                                     f" (of {r['n_cr_validated']} validated)"))
     for p in planners:
         out += line(f"gap < {CLOSE_GAP_M:g} m (%)", p, lambda r: _pct(r.get("close_share")))
     for p in planners:
@@ -407,7 +469,11 @@ def markdown_table(summary: dict) -> str:
             "trajectory in some cycle (the paper's measure; the safety layer then drove on). goal, reachable: the "
             "CommonRoad goal was reached, over the scenarios whose goal can be reached in the recorded window (the "
             "headline); goal: over all. success: the goal, or the route's end where the route does not meet the goal, "
-            "or the end of a capped window (warp_sp.sim.outcomes). gap: runs whose footprint came within "
+            "or the end of a capped window (warp_sp.sim.outcomes). "
+            + ("CommonRoad-valid: the validated runs (--validate commonroad) that CommonRoad's collision checker "
+               "finds collision-free and its trajectory feasibility checker feasible for the exported point-mass "
+               "solution (warp_sp.app.validate). " if validated else "")
+            + "gap: runs whose footprint came within "
             f"{CLOSE_GAP_M:g} m of an obstacle's. safety steps: executed steps planned by the safety layer; emergency "
             "steps: those braking at the limit.\n")
     # outcomes per planner and N
@@ -453,6 +519,8 @@ def write_outputs(run_dir: Path, manifest: dict | None = None) -> dict:
         keys = ["planner", "N", "n_scenarios", "J_bar", "J_plan_bar", "n_common", "t_mean_ms", "t_p95_ms",
                 "t_std_ms", "p_B", "N_fail", "goal_rate", "goal_rate_reachable", "success_rate", "safety_share",
                 "mean_n_evaluated"]
+        if any(r.get("n_cr_validated") for r in summary["rows"]):  # --validate commonroad ran
+            keys += ["cr_valid_share", "n_cr_validated"]
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         for r in summary["rows"]:
@@ -521,6 +589,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-temperature", type=float, default=SP_TEMPERATURE, metavar="TAU",
                     help=f"SP samples z = mu + TAU sigma eps from the CVAE prior (default {SP_TEMPERATURE:g}: ours; "
                          "1: the paper's SP, with --warm-start off)")
+    from warp_sp.planners.options import SP_UNIFORM_SHARE
+    ap.add_argument("--sp-uniform-share", type=float, default=SP_UNIFORM_SHARE, metavar="U",
+                    help=f"share of SP's N samples drawn uniformly in the scene's box instead of from the CVAE "
+                         f"(default {SP_UNIFORM_SHARE:g}: ours, a defensive mixture; 0: the paper's SP); SP-1 is "
+                         "always the CVAE's")
     ap.add_argument("--sp-refine", type=int, default=0, metavar="R",
                     help="SP evaluates the chosen end state's 6 neighbours up to R times and keeps a cheaper "
                          "feasible one (ours; default 0: the paper's SP)")
@@ -529,6 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sp-fallback-n", type=int, default=125, metavar="N",
                     help="SP's fallback grid where no sample is feasible: a FOP grid size, a cube k**3 or 19040 "
                          "(default 125 = 5 x 5 x 5: the paper's FOP-125), or 0 for none")
+    from warp_sp.app.validate import add_validate_argument
+    add_validate_argument(ap)
     from warp_sp.sim.lockstep import add_lockstep_args
     add_lockstep_args(ap, device=False)  # --device comes with add_common_args
     add_common_args(ap)
@@ -564,6 +639,8 @@ def _main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"argument --t-range: expected T_min,T_max with 0 < T_min <= T_max <= 5, got {args.t_range!r}")
+    if not (math.isfinite(args.sp_uniform_share) and 0.0 <= args.sp_uniform_share <= 1.0):
+        ap.error(f"argument --sp-uniform-share: expected a number in [0, 1], got {args.sp_uniform_share!r}")
     if not (math.isfinite(args.sp_temperature) and args.sp_temperature > 0):
         ap.error(f"argument --sp-temperature: expected a number > 0, got {args.sp_temperature!r}")
     if args.sp_refine < 0:
@@ -574,11 +651,15 @@ def _main(argv=None) -> int:
             check_n("fop", args.sp_fallback_n)
         except ValueError as e:
             ap.error(f"argument --sp-fallback-n: {e} (0: no fallback)")
+    if args.validate == "commonroad":
+        from warp_sp.app.validate import check_available
+        check_available()  # the extra is installed, or one line
     options = {"t_range": list(t_range) if t_range else None, "safety": args.safety == "on",
                "speed_box": args.speed_box, "warm_start": args.warm_start,
                "sp_temperature": args.sp_temperature, "sp_refine": args.sp_refine,
+               "sp_uniform_share": args.sp_uniform_share,
                "sp_fallback_n": args.sp_fallback_n, "sp_refine_when": args.sp_refine_when,
-               "plugins": list(getattr(args.planners, "plugins", ()))}
+               "plugins": list(getattr(args.planners, "plugins", ())), "validate": args.validate}
     if args.n == "paper":
         nmap = {k: specs[k].paper_n for k in kinds}
     elif args.n:
@@ -627,7 +708,7 @@ def _main(argv=None) -> int:
                 "scenario_source": args.scenarios or "bundled", "filter": args.filter, "workers": workers,
                 "threads": {**threads, "processes": workers},
                 "config": config_to_dict(cfg), "planner_options": planner_options(options, ckpt, cfg.box).as_dict(),
-                **run_metadata(device)}
+                "validate": _validation_manifest(args.validate), **run_metadata(device)}
     if args.resume and man_path.exists():  # a resumed or extended run keeps what ran before
         old = json.loads(man_path.read_text(encoding="utf-8"))
         old_cfg = {k: v for k, v in (old.get("config") or {}).items() if k != "source"}

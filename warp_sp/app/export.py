@@ -22,8 +22,12 @@ from typing import Optional
 import numpy as np
 
 
-def solution_states(record: dict, scene) -> list:
-    """(time_step, x, y, vx, vy) rows in the scenario file's time steps."""
+def file_step_rows(record: dict, scene) -> np.ndarray:
+    """(n, 5) float64 [time_step, x, y, heading, speed] of the executed states on the scenario
+    file's time steps (k * dt_source from the planning problem's initial time step on, linear
+    interpolation between executed 0.1 s states, the heading unwrapped): the states of the
+    exported solution, with the executed heading that a point-mass state does not carry.
+    ``scene`` needs ``dt``, ``dt_source`` and ``planning_problem`` (CommonRoad's)."""
     ex = np.asarray(record.get("executed") or [], float)
     if ex.ndim != 2 or len(ex) < 1:
         raise ValueError(f"{record.get('scenario_id')}: the record has no executed states")
@@ -35,12 +39,15 @@ def solution_states(record: dict, scene) -> list:
     k_end = int(math.floor(steps[-1] / r + 1e-6))
     ks = np.arange(k0, max(k_end, k0) + 1)
     j = np.clip(ks * r, steps[0], steps[-1])  # scene steps of the file's steps
-    x = np.interp(j, steps, ex[:, 1])
-    y = np.interp(j, steps, ex[:, 2])
-    th = np.interp(j, steps, np.unwrap(ex[:, 3]))
-    v = np.interp(j, steps, ex[:, 4])
+    return np.stack([ks.astype(float), np.interp(j, steps, ex[:, 1]), np.interp(j, steps, ex[:, 2]),
+                     np.interp(j, steps, np.unwrap(ex[:, 3])), np.interp(j, steps, ex[:, 4])], axis=1)
+
+
+def solution_states(record: dict, scene) -> list:
+    """(time_step, x, y, vx, vy) rows in the scenario file's time steps (``file_step_rows``, the
+    speed split along the executed heading)."""
     return [(int(k), float(a), float(b), float(s * math.cos(t)), float(s * math.sin(t)))
-            for k, a, b, s, t in zip(ks, x, y, v, th)]
+            for k, a, b, t, s in file_step_rows(record, scene)]
 
 
 def make_solution(record: dict, scene, computation_time: Optional[float] = None):
@@ -78,4 +85,4 @@ def read_solution(path):
     return CommonRoadSolutionReader.open(str(path))
 
 
-__all__ = ["solution_states", "make_solution", "write_solution", "read_solution"]
+__all__ = ["file_step_rows", "solution_states", "make_solution", "write_solution", "read_solution"]
