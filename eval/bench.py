@@ -395,20 +395,23 @@ class Bench:
                             self.notes.append(f"batch random P={P} N={n} on {dev} skipped: needs ~{need / 2**30:.1f} GiB"
                                               f" of {free / 2**30:.1f} GiB free")
                             continue
-                cand = torch.from_numpy(cand_np).to(tdev) if torch is not None else cand_np
-                inp = "torch" if torch is not None else "numpy"
-                for ex, e in evs.items():
-                    fn = lambda c=cand, f=factors, e=e: e.evaluate(c, factors=f)  # noqa: E731
-                    times, res = self._timing(fn, sync, repeats=a.batch_repeats or a.repeats)
-                    steps = _to_int(res.n_steps)
-                    st = summarize(times)
-                    best = np.asarray(res.best).reshape(-1)
-                    self.add({"kind": "batch", "device": dev, "exec": ex, "mode": mode, "input": inp, "output": inp,
-                              "n": n, "problems": P, "obstacles": m, **st, "cand_steps": steps,
-                              "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
-                              "n_feasible": _to_int(res.feasible), "n_solved": int((best >= 0).sum())})
-                    del res
-                del cand
+                # the batch as the caller holds it: a tensor on the device (zero-copy) and, where
+                # asked for, a host NumPy array (uploaded and validated per call)
+                inputs = [i for i in ("torch", "numpy") if i in a.inputs and (i == "numpy" or torch is not None)]
+                for inp in inputs or ["numpy"]:
+                    cand = torch.from_numpy(cand_np).to(tdev) if inp == "torch" else cand_np
+                    for ex, e in evs.items():
+                        fn = lambda c=cand, f=factors, e=e: e.evaluate(c, factors=f)  # noqa: E731
+                        times, res = self._timing(fn, sync, repeats=a.batch_repeats or a.repeats)
+                        steps = _to_int(res.n_steps)
+                        st = summarize(times)
+                        best = np.asarray(res.best).reshape(-1)
+                        self.add({"kind": "batch", "device": dev, "exec": ex, "mode": mode, "input": inp,
+                                  "output": inp, "n": n, "problems": P, "obstacles": m, **st, "cand_steps": steps,
+                                  "mcand_steps_per_s": steps / (st["median_ms"] * 1e-3) / 1e6,
+                                  "n_feasible": _to_int(res.feasible), "n_solved": int((best >= 0).sum())})
+                        del res
+                    del cand
 
     # our FOP planning cycle
     def run_fop_plan(self, dev: str, ev: BatchEvaluator):

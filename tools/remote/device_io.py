@@ -248,6 +248,42 @@ def restore(src_dir: str, runs_dir: str) -> list[str]:
     return _runs(runs_dir, None)
 
 
+def pack_dataset(data_dir: str, out_tar: str, splits: Sequence[str] = ("train",), val_scenarios: int = 0) -> dict:
+    """One uncompressed tar of what training reads from a dataset folder (manifest.json,
+    samples.npz, scenes/<id>.npz), cut to ``splits`` plus the first ``val_scenarios`` val
+    scenarios: a device call carries one file (few disk blocks) instead of thousands, and no
+    problems/ (only the offline metrics read them).  Returns the counts and the size."""
+    import numpy as np
+    code = {"train": 0, "val": 1}
+    with np.load(os.path.join(data_dir, "samples.npz"), allow_pickle=False) as z:
+        arrs = {k: z[k] for k in z.files}
+    keep = np.isin(arrs["split"], [code[s] for s in splits])
+    if val_scenarios > 0:
+        val_idx = np.unique(arrs["scenario_index"][arrs["split"] == 1])[:val_scenarios]
+        keep |= np.isin(arrs["scenario_index"], val_idx) & (arrs["split"] == 1)
+    used = np.unique(arrs["scenario_index"][keep])
+    remap = np.full(len(arrs["scenario_ids"]), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    n = len(arrs["split"])
+    cut = {k: (v[keep] if v.ndim and len(v) == n and k != "scenario_ids" else v) for k, v in arrs.items()}
+    cut["scenario_ids"] = arrs["scenario_ids"][used]
+    cut["scenario_index"] = remap[arrs["scenario_index"][keep]].astype(np.int32)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **cut)
+    with tarfile.open(out_tar, "w") as tf:
+        for name in ("manifest.json", "stats.json"):
+            f = os.path.join(data_dir, name)
+            if os.path.isfile(f):
+                tf.add(f, arcname=name)
+        info = tarfile.TarInfo("samples.npz")
+        info.size = buf.tell()
+        buf.seek(0)
+        tf.addfile(info, buf)
+        for sid in cut["scenario_ids"]:
+            tf.add(os.path.join(data_dir, "scenes", f"{sid}.npz"), arcname=f"scenes/{sid}.npz")
+    return {"samples": int(keep.sum()), "scenarios": int(len(used)), "mib": os.path.getsize(out_tar) / MIB}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.remote.device_io", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -262,7 +298,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     b = sub.add_parser("restore", help="unpack a previous call's $OUT files into a runs folder")
     b.add_argument("--src", required=True)
     b.add_argument("--runs", required=True)
+    c = sub.add_parser("dataset", help="one tar of a dataset's training inputs (manifest, samples, BEV scenes)")
+    c.add_argument("--data", required=True)
+    c.add_argument("--out", required=True, metavar="FILE.tar")
+    c.add_argument("--splits", default="train", help="comma-separated: train, val (default train)")
+    c.add_argument("--val-scenarios", type=int, default=0, help="also the first K val scenarios (validation)")
     args = ap.parse_args(argv)
+    if args.cmd == "dataset":
+        try:
+            info = pack_dataset(args.data, args.out, [x for x in args.splits.split(",") if x], args.val_scenarios)
+        except (OSError, KeyError, ValueError) as e:
+            print(f"device_io dataset: {e}", file=sys.stderr)
+            return 2
+        print(f"dataset: {info['samples']} samples of {info['scenarios']} scenarios, {info['mib']:.1f} MiB in {args.out}")
+        return 0
     try:
         if args.cmd == "pack":
             info = pack(args.runs, args.out, [s for s in args.order.split(",") if s], args.max_files,

@@ -211,6 +211,8 @@ for spec in $MODELS; do
 done
 for p in $PIDS; do wait "$p"; done
 kill "$PACKER" 2>/dev/null; wait "$PACKER" 2>/dev/null
+# a pack the loop had started still runs: let it finish, so that it does not race the last one
+while pgrep -f "device_io pack --runs $RUNS " >/dev/null 2>&1; do sleep 0.5; done
 $PY -m tools.remote.device_io pack --runs "$RUNS" --out "$OUTDIR" --order "$NAMES" $PACK_LIMITS
 echo "== done after $(( $(date +%s) - T0 )) s"
 for name in ${NAMES//,/ }; do
