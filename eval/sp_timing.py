@@ -1,8 +1,8 @@
 """Per-stage cycle time of the Sparse Planner (BEV rendering, CVAE inference, evaluation,
 selection) on CPU or CUDA, from an exported planning scene (no commonroad needed to run).
 
-    python -m eval.sp_timing --export data/scenarios/X.xml.gz runs/sp_timing/X.npz   # CPU, once
-    python -m eval.sp_timing --problem runs/sp_timing/X.npz --device cuda --n 1,8,16,64,125
+    python -m eval.sp_timing --export data/scenarios/X.xml.gz build/sp_timing/X.npz   # CPU, once
+    python -m eval.sp_timing --problem build/sp_timing/X.npz --device cuda --n 1,8,16,64,125
 
 The cycles re-plan from the scenario's initial state at successive start steps (t0 = 0, 1, …),
 so every cycle sees a different obstacle configuration; it is a timing harness, not a closed loop.
@@ -131,7 +131,11 @@ def main(argv=None) -> int:
     if args.warmup < 1 or args.threads < 1:
         ap.error("--warmup and --threads must be >= 1")
     torch.set_num_threads(args.threads)
-    rp, obs, ego, vt, t_start, n_steps, pose, bs, sid = load_problem(args.problem)
+    try:
+        rp, obs, ego, vt, t_start, n_steps, pose, bs, sid = load_problem(args.problem)
+    except (OSError, KeyError, ValueError) as e:
+        ap.error(f"--problem {args.problem}: not an exported planning scene ({type(e).__name__}: {e}); write one "
+                 f"with --export SCENARIO.xml.gz OUT.npz")
     dev = args.device
     execs = (args.exec or ("eager,graph" if dev.startswith("cuda") else "eager")).split(",")
     if not set(execs) <= {"eager", "graph"}:

@@ -591,9 +591,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "1: the paper's SP, with --warm-start off)")
     from warp_sp.planners.options import SP_UNIFORM_SHARE
     ap.add_argument("--sp-uniform-share", type=float, default=SP_UNIFORM_SHARE, metavar="U",
-                    help=f"share of SP's N samples drawn uniformly in the scene's box instead of from the CVAE "
-                         f"(default {SP_UNIFORM_SHARE:g}: ours, a defensive mixture; 0: the paper's SP); SP-1 is "
-                         "always the CVAE's")
+                    help=f"share of SP's N samples drawn uniformly in the scene's box instead of from the CVAE, "
+                         f"a defensive mixture (ours; default {SP_UNIFORM_SHARE:g}: the CVAE alone, as the paper); "
+                         "SP-1 is always the CVAE's")
     ap.add_argument("--sp-refine", type=int, default=0, metavar="R",
                     help="SP evaluates the chosen end state's 6 neighbours up to R times and keeps a cheaper "
                          "feasible one (ours; default 0: the paper's SP)")

@@ -121,6 +121,21 @@ def test_sp_lockstep_equals_per_scenario(scenes, ev):
     assert st["isolated_batches"] == 0
 
 
+def test_sp_uniform_mixture_lockstep_equals_per_scenario(scenes, ev):
+    """PlannerOptions.sp_uniform_share: every slot draws its uniform part from its own stream
+    (MixtureSampler.slot_copy), so lockstep equals the per-scenario loop, in exact and in batched
+    encoding alike for the uniform part; the mixture's runs differ from the CVAE alone."""
+    mix = make_planner("sp", 8, ev, PlannerOptions(sp_uniform_share=0.25, warm_start=False))
+    sub = scenes[:3]
+    ref = {s.scenario_id: run_scenario(s, mix, max_cycles=20) for s in sub}
+    got, _ = _lockstep(mix, sub, 2, max_cycles=20, exact_encode=True)
+    _assert_same(ref, got)
+    alone = make_planner("sp", 8, ev, PlannerOptions(warm_start=False))
+    base = {s.scenario_id: run_scenario(s, alone, max_cycles=20) for s in sub}
+    assert any(base[k]["executed"] != ref[k]["executed"] for k in ref)
+    assert all(r["mean_n_evaluated"] >= 8 for r in ref.values())
+
+
 def test_sp_temperature_reaches_every_lockstep_slot(scenes, ev):
     """PlannerOptions.sp_temperature: each slot's sampler copy keeps it, so lockstep equals the
     per-scenario loop at that temperature too, and the executed runs differ from temperature 1."""

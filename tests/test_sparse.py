@@ -238,7 +238,7 @@ def test_sp_mixes_uniform_samples_drawn_in_the_scenes_box():
     prob, bev = _scene(parked_at=80.0)
     m = CVAE(CVAEConfig(width_mult=0.125)).eval()
     ev = BatchEvaluator(EvalConfig())
-    planner = make_sparse_planner(16, ev, PlannerOptions(), model=m)  # the default share, 0.25
+    planner = make_sparse_planner(16, ev, PlannerOptions(sp_uniform_share=0.25), model=m)
     s = planner.sampler
     assert isinstance(s, MixtureSampler) and (s.cvae.n, s.uniform.n, s.n) == (12, 4, 16)
     assert s.bev_config == s.cvae.bev_config  # the CVAE's settings read through
@@ -254,7 +254,9 @@ def test_sp_mixes_uniform_samples_drawn_in_the_scenes_box():
     assert isinstance(make_sparse_planner(16, ev, PlannerOptions(sp_uniform_share=0.0), model=m).sampler, CVAESampler)
     assert isinstance(make_sparse_planner(16, ev, PlannerOptions(sp_uniform_share=1.0), model=m).sampler,
                       UniformSampler)
-    assert isinstance(make_sparse_planner(1, ev, PlannerOptions(), model=m).sampler, CVAESampler)  # SP-1: the CVAE
+    assert isinstance(make_sparse_planner(1, ev, PlannerOptions(sp_uniform_share=0.25), model=m).sampler,
+                      CVAESampler)  # SP-1: the CVAE
+    assert isinstance(make_sparse_planner(16, ev, PlannerOptions(), model=m).sampler, CVAESampler)  # the default
     with pytest.raises(ValueError):
         PlannerOptions(sp_uniform_share=1.5)
 

@@ -12,6 +12,8 @@ KEYS = ("scenario_id", "planner", "success", "reason", "goal_reached", "goal_rea
         "first_fail_cycle", "n_cycles", "final_step", "n_fallback", "J_total", "mean_plan_cost", "v_target", "goal",
         "goal_timing", "path_end_reached", "start_off_road", "n_layers", "collision", "min_obstacle_distance",
         "min_ttc_s")
+#: kept where a run was validated (eval.sweep --validate commonroad)
+OPTIONAL_KEYS = ("cr_valid", "cr_collision_free", "cr_feasible", "cr_reason")
 
 
 def main(argv: list) -> int:
@@ -23,7 +25,8 @@ def main(argv: list) -> int:
             for line in f:
                 if line.strip():
                     r = json.loads(line)
-                    out.write(json.dumps({k: r.get(k) for k in KEYS}) + "\n")
+                    out.write(json.dumps({**{k: r.get(k) for k in KEYS},
+                                          **{k: r[k] for k in OPTIONAL_KEYS if k in r}}) + "\n")
     except (OSError, json.JSONDecodeError) as e:
         print(f"slim_records: {argv[0]}: {e}", file=sys.stderr)
         return 2

@@ -60,7 +60,7 @@ def split_table(root: Path, split: str) -> dict:
     from eval.sweep import _row
     runs = {}
     order = (["fop1000", "fop125", "fiss1000"] + [f"{k}{n}_ws{ws}" for ws in ("on", "off") for n in NS
-                                                  for k in ("sp", "rnd")] + [f"sp{n}_wsoff_u0" for n in NS])
+                                                  for k in ("sp", "rnd")] + [f"sp{n}_wsoff_mix" for n in NS])
     for name in order:
         d = root / split / name
         recs = _records(d) if d.is_dir() else []
@@ -81,12 +81,12 @@ def split_table(root: Path, split: str) -> dict:
         vs_fop = _cmp(runs["fop1000"], recs) if "fop1000" in runs and name != "fop1000" else None
         vs_rnd = None
         if k == "sp":
-            other = name.replace("sp", "rnd", 1).replace("_u0", "")
+            other = name.replace("sp", "rnd", 1).replace("_mix", "")
             if other in runs:
                 vs_rnd = _cmp(runs[other], recs)
         ws = name.split("_ws")[1][:3].rstrip("_") if "_ws" in name else None
-        shown = label + ("" if ws is None else f", warm start {ws}") + (", no uniform share" if name.endswith("_u0")
-                                                                         else "")
+        shown = label + ("" if ws is None else f", warm start {ws}") + (", uniform share 0.25"
+                                                                         if name.endswith("_mix") else "")
         r = {"run": name, "label": label, "warm_start": ws, "n": n, "kind": k,
              "goal_rate_reachable": row["goal_rate_reachable"], "collisions": row["outcomes"].get("collision", 0),
              "collisions_at_fault": row["collisions_at_fault"], "emergency": row["layer_steps"].get("emergency", 0),

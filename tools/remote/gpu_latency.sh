@@ -50,7 +50,7 @@ else
          --no-fiss --plan-n 1000,19040 --batch-p 1,256 --batch-repeats 20 --cpu-threads 1)
   SP=(--device cuda --n 64 --cycles 100 --warmup 10 --threads 1 --exec eager,graph)
 fi
-PROBLEM=results/sp_timing/DEU_Flensburg-15_1_T-1.npz
+PROBLEM=${PROBLEM:-build/sp_timing/DEU_Flensburg-15_1_T-1.npz}  # python -m eval.sp_timing --export data/scenarios/DEU_Flensburg-15_1_T-1.xml.gz build/sp_timing/DEU_Flensburg-15_1_T-1.npz
 # the baseline tree lies inside this checkout: without this its JSON would name this tree's commit
 BASE_ENV=(env GIT_DIR=/nonexistent WARP_SP_COMMIT="${BASE_COMMIT:-baseline (build/base)}")
 run() {  # run NAME TIMEOUT_S DIR CMD...: one step, its log in $OUT

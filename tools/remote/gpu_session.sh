@@ -16,7 +16,7 @@ out=${OUT:-results/gpu}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warp_sp_cache}
-problem=results/sp_timing/DEU_Flensburg-15_1_T-1.npz
+problem=${PROBLEM:-build/sp_timing/DEU_Flensburg-15_1_T-1.npz}  # python -m eval.sp_timing --export data/scenarios/DEU_Flensburg-15_1_T-1.xml.gz build/sp_timing/DEU_Flensburg-15_1_T-1.npz
 if [ "$mode" = "--cpu" ]; then
   dev=cpu
   bench_args=(--devices cpu --n 1,125 --obstacles 20 --modes grid,random --inputs numpy --repeats 5

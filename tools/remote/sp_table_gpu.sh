@@ -2,13 +2,15 @@
 # The learned-sampler table in one device call: FOP, FISS+, RND and SP closed loops of whole
 # splits, from their scene caches, as parallel processes (one CPU core each, one GPU shared).
 #
-#   OUT=DIR [CKPT=FILE.pt] [SPLITS="test val"] [NS="1,16,64"] [U0_NS="16,64"] [JOBS=14] [P=64] [DEVICE=cuda]
+#   OUT=DIR [CKPT=FILE.pt] [SPLITS="test val"] [NS="1,16,64"] [MIX_NS="16,64"] [MIX_SHARE=0.25] [ONLY=REGEX]
+#   [JOBS=14] [P=64] [DEVICE=cuda]
 #   [BENCH=1] [CHECKS=1] bash tools/remote/sp_table_gpu.sh
 #
 # Runs per split: fop=1000, fop=125, fiss=1000 (per scenario: FISS+ has no lockstep), and for
 # rnd and sp every N of NS with the warm start on (ours, the default) and off (the paper's SP),
 # each its own `python -m eval.sweep` process (lockstep P), longest first; and SP at every N of
-# U0_NS with the warm start off and no uniform share (--sp-uniform-share 0: the paper's sampler).
+# MIX_NS with the warm start off and the uniform share MIX_SHARE (--sp-uniform-share: SP's
+# defensive mixture).  ONLY: run just the runs whose name (split/run) matches this regex.
 # The finished runs are packed into $OUT every 60 s, so a call cut short still brings them back.  With BENCH=1 the
 # evaluator batch benchmark (eval.bench, numpy and torch inputs) runs first, alone on the machine;
 # with CHECKS=1 the CUDA checks (python -m tests.test_cuda, bundled cache) run beside the sweeps.
@@ -24,7 +26,7 @@ if [ -f .device/warp-1.5.1.tar.xz ] && ! python3 -c "import warp" 2>/dev/null; t
   export PYTHONPATH="/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 fi
 DEVICE=${DEVICE:-cuda}; JOBS=${JOBS:-14}; P=${P:-64}; NS=${NS:-1,16,64}; SPLITS=${SPLITS:-test val}
-U0_NS=${U0_NS:-16,64}
+MIX_NS=${MIX_NS:-16,64}; MIX_SHARE=${MIX_SHARE:-0.25}
 RUNS=${RUNS:-/tmp/sp_table}; mkdir -p "$RUNS" "$OUT"
 CK=${CKPT:+--checkpoint $CKPT}
 LIM=${LIMIT:+--limit $LIMIT}
@@ -72,13 +74,14 @@ for split in $SPLITS; do  # in order: a call cut short has the first split whole
       done
     done
   done
-  for n in ${U0_NS//,/ }; do  # SP without the uniform share, warm start off: the paper's sampler
-    echo "$split/sp${n}_wsoff_u0 $common --lockstep $P --planners sp --n sp=$n --warm-start off --sp-uniform-share 0 $CK" >> "$jobs_file"
+  for n in ${MIX_NS//,/ }; do  # SP with a uniform share (its defensive mixture), warm start off
+    echo "$split/sp${n}_wsoff_mix $common --lockstep $P --planners sp --n sp=$n --warm-start off --sp-uniform-share $MIX_SHARE $CK" >> "$jobs_file"
   done
   echo "$split/fop1000 $common --lockstep $P --planners fop --n fop=1000" >> "$jobs_file"
   echo "$split/fop125 $common --lockstep $P --planners fop --n fop=125" >> "$jobs_file"
 done
 sed -i 's/[[:space:]]*$//' "$jobs_file"  # no trailing blanks: xargs -L would join such a line to the next
+if [ -n "${ONLY:-}" ]; then grep -E "^(${ONLY})" "$jobs_file" > "$jobs_file.only"; mv "$jobs_file.only" "$jobs_file"; fi
 echo "== $(wc -l < "$jobs_file") runs" | tee -a "$OUT/sweeps.log"
 run_one() {
   name=$1; shift

@@ -22,10 +22,12 @@ REFINE_WHEN = ("always", "fallback")
 #: p_B a little more but cost more.
 SP_TEMPERATURE = 2.0
 
-#: SP's default share of uniform samples among its N (``PlannerOptions.sp_uniform_share``; ours).
-#: Chosen on the validation split with the offline coverage (``python -m training.coverage``,
-#: sampler ``mix:SHARE:CKPT``): see docs/results.md.
-SP_UNIFORM_SHARE = 0.25
+#: SP's default share of uniform samples among its N (``PlannerOptions.sp_uniform_share``): none.
+#: A share of 0.25 raised the offline coverage (val, 64 samples: 89.0 -> 92.7 %) and lowered the
+#: closed-loop fallback rate with the warm start off, but with the warm start on it cost 1.2 % of
+#: J̄ on the test split and doubled the emergency-brake steps (results/2026-12-24_sp_labels), so
+#: the product samples the CVAE alone; ``--sp-uniform-share`` turns the mixture on.
+SP_UNIFORM_SHARE = 0.0
 
 #: the expert labels' cost band (``PlannerOptions.label_band``): end states within 5 % of the
 #: cycle's cheapest feasible cost count as "almost as good" (``planners.sampling.good_feasible``)
@@ -59,7 +61,7 @@ class PlannerOptions:
       0 = none, the paper's SP).
     sp_refine_when: "always" (every cycle) or "fallback" (only cycles the fallback planned).
     sp_uniform_share: the share of SP's N samples drawn uniformly in the scene's box instead of
-      from the CVAE (ours, ``SP_UNIFORM_SHARE``; 0 = the paper's SP): a defensive mixture, so that
+      from the CVAE (ours; default ``SP_UNIFORM_SHARE`` = 0, the paper's SP): a defensive mixture, so that
       the cycles where the CVAE puts every sample in an infeasible region still have feasible
       candidates (``warp_sp.planners.sparse.MixtureSampler``).
     keep_top / label_band: grid planners report up to ``keep_top`` labels per cycle (the
