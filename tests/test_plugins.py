@@ -250,3 +250,24 @@ def test_gaussian_stream_per_scenario_and_slot():
     assert np.array_equal(orig.propose(_ctx("A")), first[1])
     with pytest.raises(ValueError, match="n must be"):
         GaussianSampler(0, box)
+
+
+def test_training_record_takes_a_plugin_expert(tmp_path):
+    """training.record --expert module:object: a user's planner as the expert, in the worker
+    processes and in the lockstep recorder alike (the same labels); an unknown kind is one line."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(PLUGIN), os.environ.get("PYTHONPATH", "")]),
+           "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(REPO / ".warp_cache"))}
+    f = str(REPO / "data" / "scenarios" / "DEU_Flensburg-15_1_T-1.xml.gz")
+    common = [sys.executable, "-m", "training.record", "--expert", "warp_sp_example:spec", "--grid", "16",
+              "--files", f, "--max-cycles", "8"]
+    for out, extra in (("a", ["--workers", "1"]), ("b", ["--lockstep", "1"])):
+        p = subprocess.run(common + ["--out", str(tmp_path / out)] + extra, cwd=REPO, env=env, capture_output=True,
+                           text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-1500:]
+    a, b = (np.load(tmp_path / o / "samples.npz") for o in ("a", "b"))
+    assert len(a["label"]) == 8 and np.array_equal(a["label"], b["label"])
+    man = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert man["expert"] == "warp_sp_example:spec" and man["expert_n"] == 16
+    bad = subprocess.run([sys.executable, "-m", "training.record", "--expert", "nope", "--files", f, "--out",
+                          str(tmp_path / "c")], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "argument --expert: unknown planner 'nope'" in bad.stderr.strip().splitlines()[-1]

@@ -108,8 +108,19 @@ def _top_arrays(rows: list) -> dict:
     return {"top_ends": ends, "top_costs": costs}
 
 
+def expert_kind(spec: str) -> str:
+    """The planner kind of ``--expert``: a registered kind as it is, or ``module:object`` registered
+    here (``warp_sp.planners.registry.register_from``; its first kind).  Raises ValueError."""
+    from warp_sp.planners.registry import get_spec, load_plugins, register_from
+    load_plugins()
+    if ":" in spec:
+        return register_from(spec)[0]
+    get_spec(spec)  # one line for an unknown kind
+    return spec
+
+
 def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, verbose: bool = False,
-                 labels: int = 0) -> None:
+                 labels: int = 0, expert: str = "fop") -> None:
     from warp_sp.app.cli import apply_threads, init_warp_quietly
     from warp_sp.planners.registry import PlannerOptions, make_planner
     from warp_sp.core.config import RunConfig
@@ -120,7 +131,8 @@ def _init_worker(n_grid: int, threads: dict, device: str = "cpu", config=None, v
     _WORKER["threads"] = apply_threads(threads)
     _WORKER["config"] = cfg
     ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads["warp_cpu"])
-    _WORKER["planner"] = RecordingPlanner(make_planner("fop", n_grid, ev, PlannerOptions(box=cfg.box, keep_top=labels)))
+    kind = expert_kind(expert)  # in every worker process: a module:object expert registers here too
+    _WORKER["planner"] = RecordingPlanner(make_planner(kind, n_grid, ev, PlannerOptions(box=cfg.box, keep_top=labels)))
     _WORKER["warm"] = False
 
 
@@ -222,6 +234,13 @@ def merge(out_dir: Path, split_of: dict) -> dict:
     return counts
 
 
+def _stats_n(n: int) -> int:
+    """The grid whose axes the statistics measure the labels against: the expert's own where it is a
+    grid size, else the dense grid over the same box (another --expert: its box edges)."""
+    from warp_sp.core.params import EXPERT_N, is_grid_size
+    return n if is_grid_size(n) else EXPERT_N
+
+
 def statistics(out_dir: Path, grid) -> dict:
     """Dataset statistics: samples per split, label distributions, share at grid edges,
     infeasible-cycle rate.  Writes stats.json and stats.png."""
@@ -288,7 +307,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "near-optimal set a sampler can learn; warp_sp.planners.sampling.good_feasible); "
                          "0: the choice only; default 16")
     ap.add_argument("--grid", type=positive_int, default=19040, metavar="N",
-                    help="expert grid size: 19040 = 34 x 28 x 20 (default), or a cube k**3")
+                    help="expert grid size: 19040 = 34 x 28 x 20 (default), or a cube k**3; the N of another --expert")
+    ap.add_argument("--expert", default="fop", metavar="KIND",
+                    help="the planner whose choices become the labels: a registered kind (default fop, the dense "
+                         "grid; those of installed plug-ins too) or module:object for a planner of your own on the "
+                         "Python path (a PlannerSpec, see docs/extending.md); label sets (--labels) come from "
+                         "grid and sampling planners")
     ap.add_argument("--limit", type=positive_int, default=None, metavar="K", help="at most K scenarios per split")
     ap.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
                     help="stop each scenario after K cycles")
@@ -357,7 +381,11 @@ def _main(argv=None) -> int:
     if args.backend == "ray" and (args.lockstep or args.scene_cache):
         ap.error("--backend ray: not with --lockstep / --scene-cache (the lockstep recorder runs in this process)")
     try:
-        check_n("fop", args.grid)
+        args.expert_kind = expert_kind(args.expert)
+    except (ValueError, TypeError, KeyError) as e:
+        ap.error(f"argument --expert: {e}")
+    try:
+        check_n(args.expert_kind, args.grid)
     except ValueError as e:
         ap.error(f"argument --grid: {e}")
     if args.labels < 0:
@@ -407,7 +435,7 @@ def _main(argv=None) -> int:
     (out / "scenes").mkdir(parents=True, exist_ok=True)
     (out / "parts").mkdir(parents=True, exist_ok=True)
     (out / "problems").mkdir(parents=True, exist_ok=True)
-    grid = grid_for(args.grid, cfg.box)
+    grid = grid_for(_stats_n(args.grid), cfg.box)
     if args.merge_only:
         if args.problems_from:
             from warp_sp.scenes.scene_cache import CacheError
@@ -428,6 +456,7 @@ def _main(argv=None) -> int:
     man_path = out / "manifest.json"
     old = json.loads(man_path.read_text(encoding="utf-8")) if (args.resume and man_path.exists()) else {}
     manifest = {"what": "dense-FOP expert dataset", "status": "started", "started": now(), "labels": args.labels,
+                "expert": args.expert, "expert_n": args.grid,
                 "label_band": LABEL_BAND,
                 "command": ["training.record"] + list(argv if argv is not None else sys.argv[1:]),
                 "grid": asdict(grid), "grid_size": grid.size,
@@ -456,7 +485,8 @@ def _main(argv=None) -> int:
     runner_cfg = config_from_args(args, device=device, workers=workers, maxtasksperchild=50)
     driver_writes = runner_cfg.backend == "ray"  # Ray workers hand their files to the driver
     jobs = [(f, None if driver_writes else str(out), args.max_cycles) for f in todo]
-    spec = WorkerSpec(init=_init_worker, initargs=(args.grid, threads, device, cfg, args.verbose, args.labels),
+    spec = WorkerSpec(init=_init_worker, initargs=(args.grid, threads, device, cfg, args.verbose, args.labels,
+                                                   args.expert),
                       job=_record_one,
                       scenario_index=0)
     runner = TaskRunner(spec, runner_cfg)
@@ -576,11 +606,12 @@ def record_lockstep(args) -> int:
     items = scene_items(todo, cache)
     cfg = load_config(getattr(args, "config", None), cost=getattr(args, "cost", "ours"))
     options = PlannerOptions(box=cfg.box, keep_top=args.labels)  # the expert: safety layer, adaptive box, as the sweeps
-    grid = SamplingGrid.for_n(args.grid, box=cfg.box)
+    grid = SamplingGrid.for_n(_stats_n(args.grid), box=cfg.box)
     threads = getattr(args, "threads", None) or min(2, os.cpu_count() or 1)
     ev = BatchEvaluator(cfg.evaluator, device=device, cpu_threads=threads)
-    planner = make_planner("fop", args.grid, ev, options)
+    planner = make_planner(getattr(args, "expert_kind", "fop"), args.grid, ev, options)
     manifest = {"what": "dense-FOP expert dataset", "grid": asdict(grid), "grid_size": grid.size, "labels": args.labels,
+                "expert": getattr(args, "expert", "fop"), "expert_n": args.grid,
                 "label_band": LABEL_BAND,
                 "bev_config": BevConfig().to_dict(),
                 "sampling_box": {"d_range": list(grid.d_range), "v_range": [grid.v_range[0], max(grid.v_range[1],

@@ -672,7 +672,12 @@ class BatchEvaluator:
         """Score every candidate of every problem in one pass.
 
         candidates: (N, 3) or (P, N, 3) [d_f [m], s_d_f [m/s], T [s]]: torch tensor (CPU or
-        CUDA, used zero-copy when float32 and contiguous), NumPy array or Warp array.
+        CUDA, used zero-copy when float32 and contiguous), NumPy array or Warp array.  On CUDA
+        a host NumPy array is uploaded and validated on the device every call: hand over a CUDA
+        tensor where the candidates are made on the GPU.  One H200, 19 040 candidates per
+        problem, 20 obstacles: P = 256 grid rows 8.3 ms from a tensor, 19.4 ms from NumPy;
+        random rows 51 / 62 ms; P = 16 grid rows 1.0 / 1.5 ms
+        (results/2026-12-24_gpu_h200_checks_batch).
         factors: optional ``GridFactors`` of the (N, 3) candidate set shared by all problems
         (grids); the lateral and longitudinal profiles are then computed once per distinct pair.
         traj: also return the full trajectories (N, K_max, len(TRAJ_FIELDS)).
