@@ -250,6 +250,52 @@ def test_lr_schedule_by_hand():
     assert _lr_at(5, 100, peak, 10, mf, progress=0.9) == pytest.approx(peak * 6 / 10)  # warm-up first
 
 
+def test_hard_cycle_weights_by_hand_and_the_weighted_epoch_order():
+    """Weights from the feasible counts by hand; the weighted order draws in proportion and repeats per seed."""
+    from training.train import EpochSampler, hard_cycle_weights
+    nf = np.array([400, 100, 25, 4, 0, 1000, 2000, -1])          # median of the 7 known counts: 100
+    w = hard_cycle_weights(nf, 1.0, cap=20.0)
+    assert w.tolist() == pytest.approx([1.0, 1.0, 4.0, 20.0, 20.0, 1.0, 1.0, 1.0])  # 100/25, 100/4 capped, 100/max(0,1) capped
+    assert hard_cycle_weights(nf, 0.5, cap=20.0)[2] == pytest.approx(2.0)      # (100/25) ** 0.5
+    assert hard_cycle_weights(nf, 0.0).tolist() == [1.0] * 8
+    with pytest.raises(ValueError):
+        hard_cycle_weights(nf, -1.0)
+    ws = np.array([1.0, 1.0, 2.0, 4.0])
+    s = EpochSampler(4, seed=3, weights=ws)
+    s.set_epoch(0)
+    draws = []
+    for e in range(400):
+        s.set_epoch(e)
+        draws += list(s)
+    freq = np.bincount(draws, minlength=4) / len(draws)
+    assert freq == pytest.approx(ws / ws.sum(), abs=0.02)                   # 1/8, 1/8, 1/4, 1/2
+    s.set_epoch(7)
+    a = list(s)
+    s.set_epoch(7, start=2)
+    assert list(s) == a[2:] and len(a) == 4                                 # a mid-epoch resume skips the same draws
+    plain = EpochSampler(4, seed=3)
+    plain.set_epoch(0)
+    assert sorted(plain) == [0, 1, 2, 3]                                    # no weights: a permutation
+    with pytest.raises(ValueError):
+        EpochSampler(4, seed=0, weights=np.array([1.0, 0.0, 1.0, 1.0]))
+
+
+def test_hard_weight_training_runs_on_recorded_counts(tmp_path):
+    """--hard-weight trains on a dataset with n_feasible and refuses one without it."""
+    from training.train import main
+    data = make_synthetic_dataset(tmp_path / "ds", n_scenes=4, n_samples=40, seed=0, image_size=64)
+    with pytest.raises(SystemExit, match="n_feasible"):
+        main(_args(data, tmp_path / "a", "--epochs", 1, "--hard-weight", "1"))
+    z = dict(np.load(os.path.join(data, "samples.npz"), allow_pickle=True))
+    z["n_feasible"] = np.arange(len(z["label"]), dtype=np.int32)
+    np.savez(os.path.join(data, "samples.npz"), **z)
+    assert ExpertDataset(data, "train").n_feasible.min() >= 0
+    s = main(_args(data, tmp_path / "b", "--epochs", 1, "--hard-weight", "1"))
+    assert s["finished"]
+    with pytest.raises(SystemExit, match="hard-weight"):
+        main(_args(data, tmp_path / "c", "--epochs", 1, "--hard-weight", "-1"))
+
+
 @pytest.mark.slow
 def test_lr_horizon_budget_ends_a_cut_run_at_the_low_rate(tmp_path):
     """--lr-horizon budget: a run stopped by --max-minutes long before its epochs ends at the final

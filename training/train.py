@@ -119,6 +119,11 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror", type=float, default=0.0, metavar="P",
                    help="mirror augmentation with probability P: the BEV flipped across the ego's axis, "
                         "d -> -d in the labels and the ego state (ours; 0 = off)")
+    p.add_argument("--hard-weight", type=float, default=0.0, metavar="ALPHA",
+                   help="draw the training cycles with weight clip((median n_feasible / n_feasible) ** ALPHA, 1, "
+                        "--hard-weight-cap): more of the cycles whose dense grid has few feasible end states "
+                        "(ours; 0 = a uniform permutation per epoch)")
+    p.add_argument("--hard-weight-cap", type=float, default=20.0, help="largest draw weight of --hard-weight")
     p.add_argument("--select", default="auto",
                    choices=["auto", "offline", "val_prior_mse", "val_bestof_mse", "val_loss", "val_prior_mean_mse"],
                    help="validation metric (lower is better) that picks best.pt; auto = offline if --offline-val "
@@ -159,20 +164,48 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 
 class EpochSampler(Sampler[int]):
-    """Seeded permutation per epoch (seed, epoch); ``start`` skips the first indices (mid-epoch resume)."""
+    """Seeded order per epoch (seed, epoch); ``start`` skips the first indices (mid-epoch resume).
 
-    def __init__(self, n: int, seed: int) -> None:
+    Without ``weights`` a permutation; with them, n draws with replacement, each index with
+    probability proportional to its weight (``hard_cycle_weights``)."""
+
+    def __init__(self, n: int, seed: int, weights: np.ndarray | None = None) -> None:
         self.n, self.seed, self.epoch, self.start = int(n), int(seed), 0, 0
+        self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
+        if self.weights is not None and (len(self.weights) != self.n or not bool((self.weights > 0).all())):
+            raise ValueError(f"EpochSampler: need {self.n} positive weights")
 
     def set_epoch(self, epoch: int, start: int = 0) -> None:
         self.epoch, self.start = int(epoch), int(start)
 
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
-        return iter(torch.randperm(self.n, generator=g)[self.start:].tolist())
+        if self.weights is None:
+            order = torch.randperm(self.n, generator=g)
+        else:
+            order = torch.multinomial(self.weights, self.n, replacement=True, generator=g)
+        return iter(order[self.start:].tolist())
 
     def __len__(self) -> int:
         return max(0, self.n - self.start)
+
+
+def hard_cycle_weights(n_feasible: np.ndarray, alpha: float, cap: float = 20.0) -> np.ndarray:
+    """Draw weights that favour the cycles whose dense grid has few feasible end states (ours).
+
+    w = clip((median(n_f) / n_f) ** alpha, 1, cap): a cycle with the median feasible count or
+    more keeps weight 1, one with 1/k of it gets k ** alpha, at most ``cap``.  These are the
+    hard-braking cycles where SP's samples miss the small feasible set (docs/training.md).
+    Cycles without a recorded count (n_f < 0) keep weight 1; alpha = 0 gives all ones."""
+    nf = np.asarray(n_feasible, np.float64)
+    if alpha < 0 or cap < 1:
+        raise ValueError(f"hard_cycle_weights: alpha must be >= 0 and cap >= 1, got {alpha}, {cap}")
+    known = nf >= 0
+    if alpha == 0 or not known.any():
+        return np.ones(len(nf))
+    ref = max(1.0, float(np.median(nf[known])))
+    w = np.where(known, (ref / np.maximum(nf, 1.0)) ** alpha, 1.0)
+    return np.clip(w, 1.0, cap)
 
 
 def _lr_at(step: int, total: int, peak: float, warmup: int, min_frac: float,
@@ -392,6 +425,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     select = args.select if args.select != "auto" else ("offline" if args.offline_val > 0 else "val_prior_mse")
     if args.lr_horizon == "budget" and not math.isfinite(budget):
         raise SystemExit("--lr-horizon budget needs --max-minutes M > 0")
+    if args.hard_weight < 0 or not args.hard_weight_cap >= 1:
+        raise SystemExit("--hard-weight must be >= 0 and --hard-weight-cap >= 1")
     if args.labels_per_scene < 0 or args.gen_samples < 1 or not 0.0 <= args.mirror <= 1.0 or not args.label_temp > 0:
         raise SystemExit("--labels-per-scene must be >= 0, --gen-samples >= 1, --mirror in [0, 1], --label-temp > 0")
     if args.ego_v_target and not args.ego_state:
@@ -514,7 +549,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
          f"train {len(train_ds)} val {len(val_ds)} | {device} | workers {args.workers} | select {select}")
 
     # -- data ----------------------------------------------------------------------------------
-    sampler = EpochSampler(len(train_ds), args.seed)
+    weights = None
+    if args.hard_weight > 0:
+        if (train_ds.n_feasible < 0).all():
+            raise SystemExit(f"--hard-weight: {args.data} records no n_feasible per cycle (a recorder from 2026-12-23 on)")
+        weights = hard_cycle_weights(train_ds.n_feasible, args.hard_weight, args.hard_weight_cap)
+        _log(f"hard-cycle weights: alpha {args.hard_weight:g}, cap {args.hard_weight_cap:g}: "
+             f"{(weights > 1).mean():.1%} of the cycles above 1, mean {weights.mean():.2f}")
+    sampler = EpochSampler(len(train_ds), args.seed, weights)
     lk = dict(loader_kwargs(args.workers), pin_memory=device.type == "cuda")
     # own generator: creating a loader iterator must not consume the global RNG (exact --resume)
     train_loader = DataLoader(train_ds, batch_size=args.batch_size, sampler=sampler, drop_last=False,
