@@ -250,3 +250,26 @@ def straight_scene(*, map_end: float = 200.0, route_end: float = 180.0, goal_x=(
                        path_length_m=route_end, goal=goal, goal_reachable=True, route_lanelet_ids=[],
                        goal_lanelet_ids=[], ego_duplicate_ids=[], offroad_bounds=[lane], bev_arrays=None,
                        origin=(0.0, 0.0), s_map_end=float(last) + 10.0)
+
+
+def record_val_dataset(out, *args):
+    """A real recorded dataset in ``out``: ``python -m training.record`` on the bundled
+    DEU_Flensburg-15 with ``args`` (e.g. ``--max-cycles 12 --workers 1``), every sample then
+    marked as the val split.  Returns ``out``."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from training.dataset import load_samples
+
+    repo = Path(__file__).resolve().parents[1]
+    f = repo / "data" / "scenarios" / "DEU_Flensburg-15_1_T-1.xml.gz"
+    env = {**os.environ, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(repo / ".warp_cache"))}
+    p = subprocess.run([sys.executable, "-m", "training.record", "--files", str(f), "--out", str(out), *map(str, args)],
+                       cwd=repo, capture_output=True, text=True, timeout=600, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    arr = load_samples(out)
+    arr["split"][:] = 1
+    np.savez(Path(out) / "samples.npz", **arr)
+    return out

@@ -5,10 +5,6 @@ frame-by-frame loop."""
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +13,8 @@ import torch
 from warp_sp.planners.cvae import CVAE, CVAEConfig
 from warp_sp.planners.sampling import good_feasible
 
-REPO = Path(__file__).resolve().parents[1]
+from .helpers import record_val_dataset
+
 INF = math.inf
 
 
@@ -148,18 +145,7 @@ def test_the_flipped_bev_is_the_bev_of_the_mirrored_scene():
 def recorded(tmp_path_factory):
     """A real recorded dataset with label sets: the lockstep recorder on one bundled scenario,
     15 cycles, marked as the val split."""
-    from training.dataset import load_samples
-    out = tmp_path_factory.mktemp("rec")
-    f = REPO / "data" / "scenarios" / "DEU_Flensburg-15_1_T-1.xml.gz"
-    env = {**os.environ, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(REPO / ".warp_cache"))}
-    p = subprocess.run([sys.executable, "-m", "training.record", "--files", str(f), "--max-cycles", "15", "--out",
-                        str(out), "--lockstep", "1", "--labels", "8"], cwd=REPO, capture_output=True, text=True,
-                       timeout=600, env=env)
-    assert p.returncode == 0, p.stderr[-2000:]
-    arr = load_samples(out)
-    arr["split"][:] = 1
-    np.savez(out / "samples.npz", **arr)
-    return out
+    return record_val_dataset(tmp_path_factory.mktemp("rec"), "--max-cycles", 15, "--lockstep", 1, "--labels", 8)
 
 
 def test_recorded_label_sets_are_the_dense_grids_near_optimal_set(recorded):

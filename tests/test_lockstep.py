@@ -11,35 +11,23 @@ import pytest
 
 from warp_sp.sim.closed_loop import run_scenario
 from warp_sp.sim.records import load_records
-from warp_sp.core.evaluator import BatchEvaluator
 from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem, run_lockstep, scene_items
-from warp_sp.core.params import EvalConfig, SamplingGrid
+from warp_sp.core.params import SamplingGrid
 from warp_sp.planners.sampling import GridSampler, SamplingPlanner
 from warp_sp.planners.registry import PlannerOptions, make_planner
-from warp_sp.scenes.scenario import build_scene
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = sorted((REPO / "data" / "scenarios").glob("*.xml.gz"))
 SKIP = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
 
 
-@pytest.fixture(scope="module")
-def scenes():
-    return [build_scene(p) for p in BUNDLED]
+def _items(bundled_scenes):
+    return [SceneItem(s.scenario_id, (lambda s=s: s)) for s in bundled_scenes]
 
 
-@pytest.fixture(scope="module")
-def ev():
-    return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=2)
-
-
-def _items(scenes):
-    return [SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes]
-
-
-def _lockstep(planner, scenes, batch, **kw):
+def _lockstep(planner, bundled_scenes, batch, **kw):
     got = {}
-    stats = Lockstep(planner, batch, progress=False, **kw).run(_items(scenes), lambda r, s: got.__setitem__(
+    stats = Lockstep(planner, batch, progress=False, **kw).run(_items(bundled_scenes), lambda r, s: got.__setitem__(
         r["scenario_id"], r))
     return got, stats
 
@@ -62,28 +50,28 @@ def _plan_calls(rec: dict) -> int:
     return rec["n_cycles"] + int(rec["reason"] in ("no_feasible_trajectory", "planner_error"))
 
 
-def test_fop_lockstep_equals_per_scenario(scenes, ev):
+def test_fop_lockstep_equals_per_scenario(bundled_scenes, cpu_ev):
     """All bundled scenarios, adaptive boxes (several candidate sets per cycle), safety layer on
     (FOP-8, the 2 x 2 x 2 corner grid: often nothing feasible, so the safety layer works too)."""
-    pl = make_planner("fop", 8, ev, PlannerOptions())
-    ref = {s.scenario_id: run_scenario(s, pl) for s in scenes}
+    pl = make_planner("fop", 8, cpu_ev, PlannerOptions())
+    ref = {s.scenario_id: run_scenario(s, pl) for s in bundled_scenes}
     assert any(set(r["layers"]) - {"P"} for r in ref.values())  # the safety layer is exercised
     for batch, refill in ((4, 0.0), (13, 0.125), (5, 0.5)):
-        got, st = _lockstep(pl, scenes, batch, refill_fraction=refill)
+        got, st = _lockstep(pl, bundled_scenes, batch, refill_fraction=refill)
         _assert_same(ref, got)
         assert st["problem_cycles"] == sum(_plan_calls(r) for r in ref.values())
-        assert st["n_scenarios"] == len(scenes) and st["max_groups"] >= 2
+        assert st["n_scenarios"] == len(bundled_scenes) and st["max_groups"] >= 2
         assert st["isolated_batches"] == 0  # every group planned in one batch
         assert st["problem_cycles_per_s"] > 0 and st["batch_ms"]["median"] > 0
         if refill > 0:
             assert st["ghost_cycles"] > 0  # finished episodes were kept until the refill
 
 
-def test_start_until_stops_taking_scenarios_and_the_started_ones_finish(scenes, ev):
+def test_start_until_stops_taking_scenarios_and_the_started_ones_finish(bundled_scenes, cpu_ev):
     """start_until_s = 0: only the first batch starts; those runs finish unchanged, the rest are
     left (n_not_started) for a resumed run."""
-    pl = make_planner("fop", 8, ev, PlannerOptions())
-    sub = scenes[:5]
+    pl = make_planner("fop", 8, cpu_ev, PlannerOptions())
+    sub = bundled_scenes[:5]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=20) for s in sub[:2]}
     got, st = _lockstep(pl, sub, 2, max_cycles=20)  # without a limit: all five
     assert len(got) == 5 and st["n_not_started"] == 0
@@ -96,12 +84,12 @@ def test_start_until_stops_taking_scenarios_and_the_started_ones_finish(scenes, 
         Lockstep(pl, 2, progress=False).run(_items(sub), lambda r, s: None, start_until_s=-1.0)
 
 
-def test_paper_box_and_no_safety(scenes, ev):
+def test_paper_box_and_no_safety(bundled_scenes, cpu_ev):
     """One candidate set for all scenarios; without the safety layer a cycle without a plan ends the run."""
     grid = SamplingGrid.for_n(125)
     pl = SamplingPlanner(GridSampler(SamplingGrid.uniform(5, d_range=(-0.2, 0.2), v_range=(0.0, 2.0),
-                                                          t_range=grid.t_range)), ev, name="slow")
-    sub = scenes[:6]
+                                                          t_range=grid.t_range)), cpu_ev, name="slow")
+    sub = bundled_scenes[:6]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=60) for s in sub}
     assert sum(r["reason"] == "no_feasible_trajectory" for r in ref.values()) >= 2
     got, st = _lockstep(pl, sub, 6, max_cycles=60)
@@ -110,38 +98,38 @@ def test_paper_box_and_no_safety(scenes, ev):
     assert st["mean_active"] > 2  # several problems per evaluator call
 
 
-def test_sp_lockstep_equals_per_scenario(scenes, ev):
+def test_sp_lockstep_equals_per_scenario(bundled_scenes, cpu_ev):
     """SP: each slot draws from its own seed stream and renders its own BEV; the stacks encoded one
     by one (exact_encode) the results are bit-identical, the SP fallback included."""
-    pl = make_planner("sp", 8, ev, PlannerOptions())
-    sub = scenes[:3]
+    pl = make_planner("sp", 8, cpu_ev, PlannerOptions())
+    sub = bundled_scenes[:3]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
     got, st = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
     _assert_same(ref, got)
     assert st["isolated_batches"] == 0
 
 
-def test_sp_uniform_mixture_lockstep_equals_per_scenario(scenes, ev):
+def test_sp_uniform_mixture_lockstep_equals_per_scenario(bundled_scenes, cpu_ev):
     """PlannerOptions.sp_uniform_share: every slot draws its uniform part from its own stream
     (MixtureSampler.slot_copy), so lockstep equals the per-scenario loop, in exact and in batched
     encoding alike for the uniform part; the mixture's runs differ from the CVAE alone."""
-    mix = make_planner("sp", 8, ev, PlannerOptions(sp_uniform_share=0.25, warm_start=False))
-    sub = scenes[:3]
+    mix = make_planner("sp", 8, cpu_ev, PlannerOptions(sp_uniform_share=0.25, warm_start=False))
+    sub = bundled_scenes[:3]
     ref = {s.scenario_id: run_scenario(s, mix, max_cycles=20) for s in sub}
     got, _ = _lockstep(mix, sub, 2, max_cycles=20, exact_encode=True)
     _assert_same(ref, got)
-    alone = make_planner("sp", 8, ev, PlannerOptions(warm_start=False))
+    alone = make_planner("sp", 8, cpu_ev, PlannerOptions(warm_start=False))
     base = {s.scenario_id: run_scenario(s, alone, max_cycles=20) for s in sub}
     assert any(base[k]["executed"] != ref[k]["executed"] for k in ref)
     assert all(r["mean_n_evaluated"] >= 8 for r in ref.values())
 
 
-def test_sp_temperature_reaches_every_lockstep_slot(scenes, ev):
+def test_sp_temperature_reaches_every_lockstep_slot(bundled_scenes, cpu_ev):
     """PlannerOptions.sp_temperature: each slot's sampler copy keeps it, so lockstep equals the
     per-scenario loop at that temperature too, and the executed runs differ from temperature 1."""
-    hot = make_planner("sp", 8, ev, PlannerOptions(sp_temperature=3.0, warm_start=False))
-    cold = make_planner("sp", 8, ev, PlannerOptions(warm_start=False))
-    sub = scenes[:2]
+    hot = make_planner("sp", 8, cpu_ev, PlannerOptions(sp_temperature=3.0, warm_start=False))
+    cold = make_planner("sp", 8, cpu_ev, PlannerOptions(warm_start=False))
+    sub = bundled_scenes[:2]
     ref = {s.scenario_id: run_scenario(s, hot, max_cycles=15) for s in sub}
     got, _ = _lockstep(hot, sub, 2, max_cycles=15, exact_encode=True)
     _assert_same(ref, got)
@@ -149,45 +137,45 @@ def test_sp_temperature_reaches_every_lockstep_slot(scenes, ev):
     assert any(base[k]["executed"] != ref[k]["executed"] for k in ref)
 
 
-def test_sp_warm_start_lockstep_equals_per_scenario_and_uses_the_previous_end(scenes, ev):
+def test_sp_warm_start_lockstep_equals_per_scenario_and_uses_the_previous_end(bundled_scenes, cpu_ev):
     """With warm_start every SP cycle evaluates N + 1 candidates (the last chosen end state added),
     lockstep and per-scenario alike; the outcome records stay identical."""
-    pl = make_planner("sp", 8, ev, PlannerOptions(warm_start=True))
-    sub = scenes[:3]
+    pl = make_planner("sp", 8, cpu_ev, PlannerOptions(warm_start=True))
+    sub = bundled_scenes[:3]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
     got, st = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
     _assert_same(ref, got)
     for r in ref.values():  # 9 candidates per cycle, 9 + 125 where the fallback ran
         assert r["mean_n_evaluated"] >= 9 and r["mean_n_evaluated"] < 9 + 125
-    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, ev, PlannerOptions(warm_start=False)), max_cycles=25)
+    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, cpu_ev, PlannerOptions(warm_start=False)), max_cycles=25)
              for s in sub}
     assert any(plain[k]["executed"] != ref[k]["executed"] or plain[k]["n_fallback"] != ref[k]["n_fallback"]
                for k in ref)  # the extra candidate changes something
 
 
-def test_sp_refine_lockstep_equals_per_scenario_and_lowers_plan_costs(scenes, ev):
+def test_sp_refine_lockstep_equals_per_scenario_and_lowers_plan_costs(bundled_scenes, cpu_ev):
     """PlannerOptions.sp_refine: lockstep equals the per-scenario loop (stencil evaluations,
     counts and executed plans), and each cycle's plan costs no more than the unrefined one would
     from the same state (checked on one planning context)."""
-    pl = make_planner("sp", 8, ev, PlannerOptions(sp_refine=2))
-    sub = scenes[:3]
+    pl = make_planner("sp", 8, cpu_ev, PlannerOptions(sp_refine=2))
+    sub = bundled_scenes[:3]
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25) for s in sub}
     got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
     _assert_same(ref, got)
     for r in ref.values():  # 9 samples + at least one stencil of 6 per planned cycle
         assert r["mean_n_evaluated"] >= 9 + 6
-    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, ev, PlannerOptions()), max_cycles=25) for s in sub}
+    plain = {s.scenario_id: run_scenario(s, make_planner("sp", 8, cpu_ev, PlannerOptions()), max_cycles=25) for s in sub}
     assert any(plain[k]["executed"] != ref[k]["executed"] for k in ref)
 
 
-def test_sp_refine_in_fallback_cycles_only(scenes, ev):
+def test_sp_refine_in_fallback_cycles_only(bundled_scenes, cpu_ev):
     """PlannerOptions(sp_refine_when="fallback"): lockstep equals the per-scenario loop; a cycle
     that the CVAE samples planned evaluates no stencil (1 sample + the warm start), a fallback cycle
     2 + 125 and at least one stencil of 6; an invalid choice is refused with one line.  SP-1, so that
     some cycles fall back."""
     from warp_sp.planners.sampling import SamplingPlanner
-    pl = make_planner("sp", 1, ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
-    sub = scenes[:3]
+    pl = make_planner("sp", 1, cpu_ev, PlannerOptions(sp_refine=2, sp_refine_when="fallback"))
+    sub = bundled_scenes[:3]
     seen: list = []
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=25, on_cycle=lambda c, r: seen.append(r)) for s in sub}
     got, _ = _lockstep(pl, sub, 2, max_cycles=25, exact_encode=True)
@@ -196,13 +184,13 @@ def test_sp_refine_in_fallback_cycles_only(scenes, ev):
     assert any(not r.fallback for r in planned) and all(r.n_evaluated <= 2 for r in planned if not r.fallback)
     assert any(r.fallback for r in planned) and all(r.n_evaluated >= 1 + 125 + 6 for r in planned if r.fallback)
     with pytest.raises(ValueError, match="refine_when"):
-        SamplingPlanner(pl.inner._planner(PlannerOptions().box).sampler, ev, refine=1,
+        SamplingPlanner(pl.inner._planner(PlannerOptions().box).sampler, cpu_ev, refine=1,
                         refine_box=PlannerOptions().box, refine_when="sometimes")
     with pytest.raises(ValueError, match="sp_refine_when"):
         PlannerOptions(sp_refine_when="sometimes")
 
 
-def test_refine_stencil_and_one_refined_plan(scenes, ev):
+def test_refine_stencil_and_one_refined_plan(bundled_scenes, cpu_ev):
     from warp_sp.core.params import SamplingGrid
     from warp_sp.planners.sampling import REFINE_STEP, GridSampler, SamplingPlanner, refine_stencil
     from warp_sp.planners.base import PlanContext
@@ -220,12 +208,12 @@ def test_refine_stencil_and_one_refined_plan(scenes, ev):
     np.testing.assert_allclose(st[1], corner[0]) and np.testing.assert_allclose(st[2], corner[0])
     np.testing.assert_allclose(st[4], corner[0])
     with pytest.raises(ValueError, match="refine_box"):
-        SamplingPlanner(GridSampler(box), ev, refine=1)
-    scene = scenes[0]
+        SamplingPlanner(GridSampler(box), cpu_ev, refine=1)
+    scene = bundled_scenes[0]
     ctx = PlanContext(scene.problem(scene.initial_state, scene.t_start), scene.t_start, scene=scene)
-    fop = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), ev, refine=3, refine_box=SamplingGrid.uniform(5))
+    fop = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), cpu_ev, refine=3, refine_box=SamplingGrid.uniform(5))
     r = fop.plan(ctx)
-    plain = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), ev).plan(ctx)
+    plain = SamplingPlanner(GridSampler(SamplingGrid.uniform(5)), cpu_ev).plan(ctx)
     assert r.success and plain.success and r.cost <= plain.cost and r.n_evaluated >= 125 + 6
     if r.cost < plain.cost:  # moved: the chosen end state is off the grid by whole steps
         steps = (r.end_state - plain.end_state) / np.asarray(REFINE_STEP)
@@ -269,10 +257,10 @@ class _Raising:
         return self.candidates
 
 
-def test_failing_problem_is_isolated(scenes, ev):
-    sub = scenes[:4]
+def test_failing_problem_is_isolated(bundled_scenes, cpu_ev):
+    sub = bundled_scenes[:4]
     bad = sub[1].scenario_id
-    pl = SamplingPlanner(_Raising(SamplingGrid.for_n(125).candidates(), bad), ev, name="raising")
+    pl = SamplingPlanner(_Raising(SamplingGrid.for_n(125).candidates(), bad), cpu_ev, name="raising")
     ref = {s.scenario_id: run_scenario(s, pl, max_cycles=30) for s in sub}
     assert ref[bad]["reason"] == "planner_error"
     got, st = _lockstep(pl, sub, 4, max_cycles=30)
@@ -280,14 +268,14 @@ def test_failing_problem_is_isolated(scenes, ev):
     assert "sampler broke" in got[bad]["error"] and st["isolated_batches"] >= 1
 
 
-def test_fiss_is_rejected(ev):
+def test_fiss_is_rejected(cpu_ev):
     with pytest.raises(TypeError, match="per scenario"):
-        Lockstep(make_planner("fiss", 125, ev, PlannerOptions()), 4)
+        Lockstep(make_planner("fiss", 125, cpu_ev, PlannerOptions()), 4)
 
 
-def test_stream_resume_and_skipped(scenes, ev, tmp_path):
-    pl = make_planner("fop", 125, ev, PlannerOptions())
-    items = _items(scenes[:3])
+def test_stream_resume_and_skipped(bundled_scenes, cpu_ev, tmp_path):
+    pl = make_planner("fop", 125, cpu_ev, PlannerOptions())
+    items = _items(bundled_scenes[:3])
 
     def broken():
         raise ValueError("cannot load")
@@ -303,7 +291,7 @@ def test_stream_resume_and_skipped(scenes, ev, tmp_path):
     assert all(r.get("N") == 125 for r in recs if not r.get("skipped"))
 
 
-def test_scene_items_prefer_the_cache(tmp_path, scenes):
+def test_scene_items_prefer_the_cache(tmp_path, bundled_scenes):
     from warp_sp.scenes.scene_cache import CacheConfig, SceneCache, build_cache
 
     files = [str(p) for p in BUNDLED[:2]]

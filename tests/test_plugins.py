@@ -14,18 +14,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from warp_sp.core.evaluator import BatchEvaluator
-from warp_sp.core.params import EvalConfig
 from warp_sp.planners.base import PlanContext
 from warp_sp.planners.registry import (ENTRY_POINT_GROUP, PlannerOptions, get_spec, make_planner, planner_specs,
                                        register, unregister)
-from warp_sp.scenes.scenario import build_scene
 from warp_sp.sim.closed_loop import run_scenario
 from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGIN = REPO / "tests" / "example_plugin"
-BUNDLED = sorted((REPO / "data" / "scenarios").glob("*.xml.gz"))
 SHORT = [REPO / "data" / "scenarios" / f"USA_US101-{k}_2_T-1.xml.gz" for k in (20, 21)]  # 80 steps each
 SKIP = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
 NOT_INSTALLED = "install tests/example_plugin (pip install -e tests/example_plugin)"
@@ -119,16 +115,6 @@ def test_installed_entry_point_registers_gauss(tmp_path):
 
 # --- lockstep equals the per-scenario loop ----------------------------------------------------------
 @pytest.fixture(scope="module")
-def scenes():
-    return [build_scene(p) for p in BUNDLED]
-
-
-@pytest.fixture(scope="module")
-def ev():
-    return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=2)
-
-
-@pytest.fixture(scope="module")
 def gauss():
     """The "gauss" kind in this process: already there when the package is installed (its entry
     point), else registered here for this module's tests."""
@@ -141,10 +127,10 @@ def gauss():
         unregister("gauss")
 
 
-def _lockstep(planner, scenes, batch, max_cycles):
+def _lockstep(planner, bundled_scenes, batch, max_cycles):
     got = {}
     Lockstep(planner, batch, max_cycles=max_cycles, progress=False).run(
-        [SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes], lambda r, s: got.__setitem__(r["scenario_id"], r))
+        [SceneItem(s.scenario_id, (lambda s=s: s)) for s in bundled_scenes], lambda r, s: got.__setitem__(r["scenario_id"], r))
     return got
 
 
@@ -166,30 +152,30 @@ CYCLES = None  # whole runs: about 2 s per planner for all bundled scenarios
 _REF: dict = {}
 
 
-def _reference(kind, scenes, ev):
+def _reference(kind, bundled_scenes, cpu_ev):
     """The per-scenario records of ``kind``-8 on every bundled scenario."""
     if kind not in _REF:
-        pl = make_planner(kind, 8, ev, PlannerOptions())
-        _REF[kind] = (pl, {s.scenario_id: run_scenario(s, pl, max_cycles=CYCLES) for s in scenes})
+        pl = make_planner(kind, 8, cpu_ev, PlannerOptions())
+        _REF[kind] = (pl, {s.scenario_id: run_scenario(s, pl, max_cycles=CYCLES) for s in bundled_scenes})
     return _REF[kind]
 
 
 @pytest.mark.parametrize("kind", ["gauss", "rnd"])
-def test_seeded_sampler_lockstep_equals_per_scenario(kind, scenes, ev, gauss):
+def test_seeded_sampler_lockstep_equals_per_scenario(kind, bundled_scenes, cpu_ev, gauss):
     """Every bundled scenario, 5 slots (slots are refilled, so a slot's sampler copy is reset for
     its next scenario), adaptive boxes and the safety layer: the records are identical, the
     fallback (n_fallback) included."""
-    pl, ref = _reference(kind, scenes, ev)
+    pl, ref = _reference(kind, bundled_scenes, cpu_ev)
     assert sum(r["n_fallback"] for r in ref.values()) > 0  # the fallback grid planned some cycles
-    _assert_same(ref, _lockstep(pl, scenes, 5, CYCLES))
+    _assert_same(ref, _lockstep(pl, bundled_scenes, 5, CYCLES))
 
 
-def test_without_slot_copy_lockstep_differs(scenes, ev, gauss, monkeypatch):
+def test_without_slot_copy_lockstep_differs(bundled_scenes, cpu_ev, gauss, monkeypatch):
     """The control of the test above: with one stream shared by the slots (no ``slot_copy``) the
     lockstep runs are not the per-scenario ones."""
-    pl, ref = _reference("gauss", scenes, ev)
+    pl, ref = _reference("gauss", bundled_scenes, cpu_ev)
     monkeypatch.delattr(GaussianSampler, "slot_copy")
-    got = _lockstep(pl, scenes, 5, CYCLES)
+    got = _lockstep(pl, bundled_scenes, 5, CYCLES)
     assert ref.keys() == got.keys()
     differ = sum(got[k]["executed"] != ref[k]["executed"] for k in ref)
     assert differ >= len(ref) // 2, differ

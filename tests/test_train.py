@@ -14,6 +14,8 @@ from training.dataset import (SYNTHETIC_SCENE_FORMAT, BevRequest, ExpertDataset,
                               make_synthetic_dataset, synthetic_render, synthetic_render_fn)
 from warp_sp.planners.cvae import CVAEConfig, load_checkpoint
 
+from .helpers import record_val_dataset
+
 
 @pytest.fixture(autouse=True)
 def _threads():
@@ -547,16 +549,7 @@ def test_score_samples_by_hand():
 def recorded(tmp_path_factory):
     """A real recorded dataset: training.record (dense FOP expert) on one bundled scenario, 12 cycles,
     marked as the val split."""
-    out = tmp_path_factory.mktemp("rec")
-    f = REPO / "data" / "scenarios" / "DEU_Flensburg-15_1_T-1.xml.gz"
-    env = {**os.environ, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(REPO / ".warp_cache"))}
-    p = subprocess.run([sys.executable, "-m", "training.record", "--files", str(f), "--max-cycles", "12", "--out",
-                        str(out), "--workers", "1"], cwd=REPO, capture_output=True, text=True, timeout=600, env=env)
-    assert p.returncode == 0, p.stderr[-2000:]
-    arr = load_samples(out)
-    arr["split"][:] = 1
-    np.savez(out / "samples.npz", **arr)
-    return out
+    return record_val_dataset(tmp_path_factory.mktemp("rec"), "--max-cycles", 12, "--workers", 1)
 
 
 def test_recorded_dataset_rebuilds_the_experts_planning_problem(recorded):
