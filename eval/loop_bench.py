@@ -18,20 +18,17 @@ GPU closed loop of the project's open issue (a loop written as kernels), not a t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
-from pathlib import Path
 
 
 def _ints(s: str) -> list:
-    try:
-        out = [int(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-    if not out or min(out) < 1:
-        raise argparse.ArgumentTypeError(f"expected integers >= 1, got {s!r}")
+    """Comma-separated integers >= 1 (``warp_sp.app.cli.positive_int`` each)."""
+    from warp_sp.app.cli import positive_int
+    out = [positive_int(x) for x in s.split(",") if x.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 1, got {s!r}")
     return out
 
 
@@ -51,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args) -> dict:
-    from warp_sp.app.cli import CliError, apply_threads, init_warp_quietly, warm_up
+    from warp_sp.app.cli import CliError, apply_threads, init_warp_quietly, warm_up, write_json
     from warp_sp.app.meta import load_average, run_metadata
     from warp_sp.core.config import RunConfig
     from warp_sp.core.evaluator import BatchEvaluator
@@ -100,28 +97,19 @@ def run(args) -> dict:
               f"{row['problem_cycles_per_s']:8.1f} /s | " + ", ".join(f"{k} {v:.2f} s" for k, v in stage.items())
               + f", host loop {loop_s:.2f} s", flush=True)
         if args.out:  # after every P: a run cut short keeps the finished rows
-            _write(args.out, result)
+            write_json(args.out, result)
     return result
-
-
-def _write(path, result: dict) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(f"{path}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from warp_sp.app.cli import CliError
     try:
-        result = run(args)
+        run(args)
     except (CliError, ValueError, KeyError, OSError) as e:
         print(f"eval.loop_bench: {e}", file=sys.stderr)
         return 2
-    if args.out:
-        _write(args.out, result)
+    if args.out:  # written after every P by run()
         print(f"wrote {args.out}")
     return 0
 
