@@ -6,14 +6,16 @@
 For each P of ``--p``, the planner drives the same scenarios of a scene cache (all of them, or the
 first ``--limit`` in the cache's order) through ``warp_sp.sim.lockstep.Lockstep`` with batch P, and
 the whole run is timed: wall, problem-cycles per second, and where the time went
-(``stage_s``: scene set-up, sampling, evaluation, fallback, roll-out; the rest of the wall is the
-host loop's per-scenario work: stepping, the exact checks, the safety layer, the records).  The
+(``stage_s``: scene set-up, sampling, evaluation, fallback, roll-out, the safety layer, the step
+checks; the rest of the wall is the host loop's per-scenario work: the planning problems, the
+records, the slots' refills).  ``--checks kernels,scene`` runs each P with the step checks as the
+kernels of ``kernels.episode`` and with the scenes' own NumPy methods (the baseline), in one process.  The
 planner is built once and warmed up (kernels compiled, buffers allocated) before the first timed
 run, and each P gets an untimed two-cycle run first.  The records are not written.  The JSON
 carries the device, versions, commit, thread counts and load (``warp_sp.app.meta.run_metadata``).
 
-The loop is the host loop around the batched evaluator; the numbers say how far it is from the
-GPU closed loop of the project's open issue (a loop written as kernels), not a target met.
+The driver is still a Python loop over the slots around the batched evaluator and the batched
+step checks; the numbers say how far it is from a loop written wholly as kernels.
 """
 from __future__ import annotations
 
@@ -42,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-cycles", type=int, default=None, help="cycles per scenario at most (default: the scenario's)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:k]")
     ap.add_argument("--threads", type=int, default=1, help="torch and Warp CPU threads (recorded)")
+    ap.add_argument("--checks", default="kernels", metavar="MODE[,MODE]",
+                    help="the step checks: kernels (kernels.episode, batched over the slots; the default), scene "
+                         "(each scene's own NumPy methods, the reference), or both: kernels,scene runs every P twice")
     ap.add_argument("--checkpoint", default=None, help="SP: the CVAE checkpoint (default: the bundled one)")
     ap.add_argument("--out", default=None, metavar="FILE.json", help="write the result here")
     return ap
@@ -78,22 +83,28 @@ def run(args) -> dict:
               "note": "wall: the whole lockstep run of the scenarios (scene loading included, as stage_s.setup); "
                       "host_loop_s: wall minus the stages, the per-scenario Python work"}
     rows = result["rows"]
-    for P in args.p:
-        Lockstep(planner, P, max_cycles=2, progress=False).run(items[:min(P, len(items))], lambda r, s: None)
+    from warp_sp.sim.closed_loop import CHECK_MODES
+    modes = [m.strip() for m in args.checks.split(",") if m.strip()]
+    bad = [m for m in modes if m not in CHECK_MODES]
+    if bad or not modes:
+        raise CliError(f"--checks: {','.join(bad) or args.checks!r} is not one of {', '.join(CHECK_MODES)}")
+    for P, mode in ((P, m) for P in args.p for m in modes):
+        Lockstep(planner, P, max_cycles=2, progress=False, checks=mode).run(items[:min(P, len(items))],
+                                                                            lambda r, s: None)
         load0 = load_average()
-        ls = Lockstep(planner, P, max_cycles=args.max_cycles, progress=False)
+        ls = Lockstep(planner, P, max_cycles=args.max_cycles, progress=False, checks=mode)
         t = time.perf_counter()
         st = ls.run(items, lambda r, s: None)
         wall = time.perf_counter() - t
         stage = st.get("stage_s", {})
         loop_s = wall - sum(stage.values())
-        row = {"P": P, "wall_s": wall, "problem_cycles": st["problem_cycles"],
+        row = {"P": P, "checks": mode, "wall_s": wall, "problem_cycles": st["problem_cycles"],
                "problem_cycles_per_s": st["problem_cycles"] / wall if wall > 0 else None,
                "iterations": st["iterations"], "mean_active": st.get("mean_active"),
                "stage_s": stage, "host_loop_s": loop_s, "iteration_ms": st.get("iteration_ms"),
                "load_average_start": load0, "load_average_end": load_average()}
         rows.append(row)
-        print(f"P {P:5d}: {row['problem_cycles']:6d} problem-cycles in {wall:7.2f} s = "
+        print(f"P {P:5d} {mode:7s}: {row['problem_cycles']:6d} problem-cycles in {wall:7.2f} s = "
               f"{row['problem_cycles_per_s']:8.1f} /s | " + ", ".join(f"{k} {v:.2f} s" for k, v in stage.items())
               + f", host loop {loop_s:.2f} s", flush=True)
         if args.out:  # after every P: a run cut short keeps the finished rows

@@ -20,3 +20,11 @@ def cpu_ev():
     from warp_sp.core.evaluator import BatchEvaluator
     from warp_sp.core.params import EvalConfig
     return BatchEvaluator(EvalConfig(), device="cpu", cpu_threads=2)
+
+
+@pytest.fixture(scope="session")
+def bundled_cached(bundled_scenes):
+    """The 13 bundled scenarios as cached scenes (``warp_sp.scenes.scene_cache.cache_scene``: the
+    arrays the GPU machine runs on), built once per session."""
+    from warp_sp.scenes.scene_cache import cache_scene
+    return [cache_scene(s) for s in bundled_scenes]

@@ -273,3 +273,93 @@ def record_val_dataset(out, *args):
     arr["split"][:] = 1
     np.savez(Path(out) / "samples.npz", **arr)
     return out
+
+
+def probe_poses(scene, rng, n: int = 300):
+    """(pose (n, 4) [x, y, heading, v], step (n,), row0 (n, 2)) states that exercise every step
+    check of ``scene``: the ego placed near obstacles (down to contact), across the road's edges
+    along the reference path, inside and around the goal's shapes, in and out of its time window."""
+    ob, path = scene.obstacles, scene.path
+    poses, steps = [], []
+    g = scene.goal
+    shapes = [g.ring_xy[g.ring_offsets[k]: g.ring_offsets[k + 1]] for k in range(len(g.ring_state))]
+    shapes += [np.array([[c[1] - c[3], c[2] - c[3]], [c[1] + c[3], c[2] + c[3]]]) for c in g.circles]
+    t_goal = [iv[0] * scene.dt_source / scene.dt for iv in g.intervals if not np.isnan(iv[0])]
+    for i in range(n):
+        kind = i % 3
+        step = int(rng.integers(-2, ob.n_steps + 2))
+        h = rng.uniform(-np.pi, np.pi)
+        if kind == 0 and ob.valid.any():  # near an obstacle, down to contact
+            k, j = (int(a) for a in np.argwhere(ob.valid)[rng.integers(ob.valid.sum())])
+            step = k
+            r = 0.5 * np.hypot(ob.length[j], ob.width[j]) + 0.5 * np.hypot(4.5, 1.8)
+            a = rng.uniform(0, 2 * np.pi)
+            x, y = ob.center[k, j] + rng.uniform(0.2, 1.3) * r * np.array([np.cos(a), np.sin(a)])
+        elif kind == 1 or not shapes:  # across the road's edges
+            m = int(rng.integers(len(path.s)))
+            d = rng.uniform(-9.0, 9.0)
+            th = path.theta[m]
+            x, y = path.x[m] - d * np.sin(th), path.y[m] + d * np.cos(th)
+            h = th + rng.normal(0.0, 0.3)
+        else:  # the goal's shapes, its window, its headings (wrapped by 2 pi)
+            sh = shapes[int(rng.integers(len(shapes)))]
+            lo, hi = sh.min(0) - 1.0, sh.max(0) + 1.0
+            x, y = rng.uniform(lo, hi)
+            iv = g.intervals[int(rng.integers(len(g.intervals)))]
+            if not np.isnan(iv[4]):
+                h = rng.uniform(iv[4] - 0.3, iv[5] + 0.3) + 2 * np.pi * int(rng.integers(-1, 2))
+            if t_goal and rng.random() < 0.7:
+                step = int(round(rng.choice(t_goal))) + int(rng.integers(-3, 20))
+        v = float(rng.choice([0.0, rng.uniform(0.0, 3.0), rng.uniform(0.0, 25.0)]))
+        poses.append([x, y, h, v])
+        steps.append(step)
+    pose = np.asarray(poses, np.float64)
+    row0 = pose[:, :2] + rng.normal(0.0, 1.0, (n, 2))
+    return pose, np.asarray(steps), row0
+
+
+def reference_checks(scene, pose, step, row0, ego_length: float, ego_width: float) -> list:
+    """The NumPy reference of ``StepChecker.check``: the cached scene's own methods."""
+    from warp_sp.scenes.geometry import time_to_collision
+    out = []
+    for (x, y, h, v), k, (x0, y0) in zip(pose, step, row0):
+        k = int(k)
+        out.append(dict(hit=bool(scene.collides(x, y, h, k, ego_length, ego_width)),
+                        off_road=bool(scene.off_road(x, y, h, ego_length, ego_width)),
+                        goal=bool(scene.is_goal_reached(x, y, h, v, k)),
+                        min_rect=float(scene.min_obstacle_distance(x, y, h, k, ego_length, ego_width)),
+                        ttc=float(time_to_collision(scene.obstacles, k, x, y, h, v, ego_length, ego_width, scene.dt)),
+                        center_dist=float(scene.min_center_distance(x0, y0, k - 1))))
+    return out
+
+
+def assert_checks_match(scenes, device: str, seed: int = 0, n: int = 300, capacity: int = 7) -> dict:
+    """``StepChecker`` on ``device`` against ``reference_checks`` for ``probe_poses`` of every scene,
+    several scenes in the checker's slots at once: flags identical, distances and times within
+    1e-9 (sqrt(a^2 + b^2) against NumPy's hypot).  Returns counts of the states where each flag held."""
+    from warp_sp.sim.step_checks import StepChecker
+
+    rng = np.random.default_rng(seed)
+    ch = StepChecker(device, capacity)
+    held = {"hit": 0, "off_road": 0, "goal": 0, "states": 0}
+    for i0 in range(0, len(scenes), capacity - 2):
+        group = scenes[i0:i0 + capacity - 2]
+        slots = [2 + j for j in range(len(group))]  # slots 0, 1 stay empty
+        for sl, sc in zip(slots, group):
+            ch.assign(sl, sc)
+        probes = [probe_poses(sc, rng, n) for sc in group]
+        for r in range(n):
+            got = ch.check(slots, np.stack([p[0][r] for p in probes]), [p[1][r] for p in probes],
+                           np.stack([p[2][r] for p in probes]))
+            for sc, pr, g in zip(group, probes, got):
+                want = reference_checks(sc, pr[0][r:r + 1], pr[1][r:r + 1], pr[2][r:r + 1], ch.ego_length,
+                                        ch.ego_width)[0]
+                where = (sc.scenario_id, pr[0][r].tolist(), int(pr[1][r]))
+                for k in ("hit", "off_road", "goal"):
+                    assert getattr(g, k) == want[k], (k, where, getattr(g, k), want[k])
+                    held[k] += int(want[k])
+                for k in ("min_rect", "ttc", "center_dist"):
+                    a, b = getattr(g, k), want[k]
+                    assert a == b or abs(a - b) <= 1e-9, (k, where, a, b)
+                held["states"] += 1
+    return held

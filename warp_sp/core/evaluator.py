@@ -76,7 +76,7 @@ def init_warp(quiet: bool = True) -> None:
 
 
 #: the Warp modules whose kernels the planners launch (the evaluator's passes and FISS+'s search)
-KERNEL_MODULES = ("kernels.frenet", "kernels.fiss")
+KERNEL_MODULES = ("kernels.frenet", "kernels.fiss", "kernels.episode")
 
 
 def prepare_kernels(device: str = "cpu", announce=None) -> dict:

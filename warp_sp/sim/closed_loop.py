@@ -168,15 +168,14 @@ class Episode:
     def __init__(self, scene: SceneLike, planner_name: str, max_cycles: Optional[int] = None,
                  weights: CostWeights = CostWeights(), ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True, keep_plans: bool = False,
-                 check_off_road: bool = True, goal_timing: bool = True):
+                 check_off_road: bool = True, goal_timing: bool = True, checks=None):
         self.scene = scene
-        #: where the goal lies on the route (None: the route does not meet it); its outcomes hold
-        #: with or without the goal timing
-        self.goal: Optional[GoalOnRoute] = goal_on_route(scene)
-        # ours: a goal whose time window opens later sets a target speed that arrives on time, and
-        # while it is awaited the plans stay on the mapped road (PlanningProblem.s_max)
-        self.timing: Optional[GoalOnRoute] = self.goal if goal_timing and self.goal is not None and self.goal.timed \
-            else None
+        #: the step checks: a ``warp_sp.sim.step_checks.SlotChecks`` (the Warp kernels, one slot of
+        #: a checker on the planner's device), or None: the scene's own methods (NumPy / CommonRoad)
+        self.checks = checks
+        self.goal_timing = goal_timing
+        self._goal_found = False  # goal / timing: found at first use (with the kernels: after a refill's upload)
+        self._goal: Optional[GoalOnRoute] = None
         self.v_cap = goal_speed_cap(float(scene.initial_pose[3]))
         self.planner_name = planner_name
         self.weights = weights
@@ -189,10 +188,12 @@ class Episode:
         x, y, th, v = (float(u) for u in scene.initial_pose)
         # A footprint that starts outside the drivable area (the ego placed at the very end of the
         # map) has not left it: the off-road check is armed at the first executed pose inside it.
-        self.start_off_road = bool(check_off_road and scene.off_road(
-            x, y, th, self.ego_length, self.ego_width))
-        self.road_armed = not self.start_off_road
+        # (With the kernels it is asked at the first check: a lockstep refill uploads its slots once.)
+        self._start_off_road: Optional[bool] = None
+        self.road_armed = True
         self.poses = [[x, y, th]]
+        if checks is None:
+            self._resolve_start()
         self.executed = [[self.step, x, y, th, v, self.ego.s, self.ego.d]]
         self.cycle_ms: list = []
         self.plan_costs: list = []
@@ -222,6 +223,42 @@ class Episode:
         self.done = False
         self._check_budget()
 
+    @property
+    def goal(self) -> Optional[GoalOnRoute]:
+        """Where the goal lies on the route (None: the route does not meet it); its outcomes hold
+        with or without the goal timing."""
+        if not self._goal_found:
+            self._goal = goal_on_route(self.scene, None if self.checks is None else self.checks.goal_points)
+            self._goal_found = True
+        return self._goal
+
+    @goal.setter
+    def goal(self, g: Optional[GoalOnRoute]) -> None:
+        self._goal, self._goal_found = g, True
+
+    @property
+    def timing(self) -> Optional[GoalOnRoute]:
+        """Ours: a goal whose time window opens later sets a target speed that arrives on time, and
+        while it is awaited the plans stay on the mapped road (PlanningProblem.s_max)."""
+        g = self.goal
+        return g if self.goal_timing and g is not None and g.timed else None
+
+    def _resolve_start(self) -> None:
+        if self._start_off_road is None:
+            x, y, th = self.poses[0]
+            self._start_off_road = bool(self.check_off_road and self._off_road(x, y, th, self.ego_length, self.ego_width))
+            self.road_armed = not self._start_off_road
+
+    @property
+    def start_off_road(self) -> bool:
+        self._resolve_start()
+        return bool(self._start_off_road)
+
+    def _off_road(self, x: float, y: float, th: float, length: float, width: float) -> bool:
+        if self.checks is not None:
+            return self.checks.off_road(x, y, th, length, width)
+        return bool(self.scene.off_road(x, y, th, length, width))
+
     def _check_budget(self) -> None:
         if not self.done and self.n_cycles >= self.limit:
             sc = self.scene
@@ -250,8 +287,22 @@ class Episode:
         self.error = f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc, limit=5))}"
         self.done = True
 
-    def advance(self, res, cycle_ms: float) -> bool:
-        """Execute one cycle's ``PlanResult``; returns True when the run has ended."""
+    def advance(self, res, cycle_ms: float, check=None) -> bool:
+        """Execute one cycle's ``PlanResult``; returns True when the run has ended.  ``check``: the
+        ``PoseCheck`` of the executed pose when the caller computed it for many episodes at once
+        (the lockstep loop), else this episode's own checks are asked."""
+        pose = self.execute(res, cycle_ms)
+        if pose is None:
+            return True
+        if check is None and self.checks is not None:
+            check = self.checks.check(pose[:4], self.step, pose[4:])
+        self.conclude(check)
+        return self.done
+
+    def execute(self, res, cycle_ms: float) -> Optional[np.ndarray]:
+        """The first half of ``advance``: book the cycle and move the ego to the plan's row 1.
+        Returns [x, y, heading, v, x0, y0] (the new pose and row 0's position) to check, or None
+        when the run ended here (no plan)."""
         if self.done:
             raise RuntimeError("Episode.advance: the run has ended")
         sc = self.scene
@@ -269,7 +320,7 @@ class Episode:
         if not res.success or traj is None or traj.ndim != 2 or len(traj) < 2:
             self.layers.append(None)
             self.reason, self.done = "no_feasible_trajectory", True
-            return True
+            return None
         layer = getattr(res, "layer", None) or "planner"
         self.layers.append(layer)
         end = getattr(res, "end_state", None)
@@ -281,7 +332,6 @@ class Episode:
             self.plans.append(traj.tolist())
         r0, r1 = traj[0], traj[1]
         self.rows0.append(r0)
-        self.dists.append(sc.min_center_distance(float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]]), self.step))
         # move: the ego jumps to plan point 1 with its full Frenet state
         self.ego = EgoState(s=float(r1[TRAJ["s"]]), s_d=float(r1[TRAJ["s_d"]]), s_dd=float(r1[TRAJ["s_dd"]]),
                             d=float(r1[TRAJ["d"]]), d_d=float(r1[TRAJ["d_d"]]), d_dd=float(r1[TRAJ["d_dd"]]))
@@ -289,15 +339,32 @@ class Episode:
         self.step += 1
         self.poses.append([x, y, th])
         self.executed.append([self.step, x, y, th, v, self.ego.s, self.ego.d])
+        return np.array([x, y, th, v, float(r0[TRAJ["x"]]), float(r0[TRAJ["y"]])])
+
+    def conclude(self, check=None) -> None:
+        """The second half of ``advance``: the checks of the executed pose and the step's outcome.
+        check: its ``PoseCheck`` (the kernels), or None: the scene's own methods."""
+        sc = self.scene
+        self._resolve_start()
+        _, x, y, th, v = self.executed[-1][:5]
         el, ew = self.ego_length, self.ego_width
-        self.min_rect = min(self.min_rect, sc.min_obstacle_distance(x, y, th, self.step, el, ew))
-        self.min_ttc = min(self.min_ttc, time_to_collision(sc.obstacles, self.step, x, y, th, v, el, ew, sc.dt))
-        if sc.collides(x, y, th, self.step, el, ew):
+        if check is None:
+            x0, y0 = float(self.rows0[-1][TRAJ["x"]]), float(self.rows0[-1][TRAJ["y"]])
+            self.dists.append(sc.min_center_distance(x0, y0, self.step - 1))
+            self.min_rect = min(self.min_rect, sc.min_obstacle_distance(x, y, th, self.step, el, ew))
+            self.min_ttc = min(self.min_ttc, time_to_collision(sc.obstacles, self.step, x, y, th, v, el, ew, sc.dt))
+            hit = bool(sc.collides(x, y, th, self.step, el, ew))
+        else:
+            self.dists.append(check.center_dist)
+            self.min_rect = min(self.min_rect, check.min_rect)
+            self.min_ttc = min(self.min_ttc, check.ttc)
+            hit = check.hit
+        if hit:
             self.reason = "collision"
             self.collision = classify_collision(sc, x, y, th, v, self.step, el, ew, assume_contact=True)
-        elif self._left_road(x, y, th):
+        elif self._left_road(x, y, th, check):
             self.reason = "off_road"
-        elif sc.is_goal_reached(x, y, th, v, self.step):
+        elif self._goal_reached(x, y, th, v, check):
             self.reason, self.success, self.goal_hit = "goal_reached", True, True
         elif passed_early(self.goal, self.ego.s, self.step):
             self.reason = "goal_missed"  # past the goal's range before its window opened
@@ -310,14 +377,21 @@ class Episode:
         if self.reason is not None:
             self.done = True
         self._check_budget()
-        return self.done
 
-    def _left_road(self, x: float, y: float, th: float) -> bool:
+    def _goal_reached(self, x: float, y: float, th: float, v: float, check) -> bool:
+        if check is None:
+            return bool(self.scene.is_goal_reached(x, y, th, v, self.step))
+        if check.goal_error:  # as GoalArrays._angle_in
+            raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
+        return check.goal
+
+    def _left_road(self, x: float, y: float, th: float, check=None) -> bool:
         """Whether this executed pose is off road after the footprint has been on it (the check is
         armed at the first pose inside the drivable area; from the start where that one is)."""
         if not self.check_off_road:
             return False
-        outside = bool(self.scene.off_road(x, y, th, self.ego_length, self.ego_width))
+        outside = (bool(self.scene.off_road(x, y, th, self.ego_length, self.ego_width)) if check is None
+                   else check.off_road)
         left = outside and self.road_armed and not self._out_only_past_route_end(x, y, th)
         self.road_armed = self.road_armed or not outside
         return left
@@ -337,7 +411,7 @@ class Episode:
             return True
         mid = 0.5 * (front + rear)
         cx, cy = x + mid * math.cos(th), y + mid * math.sin(th)
-        return not bool(self.scene.off_road(cx, cy, th, length, self.ego_width))
+        return not self._off_road(cx, cy, th, length, self.ego_width)
 
     def _route_end_ends_run(self) -> bool:
         """The ego is at the route's end (``reached_path_end``) and not inside the range of a goal
@@ -401,11 +475,26 @@ class Episode:
         return rec
 
 
+CHECK_MODES = ("kernels", "scene")
+
+
+def episode_checks(scene: SceneLike, mode: str, device="cpu", ego_length: float = EGO_LENGTH,
+                   ego_width: float = EGO_WIDTH):
+    """The ``Episode.checks`` of a per-scenario run: a one-slot ``StepChecker`` on ``device`` for
+    ``mode`` "kernels" where the scene has the tables (a cached scene), else None (its own methods)."""
+    if mode not in CHECK_MODES:
+        raise ValueError(f"checks: {mode!r} is not one of {', '.join(CHECK_MODES)}")
+    if mode == "scene":
+        return None
+    from .step_checks import own_checks
+    return own_checks(scene, device, ego_length, ego_width)
+
+
 def run_scenario(scene: SceneLike, planner, max_cycles: Optional[int] = None, progress: Optional[Callable] = None,
                  weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH,
                  ego_width: float = EGO_WIDTH, window_end_is_success: bool = True,
                  keep_plans: bool = False, check_off_road: bool = True, on_cycle: Optional[Callable] = None,
-                 goal_timing: bool = True) -> dict:
+                 goal_timing: bool = True, checks: str = "kernels") -> dict:
     """Run ``planner`` closed loop on ``scene``; returns a JSON-serialisable record.
 
     planner: ``warp_sp.planners.base.Planner`` (``reset()`` is called first); wrap it in
@@ -421,6 +510,10 @@ def run_scenario(scene: SceneLike, planner, max_cycles: Optional[int] = None, pr
     goal_timing: a goal whose time window opens later lowers the target speed so that the ego
       arrives when it opens (``warp_sp.sim.goal_timing``; ours, on by default).
     on_cycle: optional callback(ctx, result) after each plan call (e.g. a plot recorder).
+    checks: "kernels" (default): a cached scene's step checks run as the Warp kernels of
+      ``kernels.episode`` on the planner's evaluator device (the lockstep loop's code); "scene":
+      the scene's own NumPy methods (the reference).  A scene built from CommonRoad always uses
+      its own (CommonRoad's goal test, shapely's road area).
 
     Record keys: scenario_id, planner, success, reason, n_cycles, final_step, cycle_times_ms,
     mean/p95/std/max_cycle_ms, J_total, J_terms, mean_plan_cost (the mean cost of the chosen plan
@@ -437,7 +530,9 @@ def run_scenario(scene: SceneLike, planner, max_cycles: Optional[int] = None, pr
         ev = getattr(planner, "evaluator", None)
         weights = ev.config.weights if ev is not None else CostWeights()
     ep = Episode(scene, getattr(planner, "name", type(planner).__name__), max_cycles, weights, ego_length,
-                 ego_width, window_end_is_success, keep_plans, check_off_road, goal_timing)
+                 ego_width, window_end_is_success, keep_plans, check_off_road, goal_timing,
+                 checks=episode_checks(scene, checks, getattr(getattr(planner, "evaluator", None), "device", "cpu"),
+                                       ego_length, ego_width))
     while not ep.done:
         ctx = ep.context()
         t = time.perf_counter()
@@ -501,4 +596,4 @@ def run_many(scenes_or_paths: Iterable[Union[Scene, str, os.PathLike]], make_pla
     return written
 
 
-__all__ = ["Episode", "run_scenario", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]
+__all__ = ["Episode", "run_scenario", "episode_checks", "CHECK_MODES", "classify_collision", "COLLISION_TYPES", "AT_FAULT_TYPES", "run_many", "executed_cost", "load_records", "SUCCESS_REASONS", "FAILURE_REASONS"]

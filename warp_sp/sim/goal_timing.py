@@ -97,12 +97,14 @@ class GoalOnRoute:
                     (round(v, 3) if isinstance(v, float) else v)) for k, v in asdict(self).items()}
 
 
-def goal_on_route(scene) -> Optional[GoalOnRoute]:
+def goal_on_route(scene, goal_test=None) -> Optional[GoalOnRoute]:
     """The ``GoalOnRoute`` of a scene (``warp_sp.scenes.protocol.SceneLike``), or None when no
     path point ahead of the ego, before the route's end, meets the goal (a goal without a position,
     or one the route does not pass).  Each goal state is probed with the scene's own goal test at
     the first step of its window and a speed inside its interval; of the states the path meets,
-    the one whose window opens first counts."""
+    the one whose window opens first counts.  goal_test(x, y, heading, v, step) -> bool array: the
+    goal test of many states at once (``StepChecker.goal_points``, the kernels); None: the scene's
+    own ``is_goal_reached``, state by state."""
     path = scene.path
     s0 = float(scene.initial_state.s)
     s = np.arange(s0, min(float(scene.s_route_end), float(path.s[-1])), GOAL_PROBE_DS)
@@ -117,8 +119,11 @@ def goal_on_route(scene) -> Optional[GoalOnRoute]:
             continue
         v_lo, v_hi = (0.0, math.inf) if speeds is None else (max(float(speeds[0]), 0.0), float(speeds[1]))
         v_probe = min(max(float(scene.v_target), v_lo), v_hi)
-        hit = np.array([scene.is_goal_reached(float(a), float(b), float(c), v_probe, k_lo)
-                        for a, b, c in zip(x, y, th)])
+        if goal_test is not None:
+            hit = np.asarray(goal_test(x, y, th, v_probe, k_lo), bool).reshape(len(s))
+        else:
+            hit = np.array([scene.is_goal_reached(float(a), float(b), float(c), v_probe, k_lo)
+                            for a, b, c in zip(x, y, th)])
         if not hit.any():
             continue
         g = GoalOnRoute(float(s[hit].min()), float(s[hit].max()), k_lo, k_hi, v_lo, v_hi,

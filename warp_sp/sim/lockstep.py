@@ -361,6 +361,7 @@ class _Slot:
     t_fill: float = 0.0
     batch_ms: list = field(default_factory=list)
     batch_p: list = field(default_factory=list)
+    cidx: int = -1  # the slot of the lockstep's StepChecker (-1: the scene's own checks)
 
 
 def _evaluator_kwargs(ev: BatchEvaluator) -> dict:
@@ -395,6 +396,9 @@ class Lockstep:
     exact_encode: SP only; True runs each slot's ``CVAESampler.propose`` (bit-identical to the
       per-scenario loop), False encodes and decodes all slots as one batch (faster on a GPU, equal
       to rounding); None: True on the CPU, False on CUDA.
+    checks: "kernels" (default): the executed poses of all slots with cached scenes are checked in
+      one launch of ``kernels.episode`` on the evaluator's device (``warp_sp.sim.step_checks``);
+      "scene": each scene's own methods, one call per slot (the reference).
     The episode options (max_cycles, weights, ego size, window_end_is_success, check_off_road,
     goal_timing) are
     ``run_scenario``'s."""
@@ -403,7 +407,8 @@ class Lockstep:
                  weights: Optional[CostWeights] = None, ego_length: float = EGO_LENGTH, ego_width: float = EGO_WIDTH,
                  window_end_is_success: bool = True, check_off_road: bool = True, goal_timing: bool = True,
                  refill_fraction: float = 0.125,
-                 exact_encode: Optional[bool] = None, progress: bool = True, desc: str = "lockstep"):
+                 exact_encode: Optional[bool] = None, progress: bool = True, desc: str = "lockstep",
+                 checks: str = "kernels"):
         if not (isinstance(batch, int) and batch >= 1):
             raise ValueError(f"Lockstep: batch must be an int >= 1, got {batch!r}")
         if not (0.0 <= refill_fraction < 1.0):
@@ -424,6 +429,11 @@ class Lockstep:
         self.safety_evaluator = BatchEvaluator(**self._ev_kw)
         # SP: propose per scenario (bit-identical to run_scenario) or encode / decode as one batch
         self.exact_encode = bool(ev.device.is_cpu) if exact_encode is None else bool(exact_encode)
+        from .closed_loop import CHECK_MODES
+        if checks not in CHECK_MODES:
+            raise ValueError(f"Lockstep: checks {checks!r} is not one of {', '.join(CHECK_MODES)}")
+        self.checks = checks
+        self.checker = None  # the StepChecker of all slots, built at the first cached scene
 
     @property
     def name(self) -> str:
@@ -436,8 +446,18 @@ class Lockstep:
             ev = self._evs[key] = (inner, BatchEvaluator(**self._ev_kw))
         return ev[1]
 
-    def _fill(self, item: SceneItem, scene) -> _Slot:
-        ep = Episode(scene, self.name, **self.episode_kw)
+    def _fill(self, item: SceneItem, scene, cidx: int) -> _Slot:
+        from .step_checks import SlotChecks, StepChecker, supports_tables
+        slot_checks = None
+        if self.checks == "kernels" and supports_tables(scene):
+            if self.checker is None:
+                self.checker = StepChecker(self.spec.evaluator.device, self.batch, self.episode_kw["ego_length"],
+                                           self.episode_kw["ego_width"])
+            self.checker.assign(cidx, scene)
+            slot_checks = SlotChecks(self.checker, cidx)
+        else:
+            cidx = -1
+        ep = Episode(scene, self.name, checks=slot_checks, **self.episode_kw)
         ctx0 = ep.context()
         inner = self.spec.inner_for(ctx0)
         sampler = _slot_sampler(inner.sampler)
@@ -448,7 +468,7 @@ class Lockstep:
             given = _Given(self.safety_evaluator, self.name)
             safe = SafePlanner(given, self.spec.safety)
             safe.reset()
-        return _Slot(item, scene, ep, inner, safe, given, sampler, ctx0, t_fill=time.perf_counter())
+        return _Slot(item, scene, ep, inner, safe, given, sampler, ctx0, t_fill=time.perf_counter(), cidx=cidx)
 
     def run(self, items: Iterable[SceneItem], on_record: Callable[[dict, object], None],
             on_cycle: Optional[Callable[[str, PlanContext, PlanResult], None]] = None,
@@ -496,13 +516,16 @@ class Lockstep:
         def refill() -> None:
             free = [i for i, s in enumerate(slots) if s is None or s.ghost]
             free += list(range(len(slots), self.batch))
+            used = {s.cidx for s in slots if s is not None and not s.ghost}
+            free_c = [c for c in range(self.batch) if c not in used]  # checker slots (a ghost is never checked)
+            free_c.reverse()
             for i in free:
                 slot = None
                 while queue and slot is None and not closed():
                     it = queue.pop()
                     try:
                         scene = it.load()
-                        slot = self._fill(it, scene)
+                        slot = self._fill(it, scene, free_c[-1])
                     except Exception as e:  # noqa: BLE001 - a scene that fails to load is a skipped record
                         on_record(skip_record(it.scenario_id, e), None)
                         st["n_skipped"] += 1
@@ -514,6 +537,8 @@ class Lockstep:
                         slot = None
                 if slot is None:
                     break
+                if slot.cidx >= 0:
+                    free_c.pop()
                 if i < len(slots):
                     slots[i] = slot
                 else:
@@ -560,7 +585,9 @@ class Lockstep:
                         results[id(m)] = r
                 t_batch = time.perf_counter() - t_it
                 n_act = len(active)
-                for s in active:
+                t = time.perf_counter()
+                moved = []  # (slot, the executed cycle's result or the planner's exception, pose to check)
+                for s in active:  # 1. the safety layer, and the ego moved (Episode.execute)
                     res = results[id(s)]
                     s.batch_ms.append(1e3 * t_batch)
                     s.batch_p.append(len(slots))
@@ -571,16 +598,31 @@ class Lockstep:
                             s.given.result = res
                             res = s.safe.plan(s.ctx)
                     except Exception as e:  # noqa: BLE001 - a crashing planner is a recorded failure
-                        s.ep.fail(e, math.nan)
+                        moved.append((s, e, None))
+                        continue
+                    moved.append((s, res, s.ep.execute(res, math.nan)))
+                stage["safety"] = stage.get("safety", 0.0) + time.perf_counter() - t
+                t = time.perf_counter()
+                batch = [(s, pose) for s, res, pose in moved if pose is not None and s.cidx >= 0]
+                checked = {}
+                if batch:  # 2. every cached scene's checks in one launch
+                    out = self.checker.check([s.cidx for s, _ in batch], np.stack([p[:4] for _, p in batch]),
+                                             [s.ep.step for s, _ in batch], np.stack([p[4:] for _, p in batch]))
+                    checked = {id(s): c for (s, _), c in zip(batch, out)}
+                for s, res, pose in moved:  # 3. the outcomes, in slot order
+                    if isinstance(res, Exception):
+                        s.ep.fail(res, math.nan)
                         s.ghost = True
                         finish(s)
                         continue
-                    s.ep.advance(res, math.nan)
+                    if pose is not None:
+                        s.ep.conclude(checked.get(id(s)))
                     if on_cycle is not None:
                         on_cycle(s.item.scenario_id, s.ctx, res)
                     if s.ep.done:
                         s.ghost = True
                         finish(s)
+                stage["checks"] = stage.get("checks", 0.0) + time.perf_counter() - t
                 st["iterations"] += 1
                 st["problem_cycles"] += n_act
                 st["ghost_cycles"] += len(slots) - n_act
