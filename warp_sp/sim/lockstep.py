@@ -203,12 +203,15 @@ def _rows(cand, best: np.ndarray, P: int) -> np.ndarray:
 
 
 def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, samplers: Optional[list] = None,
-               stage: Optional[dict] = None, exact_encode: bool = True) -> list:
+               stage: Optional[dict] = None, exact_encode: bool = True, live: Optional[np.ndarray] = None) -> list:
     """``SamplingPlanner.plan`` for P problems that share ``planner`` (and so its candidate set):
     one evaluate call for all of them, the fallback sampler for those with no feasible candidate,
     one rollout call for the chosen plans.  Returns P ``PlanResult``s (no per-problem timings;
-    ``stage`` accumulates the batch's stage times [s])."""
+    ``stage`` accumulates the batch's stage times [s]); ``live``: (P,) bool, the problems whose
+    result is wanted (a finished episode's ghost problem is evaluated with its group, its result
+    is None)."""
     P = len(ctxs)
+    live = np.ones(P, bool) if live is None else np.asarray(live, bool).reshape(P)
     stage = stage if stage is not None else {}
 
     def tick(key, t):
@@ -278,11 +281,14 @@ def plan_group(planner: SamplingPlanner, ev: BatchEvaluator, ctxs: list, sampler
         roll = ev.rollout(roll_in[:, None, :])
         tr = np.asarray(roll.traj).reshape(P, -1, roll.traj.shape[-1])
         ns = np.asarray(roll.n_steps).reshape(P)
-        for p in np.nonzero(ok)[0]:
+        for p in np.nonzero(ok & live)[0]:
             trajs[p] = np.asarray(tr[p, : int(ns[p])], dtype=np.float64)
         tick("rollout", t)
     results = []
     for p in range(P):
+        if not live[p]:
+            results.append(None)
+            continue
         info = {} if top is None else {"top": (top[0][p], top[1][p])}
         if not ok[p]:
             results.append(PlanResult(success=False, n_evaluated=int(n_eval[p]), n_validated=int(n_eval[p]),
@@ -569,7 +575,8 @@ class Lockstep:
                     ctxs = [m.ctx for m in members]
                     samplers = [m.sampler for m in members] if members[0].sampler is not None else None
                     try:
-                        out = plan_group(inner, ev, ctxs, samplers, stage, self.exact_encode)
+                        out = plan_group(inner, ev, ctxs, samplers, stage, self.exact_encode,
+                                         live=np.array([not m.ghost for m in members]))
                     except Exception as e:  # noqa: BLE001 - isolate the failing problem(s), as run_scenario would
                         st["isolated_batches"] += 1
                         st.setdefault("first_isolation", f"{type(e).__name__}: {e}"[:300])
