@@ -60,6 +60,11 @@ def run(args) -> dict:
     from warp_sp.planners.registry import make_planner
     from warp_sp.sim.lockstep import Lockstep, SceneItem, open_scene_cache
 
+    from warp_sp.sim.closed_loop import CHECK_MODES
+    modes = [m.strip() for m in args.checks.split(",") if m.strip()]
+    bad = [m for m in modes if m not in CHECK_MODES]
+    if bad or not modes:
+        raise CliError(f"--checks: {','.join(bad) or args.checks!r} is not one of {', '.join(CHECK_MODES)}")
     init_warp_quietly()
     threads = apply_threads({"torch": args.threads, "warp_cpu": args.threads})
     cache = open_scene_cache(args.scene_cache)
@@ -83,11 +88,6 @@ def run(args) -> dict:
               "note": "wall: the whole lockstep run of the scenarios (scene loading included, as stage_s.setup); "
                       "host_loop_s: wall minus the stages, the per-scenario Python work"}
     rows = result["rows"]
-    from warp_sp.sim.closed_loop import CHECK_MODES
-    modes = [m.strip() for m in args.checks.split(",") if m.strip()]
-    bad = [m for m in modes if m not in CHECK_MODES]
-    if bad or not modes:
-        raise CliError(f"--checks: {','.join(bad) or args.checks!r} is not one of {', '.join(CHECK_MODES)}")
     for P, mode in ((P, m) for P in args.p for m in modes):
         Lockstep(planner, P, max_cycles=2, progress=False, checks=mode).run(items[:min(P, len(items))],
                                                                             lambda r, s: None)

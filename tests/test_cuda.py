@@ -373,6 +373,55 @@ def test_sp_lockstep_equals_per_scenario_on_cuda():
     _lockstep_vs_per_scenario("sp", 64, sub=4, batch=3, max_cycles=40, exact_encode=True)
 
 
+def test_step_checks_equal_the_numpy_checks_on_cuda():
+    """kernels.episode on CUDA against the cached scenes' NumPy checks: 300 probing states per
+    bundled scene, flags identical, distances within 1e-9 m (``helpers.assert_checks_match``)."""
+    from .helpers import assert_checks_match
+
+    scenes = [s for s in _bundled_scenes() if hasattr(s, "lanelet_area")]
+    assert scenes, "no cached bundled scenes (build/scene_cache/bundled)"
+    held = assert_checks_match(scenes, DEV, seed=0, n=300)
+    print(f"  step checks on {DEV} = NumPy: {held['states']} states of {len(scenes)} scenes "
+          f"({held['hit']} contacts, {held['off_road']} off road, {held['goal']} at the goal)", flush=True)
+
+
+def test_lockstep_records_with_the_kernel_checks_on_cuda():
+    """Lockstep FOP-125 on CUDA with the step checks as kernels (one checker for all slots) against
+    the per-scenario loop with the scenes' NumPy checks: identical records but for the timings and
+    the obstacle distances (within 1e-9 m)."""
+    from warp_sp.sim.closed_loop import run_scenario
+    from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem
+    from warp_sp.planners.registry import PlannerOptions, make_planner
+
+    scenes = [s for s in _bundled_scenes() if hasattr(s, "lanelet_area")]
+    assert scenes, "no cached bundled scenes (build/scene_cache/bundled)"
+    ev = BatchEvaluator(EvalConfig(), device=DEV)
+    pl = make_planner("fop", 125, ev, PlannerOptions())
+    ref = {s.scenario_id: run_scenario(s, pl, checks="scene") for s in scenes}
+    got = {}
+    ls = Lockstep(pl, 5, progress=False)
+    ls.run([SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes], lambda r, s: got.__setitem__(r["scenario_id"], r))
+    assert ls.checker is not None and str(ls.checker.device).startswith("cuda")
+    skip = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
+    bad = []
+    for sid, r in ref.items():
+        for k in r:
+            if k in skip:
+                continue
+            a, b = r[k], got[sid][k]
+            if k in ("min_obstacle_distance", "min_ttc_s") and a is not None and b is not None:
+                if abs(a - b) > 1e-9:
+                    bad.append((sid, k, a, b))
+            elif k == "J_total":
+                if not abs(a - b) <= 1e-6 * abs(a):
+                    bad.append((sid, k, a, b))
+            elif a != b:
+                bad.append((sid, k, str(a)[:80], str(b)[:80]))
+    print(f"  lockstep with kernel checks on {DEV} vs per-scenario with NumPy checks: "
+          f"{len(ref) - len({b[0] for b in bad})}/{len(ref)} records identical", flush=True)
+    assert not bad, bad[:5]
+
+
 def test_fiss_search_kernel_equals_python_search_on_cuda():
     """FISS+'s two search forms on CUDA: the search kernel (kernels.fiss) against the steps form
     (one ``score`` call per step, the default on CUDA) on the same device, in the rows shape (both

@@ -199,8 +199,10 @@ def test_kernel_checks_give_the_numpy_checks_records(bundled_cached, cpu_ev):
     got = {}
     items = [SceneItem(s.scenario_id, (lambda s=s: s)) for s in bundled_cached]
     ls = Lockstep(pl, 5, progress=False, refill_fraction=0.0)
-    ls.run(items, lambda r, s: got.__setitem__(r["scenario_id"], _strip(r)))
-    assert ls.checker is not None and ls.checker.uploads >= 3  # one upload per refill, not per slot
+    st = ls.run(items, lambda r, s: got.__setitem__(r["scenario_id"], _strip(r)))
+    # the tables go up once per refill (not once per filled slot: the goal probes of a refill's
+    # new episodes use their own scene's tables)
+    assert ls.checker is not None and 3 <= ls.checker.uploads <= st["refills"]
     reasons = {r["reason"] for r in ref.values()}
     assert "goal_reached" in reasons
     for sid, r in ref.items():

@@ -26,9 +26,10 @@ def test_every_p_runs_the_same_cycles_and_the_json_says_where(tmp_path, capsys):
     build_cache(files, tmp_path / "c", CacheConfig(), progress=False)
     out = tmp_path / "lb.json"
     assert main(["--scene-cache", str(tmp_path / "c"), "--planner", "fop", "--n", "125", "--p", "1,2,8",
-                 "--max-cycles", "6", "--threads", "1", "--out", str(out)]) == 0
+                 "--max-cycles", "6", "--threads", "1", "--checks", "kernels,scene", "--out", str(out)]) == 0
     d = json.loads(out.read_text())
-    assert [r["P"] for r in d["rows"]] == [1, 2, 8]
+    assert [(r["P"], r["checks"]) for r in d["rows"]] == [(p, m) for p in (1, 2, 8) for m in ("kernels", "scene")]
+    assert all("checks" in r["stage_s"] and "safety" in r["stage_s"] for r in d["rows"])
     # the per-scenario loop over the same cached scenes: the cycles every P must have run
     cache = SceneCache(tmp_path / "c")
     cfg = RunConfig()
@@ -51,3 +52,13 @@ def test_a_missing_cache_is_one_line(tmp_path, capsys):
     assert main(["--scene-cache", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("eval.loop_bench:")
+
+
+def test_an_unknown_checks_mode_is_one_line(tmp_path, capsys):
+    pytest.importorskip("commonroad")
+    from eval.loop_bench import main
+    from warp_sp.scenes.scene_cache import CacheConfig, build_cache
+    build_cache([str(BUNDLED[0])], tmp_path / "c", CacheConfig(), progress=False)
+    assert main(["--scene-cache", str(tmp_path / "c"), "--checks", "kernels,shapely"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--checks" in err[0] and "shapely" in err[0], err

@@ -148,10 +148,26 @@ class StepChecker:
     def _sync(self) -> None:
         if not self._dirty:
             return
+        self._tab = self._build(self._scenes)
+        self._dirty = False
+        self.uploads += 1
+
+    def _slot_tables(self, slot: int) -> tuple:
+        """(tables, slot index in them) for a query of one slot: the uploaded tables when they are
+        current, else the slot's scene alone (a refill's episodes find their goal before the one
+        upload of all slots)."""
+        if not self._dirty:
+            return self._tab, slot
+        if self._scenes[slot] is None:
+            raise IndexError(f"StepChecker: slot {slot} holds no scene")
+        return self._build([self._scenes[slot]]), 0
+
+    def _build(self, scenes: list):
+        """``kernels.episode.EpisodeTables`` of ``scenes`` (slot p: scenes[p], None: empty) on the device."""
         wp, K = self._wp, self._K
-        tabs = [None if s is None else scene_tables(s) for s in self._scenes]
-        slot_i = np.zeros((self.capacity, K.N_SLOT_I), np.int32)
-        slot_f = np.zeros((self.capacity, K.N_SLOT_F), np.float64)
+        tabs = [None if s is None else scene_tables(s) for s in scenes]
+        slot_i = np.zeros((len(scenes), K.N_SLOT_I), np.int32)
+        slot_f = np.zeros((len(scenes), K.N_SLOT_F), np.float64)
         parts = {f[0]: [] for f in _FIELDS}
         at = {f[0]: 0 for f in _FIELDS}
         cols = ((int(K.SLOT_OB_FIRST), "ob_pose"), (int(K.SLOT_DIM_FIRST), "ob_dim"),
@@ -189,9 +205,7 @@ class StepChecker:
                 a = np.zeros((1, cols) if cols else 1, np_dt)
             dtype = int if kind == "int32" else getattr(wp, kind)
             setattr(tab, key, wp.array(np.ascontiguousarray(a, np_dt), dtype=dtype, device=self.device))
-        self._tab = tab
-        self._dirty = False
-        self.uploads += 1
+        return tab
 
     def _grow_scratch(self, need: int) -> None:
         cap = max(int(need), 2 * int(self._scratch.shape[1]))
@@ -241,25 +255,24 @@ class StepChecker:
     def off_road(self, slot: int, x: float, y: float, heading: float, length: float, width: float) -> bool:
         """The road test of one free rectangle [m, rad] against ``slot``'s lanelet area."""
         wp, K = self._wp, self._K
-        self._sync()
+        tab, slot = self._slot_tables(slot)
         while True:
             sl = wp.array(np.array([slot], np.int32), dtype=int, device=self.device)
             rect = wp.array(np.array([[x, y, heading, width]], np.float64), dtype=wp.vec4d, device=self.device)
             ln = wp.array(np.array([length], np.float64), dtype=wp.float64, device=self.device)
             out = wp.zeros(1, dtype=int, device=self.device)
             need = wp.zeros(self.capacity, dtype=int, device=self.device)
-            K.launch_rect_off_road(self._tab, sl, rect, ln, out, need, self._scratch, 1, self.device)
+            K.launch_rect_off_road(tab, sl, rect, ln, out, need, self._scratch, 1, self.device)
             r = int(out.numpy()[0])
             if r >= 0:
                 return bool(r)
             self._grow_scratch(int(need.numpy().max()))
 
-
     def goal_points(self, slot: int, x, y, heading, v, step) -> np.ndarray:
         """(n,) bool: CommonRoad's goal test of states [m, m, rad, m/s] at absolute steps (broadcast)
         against ``slot``'s goal, in one launch."""
         wp, K = self._wp, self._K
-        self._sync()
+        tab, slot = self._slot_tables(slot)
         x, y, heading, v, step = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in (x, y, heading, v, step)))
         n = x.size
         if n == 0:
@@ -268,7 +281,7 @@ class StepChecker:
                        device=self.device)
         steps = wp.array(step.ravel().astype(np.int32), dtype=int, device=self.device)
         out = wp.zeros(n, dtype=int, device=self.device)
-        K.launch_goal_points(self._tab, int(slot), pts, steps, out, n, self.device)
+        K.launch_goal_points(tab, int(slot), pts, steps, out, n, self.device)
         r = out.numpy()
         if (r < 0).any():  # as GoalArrays._angle_in
             raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
