@@ -387,8 +387,10 @@ def test_step_checks_equal_the_numpy_checks_on_cuda():
 
 def test_lockstep_records_with_the_kernel_checks_on_cuda():
     """Lockstep FOP-125 on CUDA with the step checks as kernels (one checker for all slots) against
-    the per-scenario loop with the scenes' NumPy checks: identical records but for the timings and
-    the obstacle distances (within 1e-9 m)."""
+    the per-scenario loop with the scenes' NumPy checks: identical records but for the timings, the
+    obstacle distances (within 1e-9 m) and the executed cost terms (within 1e-9 relative: the
+    proximity term reads the centre distances, whose sums of squares NVRTC contracts into fused
+    multiply-adds, a last-bit difference that the CPU build does not have)."""
     from warp_sp.sim.closed_loop import run_scenario
     from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem
     from warp_sp.planners.registry import PlannerOptions, make_planner
@@ -414,6 +416,9 @@ def test_lockstep_records_with_the_kernel_checks_on_cuda():
                     bad.append((sid, k, a, b))
             elif k == "J_total":
                 if not abs(a - b) <= 1e-6 * abs(a):
+                    bad.append((sid, k, a, b))
+            elif k == "J_terms":
+                if a.keys() != b.keys() or any(abs(a[t] - b[t]) > 1e-9 * max(1.0, abs(a[t])) for t in a):
                     bad.append((sid, k, a, b))
             elif a != b:
                 bad.append((sid, k, str(a)[:80], str(b)[:80]))
