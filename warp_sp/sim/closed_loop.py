@@ -291,11 +291,8 @@ class Episode:
         """Execute one cycle's ``PlanResult``; returns True when the run has ended.  ``check``: the
         ``PoseCheck`` of the executed pose when the caller computed it for many episodes at once
         (the lockstep loop), else this episode's own checks are asked."""
-        pose = self.execute(res, cycle_ms)
-        if pose is None:
+        if self.execute(res, cycle_ms) is None:
             return True
-        if check is None and self.checks is not None:
-            check = self.checks.check(pose[:4], self.step, pose[4:])
         self.conclude(check)
         return self.done
 
@@ -343,13 +340,16 @@ class Episode:
 
     def conclude(self, check=None) -> None:
         """The second half of ``advance``: the checks of the executed pose and the step's outcome.
-        check: its ``PoseCheck`` (the kernels), or None: the scene's own methods."""
+        check: its ``PoseCheck`` when the caller checked many episodes in one launch; None: this
+        episode's own checks (its checker slot, else the scene's own methods)."""
         sc = self.scene
         self._resolve_start()
         _, x, y, th, v = self.executed[-1][:5]
         el, ew = self.ego_length, self.ego_width
+        x0, y0 = float(self.rows0[-1][TRAJ["x"]]), float(self.rows0[-1][TRAJ["y"]])
+        if check is None and self.checks is not None:
+            check = self.checks.check([x, y, th, v], self.step, [x0, y0])
         if check is None:
-            x0, y0 = float(self.rows0[-1][TRAJ["x"]]), float(self.rows0[-1][TRAJ["y"]])
             self.dists.append(sc.min_center_distance(x0, y0, self.step - 1))
             self.min_rect = min(self.min_rect, sc.min_obstacle_distance(x, y, th, self.step, el, ew))
             self.min_ttc = min(self.min_ttc, time_to_collision(sc.obstacles, self.step, x, y, th, v, el, ew, sc.dt))

@@ -12,9 +12,12 @@ evaluator call.  ``Lockstep`` holds a batch of up to P episodes and, every 0.1 s
    rolls the chosen plans out in one ``rollout`` call;
 4. per scenario, applies the safety layer (``warp_sp.planners.safety.SafePlanner``'s own code, one
    instance per episode, on a separate single-problem evaluator: only the rare cycles without a
-   feasible candidate use it), executes the plan (``Episode.advance``: the exact rectangle,
-   off-road, goal and path-end checks) and, when the episode has ended, streams its record;
-5. refills the freed slots from the queue.
+   feasible candidate use it) and moves the ego (``Episode.execute``);
+5. checks every moved ego of a cached scene in one launch (``warp_sp.sim.step_checks``: the exact
+   rectangle, road and goal tests of ``kernels.episode``, on the evaluator's device), then per
+   scenario decides the step (``Episode.conclude``: the termination rules) and, when the episode
+   has ended, streams its record;
+6. refills the freed slots from the queue (their scenes' check tables go up in one upload).
 
 The results are the per-scenario loop's: the evaluator scores each problem of a batch exactly as
 alone, and every per-scenario state (safety layer, sampler seeds, BEV renderer) lives in the slot.
