@@ -219,29 +219,30 @@ def obstacle_checks(tab: EpisodeTables, p: int, x: f64, y: f64, h: f64, v: f64, 
             cd = hypot(q[0] - x, q[1] - y)
             if cd - r - r_ego <= cd_min + f64(1.0e-9):
                 dmin = wp.min(dmin, rect_distance(x, y, h, L, W, q[0], q[1], q[2], dim[0], dim[1]))
-    # constant-velocity time to collision (the ego standing: none)
+    # constant-velocity time to collision (the ego standing: none): per obstacle near enough to be
+    # reached within the horizon, its first contact on the tau grid; the smallest of them
     if v < TTC_MIN_SPEED:
         return wp.vec3d(hit, dmin, ttc)
     evx = wp.cos(h) * v
     evy = wp.sin(h) * v
     n_tau = int(wp.round(TTC_HORIZON / TTC_STEP))
-    for k in range(1, n_tau + 1):
-        tau = TTC_STEP * f64(k)
-        if tau < ttc:
-            for j in range(M):
-                if tab.ob_valid[row + j] != 0 and tau < ttc:
-                    q = tab.ob_pose[row + j]
-                    dim = tab.ob_dim[d0 + j]
-                    vx = f64(0.0)
-                    vy = f64(0.0)
-                    if step + 1 < S:
-                        if tab.ob_valid[row + M + j] != 0:
-                            q1 = tab.ob_pose[row + M + j]
-                            vx = (q1[0] - q[0]) / dt
-                            vy = (q1[1] - q[1]) / dt
-                    r = half * hypot(dim[0], dim[1]) + half * hypot(L, W)
-                    reach = hypot(vx - evx, vy - evy) * TTC_HORIZON + r
-                    if hypot(q[0] - x, q[1] - y) <= reach:
+    for j in range(M):
+        if tab.ob_valid[row + j] != 0:
+            q = tab.ob_pose[row + j]
+            dim = tab.ob_dim[d0 + j]
+            vx = f64(0.0)
+            vy = f64(0.0)
+            if step + 1 < S:
+                if tab.ob_valid[row + M + j] != 0:
+                    q1 = tab.ob_pose[row + M + j]
+                    vx = (q1[0] - q[0]) / dt
+                    vy = (q1[1] - q[1]) / dt
+            r = half * hypot(dim[0], dim[1]) + r_ego
+            reach = hypot(vx - evx, vy - evy) * TTC_HORIZON + r
+            if hypot(q[0] - x, q[1] - y) <= reach:
+                for k in range(1, n_tau + 1):
+                    tau = TTC_STEP * f64(k)
+                    if tau < ttc:
                         if rect_overlap(x + evx * tau, y + evy * tau, h, L, W, q[0] + vx * tau, q[1] + vy * tau,
                                         q[2], dim[0], dim[1]):
                             ttc = tau

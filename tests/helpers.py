@@ -363,3 +363,29 @@ def assert_checks_match(scenes, device: str, seed: int = 0, n: int = 300, capaci
                     assert a == b or abs(a - b) <= 1e-9, (k, where, a, b)
                 held["states"] += 1
     return held
+
+
+def record_differences(a: dict, b: dict, j_rel: float = 0.0, terms_rel: float = 0.0) -> list:
+    """The keys in which two closed-loop records of one scenario differ, timings aside: the
+    obstacle distances within 1e-9 m (the kernels' sqrt(a^2 + b^2) against NumPy's hypot),
+    ``J_total`` within ``j_rel`` and each of ``J_terms`` within ``terms_rel`` relative (0: exact)."""
+    from warp_sp.sim.lockstep import TIMING_KEYS
+
+    skip = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
+    bad = []
+    for k in a:
+        if k in skip:
+            continue
+        x, y = a[k], b[k]
+        if k in ("min_obstacle_distance", "min_ttc_s") and x is not None and y is not None:
+            same = abs(x - y) <= 1e-9
+        elif k == "J_total":
+            same = x == y or abs(x - y) <= j_rel * abs(x)
+        elif k == "J_terms":
+            same = x.keys() == y.keys() and all(x[t] == y[t] or abs(x[t] - y[t]) <= terms_rel * max(1.0, abs(x[t]))
+                                                for t in x)
+        else:
+            same = x == y
+        if not same:
+            bad.append(k)
+    return bad

@@ -392,8 +392,10 @@ def test_lockstep_records_with_the_kernel_checks_on_cuda():
     proximity term reads the centre distances, whose sums of squares NVRTC contracts into fused
     multiply-adds, a last-bit difference that the CPU build does not have)."""
     from warp_sp.sim.closed_loop import run_scenario
-    from warp_sp.sim.lockstep import TIMING_KEYS, Lockstep, SceneItem
+    from warp_sp.sim.lockstep import Lockstep, SceneItem
     from warp_sp.planners.registry import PlannerOptions, make_planner
+
+    from .helpers import record_differences
 
     scenes = [s for s in _bundled_scenes() if hasattr(s, "lanelet_area")]
     assert scenes, "no cached bundled scenes (build/scene_cache/bundled)"
@@ -404,24 +406,8 @@ def test_lockstep_records_with_the_kernel_checks_on_cuda():
     ls = Lockstep(pl, 5, progress=False)
     ls.run([SceneItem(s.scenario_id, (lambda s=s: s)) for s in scenes], lambda r, s: got.__setitem__(r["scenario_id"], r))
     assert ls.checker is not None and str(ls.checker.device).startswith("cuda")
-    skip = set(TIMING_KEYS) | {"timing", "lockstep", "error"}
-    bad = []
-    for sid, r in ref.items():
-        for k in r:
-            if k in skip:
-                continue
-            a, b = r[k], got[sid][k]
-            if k in ("min_obstacle_distance", "min_ttc_s") and a is not None and b is not None:
-                if abs(a - b) > 1e-9:
-                    bad.append((sid, k, a, b))
-            elif k == "J_total":
-                if not abs(a - b) <= 1e-6 * abs(a):
-                    bad.append((sid, k, a, b))
-            elif k == "J_terms":
-                if a.keys() != b.keys() or any(abs(a[t] - b[t]) > 1e-9 * max(1.0, abs(a[t])) for t in a):
-                    bad.append((sid, k, a, b))
-            elif a != b:
-                bad.append((sid, k, str(a)[:80], str(b)[:80]))
+    bad = [(sid, k, str(r[k])[:80], str(got[sid][k])[:80]) for sid, r in ref.items()
+           for k in record_differences(r, got[sid], j_rel=1e-6, terms_rel=1e-9)]
     print(f"  lockstep with kernel checks on {DEV} vs per-scenario with NumPy checks: "
           f"{len(ref) - len({b[0] for b in bad})}/{len(ref)} records identical", flush=True)
     assert not bad, bad[:5]

@@ -12,7 +12,7 @@ from warp_sp.scenes.geometry import LaneletArea
 from warp_sp.scenes.goal import GoalArrays
 from warp_sp.sim.step_checks import StepChecker, own_checks, scene_tables, supports_tables
 
-from .helpers import assert_checks_match, straight_scene
+from .helpers import assert_checks_match, record_differences, straight_scene
 
 L, W = 4.5, 1.8
 
@@ -169,23 +169,6 @@ def test_only_cached_scenes_have_tables(bundled_scenes, bundled_cached):
         StepChecker("cpu", 2).assign(2, bundled_cached[0])
 
 
-def _strip(rec):
-    from warp_sp.sim.lockstep import TIMING_KEYS
-    return {k: v for k, v in rec.items() if k not in set(TIMING_KEYS) | {"timing", "lockstep", "error"}}
-
-
-def _same_records(a: dict, b: dict) -> list:
-    """Keys that differ; the obstacle distances within 1e-9 m (sqrt against NumPy's hypot)."""
-    bad = []
-    for k in a:
-        if k in ("min_obstacle_distance", "min_ttc_s") and a[k] is not None and b[k] is not None:
-            if abs(a[k] - b[k]) > 1e-9:
-                bad.append(k)
-        elif a[k] != b[k]:
-            bad.append(k)
-    return bad
-
-
 def test_kernel_checks_give_the_numpy_checks_records(bundled_cached, cpu_ev):
     """The closed loop with the kernels (per scenario, and lockstep P = 5 with one checker for all
     slots) gives the records of the loop with the scenes' NumPy checks, on the 13 bundled scenes."""
@@ -194,20 +177,20 @@ def test_kernel_checks_give_the_numpy_checks_records(bundled_cached, cpu_ev):
     from warp_sp.sim.lockstep import Lockstep, SceneItem
 
     pl = make_planner("fop", 125, cpu_ev, PlannerOptions())
-    ref = {s.scenario_id: _strip(run_scenario(s, pl, checks="scene")) for s in bundled_cached}
-    per = {s.scenario_id: _strip(run_scenario(s, pl)) for s in bundled_cached}
+    ref = {s.scenario_id: run_scenario(s, pl, checks="scene") for s in bundled_cached}
+    per = {s.scenario_id: run_scenario(s, pl) for s in bundled_cached}
     got = {}
     items = [SceneItem(s.scenario_id, (lambda s=s: s)) for s in bundled_cached]
     ls = Lockstep(pl, 5, progress=False, refill_fraction=0.0)
-    st = ls.run(items, lambda r, s: got.__setitem__(r["scenario_id"], _strip(r)))
+    st = ls.run(items, lambda r, s: got.__setitem__(r["scenario_id"], r))
     # the tables go up once per refill (not once per filled slot: the goal probes of a refill's
     # new episodes use their own scene's tables)
     assert ls.checker is not None and 3 <= ls.checker.uploads <= st["refills"]
     reasons = {r["reason"] for r in ref.values()}
     assert "goal_reached" in reasons
     for sid, r in ref.items():
-        assert not _same_records(r, per[sid]), (sid, _same_records(r, per[sid]))
-        assert not _same_records(r, got[sid]), (sid, _same_records(r, got[sid]))
+        assert not record_differences(r, per[sid]), (sid, record_differences(r, per[sid]))
+        assert not record_differences(r, got[sid]), (sid, record_differences(r, got[sid]))
 
 
 def test_the_road_end_and_start_rules_with_the_kernels():

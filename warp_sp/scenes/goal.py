@@ -17,6 +17,10 @@ from .geometry import points_in_polygon
 _TWO_PI = 2.0 * np.pi  # commonroad.TWO_PI
 
 
+#: CommonRoad's AngleInterval asserts on an orientation interval wider than pi; so do our goal tests
+ANGLE_INTERVAL_ERROR = "goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)"
+
+
 class GoalShapeError(ValueError):
     """A goal position shape that ``GoalArrays`` cannot represent."""
 
@@ -106,7 +110,7 @@ class GoalArrays:
     def _angle_in(self, value: float, lo: float, hi: float) -> bool:
         width = self._angle_diff(hi, lo)
         if not width >= 0:
-            raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
+            raise AssertionError(ANGLE_INTERVAL_ERROR)
         d = self._angle_diff(value, lo)
         return bool(0 <= d <= width)
 
@@ -142,4 +146,4 @@ class GoalArrays:
         return False
 
 
-__all__ = ["GoalArrays", "GoalShapeError", "step_windows"]
+__all__ = ["GoalArrays", "GoalShapeError", "step_windows", "ANGLE_INTERVAL_ERROR"]

@@ -58,6 +58,7 @@ from ..scenes.protocol import SceneLike
 from ..scenes.scenario import EGO_LENGTH, EGO_WIDTH, Scene, ScenarioError, build_scene, scenario_id_of
 
 from ..scenes.geometry import time_to_collision
+from ..scenes.goal import ANGLE_INTERVAL_ERROR
 from ..scenes.scenario import goal_speed_cap
 from .goal_timing import GoalOnRoute, goal_on_route, passed_early, timed_v_target, waiting_inside
 from .outcomes import FAILURE_REASONS, SUCCESS_REASONS
@@ -287,13 +288,13 @@ class Episode:
         self.error = f"{type(exc).__name__}: {exc}\n{''.join(traceback.format_exception(exc, limit=5))}"
         self.done = True
 
-    def advance(self, res, cycle_ms: float, check=None) -> bool:
-        """Execute one cycle's ``PlanResult``; returns True when the run has ended.  ``check``: the
-        ``PoseCheck`` of the executed pose when the caller computed it for many episodes at once
-        (the lockstep loop), else this episode's own checks are asked."""
+    def advance(self, res, cycle_ms: float) -> bool:
+        """Execute one cycle's ``PlanResult``; returns True when the run has ended.  (The lockstep
+        loop calls the two halves itself, ``execute`` and ``conclude``, to check all its episodes'
+        poses in one launch in between.)"""
         if self.execute(res, cycle_ms) is None:
             return True
-        self.conclude(check)
+        self.conclude()
         return self.done
 
     def execute(self, res, cycle_ms: float) -> Optional[np.ndarray]:
@@ -382,7 +383,7 @@ class Episode:
         if check is None:
             return bool(self.scene.is_goal_reached(x, y, th, v, self.step))
         if check.goal_error:  # as GoalArrays._angle_in
-            raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
+            raise AssertionError(ANGLE_INTERVAL_ERROR)
         return check.goal
 
     def _left_road(self, x: float, y: float, th: float, check=None) -> bool:

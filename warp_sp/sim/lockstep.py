@@ -595,7 +595,7 @@ class Lockstep:
                         results[id(m)] = r
                 t_batch = time.perf_counter() - t_it
                 n_act = len(active)
-                t = time.perf_counter()
+                t_safe = 0.0
                 moved = []  # (slot, the executed cycle's result or the planner's exception, pose to check)
                 for s in active:  # 1. the safety layer, and the ego moved (Episode.execute)
                     res = results[id(s)]
@@ -605,13 +605,15 @@ class Lockstep:
                         if isinstance(res, Exception):
                             raise res
                         if s.safe is not None:
+                            t = time.perf_counter()
                             s.given.result = res
                             res = s.safe.plan(s.ctx)
+                            t_safe += time.perf_counter() - t
                     except Exception as e:  # noqa: BLE001 - a crashing planner is a recorded failure
                         moved.append((s, e, None))
                         continue
                     moved.append((s, res, s.ep.execute(res, math.nan)))
-                stage["safety"] = stage.get("safety", 0.0) + time.perf_counter() - t
+                stage["safety"] = stage.get("safety", 0.0) + t_safe
                 t = time.perf_counter()
                 batch = [(s, pose) for s, res, pose in moved if pose is not None and s.cidx >= 0]
                 checked = {}

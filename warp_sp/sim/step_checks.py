@@ -20,6 +20,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..scenes.goal import ANGLE_INTERVAL_ERROR, GoalArrays
 from ..scenes.scenario import EGO_LENGTH, EGO_WIDTH
 
 #: attribute a scene keeps its packed tables under (built on first use)
@@ -30,7 +31,6 @@ SCRATCH_START = 64
 
 def supports_tables(scene) -> bool:
     """Whether the scene has the array tables the kernels check against (a cached scene)."""
-    from ..scenes.goal import GoalArrays
     return hasattr(scene, "lanelet_area") and isinstance(getattr(scene, "goal", None), GoalArrays)
 
 
@@ -284,7 +284,7 @@ class StepChecker:
         K.launch_goal_points(tab, int(slot), pts, steps, out, n, self.device)
         r = out.numpy()
         if (r < 0).any():  # as GoalArrays._angle_in
-            raise AssertionError("goal orientation interval wider than pi (CommonRoad's AngleInterval asserts)")
+            raise AssertionError(ANGLE_INTERVAL_ERROR)
         return r == 1
 
 
